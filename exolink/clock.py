@@ -1,0 +1,50 @@
+"""Clocks and a soft real-time loop.
+
+Cores never read a clock: nodes pass time in. ``PacedLoop`` is the only place that
+sleeps; it paces on ``time.monotonic`` against absolute deadlines so jitter does
+not accumulate, and counts overruns instead of hiding them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    overruns: int = 0
+    max_lateness_s: float = 0.0
+
+
+class PacedLoop:
+    """Yields tick times at a fixed period; call ``next_tick()`` once per iteration."""
+
+    def __init__(self, period_s: float, *, spin_s: float = 0.0) -> None:
+        if period_s <= 0:
+            raise ValueError("period must be positive")
+        self.period_s = period_s
+        self._spin_s = spin_s
+        self._next = time.monotonic()
+        self.stats = LoopStats()
+
+    def next_tick(self) -> float:
+        """Wait for the next deadline and return the current monotonic time."""
+        self._next += self.period_s
+        now = time.monotonic()
+        lateness = now - self._next
+        if lateness > self.period_s:
+            # Skip missed ticks rather than bursting to catch up: a control loop
+            # must act on fresh data, not replay stale deadlines.
+            self.stats.overruns += 1
+            self.stats.max_lateness_s = max(self.stats.max_lateness_s, lateness)
+            self._next = now
+        else:
+            remaining = self._next - now
+            if remaining > self._spin_s:
+                time.sleep(remaining - self._spin_s)
+            while time.monotonic() < self._next:
+                pass
+        self.stats.ticks += 1
+        return time.monotonic()

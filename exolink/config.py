@@ -1,0 +1,172 @@
+"""Configuration: one YAML file for the whole stack, plus ``--set key=value`` overrides.
+
+Every service receives the same :class:`ExoConfig` and reads its own section, so
+one file describes a whole deployment and the launcher only has to hand each
+process the path. Models reject unknown keys so that a typo fails loudly instead
+of silently running with a default.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from exolink.errors import ConfigError
+
+Side = Literal["left", "right"]
+
+
+class StrictModel(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False)
+
+
+class ZenohConfig(StrictModel):
+    """Zenoh session settings. Defaults keep all traffic on loopback."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=list)
+    # Multicast scouting is off by design: our machines must never multicast.
+    multicast_scouting: Literal[False] = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _explicit_tcp_endpoints(cls, endpoints: list[str]) -> list[str]:
+        for endpoint in endpoints:
+            if not endpoint.startswith(("tcp/", "udp/", "unixsock-stream/")):
+                raise ValueError(
+                    f"zenoh endpoint {endpoint!r} must be explicit, e.g. tcp/127.0.0.1:7447"
+                )
+        return endpoints
+
+
+class CanConfig(StrictModel):
+    """Which python-can bus to open. Only this differs between emulator and real actuator."""
+
+    interface: str = "remote"
+    channel: str = "ws://127.0.0.1:54701/"
+    bitrate: int | None = None
+    receive_own_messages: bool = False
+
+    @field_validator("interface")
+    @classmethod
+    def _no_multicast(cls, interface: str) -> str:
+        if interface == "udp_multicast":
+            raise ValueError("the udp_multicast CAN interface is forbidden (it leaves loopback)")
+        return interface
+
+
+class RunConfig(StrictModel):
+    """Per-run bookkeeping the launcher fills in."""
+
+    stats_dir: str | None = None
+    status_period_s: float = Field(default=0.5, gt=0)
+    seed: int = 0
+
+
+class ImuBridgeConfig(StrictModel):
+    source: Literal["synthetic"] = "synthetic"
+    rate_hz: float = Field(default=500.0, gt=0, le=2000)
+    speed_mps: float = Field(default=1.0, ge=0.0, le=2.5)
+    height_m: float = Field(default=1.55, gt=0.5, lt=2.5)
+    mass_kg: float = Field(default=45.0, gt=5, lt=200)
+    scenario: str | None = None
+    duration_s: float | None = Field(default=None, gt=0)
+
+
+class PhaseConfig(StrictModel):
+    estimator: Literal["oscillator"] = "oscillator"
+    sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
+
+
+class TorqueConfig(StrictModel):
+    sides: list[Side] = Field(default_factory=lambda: ["right"])
+    motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
+    rate_hz: float = Field(default=1000.0, gt=0, le=5000)
+    peak_assist_nm: float = Field(default=7.5, ge=0, le=30)
+    max_torque_nm: float = Field(default=12.0, gt=0, le=30)
+    max_rate_nm_per_s: float = Field(default=800.0, gt=0)
+    phase_timeout_s: float = Field(default=0.010, gt=0)
+    can_reply_timeout_s: float = Field(default=0.010, gt=0)
+    fade_time_s: float = Field(default=0.3, gt=0)
+    kp: float = 0.6
+    ki: float = 40.0
+    kd: float = 0.0
+
+
+class MotorEmulConfig(StrictModel):
+    motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
+    watchdog_s: float = Field(default=0.050, gt=0)
+
+
+class OptimizerConfig(StrictModel):
+    cache_size: int = Field(default=256, ge=1)
+
+
+class ExoConfig(StrictModel):
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    can: CanConfig = Field(default_factory=CanConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
+    imu_bridge: ImuBridgeConfig = Field(default_factory=ImuBridgeConfig)
+    phase: PhaseConfig = Field(default_factory=PhaseConfig)
+    torque: TorqueConfig = Field(default_factory=TorqueConfig)
+    motor_emul: MotorEmulConfig = Field(default_factory=MotorEmulConfig)
+    optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
+
+
+def _set_path(tree: dict[str, Any], dotted_key: str, value: Any) -> None:
+    parts = dotted_key.split(".")
+    node = tree
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {dotted_key!r}: {part!r} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def parse_override(override: str) -> tuple[str, Any]:
+    """Split ``key.path=value``; the value is parsed as YAML so numbers and lists work."""
+    key, sep, raw = override.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {override!r} must look like section.key=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {override!r}: value is not valid YAML: {exc}") from exc
+    return key.strip(), value
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> ExoConfig:
+    """Build the config from an optional YAML/JSON file and ``key=value`` overrides."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        file = Path(path)
+        try:
+            text = file.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {file}: {exc}") from exc
+        try:
+            loaded = yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {file} is not valid YAML: {exc}") from exc
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {file} must hold a mapping at the top level")
+        tree = loaded
+    for override in overrides:
+        key, value = parse_override(override)
+        _set_path(tree, key, value)
+    try:
+        return ExoConfig.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(f"invalid configuration: {exc}") from exc
+
+
+def dump_config(config: ExoConfig, path: str | Path) -> None:
+    """Write a config the services can load back (JSON is valid YAML)."""
+    Path(path).write_text(json.dumps(config.model_dump(mode="json"), indent=2))

@@ -1,0 +1,54 @@
+"""The Zenoh key-expression layout. Every topic name in the project comes from here.
+
+=================================  =============  ====================================
+key                                message        publisher
+=================================  =============  ====================================
+``exo/{side}/imu/{segment}``       ImuSample      imu_bridge (side: left/right/center)
+``exo/{side}/phase``               PhaseEstimate  phase
+``exo/{side}/torque/ref``          TorqueRef      torque
+``exo/{side}/torque/measured``     TorqueMeasured torque
+``exo/sim/truth/{side}``           GaitTruth      imu_bridge (simulation only)
+``exo/status/{service}``           StatusReport   every service (JSON)
+``exo/alive/{service}``            liveliness     every service
+``exo/optimizer/design``           queryable      optimizer (``?mass=45``)
+=================================  =============  ====================================
+"""
+
+from __future__ import annotations
+
+ROOT = "exo"
+LEG_SIDES = ("left", "right")
+
+
+def imu(side: str, segment: str) -> str:
+    return f"{ROOT}/{side}/imu/{segment}"
+
+
+def phase(side: str) -> str:
+    return f"{ROOT}/{side}/phase"
+
+
+def torque_ref(side: str) -> str:
+    return f"{ROOT}/{side}/torque/ref"
+
+
+def torque_measured(side: str) -> str:
+    return f"{ROOT}/{side}/torque/measured"
+
+
+def truth(side: str) -> str:
+    return f"{ROOT}/sim/truth/{side}"
+
+
+def status(service: str) -> str:
+    return f"{ROOT}/status/{service}"
+
+
+def alive(service: str) -> str:
+    return f"{ROOT}/alive/{service}"
+
+
+ALL_ALIVE = f"{ROOT}/alive/*"
+ALL_STATUS = f"{ROOT}/status/*"
+ALL_DATA = f"{ROOT}/**"
+OPTIMIZER_DESIGN = f"{ROOT}/optimizer/design"

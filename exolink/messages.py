@@ -1,0 +1,349 @@
+"""Message schemas: fixed little-endian struct layouts with a common header.
+
+Why fixed structs and not protobuf or JSON: every message on the hot path is a
+handful of numbers at 500–1000 Hz; a fixed layout is ~30–60 bytes, costs a few
+microseconds to pack in Python, needs no code generation, and is trivial to
+read from C on a microcontroller or from any language with a struct reader.
+The layouts are the schema: ``docs/messages.md`` lists them byte by byte.
+
+Every payload starts with the same 24-byte header::
+
+    uint16 schema_id | uint8 version | uint8 flags | uint32 seq | int64 stamp_ns | int64 origin_ns
+
+``stamp_ns`` is the publisher's wall-clock (``time.time_ns``) send time and
+``origin_ns`` the send time of the IMU sample the message was computed from, so
+any subscriber can reconstruct the latency of every hop without extra topics.
+
+Decoding validates length, schema, version, enumerations and value ranges and
+raises :class:`~exolink.errors.DecodeError`; callers count and drop such payloads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import asdict, dataclass, field, fields
+from enum import IntEnum
+from typing import Any, ClassVar, TypeVar
+
+from exolink.errors import DecodeError
+
+HEADER = struct.Struct("<HBBIqq")
+HEADER_SIZE = HEADER.size
+
+SIDES = ("left", "right", "center")
+SEGMENTS = ("thigh", "shank", "pelvis")
+
+
+class GaitState(IntEnum):
+    WALKING = 0
+    STANDING = 1
+    UNKNOWN = 2
+
+
+class AssistState(IntEnum):
+    """Safety state of the torque service, as published in torque messages."""
+
+    DISABLED = 0
+    CALIBRATING = 1
+    STANDBY = 2
+    ASSIST = 3
+    FAULT = 4
+
+
+def _side_code(side: str) -> int:
+    try:
+        return SIDES.index(side)
+    except ValueError:
+        raise DecodeError(f"unknown side {side!r}") from None
+
+
+def _side_name(code: int) -> str:
+    if code >= len(SIDES):
+        raise DecodeError(f"side code {code} out of range")
+    return SIDES[code]
+
+
+def _require_finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise DecodeError(f"{name} is not finite: {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Base of every hot-path message. Subclasses define ``_BODY`` and the body fields."""
+
+    SCHEMA_ID: ClassVar[int] = 0
+    VERSION: ClassVar[int] = 1
+    _BODY: ClassVar[struct.Struct]
+
+    seq: int = field(default=0, kw_only=True)
+    stamp_ns: int = field(default=0, kw_only=True)
+    origin_ns: int = field(default=0, kw_only=True)
+    flags: int = field(default=0, kw_only=True)
+
+    # --- subclass hooks -------------------------------------------------
+    def _body_values(self) -> tuple[Any, ...]:
+        raise NotImplementedError
+
+    @classmethod
+    def _from_body(cls, values: tuple[Any, ...], header: dict[str, int]) -> Message:
+        raise NotImplementedError
+
+    def validate(self) -> None:
+        """Raise DecodeError if a field is out of its documented range."""
+
+    # --- public API -----------------------------------------------------
+    def encode(self) -> bytes:
+        return HEADER.pack(
+            self.SCHEMA_ID, self.VERSION, self.flags, self.seq & 0xFFFFFFFF,
+            self.stamp_ns, self.origin_ns,
+        ) + self._BODY.pack(*self._body_values())
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes) -> M:
+        expected = HEADER_SIZE + cls._BODY.size
+        if len(payload) != expected:
+            raise DecodeError(
+                f"{cls.__name__}: payload is {len(payload)} bytes, expected {expected}"
+            )
+        schema_id, version, flags, seq, stamp_ns, origin_ns = HEADER.unpack_from(payload)
+        if schema_id != cls.SCHEMA_ID:
+            raise DecodeError(f"{cls.__name__}: schema id {schema_id}, expected {cls.SCHEMA_ID}")
+        if version != cls.VERSION:
+            raise DecodeError(f"{cls.__name__}: unsupported version {version}")
+        header = {"seq": seq, "stamp_ns": stamp_ns, "origin_ns": origin_ns, "flags": flags}
+        try:
+            message = cls._from_body(cls._BODY.unpack_from(payload, HEADER_SIZE), header)
+        except (ValueError, IndexError) as exc:
+            raise DecodeError(f"{cls.__name__}: {exc}") from exc
+        message.validate()
+        return message  # type: ignore[return-value]
+
+    def with_header(self: M, *, seq: int, stamp_ns: int, origin_ns: int | None = None) -> M:
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        values.update(seq=seq, stamp_ns=stamp_ns,
+                      origin_ns=stamp_ns if origin_ns is None else origin_ns)
+        return type(self)(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+M = TypeVar("M", bound=Message)
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample(Message):
+    """One IMU reading in its sensor frame (docs/frames.md). NaN marks a sensor fault."""
+
+    SCHEMA_ID: ClassVar[int] = 1
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBd3f3f")
+
+    side: str = "right"
+    segment: str = "thigh"
+    sim_time_s: float = 0.0
+    gyro: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), SEGMENTS.index(self.segment), self.sim_time_s,
+                *self.gyro, *self.accel)
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> ImuSample:
+        if v[1] >= len(SEGMENTS):
+            raise DecodeError(f"segment code {v[1]} out of range")
+        return cls(side=_side_name(v[0]), segment=SEGMENTS[v[1]], sim_time_s=v[2],
+                   gyro=(v[3], v[4], v[5]), accel=(v[6], v[7], v[8]), **header)
+
+    def validate(self) -> None:
+        _require_finite("sim_time_s", self.sim_time_s)
+
+
+@dataclass(frozen=True, slots=True)
+class PhaseEstimate(Message):
+    """A gait-phase estimate for one leg. Phase is always finite and in [0, 100)."""
+
+    SCHEMA_ID: ClassVar[int] = 2
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBffdI")
+
+    side: str = "right"
+    state: GaitState = GaitState.WALKING
+    phase_pct: float = 0.0
+    confidence: float = 1.0
+    sim_time_s: float = 0.0
+    imu_seq: int = 0
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), int(self.state), self.phase_pct, self.confidence,
+                self.sim_time_s, self.imu_seq & 0xFFFFFFFF)
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> PhaseEstimate:
+        return cls(side=_side_name(v[0]), state=GaitState(v[1]), phase_pct=v[2],
+                   confidence=v[3], sim_time_s=v[4], imu_seq=v[5], **header)
+
+    def validate(self) -> None:
+        _require_finite("phase_pct", self.phase_pct)
+        if not 0.0 <= self.phase_pct < 100.0:
+            raise DecodeError(f"phase_pct {self.phase_pct} outside [0, 100)")
+        _require_finite("confidence", self.confidence)
+        if not 0.0 <= self.confidence <= 1.0:
+            raise DecodeError(f"confidence {self.confidence} outside [0, 1]")
+        if self.side == "center":
+            raise DecodeError("phase estimates are per leg")
+
+
+@dataclass(frozen=True, slots=True)
+class GaitTruth(Message):
+    """Simulation ground truth for one leg. ``phase_pct`` is NaN exactly when not walking."""
+
+    SCHEMA_ID: ClassVar[int] = 3
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBffffdiB")
+
+    side: str = "right"
+    walking: bool = True
+    phase_pct: float = 0.0
+    knee_angle_rad: float = 0.0
+    knee_velocity_rad_s: float = 0.0
+    thigh_angle_rad: float = 0.0
+    sim_time_s: float = 0.0
+    stride_index: int = 0
+    heel_strike: bool = False
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), int(self.walking), self.phase_pct, self.knee_angle_rad,
+                self.knee_velocity_rad_s, self.thigh_angle_rad, self.sim_time_s,
+                self.stride_index, int(self.heel_strike))
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> GaitTruth:
+        return cls(side=_side_name(v[0]), walking=bool(v[1]), phase_pct=v[2],
+                   knee_angle_rad=v[3], knee_velocity_rad_s=v[4], thigh_angle_rad=v[5],
+                   sim_time_s=v[6], stride_index=v[7], heel_strike=bool(v[8]), **header)
+
+    def validate(self) -> None:
+        for name in ("knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad", "sim_time_s"):
+            _require_finite(name, getattr(self, name))
+        if self.walking and not 0.0 <= self.phase_pct < 100.0:
+            raise DecodeError(f"walking truth with phase {self.phase_pct} outside [0, 100)")
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueRef(Message):
+    """Reference torque τ_r = A·M_bio(φ)·fade for one leg, as computed by the torque service."""
+
+    SCHEMA_ID: ClassVar[int] = 4
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBfffd")
+
+    side: str = "right"
+    assist_state: AssistState = AssistState.STANDBY
+    ref_nm: float = 0.0
+    assist_scale: float = 0.0
+    phase_pct: float = 0.0
+    sim_time_s: float = 0.0
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), int(self.assist_state), self.ref_nm, self.assist_scale,
+                self.phase_pct, self.sim_time_s)
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueRef:
+        return cls(side=_side_name(v[0]), assist_state=AssistState(v[1]), ref_nm=v[2],
+                   assist_scale=v[3], phase_pct=v[4], sim_time_s=v[5], **header)
+
+    def validate(self) -> None:
+        _require_finite("ref_nm", self.ref_nm)
+        _require_finite("assist_scale", self.assist_scale)
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueMeasured(Message):
+    """What the actuator reported for one control tick, with the command that was sent."""
+
+    SCHEMA_ID: ClassVar[int] = 5
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBBBfffffff")
+
+    side: str = "right"
+    motor_id: int = 1
+    error_code: int = 0
+    assist_state: AssistState = AssistState.STANDBY
+    measured_nm: float = 0.0
+    command_nm: float = 0.0
+    ref_nm: float = 0.0
+    motor_position_rad: float = 0.0
+    motor_velocity_rad_s: float = 0.0
+    motor_torque_nm: float = 0.0
+    temperature_c: float = 0.0
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), self.motor_id, self.error_code, int(self.assist_state),
+                self.measured_nm, self.command_nm, self.ref_nm, self.motor_position_rad,
+                self.motor_velocity_rad_s, self.motor_torque_nm, self.temperature_c)
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueMeasured:
+        return cls(side=_side_name(v[0]), motor_id=v[1], error_code=v[2],
+                   assist_state=AssistState(v[3]), measured_nm=v[4], command_nm=v[5],
+                   ref_nm=v[6], motor_position_rad=v[7], motor_velocity_rad_s=v[8],
+                   motor_torque_nm=v[9], temperature_c=v[10], **header)
+
+    def validate(self) -> None:
+        _require_finite("command_nm", self.command_nm)
+
+
+MESSAGE_TYPES: dict[int, type[Message]] = {
+    cls.SCHEMA_ID: cls for cls in (ImuSample, PhaseEstimate, GaitTruth, TorqueRef, TorqueMeasured)
+}
+
+
+def decode_any(payload: bytes) -> Message:
+    """Decode a payload whose type is only known from its header."""
+    if len(payload) < HEADER_SIZE:
+        raise DecodeError(f"payload of {len(payload)} bytes is shorter than the header")
+    (schema_id,) = struct.unpack_from("<H", payload)
+    try:
+        cls = MESSAGE_TYPES[schema_id]
+    except KeyError:
+        raise DecodeError(f"unknown schema id {schema_id}") from None
+    return cls.decode(payload)
+
+
+# --- status: low rate, so JSON for readability --------------------------------
+
+STATUS_SCHEMA = "exo.status"
+STATUS_VERSION = 1
+
+
+@dataclass(frozen=True, slots=True)
+class StatusReport:
+    """Periodic service health on ``exo/status/{service}`` (JSON, schema ``exo.status`` v1)."""
+
+    service: str
+    state: str
+    seq: int
+    stamp_ns: int
+    counters: dict[str, Any] = field(default_factory=dict)
+
+    def encode(self) -> bytes:
+        return json.dumps({"schema": STATUS_SCHEMA, "version": STATUS_VERSION,
+                           **asdict(self)}).encode()
+
+    @classmethod
+    def decode(cls, payload: bytes) -> StatusReport:
+        try:
+            tree = json.loads(payload)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DecodeError(f"status payload is not JSON: {exc}") from exc
+        if not isinstance(tree, dict) or tree.get("schema") != STATUS_SCHEMA:
+            raise DecodeError("status payload has the wrong schema")
+        if tree.get("version") != STATUS_VERSION:
+            raise DecodeError(f"unsupported status version {tree.get('version')}")
+        try:
+            return cls(service=str(tree["service"]), state=str(tree["state"]),
+                       seq=int(tree["seq"]), stamp_ns=int(tree["stamp_ns"]),
+                       counters=dict(tree.get("counters", {})))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DecodeError(f"status payload is incomplete: {exc}") from exc

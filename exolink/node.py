@@ -1,0 +1,183 @@
+"""The one node skeleton every service uses.
+
+``with NodeRuntime("phase", config) as rt:`` opens the Zenoh session, declares the
+liveliness token ``exo/alive/phase``, publishes periodic status, turns SIGTERM and
+SIGINT into ``rt.stop_event`` so loops can fade out and return, and on exit writes
+the service's counters and metrics to ``{run.stats_dir}/{service}.json`` for the
+launcher's report.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any, TypeVar
+
+import zenoh
+
+from exolink import keys
+from exolink.config import ExoConfig
+from exolink.messages import Message, StatusReport
+from exolink.zenoh_session import (
+    LatestValue,
+    RateLimitedLog,
+    TopicCounters,
+    TypedPublisher,
+    make_decoding_handler,
+    open_session,
+)
+
+M = TypeVar("M", bound=Message)
+
+log = logging.getLogger(__name__)
+
+
+def configure_logging(service: str, level: int = logging.INFO) -> None:
+    logging.basicConfig(
+        level=level,
+        format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s",
+    )
+
+
+class NodeRuntime:
+    """Owns a service's Zenoh session, signal handling, status and exit statistics."""
+
+    def __init__(self, service: str, config: ExoConfig, *, handle_signals: bool = True) -> None:
+        self.service = service
+        self.config = config
+        self.stop_event = threading.Event()
+        self.counters = TopicCounters()
+        self.metrics: dict[str, Any] = {}
+        self.state = "starting"
+        self._handle_signals = handle_signals
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._publishers: list[TypedPublisher[Any]] = []
+        self._status_thread: threading.Thread | None = None
+        self._malformed_log = RateLimitedLog(logging.getLogger(f"exo.{service}"))
+        self._closed = False
+        self._previous_handlers: dict[int, Any] = {}
+
+    # --- lifecycle ------------------------------------------------------
+    def __enter__(self) -> NodeRuntime:
+        self._session = open_session(self.config.zenoh)
+        self._declared.append(self._session.liveliness().declare_token(keys.alive(self.service)))
+        self._status_pub = self._session.declare_publisher(keys.status(self.service))
+        if self._handle_signals and threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
+        self._status_thread = threading.Thread(target=self._status_loop, name="status",
+                                               daemon=True)
+        self._status_thread.start()
+        self.state = "running"
+        log.info("%s up (zenoh listen=%s connect=%s)", self.service,
+                 self.config.zenoh.listen, self.config.zenoh.connect)
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc is not None:
+            self.metrics.setdefault("error", repr(exc))
+        self.close()
+
+    def close(self) -> None:
+        """Idempotent: undeclare everything, write stats, close the session."""
+        if self._closed:
+            return
+        self._closed = True
+        self.state = "stopped"
+        self.stop_event.set()
+        if self._status_thread is not None:
+            self._status_thread.join(timeout=2.0)
+        self._publish_status()
+        self.write_stats()
+        for handle in reversed(self._declared):
+            try:
+                handle.undeclare()
+            except Exception as exc:  # noqa: BLE001 - best effort at shutdown, but say so
+                log.debug("undeclare failed at shutdown: %s", exc)
+        if self._session is not None:
+            self._session.close()
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        log.info("%s received %s, stopping", self.service, signal.Signals(signum).name)
+        self.stop_event.set()
+
+    # --- wiring ---------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("NodeRuntime used outside its with-block")
+        return self._session
+
+    def publisher(self, key: str, msg_type: type[M]) -> TypedPublisher[M]:
+        pub = TypedPublisher(self.session, key, msg_type, self.counters)
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, key: str, msg_type: type[M], callback: Any) -> None:
+        """Decode, validate and count every sample; ``callback`` sees valid messages only.
+
+        The callback runs on a Zenoh thread and must not block.
+        """
+        handler = make_decoding_handler(msg_type, self.counters, callback, self._malformed_log)
+        self._declared.append(self.session.declare_subscriber(key, handler))
+
+    def subscribe_latest(self, key: str, msg_type: type[M]) -> LatestValue[M]:
+        latest: LatestValue[M] = LatestValue()
+        self.subscribe(key, msg_type, latest.set)
+        return latest
+
+    # --- reporting ------------------------------------------------------
+    def _status_loop(self) -> None:
+        period = self.config.run.status_period_s
+        while not self.stop_event.wait(period):
+            self._publish_status()
+
+    _status_seq = 0
+
+    def _publish_status(self) -> None:
+        self._status_seq += 1
+        snapshot = self.counters.snapshot()
+        report = StatusReport(
+            service=self.service, state=self.state, seq=self._status_seq,
+            stamp_ns=time.time_ns(),
+            counters={
+                "published": sum(snapshot["published"].values()),
+                "received": sum(snapshot["received"].values()),
+                "malformed": sum(snapshot["malformed"].values()),
+                "gaps": sum(snapshot["gaps"].values()),
+            },
+        )
+        try:
+            self._status_pub.put(report.encode())
+        except Exception as exc:  # noqa: BLE001 - the session may already be closing
+            log.debug("status publish failed: %s", exc)
+
+    def stats(self) -> dict[str, Any]:
+        return {"service": self.service, **self.counters.snapshot(), "metrics": self.metrics}
+
+    def write_stats(self) -> Path | None:
+        if self.config.run.stats_dir is None:
+            return None
+        path = Path(self.config.run.stats_dir) / f"{self.service}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.stats(), indent=2, default=_json_default))
+        tmp.replace(path)
+        return path
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "item"):
+        return value.item()
+    return str(value)

@@ -1,0 +1,153 @@
+"""Zenoh session helpers: loopback-only configs, typed publishers and validating subscribers."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import zenoh
+
+from exolink.config import ZenohConfig
+from exolink.errors import DecodeError
+from exolink.messages import Message
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+
+
+def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
+    """Translate our config into a zenoh.Config with multicast scouting always off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    # Services start in any order; retry quickly so a late peer is found within ~100 ms.
+    conf.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
+    return conf
+
+
+def open_session(settings: ZenohConfig) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings))
+
+
+@dataclass
+class TopicCounters:
+    """Per-key traffic counters kept by every node, reported at exit."""
+
+    published: dict[str, int] = field(default_factory=dict)
+    received: dict[str, int] = field(default_factory=dict)
+    malformed: dict[str, int] = field(default_factory=dict)
+    gaps: dict[str, int] = field(default_factory=dict)
+    _last_seq: dict[str, int] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def count_published(self, key: str) -> None:
+        self.published[key] = self.published.get(key, 0) + 1
+
+    def count_received(self, key: str, seq: int) -> None:
+        with self._lock:
+            self.received[key] = self.received.get(key, 0) + 1
+            last = self._last_seq.get(key)
+            if last is not None:
+                missing = (seq - last - 1) & 0xFFFFFFFF
+                # A restarted publisher starts again from seq 1; that is not loss.
+                if 0 < missing < 0x7FFFFFFF and seq != 1:
+                    self.gaps[key] = self.gaps.get(key, 0) + missing
+            self._last_seq[key] = seq
+
+    def count_malformed(self, key: str) -> None:
+        with self._lock:
+            self.malformed[key] = self.malformed.get(key, 0) + 1
+
+    def snapshot(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {"published": dict(self.published), "received": dict(self.received),
+                    "malformed": dict(self.malformed), "gaps": dict(self.gaps)}
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key, stamping sequence number and send time."""
+
+    def __init__(self, session: zenoh.Session, key: str, msg_type: type[M],
+                 counters: TopicCounters) -> None:
+        self.key = key
+        self.msg_type = msg_type
+        self._counters = counters
+        self._seq = 0
+        # BLOCK, not DROP: a control stack must never lose a sample silently; on
+        # loopback the queue never fills, and if it does the sequence gap shows it.
+        self._publisher = session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+    def put(self, message: M, origin_ns: int | None = None) -> M:
+        if not isinstance(message, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
+                            f"not {type(message).__name__}")
+        self._seq += 1
+        stamped = message.with_header(seq=self._seq, stamp_ns=time.time_ns(), origin_ns=origin_ns)
+        self._publisher.put(stamped.encode())
+        self._counters.count_published(self.key)
+        return stamped
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+class LatestValue(Generic[M]):
+    """The newest message on a key and when it arrived (a one-slot ring buffer)."""
+
+    def __init__(self) -> None:
+        self._value: tuple[M, float] | None = None
+
+    def set(self, message: M) -> None:
+        # A single attribute store is atomic under the GIL: no lock on the hot path.
+        self._value = (message, time.monotonic())
+
+    def get(self) -> tuple[M, float] | None:
+        return self._value
+
+
+class RateLimitedLog:
+    """Logs the first few occurrences of a condition, then one line per interval."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0, burst: int = 5) -> None:
+        self._logger = logger
+        self._interval_s = interval_s
+        self._burst = burst
+        self._count = 0
+        self._next_s = 0.0
+
+    def warning(self, msg: str, *args: object) -> None:
+        self._count += 1
+        now = time.monotonic()
+        if self._count <= self._burst or now >= self._next_s:
+            self._logger.warning(msg + " (%d so far)", *args, self._count)
+            self._next_s = now + self._interval_s
+
+
+def make_decoding_handler(
+    msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None],
+    malformed_log: RateLimitedLog,
+) -> Callable[[zenoh.Sample], None]:
+    """Wrap a message callback so that only validated messages ever reach it."""
+
+    def handler(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            message = msg_type.decode(sample.payload.to_bytes())
+        except DecodeError as exc:
+            counters.count_malformed(key)
+            malformed_log.warning("dropped malformed %s on %s: %s", msg_type.__name__, key, exc)
+            return
+        counters.count_received(key, message.seq)
+        callback(message)
+
+    return handler
