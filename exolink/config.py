@@ -52,6 +52,8 @@ class CanConfig(StrictModel):
     channel: str = "ws://127.0.0.1:54701/"
     bitrate: int | None = None
     receive_own_messages: bool = False
+    # MIT-mode float ranges differ between driver firmware versions (PAPER-NOTES).
+    firmware: Literal["ak80-9-v1", "ak80-9-v2"] = "ak80-9-v1"
 
     @field_validator("interface")
     @classmethod
@@ -77,6 +79,10 @@ class ImuBridgeConfig(StrictModel):
     mass_kg: float = Field(default=45.0, gt=5, lt=200)
     scenario: str | None = None
     duration_s: float | None = Field(default=None, gt=0)
+    seed: int | None = None
+    # The stream starts only once these services are alive, so nothing is missed.
+    wait_for: list[str] = Field(default_factory=list)
+    wait_timeout_s: float = Field(default=30.0, gt=0)
 
 
 class PhaseConfig(StrictModel):

@@ -1,7 +1,8 @@
 """The one node skeleton every service uses.
 
-``with NodeRuntime("phase", config) as rt:`` opens the Zenoh session, declares the
-liveliness token ``exo/alive/phase``, publishes periodic status, turns SIGTERM and
+``with NodeRuntime("phase", config) as rt:`` opens the Zenoh session; after wiring
+its subscribers the node calls ``rt.ready()``, which declares the liveliness token
+``exo/alive/phase``. The runtime publishes periodic status, turns SIGTERM and
 SIGINT into ``rt.stop_event`` so loops can fade out and return, and on exit writes
 the service's counters and metrics to ``{run.stats_dir}/{service}.json`` for the
 launcher's report.
@@ -66,7 +67,6 @@ class NodeRuntime:
     # --- lifecycle ------------------------------------------------------
     def __enter__(self) -> NodeRuntime:
         self._session = open_session(self.config.zenoh)
-        self._declared.append(self._session.liveliness().declare_token(keys.alive(self.service)))
         self._status_pub = self._session.declare_publisher(keys.status(self.service))
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT):
@@ -109,6 +109,29 @@ class NodeRuntime:
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         log.info("%s received %s, stopping", self.service, signal.Signals(signum).name)
         self.stop_event.set()
+
+    def ready(self) -> None:
+        """Declare the liveliness token ``exo/alive/{service}``.
+
+        Call it after every subscriber is declared: Zenoh delivers declarations in
+        order, so a peer that sees the token also sees the subscriptions, and the
+        launcher can start the data flow without losing the first samples.
+        """
+        self._declared.append(self.session.liveliness().declare_token(keys.alive(self.service)))
+        self.state = "ready"
+
+    def wait_for_peers(self, services: list[str], timeout_s: float) -> list[str]:
+        """Block until the named services are alive; return the ones still missing."""
+        deadline = time.monotonic() + timeout_s
+        missing = list(services)
+        while missing and time.monotonic() < deadline and not self.stop_event.is_set():
+            alive = {str(reply.ok.key_expr).rsplit("/", 1)[-1]
+                     for reply in self.session.liveliness().get(keys.ALL_ALIVE, timeout=0.5)
+                     if reply.ok is not None}
+            missing = [name for name in services if name not in alive]
+            if missing:
+                self.stop_event.wait(0.05)
+        return missing
 
     # --- wiring ---------------------------------------------------------
     @property

@@ -1,0 +1,184 @@
+"""The ``exo`` command line (CONTRACTS.md)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from exolink.config import load_config
+from exolink.errors import ConfigError, ExoError
+from exolink.node import configure_logging
+from exolink.scenario import list_builtin
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Control middleware for a pediatric knee exoskeleton.")
+scenario_app = typer.Typer(no_args_is_help=True, help="Built-in and custom scenarios.")
+app.add_typer(scenario_app, name="scenario")
+console = Console()
+err_console = Console(stderr=True)
+
+# Service name → module with ``main(config) -> int``; imported lazily so that one
+# service's dependencies never slow down or break another's start-up.
+SERVICES: dict[str, str] = {
+    "imu_bridge": "services.imu_bridge.node",
+    "phase": "services.phase.node",
+    "torque": "services.torque.node",
+    "motor_emul": "services.motor_emul.node",
+    "optimizer": "services.optimizer.node",
+}
+
+ConfigOption = Annotated[Path | None, typer.Option("--config", help="YAML config file.")]
+SetOption = Annotated[list[str] | None, typer.Option(
+    "--set", help="Override a config value, e.g. --set torque.kp=0.8 (repeatable).")]
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {message}")
+    return typer.Exit(code)
+
+
+@app.command()
+def run(
+    name: Annotated[str, typer.Argument(help=f"Service: {', '.join(SERVICES)}.")],
+    config: ConfigOption = None,
+    set_: SetOption = None,
+) -> None:
+    """Run one service alone as its own process."""
+    if name not in SERVICES:
+        raise _fail(f"unknown service {name!r}; choose one of {', '.join(SERVICES)}")
+    try:
+        cfg = load_config(config, set_ or [])
+    except ConfigError as exc:
+        raise _fail(str(exc)) from exc
+    configure_logging(name)
+    module = importlib.import_module(SERVICES[name])
+    try:
+        code = module.main(cfg)
+    except ExoError as exc:
+        logging.getLogger(f"exo.{name}").error("%s failed: %s", name, exc)
+        raise typer.Exit(1) from exc
+    raise typer.Exit(code)
+
+
+@app.command()
+def up(
+    scenario: Annotated[str, typer.Option(help="Scenario name or YAML path.")] = "walk-1.0",
+    duration: Annotated[float | None, typer.Option(help="Seconds of IMU stream.")] = None,
+    report: Annotated[Path | None, typer.Option(help="Where to write the report JSON.")] = None,
+    rerun_save: Annotated[Path | None, typer.Option(
+        "--rerun-save", help="Save a rerun recording (.rrd).")] = None,
+    config: ConfigOption = None,
+    set_: SetOption = None,
+    run_dir: Annotated[Path | None, typer.Option(help="Directory for logs and stats.")] = None,
+) -> None:
+    """Start every service as its own process, run the scenario, stop, write the report."""
+    from deploy.launcher import UpOptions
+    from deploy.launcher import up as bring_up
+
+    configure_logging("launcher")
+    options = UpOptions(scenario=scenario, duration_s=duration, report=report,
+                        rerun_save=rerun_save, config=config, overrides=set_ or [],
+                        run_dir=run_dir)
+    try:
+        result, code = bring_up(options)
+    except ExoError as exc:
+        raise _fail(str(exc), 1) from exc
+    _print_summary(result)
+    raise typer.Exit(code)
+
+
+def _fmt(value: object, spec: str = ".3f") -> str:
+    return "—" if value is None else format(value, spec) if isinstance(value, float) else str(value)
+
+
+def _print_summary(report: dict) -> None:
+    table = Table(title=f"exo up — {report['scenario']} ({_fmt(report['duration_s'], '.1f')} s)")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    services = ", ".join(f"{n}={s['exit_code']}" for n, s in report["services"].items())
+    rows = [
+        ("services (exit codes)", services),
+        ("phase estimator", report["phase"]["estimator"]),
+        ("phase Pearson r", _fmt(report["phase"]["pearson_r"])),
+        ("phase circular RMSE [%]", _fmt(report["phase"]["rmse_pct"], ".2f")),
+        ("stop detection latency [ms]", _fmt(report["phase"]["stop_detect_latency_ms"], ".0f")),
+        ("torque tracking error [% of peak]",
+         _fmt(report["torque"]["rms_error_pct_of_peak"], ".2f")),
+        ("peak desired torque [N m]", _fmt(report["torque"]["peak_desired_nm"], ".2f")),
+        ("IMU→CAN latency p50 / p99 [ms]",
+         f"{_fmt(report['latency_ms']['imu_to_can_p50'], '.2f')} / "
+         f"{_fmt(report['latency_ms']['imu_to_can_p99'], '.2f')}"),
+        ("CAN commands / replies / timeouts",
+         f"{report['can']['commands_sent']} / {report['can']['replies_received']} / "
+         f"{report['can']['timeouts']}"),
+        ("messages dropped / malformed",
+         f"{report['messages']['dropped']} / {report['messages']['malformed']}"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    console.print(table)
+    if report.get("aborted"):
+        err_console.print(f"[bold red]run aborted:[/] {report['aborted']}")
+    console.print(f"report: {report['paths']['report']}")
+    if report["paths"].get("rerun"):
+        console.print(f"rerun recording: {report['paths']['rerun']}")
+    console.print(f"logs: {report['paths']['logs']}")
+
+
+@scenario_app.command("list")
+def scenario_list() -> None:
+    """Names and one-line descriptions of the built-in scenarios."""
+    table = Table(title="built-in scenarios")
+    table.add_column("name")
+    table.add_column("duration [s]", justify="right")
+    table.add_column("description")
+    for scenario in list_builtin():
+        table.add_row(scenario.name, f"{scenario.duration_s:g}", scenario.description)
+    console.print(table)
+
+
+@app.command()
+def optimize(
+    mass: Annotated[str, typer.Option(help="Body mass in kg: 45, or a sweep A:B:STEP.")],
+    out: Annotated[Path | None, typer.Option(help="Write the results JSON here.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write a figure (PNG) here.")] = None,
+    emit_actuator: Annotated[Path | None, typer.Option(
+        "--emit-actuator", help="Write the optimal design as an actuator file.")] = None,
+) -> None:
+    """Actuator optimisation: lightest motor and gear ratio meeting Eq. 1's constraints."""
+    from services.optimizer.cli import optimize_command
+
+    raise typer.Exit(optimize_command(mass, out, plot, emit_actuator))
+
+
+@app.command()
+def bench(
+    out: Annotated[Path, typer.Option(help="Write the benchmark JSON here.")] = Path("bench.json"),
+    quick: Annotated[bool, typer.Option(help="Fewer iterations (smoke run).")] = False,
+) -> None:
+    """The benchmark suite: codec, messages, estimators, emulator, optimizer, full chain."""
+    from deploy.bench import run_benchmarks
+
+    results = run_benchmarks(quick=quick, console=console)
+    out.write_text(json.dumps(results, indent=2))
+    console.print(f"benchmarks written to {out}")
+
+
+def main() -> None:
+    try:
+        app()
+    except ConfigError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}")
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,361 @@
+"""The native launcher behind ``exo up``: one OS process per service, from topology.yaml.
+
+It picks free loopback ports, writes one config file per service, starts the
+python-can-remote bus (when the config asks for the default remote bus), starts
+the services, executes the scenario's launcher events (``kill``), waits for
+imu_bridge to finish the scenario, stops everything upstream-first and writes the
+report JSON of CONTRACTS.md from the services' own statistics and the monitor.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import yaml
+
+from deploy.monitor import Monitor
+from deploy.report import build_report
+from exolink.can_bus import remote_server_command
+from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
+from exolink.errors import ConfigError, ExoError
+from exolink.scenario import Scenario, load_scenario
+
+log = logging.getLogger("exo.launcher")
+
+TOPOLOGY_PATH = Path(__file__).resolve().parent / "topology.yaml"
+STARTUP_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 8.0
+
+
+class LaunchError(ExoError):
+    """The stack could not be brought up or did not shut down cleanly."""
+
+
+@dataclass
+class Topology:
+    services: list[str]
+    stop_order: list[str]
+    can_channel: str
+
+    @classmethod
+    def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
+        tree = yaml.safe_load(path.read_text())
+        services = [entry["name"] for entry in tree["services"]]
+        stop_order = list(tree.get("stop_order", list(reversed(services))))
+        if sorted(stop_order) != sorted(services):
+            raise ConfigError(f"{path}: stop_order must list every service exactly once")
+        return cls(services, stop_order, tree["can_bus"]["channel"])
+
+
+@dataclass
+class UpOptions:
+    scenario: str = "walk-1.0"
+    duration_s: float | None = None
+    report: Path | None = None
+    rerun_save: Path | None = None
+    config: Path | None = None
+    overrides: list[str] = field(default_factory=list)
+    run_dir: Path | None = None
+    services: list[str] | None = None
+
+
+@dataclass
+class ManagedProcess:
+    name: str
+    argv: list[str]
+    log_path: Path
+    popen: subprocess.Popen[bytes] | None = None
+    killed_by_scenario: bool = False
+    forced: bool = False
+    started_s: float = 0.0
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        logfile = self.log_path.open("wb")
+        self.popen = subprocess.Popen(self.argv, stdout=logfile, stderr=subprocess.STDOUT,
+                                      env=env, start_new_session=True)
+        logfile.close()
+        self.started_s = time.monotonic()
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+    def signal(self, signum: int) -> None:
+        if self.popen is not None and self.popen.poll() is None:
+            self.popen.send_signal(signum)
+
+    def stop(self, signum: int = signal.SIGTERM, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        if self.popen is None:
+            return -1
+        if self.popen.poll() is None:
+            self.popen.send_signal(signum)
+            try:
+                self.popen.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                log.error("%s ignored %s for %.0f s; killing it", self.name,
+                          signal.Signals(signum).name, timeout_s)
+                self.forced = True
+                self.popen.kill()
+                self.popen.wait()
+        return self.popen.returncode
+
+
+def free_ports(count: int) -> list[int]:
+    """Distinct free TCP ports on 127.0.0.1 (held open together so they differ)."""
+    sockets = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            sockets.append(s)
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def port_is_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
+def wait_for_port(port: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def mesh(endpoints: dict[str, str], me: str) -> ZenohConfig:
+    """Each peer listens on its own loopback port and connects to every other one."""
+    return ZenohConfig(mode="peer", listen=[endpoints[me]],
+                       connect=[ep for name, ep in endpoints.items() if name != me])
+
+
+def _default_run_dir(scenario: str) -> Path:
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{scenario}"
+
+
+class Stack:
+    """One bring-up of the whole topology. Use as a context manager."""
+
+    def __init__(self, options: UpOptions, base: ExoConfig | None = None) -> None:
+        self.options = options
+        self.topology = Topology.load()
+        self.scenario: Scenario = load_scenario(options.scenario)
+        self.base = base if base is not None else load_config(options.config, options.overrides)
+        self.run_dir = (options.run_dir or _default_run_dir(self.scenario.name)).resolve()
+        self.services = options.services or self.topology.services
+        self.processes: dict[str, ManagedProcess] = {}
+        self.can_server: ManagedProcess | None = None
+        self.monitor: Monitor | None = None
+        self.events: list[dict[str, Any]] = []
+        self.aborted: str | None = None
+        self.configs: dict[str, ExoConfig] = {}
+
+    # --- setup ----------------------------------------------------------------
+    def prepare(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "stats").mkdir(exist_ok=True)
+        for stale in (self.run_dir / "stats").glob("*.json"):
+            stale.unlink()
+        names = [*self.services, "monitor"]
+        ports = free_ports(len(names) + 1)
+        endpoints = {name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports, strict=False)}
+        can = self.base.can.model_copy()
+        if self._starts_can_server(can.interface, can.channel):
+            port = urlparse(can.channel).port
+            if not port:
+                # Port 0 asks for any free port (tests, parallel runs).
+                can.channel = f"ws://127.0.0.1:{ports[-1]}/"
+            elif not port_is_free(port):
+                raise LaunchError(
+                    f"CAN server port {port} is in use (another exo up?); set "
+                    "--set can.channel=ws://127.0.0.1:0/ to pick a free port")
+        duration = self.options.duration_s or self.scenario.duration_s
+        for name in self.services:
+            config = self.base.model_copy(deep=True)
+            config.zenoh = mesh(endpoints, name)
+            config.can = can
+            config.run.stats_dir = str(self.run_dir / "stats")
+            config.run.seed = self.scenario.seed
+            if name == "imu_bridge":
+                config.imu_bridge.scenario = self.scenario.name
+                config.imu_bridge.duration_s = duration
+                config.imu_bridge.wait_for = [s for s in self.services if s != "imu_bridge"]
+            path = self.run_dir / f"config-{name}.json"
+            dump_config(config, path)
+            self.configs[name] = config
+            self.processes[name] = ManagedProcess(
+                name, [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
+                self.run_dir / "logs" / f"{name}.log")
+        self.monitor_zenoh = mesh(endpoints, "monitor")
+        self.can_interface = can.interface
+        self.can_channel = can.channel
+
+    def _starts_can_server(self, interface: str, channel: str) -> bool:
+        if interface != "remote":
+            return False
+        host = urlparse(channel if "://" in channel else f"ws://{channel}").hostname
+        if host not in ("127.0.0.1", "localhost"):
+            raise ConfigError("the launcher only starts a CAN server on loopback; "
+                              f"got channel {channel!r}")
+        return True
+
+    def _env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        repo = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        env.setdefault("RERUN", "off")
+        return env
+
+    # --- run ------------------------------------------------------------------
+    def start(self) -> None:
+        env = self._env()
+        if self.can_interface == "remote":
+            port = urlparse(self.can_channel).port
+            assert port is not None
+            self.can_server = ManagedProcess(
+                "can_bus", remote_server_command(port, self.topology.can_channel),
+                self.run_dir / "logs" / "can_bus.log")
+            self.can_server.start(env)
+            if not wait_for_port(port, 15.0):
+                raise LaunchError(f"CAN server did not open port {port}; "
+                                  f"see {self.can_server.log_path}")
+        self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save)
+        for name in self.services:
+            self.processes[name].start(env)
+            self._event("started", name)
+
+    def run_scenario(self) -> None:
+        assert self.monitor is not None
+        waiting_for = [s for s in self.services if s != "imu_bridge"]
+        missing = self.monitor.wait_alive(waiting_for, STARTUP_TIMEOUT_S)
+        if missing:
+            self.aborted = f"services never became alive: {missing}"
+            return
+        duration = self.options.duration_s or self.scenario.duration_s
+        if "imu_bridge" not in self.processes:
+            time.sleep(duration)
+            return
+        if not self.monitor.first_imu_event.wait(STARTUP_TIMEOUT_S):
+            self.aborted = "imu_bridge never started streaming"
+            return
+        stream_start = time.monotonic()
+        self._event("stream started", "imu_bridge")
+        pending = list(self.scenario.launcher_events())
+        deadline = stream_start + duration + 30.0
+        bridge = self.processes["imu_bridge"]
+        while bridge.returncode is None:
+            now = time.monotonic()
+            while pending and now - stream_start >= pending[0].t:
+                event = pending.pop(0)
+                self._kill(event.service or "")
+            for name, proc in self.processes.items():
+                if name != "imu_bridge" and proc.returncode is not None \
+                        and not proc.killed_by_scenario:
+                    self.aborted = f"{name} exited unexpectedly with {proc.returncode}"
+                    return
+            if now > deadline:
+                self.aborted = "imu_bridge did not finish the scenario in time"
+                return
+            time.sleep(0.01)
+        self._event("stream finished", "imu_bridge")
+
+    def _kill(self, service: str) -> None:
+        proc = self.processes.get(service)
+        if proc is None:
+            log.warning("scenario asks to kill %s, which is not running", service)
+            return
+        proc.killed_by_scenario = True
+        proc.signal(signal.SIGKILL)
+        self._event("killed by scenario", service)
+
+    def _event(self, what: str, service: str) -> None:
+        entry = {"t_wall_s": time.time(), "event": what, "service": service}
+        self.events.append(entry)
+        if self.monitor is not None:
+            self.monitor.log_event(f"{service}: {what}")
+        log.info("%s: %s", service, what)
+
+    def stop(self) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        time.sleep(0.2)  # let the last samples of the stream drain through the chain
+        for name in self.topology.stop_order:
+            proc = self.processes.get(name)
+            if proc is None or proc.popen is None:
+                continue
+            codes[name] = proc.stop(signal.SIGTERM)
+            self._event(f"exited with {codes[name]}", name)
+        if self.can_server is not None:
+            # python-can-remote shuts down cleanly on SIGINT (KeyboardInterrupt).
+            self.can_server.stop(signal.SIGINT, timeout_s=3.0)
+        if self.monitor is not None:
+            self.monitor.close()
+        return codes
+
+    def __enter__(self) -> Stack:
+        self.prepare()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self.processes.values():
+            if proc.returncode is None:
+                proc.stop(signal.SIGKILL, timeout_s=2.0)
+        if self.can_server is not None and self.can_server.returncode is None:
+            self.can_server.stop(signal.SIGKILL, timeout_s=2.0)
+
+
+def _read_stats(stats_dir: Path) -> dict[str, dict[str, Any]]:
+    stats = {}
+    for path in stats_dir.glob("*.json"):
+        try:
+            stats[path.stem] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            log.error("cannot read %s: %s", path, exc)
+    return stats
+
+
+def up(options: UpOptions) -> tuple[dict[str, Any], int]:
+    """Bring the stack up, run the scenario, bring it down; return (report, exit code)."""
+    with Stack(options) as stack:
+        print(f"run directory: {stack.run_dir}")
+        print(f"CAN bus: interface={stack.can_interface} channel={stack.can_channel}")
+        print(f"zenoh monitor endpoint: {stack.monitor_zenoh.listen[0]}", flush=True)
+        try:
+            stack.start()
+            stack.run_scenario()
+        except KeyboardInterrupt:
+            stack.aborted = "interrupted"
+        codes = stack.stop()
+        stats = _read_stats(stack.run_dir / "stats")
+        assert stack.monitor is not None
+        report = build_report(stack, codes, stats)
+    report_path = options.report or stack.run_dir / "report.json"
+    report_path.parent.mkdir(parents=True, exist_ok=True)
+    report_path.write_text(json.dumps(report, indent=2))
+    report.setdefault("paths", {})["report"] = str(report_path)
+    clean = stack.aborted is None and all(
+        code == 0 or stack.processes[name].killed_by_scenario for name, code in codes.items())
+    return report, 0 if clean else 1

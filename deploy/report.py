@@ -1,0 +1,149 @@
+"""Builds the ``exo up`` report JSON (CONTRACTS.md) from measurements only."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from deploy.metrics import (
+    circular_rmse_pct,
+    json_safe,
+    pearson_r,
+    stop_detection,
+    tracking_error_pct,
+)
+from exolink import keys
+
+if TYPE_CHECKING:
+    from deploy.launcher import Stack
+
+
+def _phase_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    assert stack.monitor is not None
+    estimates, truths, per_side = [], [], {}
+    latencies: list[float | None] = []
+    false_rates = []
+    for side in keys.LEG_SIDES:
+        a = stack.monitor.arrays(side)
+        if a["est_t"].size == 0 or a["truth_t"].size == 0:
+            continue
+        # Estimates and truth are keyed by the same IMU sample time: match exactly.
+        truth_index = {round(t * 1e6): i for i, t in enumerate(a["truth_t"])}
+        idx = np.array([truth_index.get(round(t * 1e6), -1) for t in a["est_t"]])
+        matched = idx >= 0
+        est = a["est_phase"][matched]
+        tru = a["truth_phase"][idx[matched]]
+        estimates.append(est)
+        truths.append(tru)
+        lat, false_rate = stop_detection(a["truth_t"], ~a["truth_walking"].astype(bool),
+                                         a["est_t"], a["est_standing"].astype(bool))
+        latencies.extend(lat)
+        if false_rate is not None:
+            false_rates.append(false_rate)
+        per_side[side] = {"pearson_r": pearson_r(est, tru), "rmse_pct": circular_rmse_pct(est, tru),
+                          "stop_detect_latency_ms": lat, "samples": int(matched.sum())}
+    est_all = np.concatenate(estimates) if estimates else np.array([])
+    tru_all = np.concatenate(truths) if truths else np.array([])
+    detected = [v for v in latencies if v is not None]
+    return {
+        "estimator": stats.get("phase", {}).get("metrics", {}).get(
+            "estimator", stack.base.phase.estimator),
+        "pearson_r": pearson_r(est_all, tru_all),
+        "rmse_pct": circular_rmse_pct(est_all, tru_all),
+        "stop_detect_latency_ms": float(np.mean(detected)) if detected else None,
+        "stops_missed": sum(1 for v in latencies if v is None),
+        "false_stops_per_min": float(np.mean(false_rates)) if false_rates else None,
+        "per_side": per_side,
+    }
+
+
+def _torque_section(stack: Stack, torque_stats: dict[str, Any]) -> dict[str, Any]:
+    assert stack.monitor is not None
+    desired, actual, commands, per_side = [], [], [], {}
+    for side in keys.LEG_SIDES:
+        a = stack.monitor.arrays(side)
+        if a["torque_ref"].size == 0:
+            continue
+        walking = a["torque_walking"].astype(bool)
+        desired.append(a["torque_ref"][walking])
+        actual.append(a["torque_measured"][walking])
+        commands.append(a["torque_command"])
+        err, peak = tracking_error_pct(a["torque_ref"][walking], a["torque_measured"][walking])
+        per_side[side] = {"rms_error_pct_of_peak": err, "peak_desired_nm": peak}
+    d = np.concatenate(desired) if desired else np.array([])
+    m = np.concatenate(actual) if actual else np.array([])
+    err, peak = tracking_error_pct(d, m)
+    c = np.concatenate(commands) if commands else np.array([])
+    return {
+        "rms_error_pct_of_peak": err,
+        "peak_desired_nm": peak,
+        "max_abs_command_nm": float(np.max(np.abs(c))) if c.size else 0.0,
+        "safety_events": torque_stats.get("metrics", {}).get("safety_events", []),
+        "per_side": per_side,
+    }
+
+
+def _messages_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    assert stack.monitor is not None
+    seen = stack.monitor.counters.snapshot()
+    published: dict[str, int] = {}
+    received: dict[str, int] = {}
+    gaps = sum(seen["gaps"].values())
+    malformed = sum(seen["malformed"].values())
+    for service_stats in stats.values():
+        for key, n in service_stats.get("published", {}).items():
+            published[key] = published.get(key, 0) + n
+        for key, n in service_stats.get("received", {}).items():
+            received[key] = received.get(key, 0) + n
+        gaps += sum(service_stats.get("gaps", {}).values())
+        malformed += sum(service_stats.get("malformed", {}).values())
+    # The monitor is up before the first publish and after the last: anything it
+    # did not receive was lost on the way.
+    lost = sum(max(0, n - seen["received"].get(key, 0)) for key, n in published.items())
+    return {"published": published, "received": received,
+            "received_by_monitor": seen["received"], "dropped": gaps + lost,
+            "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed}
+
+
+def build_report(stack: Stack, codes: dict[str, int | None],
+                 stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    torque_stats = stats.get("torque", {})
+    torque_metrics = torque_stats.get("metrics", {})
+    can = dict(torque_metrics.get("can", {}))
+    can.setdefault("interface", stack.can_interface)
+    can.setdefault("channel", stack.can_channel)
+    for key in ("commands_sent", "replies_received", "timeouts"):
+        can.setdefault(key, 0)
+    emul = stats.get("motor_emul", {}).get("metrics", {})
+    if emul:
+        can["emulator"] = emul
+    can["malformed"] = can.get("malformed", 0)
+    latency = torque_metrics.get("imu_to_can_ms", {})
+    bridge = stats.get("imu_bridge", {}).get("metrics", {})
+    report = {
+        "scenario": stack.scenario.name,
+        "duration_s": bridge.get("sim_s", stack.options.duration_s or stack.scenario.duration_s),
+        "seed": stack.scenario.seed,
+        "services": {
+            name: {"exit_code": codes.get(name), "restarts": 0,
+                   "killed_by_scenario": stack.processes[name].killed_by_scenario,
+                   "forced_kill": stack.processes[name].forced}
+            for name in stack.processes
+        },
+        "phase": _phase_section(stack, stats),
+        "torque": _torque_section(stack, torque_stats),
+        "latency_ms": {"imu_to_can_p50": latency.get("p50"), "imu_to_can_p99": latency.get("p99"),
+                       "imu_to_can_max": latency.get("max"), "samples": latency.get("count", 0)},
+        "messages": _messages_section(stack, stats),
+        "can": can,
+        "truth": {"standing_intervals_s": bridge.get("standing_intervals_s", {})},
+        "timing": {"imu_overruns": bridge.get("overruns"),
+                   "torque_loop": torque_metrics.get("loop")},
+        "events": stack.events,
+        "aborted": stack.aborted,
+        "paths": {"run_dir": str(stack.run_dir),
+                  "rerun": str(stack.options.rerun_save) if stack.options.rerun_save else None,
+                  "logs": str(stack.run_dir / "logs")},
+    }
+    return json_safe(report)  # type: ignore[return-value]

@@ -1,0 +1,74 @@
+"""Opening the CAN bus: the one place that turns a :class:`CanConfig` into a python-can bus.
+
+Emulator and real actuator differ only in configuration. The default is a
+python-can-remote server on loopback (a cross-process virtual bus, no kernel module
+needed); ``interface: socketcan, channel: vcan0`` (or ``can0`` for hardware) works by
+config alone. python-can errors are translated into :class:`CanBusError` at this boundary.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import can
+
+from exolink.config import CanConfig
+from exolink.errors import ConfigError, ExoError
+
+FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})
+
+
+class CanBusError(ExoError, ConnectionError):
+    """The CAN bus could not be opened or used (interface, driver or server problem)."""
+
+
+def open_bus(can_config: CanConfig) -> can.BusABC:
+    """Open the bus described by ``can_config``; the caller owns (and shuts down) the bus."""
+    interface = can_config.interface
+    if interface in FORBIDDEN_INTERFACES:
+        # Re-checked here because a config object can be built without validation.
+        raise ConfigError(f"CAN interface {interface!r} is forbidden: it leaves loopback")
+    kwargs: dict[str, object] = {"receive_own_messages": can_config.receive_own_messages}
+    if can_config.bitrate is not None:
+        kwargs["bitrate"] = can_config.bitrate
+    try:
+        return can.Bus(interface=interface, channel=can_config.channel, **kwargs)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise ConfigError(
+            f"CAN interface {interface!r} is not available on this machine: {exc}"
+        ) from exc
+    except (can.CanError, OSError) as exc:
+        raise CanBusError(
+            f"cannot open CAN bus {interface}:{can_config.channel}: {exc}"
+        ) from exc
+    except ValueError as exc:
+        raise ConfigError(
+            f"invalid CAN settings for {interface}:{can_config.channel}: {exc}"
+        ) from exc
+
+
+def remote_server_command(port: int, channel: str = "exo") -> list[str]:
+    """argv that starts a python-can-remote server on loopback serving a virtual bus."""
+    if not (isinstance(port, int) and 0 < port < 65536):
+        raise ConfigError(f"python-can-remote port must be 1..65535, got {port!r}")
+    if not channel:
+        raise ConfigError("python-can-remote channel must not be empty")
+    # -H 127.0.0.1 is essential: the server's own default is 0.0.0.0.
+    return [
+        sys.executable,
+        "-m",
+        "can_remote",
+        "-i",
+        "virtual",
+        "-c",
+        channel,
+        "-H",
+        "127.0.0.1",
+        "-p",
+        str(port),
+    ]
+
+
+def remote_channel_url(port: int) -> str:
+    """The ``channel`` a client passes to reach :func:`remote_server_command`'s server."""
+    return f"ws://127.0.0.1:{port}/"

@@ -1,0 +1,222 @@
+"""The per-leg torque controller core: Eq. 13 reference, PID on the torque sensor, safety.
+
+Pure and clock-injected: the node hands in the latest phase estimate, torque-sensor
+reading and driver reply together with their arrival times, and gets back what to
+put on the bus. Every torque that leaves this module has passed
+:class:`CommandLimiter`, and it is non-zero only in ASSIST.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+from exolink.can_codec import MitError, MitReply
+from exolink.errors import ConfigError
+from exolink.messages import AssistState, GaitState, PhaseEstimate
+from services.torque.command_limits import CommandLimiter
+from services.torque.knee_moment_profile import reference_torque
+from services.torque.pid import PidController
+from services.torque.safety import SafetyStateMachine
+
+S = AssistState
+
+
+class BusAction(Enum):
+    """What the node must put on the CAN bus this tick."""
+
+    NONE = "none"
+    ENTER_MOTOR_MODE = "enter"
+    SET_ZERO = "zero"
+    COMMAND = "command"
+    EXIT_MOTOR_MODE = "exit"
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    peak_assist_nm: float = 7.5
+    max_torque_nm: float = 12.0
+    max_rate_nm_per_s: float = 800.0
+    phase_timeout_s: float = 0.015
+    reply_timeout_s: float = 0.010
+    fade_time_s: float = 0.3
+    min_confidence: float = 0.3
+    calibration_timeout_s: float = 2.0
+    kp: float = 0.6
+    ki: float = 40.0
+    kd: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
+            raise ConfigError("peak assistance must lie in [0, max_torque_nm]")
+        for name in ("phase_timeout_s", "reply_timeout_s", "fade_time_s", "max_rate_nm_per_s"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be positive")
+
+
+@dataclass(frozen=True, slots=True)
+class LegInputs:
+    """Latest data with monotonic arrival times (None if never received)."""
+
+    phase: PhaseEstimate | None = None
+    phase_received_s: float | None = None
+    sensor_torque_nm: float | None = None
+    sensor_received_s: float | None = None
+    reply: MitReply | None = None
+    reply_received_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LegOutput:
+    action: BusAction
+    command_nm: float
+    ref_nm: float
+    assist_scale: float
+    state: AssistState
+    phase_pct: float
+
+
+def _age(now_s: float, received_s: float | None) -> float:
+    return math.inf if received_s is None else now_s - received_s
+
+
+class LegController:
+    def __init__(self, side: str, params: ControllerParams) -> None:
+        self.side = side
+        self.params = params
+        self.safety = SafetyStateMachine(side)
+        self.limiter = CommandLimiter(params.max_torque_nm, params.max_rate_nm_per_s)
+        # The PID corrects only the residual: the Eq. 13 reference is fed forward.
+        self.pid = PidController(
+            params.kp, params.ki, params.kd, -params.max_torque_nm, params.max_torque_nm
+        )
+        self.assist_scale = 0.0
+        self._calibration_started_s: float | None = None
+        self._zero_sent = False
+        self._disable_requested = False
+        self._exit_sent = False
+
+    @property
+    def state(self) -> AssistState:
+        return self.safety.state
+
+    # --- commands from the node -------------------------------------------
+    def enable(self, now_s: float) -> None:
+        self.safety.transition(now_s, S.CALIBRATING, "enable requested")
+        self._calibration_started_s = now_s
+        self._zero_sent = False
+        self._disable_requested = False
+        self._exit_sent = False
+
+    def request_disable(self) -> None:
+        """Fade assistance out, then leave motor mode (used on shutdown)."""
+        self._disable_requested = True
+
+    @property
+    def finished(self) -> bool:
+        return self._exit_sent
+
+    # --- the tick -----------------------------------------------------------
+    def step(self, now_s: float, dt_s: float, inputs: LegInputs) -> LegOutput:
+        state = self.safety.state
+        if state == S.DISABLED or state == S.FAULT:
+            return self._leave_motor_mode(now_s)
+        if state == S.CALIBRATING:
+            return self._calibrate(now_s, inputs)
+        self._check_driver(now_s, inputs)
+        if self.safety.state == S.FAULT:
+            return self._leave_motor_mode(now_s)
+
+        phase = inputs.phase
+        phase_fresh = (
+            phase is not None
+            and _age(now_s, inputs.phase_received_s) <= self.params.phase_timeout_s
+        )
+        if self.safety.state == S.ASSIST and not phase_fresh:
+            # Stale phase is an immediate hard zero, not a fade: we no longer know
+            # where in the gait cycle the wearer is.
+            self.limiter.force_zero()
+            self.pid.reset()
+            self.assist_scale = 0.0
+            self.safety.transition(now_s, S.STANDBY, "phase stale")
+        elif (
+            self.safety.state == S.STANDBY
+            and phase_fresh
+            and not self._disable_requested
+            and phase is not None
+            and phase.state == GaitState.WALKING
+        ):
+            self.safety.transition(now_s, S.ASSIST, "fresh walking phase")
+
+        if self.safety.state != S.ASSIST or phase is None:
+            self.limiter.force_zero()
+            self.pid.reset()
+            if self._disable_requested:
+                self.safety.transition(now_s, S.DISABLED, "disable requested")
+                return self._leave_motor_mode(now_s)
+            return LegOutput(BusAction.COMMAND, 0.0, 0.0, 0.0, self.safety.state, math.nan)
+
+        self._update_fade(dt_s, phase)
+        ref = reference_torque(phase.phase_pct, self.params.peak_assist_nm) * self.assist_scale
+        measured = inputs.sensor_torque_nm if inputs.sensor_torque_nm is not None else 0.0
+        requested = self.pid.update(dt_s, ref, measured, feedforward=ref)
+        limited = self.limiter.apply(dt_s, requested)
+        if self._disable_requested and self.assist_scale <= 0.0:
+            self.safety.transition(now_s, S.DISABLED, "disable requested")
+        return LegOutput(
+            BusAction.COMMAND,
+            limited.torque_nm,
+            ref,
+            self.assist_scale,
+            self.safety.state,
+            phase.phase_pct,
+        )
+
+    # --- helpers ------------------------------------------------------------
+    def _update_fade(self, dt_s: float, phase: PhaseEstimate) -> None:
+        assisting = (
+            phase.state == GaitState.WALKING
+            and not self._disable_requested
+            and phase.confidence >= self.params.min_confidence
+        )
+        step = dt_s / self.params.fade_time_s
+        target = 1.0 if assisting else 0.0
+        if self.assist_scale < target:
+            self.assist_scale = min(target, self.assist_scale + step)
+        else:
+            self.assist_scale = max(target, self.assist_scale - step)
+
+    def _check_driver(self, now_s: float, inputs: LegInputs) -> None:
+        if _age(now_s, inputs.reply_received_s) > self.params.reply_timeout_s:
+            self.limiter.force_zero()
+            self.safety.fault(now_s, "CAN replies stale")
+        elif _age(now_s, inputs.sensor_received_s) > self.params.reply_timeout_s:
+            self.limiter.force_zero()
+            self.safety.fault(now_s, "torque sensor stale")
+        elif inputs.reply is not None and inputs.reply.error != MitError.NONE:
+            self.limiter.force_zero()
+            self.safety.fault(now_s, f"driver error {MitError(inputs.reply.error).name}")
+
+    def _calibrate(self, now_s: float, inputs: LegInputs) -> LegOutput:
+        started = self._calibration_started_s if self._calibration_started_s is not None else now_s
+        answered = inputs.reply_received_s is not None and inputs.reply_received_s >= started
+        if not answered:
+            if now_s - started > self.params.calibration_timeout_s:
+                self.safety.fault(now_s, "no reply to enter-motor-mode")
+                return self._leave_motor_mode(now_s)
+            return LegOutput(BusAction.ENTER_MOTOR_MODE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
+        if not self._zero_sent:
+            self._zero_sent = True
+            return LegOutput(BusAction.SET_ZERO, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
+        self.safety.transition(now_s, S.STANDBY, "motor mode entered and zeroed")
+        return LegOutput(BusAction.COMMAND, 0.0, 0.0, 0.0, S.STANDBY, math.nan)
+
+    def _leave_motor_mode(self, now_s: float) -> LegOutput:
+        self.limiter.force_zero()
+        self.assist_scale = 0.0
+        if not self._exit_sent and self._calibration_started_s is not None:
+            self._exit_sent = True
+            return LegOutput(BusAction.EXIT_MOTOR_MODE, 0.0, 0.0, 0.0, self.safety.state, math.nan)
+        self._exit_sent = True
+        return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, self.safety.state, math.nan)

@@ -1,0 +1,300 @@
+"""Torque service node: Zenoh phase in, MIT-mode CAN commands out at 1 kHz.
+
+The core (:mod:`services.torque.controller`) decides; this shell only moves
+bytes and reads clocks. A reader thread drains the CAN bus into one-slot
+"latest" holders so the paced loop never blocks on I/O.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+
+import can
+import numpy as np
+from exolink.can_bus import open_bus
+
+from exolink import keys
+from exolink.can_codec import (
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    SET_ZERO,
+    MitCommand,
+    MitRanges,
+    MitReply,
+    TorqueSensorReading,
+    classify_frame,
+    encode_command,
+    ranges_for_firmware,
+)
+from exolink.clock import PacedLoop
+from exolink.config import ExoConfig
+from exolink.errors import CanProtocolError
+from exolink.messages import PhaseEstimate, TorqueMeasured, TorqueRef
+from exolink.node import NodeRuntime
+from exolink.zenoh_session import RateLimitedLog
+from services.torque.controller import (
+    BusAction,
+    ControllerParams,
+    LegController,
+    LegInputs,
+)
+from services.torque.safety import SafetyEvent
+
+log = logging.getLogger("exo.torque")
+
+
+@dataclass
+class MotorLink:
+    """What the bus reader has seen from one motor (written by one thread only)."""
+
+    motor_id: int
+    reply: tuple[MitReply, float] | None = None
+    sensor: tuple[TorqueSensorReading, float] | None = None
+    awaiting_reply: bool = False
+    commands_sent: int = 0
+    replies_received: int = 0
+    sensor_frames: int = 0
+    timeouts: int = 0
+    latencies_ns: list[int] = field(default_factory=list)
+    last_phase_seq: int = -1
+
+
+class BusReader(threading.Thread):
+    def __init__(
+        self, bus: can.BusABC, ranges: MitRanges, links: dict[int, MotorLink], stop: threading.Event
+    ) -> None:
+        super().__init__(name="can-reader", daemon=True)
+        self._bus = bus
+        self._ranges = ranges
+        self._links = links
+        self._stop = stop
+        self.malformed = 0
+        self.foreign = 0
+        self._malformed_log = RateLimitedLog(log)
+
+    def run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self._bus.recv(timeout=0.05)
+            except can.CanError as exc:
+                log.error("CAN receive failed: %s", exc)
+                time.sleep(0.01)
+                continue
+            if frame is None:
+                continue
+            now = time.monotonic()
+            if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
+                self.malformed += 1
+                self._malformed_log.warning("dropped unexpected CAN frame %s", frame)
+                continue
+            if frame.arbitration_id in self._links:
+                # Another host commanding our motor would be a wiring error; never act on it.
+                self.foreign += 1
+                continue
+            try:
+                decoded = classify_frame(frame.arbitration_id, bytes(frame.data), self._ranges)
+            except CanProtocolError as exc:
+                self.malformed += 1
+                self._malformed_log.warning("dropped malformed CAN frame: %s", exc)
+                continue
+            if isinstance(decoded, MitReply):
+                link = self._links.get(decoded.motor_id)
+                if link is not None:
+                    link.reply = (decoded, now)
+                    link.replies_received += 1
+                    link.awaiting_reply = False
+            elif isinstance(decoded, TorqueSensorReading):
+                link = self._links.get(decoded.sensor_id)
+                if link is not None:
+                    link.sensor = (decoded, now)
+                    link.sensor_frames += 1
+
+
+def _controller_params(config: ExoConfig) -> ControllerParams:
+    t = config.torque
+    return ControllerParams(
+        peak_assist_nm=t.peak_assist_nm,
+        max_torque_nm=t.max_torque_nm,
+        max_rate_nm_per_s=t.max_rate_nm_per_s,
+        phase_timeout_s=t.phase_timeout_s,
+        reply_timeout_s=t.can_reply_timeout_s,
+        fade_time_s=t.fade_time_s,
+        kp=t.kp,
+        ki=t.ki,
+        kd=t.kd,
+    )
+
+
+def main(config: ExoConfig) -> int:
+    ranges = ranges_for_firmware(config.can.firmware)
+    params = _controller_params(config)
+    sides = list(config.torque.sides)
+    links = {
+        config.torque.motor_ids[side]: MotorLink(config.torque.motor_ids[side]) for side in sides
+    }
+    controllers = {side: LegController(side, params) for side in sides}
+
+    with NodeRuntime("torque", config) as rt, open_bus(config.can) as bus:
+        phases = {side: rt.subscribe_latest(keys.phase(side), PhaseEstimate) for side in sides}
+        ref_pubs = {side: rt.publisher(keys.torque_ref(side), TorqueRef) for side in sides}
+        meas_pubs = {
+            side: rt.publisher(keys.torque_measured(side), TorqueMeasured) for side in sides
+        }
+        reader_stop = threading.Event()
+        reader = BusReader(bus, ranges, links, reader_stop)
+        reader.start()
+        rt.ready()
+
+        loop = PacedLoop(1.0 / config.torque.rate_hz)
+        now = time.monotonic()
+        for controller in controllers.values():
+            controller.enable(now)
+        rt.state = "CALIBRATING"
+        safety_events: list[dict[str, object]] = []
+
+        def on_transition(event: SafetyEvent) -> None:
+            safety_events.append(asdict(event))
+            log.info("safety: %s", safety_events[-1])
+
+        for controller in controllers.values():
+            controller.safety.on_transition = on_transition
+
+        last = now
+        shutdown_deadline: float | None = None
+        while True:
+            now = loop.next_tick()
+            dt = now - last
+            last = now
+            if rt.stop_event.is_set() and shutdown_deadline is None:
+                for controller in controllers.values():
+                    controller.request_disable()
+                shutdown_deadline = now + params.fade_time_s + 0.2
+            for side in sides:
+                controller = controllers[side]
+                link = links[config.torque.motor_ids[side]]
+                latest_phase = phases[side].get()
+                reply = link.reply
+                sensor = link.sensor
+                inputs = LegInputs(
+                    phase=latest_phase[0] if latest_phase else None,
+                    phase_received_s=latest_phase[1] if latest_phase else None,
+                    sensor_torque_nm=sensor[0].torque_nm if sensor else None,
+                    sensor_received_s=sensor[1] if sensor else None,
+                    reply=reply[0] if reply else None,
+                    reply_received_s=reply[1] if reply else None,
+                )
+                out = controller.step(now, dt, inputs)
+                data = _frame_for(out.action, out.command_nm, ranges)
+                if data is None:
+                    continue
+                if link.awaiting_reply:
+                    link.timeouts += 1
+                try:
+                    bus.send(
+                        can.Message(arbitration_id=link.motor_id, data=data, is_extended_id=False)
+                    )
+                except can.CanError as exc:
+                    log.error("CAN send failed: %s", exc)
+                    continue
+                send_ns = time.time_ns()
+                link.awaiting_reply = True
+                link.commands_sent += 1
+                phase_msg = inputs.phase
+                if (
+                    out.action == BusAction.COMMAND
+                    and phase_msg is not None
+                    and phase_msg.seq != link.last_phase_seq
+                ):
+                    link.last_phase_seq = phase_msg.seq
+                    link.latencies_ns.append(send_ns - phase_msg.origin_ns)
+                sim_time = phase_msg.sim_time_s if phase_msg is not None else 0.0
+                ref_pubs[side].put(
+                    TorqueRef(
+                        side=side,
+                        assist_state=out.state,
+                        ref_nm=out.ref_nm,
+                        assist_scale=out.assist_scale,
+                        phase_pct=0.0 if out.phase_pct != out.phase_pct else out.phase_pct,
+                        sim_time_s=sim_time,
+                    ),
+                    origin_ns=phase_msg.origin_ns if phase_msg is not None else None,
+                )
+                meas_pubs[side].put(
+                    TorqueMeasured(
+                        side=side,
+                        motor_id=link.motor_id,
+                        error_code=int(reply[0].error) if reply else 0,
+                        assist_state=out.state,
+                        measured_nm=sensor[0].torque_nm if sensor else 0.0,
+                        command_nm=out.command_nm,
+                        ref_nm=out.ref_nm,
+                        motor_position_rad=reply[0].position if reply else 0.0,
+                        motor_velocity_rad_s=reply[0].velocity if reply else 0.0,
+                        motor_torque_nm=reply[0].torque if reply else 0.0,
+                        temperature_c=float(reply[0].temperature_c) if reply else 0.0,
+                    )
+                )
+            rt.state = "/".join(c.state.name for c in controllers.values())
+            if shutdown_deadline is not None and (
+                all(c.finished for c in controllers.values()) or now > shutdown_deadline
+            ):
+                break
+
+        reader_stop.set()
+        reader.join(timeout=1.0)
+        _record_metrics(rt, links, reader, loop, safety_events, config)
+    return 0
+
+
+def _frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
+    if action == BusAction.COMMAND:
+        return encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, torque_nm), ranges)
+    if action == BusAction.ENTER_MOTOR_MODE:
+        return ENTER_MOTOR_MODE
+    if action == BusAction.SET_ZERO:
+        return SET_ZERO
+    if action == BusAction.EXIT_MOTOR_MODE:
+        return EXIT_MOTOR_MODE
+    return None
+
+
+def _record_metrics(
+    rt: NodeRuntime,
+    links: dict[int, MotorLink],
+    reader: BusReader,
+    loop: PacedLoop,
+    safety_events: list[dict[str, object]],
+    config: ExoConfig,
+) -> None:
+    latencies = (
+        np.array([ns for link in links.values() for ns in link.latencies_ns], dtype=float) / 1e6
+    )
+    rt.metrics.update(
+        {
+            "can": {
+                "interface": config.can.interface,
+                "channel": config.can.channel,
+                "commands_sent": sum(link.commands_sent for link in links.values()),
+                "replies_received": sum(link.replies_received for link in links.values()),
+                "sensor_frames": sum(link.sensor_frames for link in links.values()),
+                "timeouts": sum(link.timeouts for link in links.values()),
+                "malformed": reader.malformed,
+                "foreign_commands": reader.foreign,
+            },
+            "imu_to_can_ms": {
+                "count": int(latencies.size),
+                "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
+                "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
+                "max": float(latencies.max()) if latencies.size else None,
+            },
+            "loop": {
+                "ticks": loop.stats.ticks,
+                "overruns": loop.stats.overruns,
+                "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
+            },
+            "safety_events": safety_events,
+        }
+    )
