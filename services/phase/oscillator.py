@@ -22,9 +22,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from exolink.errors import ConfigError
+from exolink.errors import ConfigError, ExoError
 
 _TWO_PI = 2.0 * math.pi
+
+
+class InvalidPhaseOutputError(ExoError, ValueError):
+    """A :class:`PhaseOutput` was built with an out-of-range or non-finite field."""
 
 
 @dataclass(frozen=True)
@@ -42,9 +46,9 @@ class PhaseOutput:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.phase_pct) and 0.0 <= self.phase_pct < 100.0):
-            raise ValueError(f"phase_pct must be in [0, 100), got {self.phase_pct!r}")
+            raise InvalidPhaseOutputError(f"phase_pct must be in [0, 100), got {self.phase_pct!r}")
         if not (math.isfinite(self.confidence) and 0.0 <= self.confidence <= 1.0):
-            raise ValueError(f"confidence must be in [0, 1], got {self.confidence!r}")
+            raise InvalidPhaseOutputError(f"confidence must be in [0, 1], got {self.confidence!r}")
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ class LimitedCommand:
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.torque_nm):
-            raise ValueError(f"torque_nm must be finite, got {self.torque_nm!r}")
+            raise SafetyError(f"torque_nm must be finite, got {self.torque_nm!r}")
 
 
 class CommandLimiter:

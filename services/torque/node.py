@@ -14,9 +14,9 @@ from dataclasses import asdict, dataclass, field
 
 import can
 import numpy as np
-from exolink.can_bus import open_bus
 
 from exolink import keys
+from exolink.can_bus import open_bus
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -27,11 +27,11 @@ from exolink.can_codec import (
     TorqueSensorReading,
     classify_frame,
     encode_command,
-    ranges_for_firmware,
 )
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
 from exolink.errors import CanProtocolError
+from exolink.firmware import ranges_for_firmware
 from exolink.messages import PhaseEstimate, TorqueMeasured, TorqueRef
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import RateLimitedLog

@@ -11,7 +11,12 @@ from hypothesis import strategies as st
 from scipy import signal
 
 from exolink.errors import ConfigError, DecodeError
-from services.phase.oscillator import OscillatorParams, PhaseOscillator, PhaseOutput
+from services.phase.oscillator import (
+    InvalidPhaseOutputError,
+    OscillatorParams,
+    PhaseOscillator,
+    PhaseOutput,
+)
 from services.phase.thigh_angle_filter import InvalidImuSampleError, ThighAngleFilter
 
 FS_HZ = 200.0
@@ -172,8 +177,9 @@ def test_params_are_validated():
         OscillatorParams(peak_flexion_phase_pct=100.0)
     with pytest.raises(ConfigError):
         OscillatorParams(tracker_weight=math.nan)
-    with pytest.raises(ValueError):
-        PhaseOutput(100.0, False, 1.0)
+    for phase, confidence in [(100.0, 1.0), (-0.1, 1.0), (math.nan, 0.0), (50.0, 1.5)]:
+        with pytest.raises(InvalidPhaseOutputError):
+            PhaseOutput(phase, False, confidence)
 
 
 _any_float = st.floats(allow_nan=True, allow_infinity=True)

@@ -278,6 +278,11 @@ def test_non_finite_request_drops_to_zero_at_once_and_is_flagged():
     assert lim.apply(1e-3, 8.0).torque_nm == pytest.approx(0.1)  # ramps up again from 0
 
 
+def test_limited_command_refuses_non_finite_torque():
+    with pytest.raises(SafetyError):
+        LimitedCommand(math.nan, False, False)
+
+
 def test_force_zero_bypasses_rate_limit():
     lim = CommandLimiter(max_abs_nm=10.0, max_rate_nm_per_s=100.0)
     for _ in range(200):

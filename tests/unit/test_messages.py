@@ -1,0 +1,99 @@
+import math
+import struct
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from exolink.errors import DecodeError
+from exolink.messages import (
+    HEADER_SIZE,
+    GaitState,
+    GaitTruth,
+    ImuSample,
+    PhaseEstimate,
+    StatusReport,
+    TorqueMeasured,
+    TorqueRef,
+    decode_any,
+)
+
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+triples = st.tuples(f32, f32, f32)
+
+
+@given(st.sampled_from(["left", "right", "center"]), st.sampled_from(["thigh", "shank", "pelvis"]),
+       st.floats(0, 1e6), triples, triples, st.integers(0, 2**32 - 1), st.integers(0, 2**62))
+def test_imu_round_trip(side, segment, t, gyro, accel, seq, stamp):
+    msg = ImuSample(side=side, segment=segment, sim_time_s=t, gyro=gyro, accel=accel,
+                    seq=seq, stamp_ns=stamp, origin_ns=stamp)
+    assert ImuSample.decode(msg.encode()) == msg
+    assert decode_any(msg.encode()) == msg
+
+
+@given(st.floats(0, 99.98999786376953, width=32), st.floats(0, 1, width=32),
+       st.sampled_from(list(GaitState)))
+def test_phase_round_trip(phase, confidence, state):
+    msg = PhaseEstimate(side="left", state=state, phase_pct=phase, confidence=confidence,
+                        sim_time_s=1.5, imu_seq=7, seq=3, stamp_ns=11, origin_ns=10)
+    assert PhaseEstimate.decode(msg.encode()) == msg
+
+
+@pytest.mark.parametrize("phase", [math.nan, math.inf, -0.5, 100.0, 250.0])
+def test_phase_decoder_rejects_out_of_range(phase):
+    payload = PhaseEstimate(phase_pct=phase).encode()
+    with pytest.raises(DecodeError):
+        PhaseEstimate.decode(payload)
+
+
+def test_decoder_rejects_wrong_length_schema_and_version():
+    good = TorqueRef(ref_nm=1.0).encode()
+    with pytest.raises(DecodeError):
+        TorqueRef.decode(good[:-1])
+    with pytest.raises(DecodeError):
+        PhaseEstimate.decode(good)
+    bumped = struct.pack("<H", TorqueRef.SCHEMA_ID) + bytes([99]) + good[3:]
+    with pytest.raises(DecodeError):
+        TorqueRef.decode(bumped)
+    with pytest.raises(DecodeError):
+        decode_any(b"\x01")
+    with pytest.raises(DecodeError):
+        decode_any(struct.pack("<H", 999) + bytes(HEADER_SIZE))
+
+
+def test_truth_nan_phase_allowed_only_when_standing():
+    standing = GaitTruth(walking=False, phase_pct=math.nan)
+    assert math.isnan(GaitTruth.decode(standing.encode()).phase_pct)
+    with pytest.raises(DecodeError):
+        GaitTruth.decode(GaitTruth(walking=True, phase_pct=math.nan).encode())
+
+
+def test_torque_measured_rejects_nan_command():
+    with pytest.raises(DecodeError):
+        TorqueMeasured.decode(TorqueMeasured(command_nm=math.nan).encode())
+
+
+def test_bad_enum_codes_are_decode_errors():
+    payload = bytearray(PhaseEstimate(phase_pct=10).encode())
+    payload[HEADER_SIZE + 1] = 77  # state byte
+    with pytest.raises(DecodeError):
+        PhaseEstimate.decode(bytes(payload))
+    payload = bytearray(ImuSample().encode())
+    payload[HEADER_SIZE] = 9  # side byte
+    with pytest.raises(DecodeError):
+        ImuSample.decode(bytes(payload))
+
+
+def test_status_round_trip_and_rejection():
+    report = StatusReport(service="phase", state="running", seq=2, stamp_ns=5,
+                          counters={"published": 3})
+    assert StatusReport.decode(report.encode()) == report
+    for bad in (b"not json", b"{}", b'{"schema": "exo.status", "version": 9}'):
+        with pytest.raises(DecodeError):
+            StatusReport.decode(bad)
+
+
+def test_header_carries_origin_for_hop_tracing():
+    msg = PhaseEstimate(phase_pct=5).with_header(seq=9, stamp_ns=200, origin_ns=100)
+    decoded = PhaseEstimate.decode(msg.encode())
+    assert (decoded.seq, decoded.stamp_ns, decoded.origin_ns) == (9, 200, 100)

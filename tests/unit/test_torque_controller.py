@@ -1,0 +1,153 @@
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from exolink.can_codec import MitError, MitReply
+from exolink.errors import IllegalTransitionError
+from exolink.messages import AssistState, GaitState, PhaseEstimate
+from services.torque.controller import BusAction, ControllerParams, LegController, LegInputs
+from services.torque.safety import TRANSITIONS, SafetyStateMachine
+
+S = AssistState
+DT = 0.001
+
+
+def reply(error: int = 0) -> MitReply:
+    return MitReply(1, 0.0, 0.0, 0.0, 30, error)
+
+
+class Harness:
+    """Drives one LegController with fresh inputs on a simulated clock."""
+
+    def __init__(self, **params: float) -> None:
+        self.params = ControllerParams(**params)
+        self.ctl = LegController("right", self.params)
+        self.now = 0.0
+        self.ctl.enable(self.now)
+
+    def tick(self, *, phase: float | None = 20.0, state: GaitState = GaitState.WALKING,
+             phase_age: float = 0.0, reply_age: float = 0.0, error: int = 0,
+             sensor: float = 0.0, confidence: float = 1.0):
+        self.now += DT
+        est = None if phase is None else PhaseEstimate(phase_pct=phase, state=state,
+                                                       confidence=confidence)
+        return self.ctl.step(self.now, DT, LegInputs(
+            phase=est, phase_received_s=None if est is None else self.now - phase_age,
+            sensor_torque_nm=sensor, sensor_received_s=self.now - reply_age,
+            reply=reply(error), reply_received_s=self.now - reply_age))
+
+    def to_assist(self) -> None:
+        for _ in range(5):
+            self.tick()
+        assert self.ctl.state == S.ASSIST
+
+
+def test_calibration_sends_enter_then_zero_then_commands():
+    h = Harness()
+    h.now += DT
+    first = h.ctl.step(h.now, DT, LegInputs())
+    assert first.action == BusAction.ENTER_MOTOR_MODE
+    actions = [h.tick().action for _ in range(3)]
+    assert actions[0] == BusAction.SET_ZERO
+    assert actions[1:] == [BusAction.COMMAND, BusAction.COMMAND]
+
+
+def test_no_reply_to_enter_motor_mode_faults():
+    h = Harness(calibration_timeout_s=0.05)
+    for _ in range(100):
+        h.now += DT
+        h.ctl.step(h.now, DT, LegInputs())
+    assert h.ctl.state == S.FAULT
+
+
+def test_assist_produces_reference_torque_and_rate_limit_holds():
+    h = Harness(max_rate_nm_per_s=500.0)
+    h.to_assist()
+    outs = [h.tick(phase=12.0) for _ in range(400)]
+    assert max(abs(o.ref_nm) for o in outs) > 1.0
+    for a, b in zip(outs, outs[1:], strict=False):
+        assert abs(b.command_nm - a.command_nm) <= 500.0 * DT + 1e-9
+
+
+def test_stale_phase_zeroes_torque_at_once():
+    h = Harness(phase_timeout_s=0.015)
+    h.to_assist()
+    for _ in range(500):
+        out = h.tick(phase=12.0)
+    assert abs(out.command_nm) > 0.5
+    out = h.tick(phase=12.0, phase_age=0.020)
+    assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
+
+
+def test_stale_replies_fault_and_leave_motor_mode():
+    h = Harness()
+    h.to_assist()
+    out = h.tick(reply_age=0.5)
+    assert h.ctl.state == S.FAULT and out.action == BusAction.EXIT_MOTOR_MODE
+    later = [h.tick() for _ in range(50)]
+    assert all(o.command_nm == 0.0 and o.action == BusAction.NONE for o in later)
+
+
+@pytest.mark.parametrize("code", [MitError.OVER_TEMPERATURE, MitError.OVER_CURRENT,
+                                  MitError.ENCODER])
+def test_driver_error_codes_fault(code):
+    h = Harness()
+    h.to_assist()
+    h.tick(error=int(code))
+    assert h.ctl.state == S.FAULT
+    assert h.ctl.safety.events[-1].reason.endswith(code.name)
+
+
+def test_standing_fades_assistance_out():
+    h = Harness(fade_time_s=0.1)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    scales = [h.tick(phase=12.0, state=GaitState.STANDING).assist_scale for _ in range(150)]
+    assert scales[0] > 0.9 and scales[-1] == 0.0
+    assert all(b <= a for a, b in zip(scales, scales[1:], strict=False))
+
+
+def test_low_confidence_fades_too():
+    h = Harness(fade_time_s=0.05)
+    h.to_assist()
+    outs = [h.tick(phase=12.0, confidence=0.0) for _ in range(100)]
+    assert outs[-1].assist_scale == 0.0 and abs(outs[-1].ref_nm) == 0.0
+
+
+def test_disable_fades_then_exits_motor_mode():
+    h = Harness(fade_time_s=0.05)
+    h.to_assist()
+    for _ in range(100):
+        h.tick(phase=12.0)
+    h.ctl.request_disable()
+    actions = [h.tick(phase=12.0).action for _ in range(100)]
+    assert BusAction.EXIT_MOTOR_MODE in actions and h.ctl.finished
+    assert h.ctl.state == S.DISABLED
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 99.9), st.floats(0, 0.05), st.floats(-40, 40),
+                          st.sampled_from(list(GaitState))), min_size=1, max_size=60))
+def test_torque_only_in_assist_and_always_within_limits(ticks):
+    h = Harness(max_torque_nm=10.0)
+    for phase, age, sensor, state in ticks:
+        out = h.tick(phase=phase, phase_age=age, sensor=sensor, state=state)
+        assert math.isfinite(out.command_nm)
+        assert abs(out.command_nm) <= 10.0
+        if out.state != S.ASSIST:
+            assert out.command_nm == 0.0
+
+
+def test_transition_table_is_enforced():
+    machine = SafetyStateMachine("left")
+    with pytest.raises(IllegalTransitionError):
+        machine.transition(0.0, S.ASSIST, "skip calibration")
+    assert machine.state == S.DISABLED
+    # FAULT is latched: only an explicit disable leaves it.
+    assert TRANSITIONS[S.FAULT] == frozenset({S.DISABLED})
+    for state, targets in TRANSITIONS.items():
+        if state != S.FAULT:
+            assert S.FAULT in targets
