@@ -277,10 +277,10 @@ class GaitPlanner:
         return math.inf
 
     def _draw_alpha(self) -> tuple[float, float]:
-        z = self._rng.standard_normal(2)
+        z0, z1 = (float(z) for z in self._rng.standard_normal(2))
         lo, hi = AMPLITUDE_RANGE
         cv = self._pattern.amplitude_cv
-        return (min(max(1.0 + cv * z[0], lo), hi), min(max(1.0 + cv * z[1], lo), hi))
+        return (min(max(1.0 + cv * z0, lo), hi), min(max(1.0 + cv * z1, lo), hi))
 
     def nominal_step_time(self, t: float) -> float:
         """Half the stride time at the gait speed expected in the middle of a step from t."""

@@ -11,7 +11,7 @@ from services.phase.thigh_angle_filter import InvalidImuSampleError, ThighAngleF
 class OscillatorEstimator:
     required_segments = ("thigh",)
 
-    def __init__(self, params: OscillatorParams | None = None, cutoff_hz: float = 0.5) -> None:
+    def __init__(self, params: OscillatorParams | None = None, cutoff_hz: float = 0.1) -> None:
         self._filter = ThighAngleFilter(cutoff_hz=cutoff_hz)
         self._oscillator = PhaseOscillator(params)
         self._last_t: float | None = None

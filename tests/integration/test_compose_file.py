@@ -1,0 +1,58 @@
+"""The docker-compose file is checked statically: schema, topology and network rule."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import jsonschema
+import pytest
+import yaml
+
+from exolink.config import load_config
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+COMPOSE = DEPLOY / "docker-compose.yml"
+# compose_spec.json as shipped by docker-compose 1.29.2 (Apache-2.0).
+SCHEMA = Path(__file__).resolve().parents[1] / "data" / "compose_spec.json"
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def test_compose_file_matches_the_compose_schema(compose):
+    schema = json.loads(SCHEMA.read_text())
+    jsonschema.validate(compose, schema)
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
+def test_docker_compose_config_accepts_it():
+    result = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", "-q"],
+                            capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 0, result.stderr
+
+
+def test_compose_runs_the_same_services_as_the_topology(compose):
+    topology = yaml.safe_load((DEPLOY / "topology.yaml").read_text())
+    names = {entry["name"] for entry in topology["services"]}
+    assert names <= set(compose["services"])
+    for name in names:
+        assert compose["services"][name]["command"][:2] == ["run", name]
+    assert compose["services"]["zenoh-router"]["image"].startswith("eclipse/zenoh")
+    assert "can-bus" in compose["services"]
+
+
+def test_compose_stays_on_loopback(compose):
+    for name, service in compose["services"].items():
+        assert service.get("network_mode") == "host", name
+        text = json.dumps(service)
+        assert "0.0.0.0" not in text and "udp_multicast" not in text
+    can_cmd = compose["services"]["can-bus"]["command"]
+    assert can_cmd[can_cmd.index("-H") + 1] == "127.0.0.1"
+    router = (DEPLOY / "zenoh" / "router.json5").read_text()
+    assert "multicast: { enabled: false }" in router and "tcp/127.0.0.1:7447" in router
+    config = load_config(DEPLOY / "compose" / "exo-peer.yaml")
+    assert config.zenoh.multicast_scouting is False
+    assert all(ep.startswith("tcp/127.0.0.1:") for ep in config.zenoh.connect)

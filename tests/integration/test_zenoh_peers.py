@@ -1,0 +1,76 @@
+"""Two real Zenoh peers on loopback: typed pub/sub, malformed payloads, liveliness."""
+
+import threading
+
+import pytest
+
+from exolink import keys
+from exolink.config import ExoConfig, ZenohConfig
+from exolink.messages import PhaseEstimate
+from exolink.node import NodeRuntime
+from tests.conftest import free_port, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture
+def two_peers(tmp_path):
+    a_port, b_port = free_port(), free_port()
+    a_ep, b_ep = f"tcp/127.0.0.1:{a_port}", f"tcp/127.0.0.1:{b_port}"
+    conf_a = ExoConfig(zenoh=ZenohConfig(listen=[a_ep], connect=[b_ep]))
+    conf_b = ExoConfig(zenoh=ZenohConfig(listen=[b_ep], connect=[a_ep]))
+    conf_a.run.stats_dir = str(tmp_path)
+    with NodeRuntime("pub", conf_a, handle_signals=False) as a, \
+            NodeRuntime("sub", conf_b, handle_signals=False) as b:
+        yield a, b
+
+
+def test_typed_messages_arrive_in_order_with_sequence_numbers(two_peers):
+    a, b = two_peers
+    got: list[PhaseEstimate] = []
+    b.subscribe(keys.phase("left"), PhaseEstimate, got.append)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    for i in range(200):
+        pub.put(PhaseEstimate(side="left", phase_pct=i * 0.5))
+    assert wait_until(lambda: len(got) == 200, 10)
+    assert [m.seq for m in got] == list(range(1, 201))
+    assert all(m.stamp_ns > 0 and m.origin_ns == m.stamp_ns for m in got)
+    assert b.counters.snapshot()["gaps"] == {}
+
+
+def test_malformed_payloads_are_counted_and_never_delivered(two_peers):
+    a, b = two_peers
+    got: list[PhaseEstimate] = []
+    b.subscribe(keys.phase("right"), PhaseEstimate, got.append)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    raw = a.session.declare_publisher(keys.phase("right"))
+    raw.put(b"garbage")
+    raw.put(PhaseEstimate(phase_pct=150.0).encode())  # out of range
+    raw.put(PhaseEstimate(phase_pct=float("nan")).encode())
+    raw.put(PhaseEstimate(phase_pct=42.0, seq=1).encode())
+    assert wait_until(lambda: len(got) == 1, 10)
+    assert got[0].phase_pct == 42.0
+    assert wait_until(lambda: b.counters.snapshot()["malformed"].get(keys.phase("right")) == 3, 5)
+    raw.undeclare()
+
+
+def test_liveliness_shows_who_is_up(two_peers):
+    a, b = two_peers
+    b.ready()
+    assert a.wait_for_peers(["sub"], timeout_s=10) == []
+    assert a.wait_for_peers(["nobody"], timeout_s=0.3) == ["nobody"]
+
+
+def test_stop_event_and_stats_file(tmp_path):
+    conf = ExoConfig(zenoh=ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    conf.run.stats_dir = str(tmp_path)
+    with NodeRuntime("solo", conf, handle_signals=False) as rt:
+        rt.metrics["answer"] = 42
+        timer = threading.Timer(0.1, rt.stop_event.set)
+        timer.start()
+        assert rt.stop_event.wait(5)
+    stats = (tmp_path / "solo.json").read_text()
+    assert '"answer": 42' in stats
