@@ -19,12 +19,14 @@ shank. Every function works on floats or numpy arrays (pass ``math`` or ``numpy`
 
 Sensor errors: each sensor gets a fixed, seeded mounting rotation (``misalignment_deg``
 about a uniformly random axis), a constant bias per channel and white noise. The measured
-vector is ``R·v_ideal + bias + noise`` where R maps the ideal frame into the actual one.
+vector is ``R·v_ideal + bias + noise`` where R maps ideal-frame coordinates to the actual
+(misaligned) frame's coordinates.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -152,67 +154,99 @@ def specific_force_in_segment(acc: tuple[Num, Num], cos_a: Num, sin_a: Num) -> t
     return fx * cos_a + fy * sin_a, -fx * sin_a + fy * cos_a
 
 
-def segment_imus(
+def sagittal_readings(
     hip_acc: tuple[Num, Num],
     pelvis: Jet,
     legs: tuple[tuple[Jet, Jet], tuple[Jet, Jet]],
     body: BodySegments,
     mounting: ImuMounting,
     xp: ModuleType,
-) -> list[tuple[Vec3, Vec3]]:
-    """Ideal (gyro, accel) of the five sensors, in ``SENSORS`` order.
+) -> list[tuple[Num, Num, Num]]:
+    """(θ̇, f·e, f·n) of the five sensors in ``SENSORS`` order: all a sagittal IMU can sense.
 
-    ``legs`` is ((left thigh, left shank), (right thigh, right shank)) pitch jets.
+    ``legs`` is ((left thigh, left shank), (right thigh, right shank)) pitch jets. How these
+    map onto the axes of each sensor frame is :data:`FRAME_AXES`.
     """
-    out: list[tuple[Vec3, Vec3]] = []
+    out: list[tuple[Num, Num, Num]] = []
     d_thigh = mounting.thigh_fraction * body.thigh_m
     d_shank = mounting.shank_fraction * body.shank_m
     for thigh, shank in legs:
         ct, st = xp.cos(thigh[0]), xp.sin(thigh[0])
         acc = offset_point_acceleration(thigh, ct, st, hip_acc, 0.0, -d_thigh)
-        fe, fn = specific_force_in_segment(acc, ct, st)
-        zero = thigh[1] * 0.0
-        out.append(((zero, zero, thigh[1]), (fe, fn, zero)))
+        out.append((thigh[1], *specific_force_in_segment(acc, ct, st)))
         knee_acc = offset_point_acceleration(thigh, ct, st, hip_acc, 0.0, -body.thigh_m)
         cs, ss = xp.cos(shank[0]), xp.sin(shank[0])
         acc = offset_point_acceleration(shank, cs, ss, knee_acc, 0.0, -d_shank)
-        fe, fn = specific_force_in_segment(acc, cs, ss)
-        out.append(((-shank[1], zero, zero), (zero, fn, fe)))
+        out.append((shank[1], *specific_force_in_segment(acc, cs, ss)))
     cp, sp = xp.cos(pelvis[0]), xp.sin(pelvis[0])
     acc = offset_point_acceleration(pelvis, cp, sp, hip_acc, 0.0, mounting.pelvis_offset_m)
-    fe, fn = specific_force_in_segment(acc, cp, sp)
-    zero = pelvis[1] * 0.0
-    out.append(((zero, zero, pelvis[1]), (fe, fn, zero)))
+    out.append((pelvis[1], *specific_force_in_segment(acc, cp, sp)))
     return out
 
 
-def _rotate(r: Matrix3, v: Vec3) -> Vec3:
-    x, y, z = v
-    return (
-        r[0][0] * x + r[0][1] * y + r[0][2] * z,
-        r[1][0] * x + r[1][1] * y + r[1][2] * z,
-        r[2][0] * x + r[2][1] * y + r[2][2] * z,
-    )
+# Where the sagittal quantities land in each ideal sensor frame: (axis, sign) of the gyro
+# reading θ̇, then the axes of f·e (anterior) and f·n (proximal).
+FRAME_AXES: dict[str, tuple[tuple[int, float], int, int]] = {
+    "thigh": ((2, 1.0), 0, 1),  # gyro_z = θ̇, accel = (f·e, f·n, 0)
+    "pelvis": ((2, 1.0), 0, 1),
+    "shank": ((0, -1.0), 2, 1),  # gyro_x = −θ̇ (x points left), accel = (0, f·n, f·e)
+}
 
 
-def apply_errors(
-    gyro: Vec3,
-    accel: Vec3,
-    errors: SensorErrors,
-    model: ImuErrorModel,
-    noise: tuple[Num, Num, Num, Num, Num, Num] | None,
-) -> tuple[Vec3, Vec3]:
-    """Measured (gyro, accel): misalignment, bias, then white noise (unit normals in ``noise``)."""
-    g = _rotate(errors.rotation, gyro)
-    a = _rotate(errors.rotation, accel)
-    gb, ab = errors.gyro_bias, errors.accel_bias
-    if noise is None:
-        return (
-            (g[0] + gb[0], g[1] + gb[1], g[2] + gb[2]),
-            (a[0] + ab[0], a[1] + ab[1], a[2] + ab[2]),
+def ideal_vectors(segment: str, omega: Num, f_e: Num, f_n: Num) -> tuple[Vec3, Vec3]:
+    """Error-free (gyro, accel) 3-vectors of a sensor on ``segment``."""
+    (g_axis, g_sign), e_axis, n_axis = FRAME_AXES[segment]
+    zero = omega * 0.0
+    gyro = [zero, zero, zero]
+    accel = [zero, zero, zero]
+    gyro[g_axis] = g_sign * omega
+    accel[e_axis] = f_e
+    accel[n_axis] = f_n
+    return (gyro[0], gyro[1], gyro[2]), (accel[0], accel[1], accel[2])
+
+
+class SensorModel:
+    """One mounted sensor: its frame, fixed errors and noise levels, as a fast linear map.
+
+    With the misalignment R (ideal → actual frame) the ideal vectors are sparse, so the
+    measurement is bias + θ̇·c_g + (f·e)·c_e + (f·n)·c_n + noise, where the c are the
+    (signed) columns of R picked by the frame's axes.
+    """
+
+    __slots__ = ("segment", "errors", "model", "_cols")
+
+    def __init__(self, segment: str, errors: SensorErrors, model: ImuErrorModel) -> None:
+        (g_axis, g_sign), e_axis, n_axis = FRAME_AXES[segment]
+        r = errors.rotation
+        self.segment = segment
+        self.errors = errors
+        self.model = model
+        self._cols = (
+            tuple(g_sign * r[i][g_axis] for i in range(3)),
+            tuple(r[i][e_axis] for i in range(3)),
+            tuple(r[i][n_axis] for i in range(3)),
         )
-    sg, sa = model.gyro_noise_rad_s, model.accel_noise_m_s2
-    return (
-        (g[0] + gb[0] + sg * noise[0], g[1] + gb[1] + sg * noise[1], g[2] + gb[2] + sg * noise[2]),
-        (a[0] + ab[0] + sa * noise[3], a[1] + ab[1] + sa * noise[4], a[2] + ab[2] + sa * noise[5]),
-    )
+
+    def measure(
+        self, omega: Num, f_e: Num, f_n: Num, noise: Sequence[Num] | None
+    ) -> tuple[Vec3, Vec3]:
+        """(gyro, accel) as read by this sensor; ``noise`` holds 6 unit normals or None."""
+        (g0, g1, g2), (e0, e1, e2), (n0, n1, n2) = self._cols
+        gb = self.errors.gyro_bias
+        ab = self.errors.accel_bias
+        gx = gb[0] + g0 * omega
+        gy = gb[1] + g1 * omega
+        gz = gb[2] + g2 * omega
+        ax = ab[0] + e0 * f_e + n0 * f_n
+        ay = ab[1] + e1 * f_e + n1 * f_n
+        az = ab[2] + e2 * f_e + n2 * f_n
+        if noise is not None:
+            sg = self.model.gyro_noise_rad_s
+            sa = self.model.accel_noise_m_s2
+            gx = gx + sg * noise[0]
+            gy = gy + sg * noise[1]
+            gz = gz + sg * noise[2]
+            ax = ax + sa * noise[3]
+            ay = ay + sa * noise[4]
+            az = az + sa * noise[5]
+        return (gx, gy, gz), (ax, ay, az)
