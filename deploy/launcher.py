@@ -92,7 +92,7 @@ class ManagedProcess:
     def returncode(self) -> int | None:
         return None if self.popen is None else self.popen.poll()
 
-    def signal(self, signum: int) -> None:
+    def send_signal(self, signum: int) -> None:
         if self.popen is not None and self.popen.poll() is None:
             self.popen.send_signal(signum)
 
@@ -289,7 +289,7 @@ class Stack:
             log.warning("scenario asks to kill %s, which is not running", service)
             return
         proc.killed_by_scenario = True
-        proc.signal(signal.SIGKILL)
+        proc.send_signal(signal.SIGKILL)
         self._event("killed by scenario", service)
 
     def _event(self, what: str, service: str) -> None:

@@ -21,11 +21,14 @@ class LoopStats:
 class PacedLoop:
     """Yields tick times at a fixed period; call ``next_tick()`` once per iteration."""
 
-    def __init__(self, period_s: float, *, spin_s: float = 0.0) -> None:
+    def __init__(self, period_s: float, *, spin_s: float = 0.0, catch_up: bool = False) -> None:
         if period_s <= 0:
             raise ValueError("period must be positive")
         self.period_s = period_s
         self._spin_s = spin_s
+        # A sensor stream must keep its sample clock: late ticks are served at once
+        # (catch_up). A control loop must act on fresh data: late ticks are skipped.
+        self._catch_up = catch_up
         self._next = time.monotonic()
         self.stats = LoopStats()
 
@@ -35,11 +38,10 @@ class PacedLoop:
         now = time.monotonic()
         lateness = now - self._next
         if lateness > self.period_s:
-            # Skip missed ticks rather than bursting to catch up: a control loop
-            # must act on fresh data, not replay stale deadlines.
             self.stats.overruns += 1
             self.stats.max_lateness_s = max(self.stats.max_lateness_s, lateness)
-            self._next = now
+            if not self._catch_up:
+                self._next = now
         else:
             remaining = self._next - now
             if remaining > self._spin_s:

@@ -96,9 +96,12 @@ class Message:
 
     # --- public API -----------------------------------------------------
     def encode(self) -> bytes:
+        return self.encode_with(self.seq, self.stamp_ns, self.origin_ns)
+
+    def encode_with(self, seq: int, stamp_ns: int, origin_ns: int) -> bytes:
+        """Encode with a publisher's header values, without building a new message."""
         return HEADER.pack(
-            self.SCHEMA_ID, self.VERSION, self.flags, self.seq & 0xFFFFFFFF,
-            self.stamp_ns, self.origin_ns,
+            self.SCHEMA_ID, self.VERSION, self.flags, seq & 0xFFFFFFFF, stamp_ns, origin_ns,
         ) + self._BODY.pack(*self._body_values())
 
     @classmethod

@@ -87,15 +87,17 @@ class TypedPublisher(Generic[M]):
         self._publisher = session.declare_publisher(
             key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
 
-    def put(self, message: M, origin_ns: int | None = None) -> M:
-        if not isinstance(message, self.msg_type):
+    def put(self, message: M, origin_ns: int | None = None) -> int:
+        """Publish with the next sequence number; return that sequence number."""
+        if type(message) is not self.msg_type:
             raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
                             f"not {type(message).__name__}")
         self._seq += 1
-        stamped = message.with_header(seq=self._seq, stamp_ns=time.time_ns(), origin_ns=origin_ns)
-        self._publisher.put(stamped.encode())
+        stamp_ns = time.time_ns()
+        self._publisher.put(message.encode_with(
+            self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns))
         self._counters.count_published(self.key)
-        return stamped
+        return self._seq
 
     def undeclare(self) -> None:
         self._publisher.undeclare()

@@ -182,30 +182,45 @@ class FourierCurve:
         return FourierCurve(tuple(out))
 
 
-def eval_curves(curves: tuple[FourierCurve, ...], phase: Num, xp: ModuleType) -> list[Jet]:
-    """Value, d/dφ and d²/dφ² (φ in cycles) of several curves, sharing the harmonics."""
+@dataclass(frozen=True, slots=True)
+class CurvePair:
+    """Two curves' terms interleaved per harmonic (zero-padded), for one shared loop."""
+
+    terms: tuple[tuple[float, ...], ...]  # (a, b, ωa, ωb, ω², a', b', ωa', ωb', ω²')
+
+    @classmethod
+    def of(cls, first: FourierCurve, second: FourierCurve) -> CurvePair:
+        n = max(len(first.terms), len(second.terms))
+        pad = (0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(tuple(
+            (first.terms[i] if i < len(first.terms) else pad)
+            + (second.terms[i] if i < len(second.terms) else pad)
+            for i in range(n)
+        ))
+
+
+def eval_curve_pair(pair: CurvePair, phase: Num, xp: ModuleType) -> tuple[Jet, Jet]:
+    """(F, dF/dφ, d²F/dφ²) of both curves at phase φ (cycles), sharing the harmonics.
+
+    cos(nx), sin(nx) come from the angle-addition recursion: arithmetic only, so the same
+    code serves floats and arrays. This is the hot loop of the streaming source.
+    """
     arg = TWO_PI * phase
     c1 = xp.cos(arg)
     s1 = xp.sin(arg)
-    n_max = max(len(c.terms) for c in curves)
-    # cos(nx), sin(nx) by the angle-addition recursion: arithmetic only, works for arrays.
-    harmonics = []
     cn, sn = c1, s1
-    for _ in range(n_max):
-        harmonics.append((cn, sn))
+    f1 = df1 = ddf1 = f2 = df2 = ddf2 = 0.0
+    for a, b, wa, wb, w2, a_, b_, wa_, wb_, w2_ in pair.terms:
+        t = a * cn + b * sn
+        f1 = f1 + t
+        df1 = df1 + (wb * cn - wa * sn)
+        ddf1 = ddf1 - w2 * t
+        t = a_ * cn + b_ * sn
+        f2 = f2 + t
+        df2 = df2 + (wb_ * cn - wa_ * sn)
+        ddf2 = ddf2 - w2_ * t
         cn, sn = cn * c1 - sn * s1, sn * c1 + cn * s1
-    out = []
-    for curve in curves:
-        f = 0.0
-        df = 0.0
-        ddf = 0.0
-        for (a, b, wa, wb, w2), (cn, sn) in zip(curve.terms, harmonics, strict=False):
-            t = a * cn + b * sn
-            f = f + t
-            df = df + (wb * cn - wa * sn)
-            ddf = ddf - w2 * t
-        out.append((f, df, ddf))
-    return out
+    return (f1, df1, ddf1), (f2, df2, ddf2)
 
 
 def fit_coefficients(csv_path: str | Path, harmonics: int = HARMONICS) -> dict[str, tuple]:
@@ -396,6 +411,10 @@ class JointShape:
 class GaitShape:
     thigh: JointShape
     knee: JointShape
+    pair: CurvePair = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pair", CurvePair.of(self.thigh.dynamic, self.knee.dynamic))
 
     @classmethod
     def for_pattern(cls, pattern: GaitPattern) -> GaitShape:
@@ -418,16 +437,15 @@ class GaitShape:
         )
 
 
-def joint_angle(
-    shape: JointShape, curve: Jet, amplitude: Jet, envelope: Jet
-) -> Jet:
+def joint_angle(shape: JointShape, curve: Jet, amplitude: Jet, envelope: Jet) -> Jet:
     """θ = μ_stand + E·[(μ_walk − μ_stand) + A·F] as a jet (``curve`` is F already in time)."""
-    moving = jet_add(jet_const(shape.walk_mean - shape.stand), jet_mul(amplitude, curve))
-    angle = jet_mul(envelope, moving)
-    return (angle[0] + shape.stand, angle[1], angle[2])
+    p0, p1, p2 = jet_mul(amplitude, curve)
+    e0, e1, e2 = envelope
+    m0 = p0 + (shape.walk_mean - shape.stand)
+    return (shape.stand + e0 * m0, e1 * m0 + e0 * p1, e2 * m0 + 2.0 * e1 * p1 + e0 * p2)
 
 
 def phase_curves(shape: GaitShape, phase: Jet, xp: ModuleType) -> tuple[Jet, Jet]:
     """Thigh and knee dynamic curves F(ψ(t)) as time jets, given the leg-phase jet (cycles)."""
-    thigh, knee = eval_curves((shape.thigh.dynamic, shape.knee.dynamic), phase[0], xp)
+    thigh, knee = eval_curve_pair(shape.pair, phase[0], xp)
     return jet_chain(*thigh, phase), jet_chain(*knee, phase)

@@ -80,7 +80,7 @@ def main(config: ExoConfig) -> int:
         log.info("streaming %s at %.0f Hz for %.1f s", scenario.name if scenario else "walking",
                  bridge.rate_hz, duration_s)
         standing = StandingTracker()
-        loop = PacedLoop(1.0 / bridge.rate_hz)
+        loop = PacedLoop(1.0 / bridge.rate_hz, catch_up=True)
         started = time.monotonic()
         samples = 0
         while not rt.stop_event.is_set():

@@ -223,6 +223,7 @@ class GaitPlanner:
         self.segments: list[Segment] = []
         self._starts: list[float] = []
         self._steps: dict[int, int] = {}  # step clock at start → index into segments
+        self._walk_cache: dict[int, bool] = {}
         self._cursor = 0
         self._alpha = self._draw_alpha()
         if params.speed_mps > 0:
@@ -410,11 +411,20 @@ class GaitPlanner:
         return None if i is None else self.segments[i]
 
     def stride_is_walking(self, m: int) -> bool:
+        """Whether the stride of clock m..m+2 is a walking stride (False if not yet planned)."""
+        known = self._walk_cache.get(m)
+        if known is not None:
+            return known
         first = self.step(m)
-        if first is None or first.kind != SegmentKind.WALK:
-            return False
-        second = self.step(m + 1)
-        return second is not None and second.kind in (SegmentKind.WALK, SegmentKind.STOP)
+        if first is not None and first.kind != SegmentKind.WALK:
+            result = False
+        else:
+            second = self.step(m + 1)
+            if first is None or second is None:
+                return False  # not (yet) planned: do not cache
+            result = second.kind in (SegmentKind.WALK, SegmentKind.STOP)
+        self._walk_cache[m] = result
+        return result
 
     def heel_strike_is_real(self, m: int) -> bool:
         """The leg touches down at clock m while walking (start or end of a walking stride)."""

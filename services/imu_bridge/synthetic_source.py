@@ -51,9 +51,9 @@ from services.imu_bridge.imu_synthesis import (
     ImuErrorModel,
     ImuMounting,
     SensorErrors,
-    apply_errors,
+    SensorModel,
     draw_sensor_errors,
-    segment_imus,
+    sagittal_readings,
 )
 from services.imu_bridge.scenario_timeline import (
     GaitCommand,
@@ -160,7 +160,10 @@ class SyntheticGaitSource:
         self.sensor_errors: dict[tuple[str, str], SensorErrors] = {
             key: draw_sensor_errors(self.imu_errors, error_rng) for key in SENSORS
         }
-        self._errors = [self.sensor_errors[key] for key in SENSORS]
+        self._sensors = [
+            SensorModel(segment, self.sensor_errors[(side, segment)], self.imu_errors)
+            for side, segment in SENSORS
+        ]
         self._noise_rng = np.random.default_rng(noise_ss)
         self._noise_block = np.empty((0, 6 * len(SENSORS)))
         self._noise_rows: list[list[float]] = []
@@ -197,12 +200,12 @@ class SyntheticGaitSource:
             legs.append((thigh, knee, jet_sub(thigh, knee)))
         forward, vertical = hip_kinematics(clock, env, speed, leg_m, xp)
         pelvis = pelvis_pitch(clock, env, thigh_rom, xp)
-        ideal = segment_imus(
+        readings = sagittal_readings(
             (forward[1], vertical[2]), pelvis,
             ((legs[0][0], legs[0][2]), (legs[1][0], legs[1][2])),
             self.body, self.mounting, xp,
         )
-        return legs, ideal, env[0] * speed[0]
+        return legs, readings, env[0] * speed[0]
 
     # --- noise stream -----------------------------------------------------------------
     def _refill(self) -> None:
@@ -234,14 +237,13 @@ class SyntheticGaitSource:
         k = self._k
         t = k / self.rate_hz
         seg = self.planner.segment_at(t)
-        legs, ideal, speed = self._kinematics(seg, t, math, False)
-        model = self.imu_errors
-        row = self._noise_row() if model.has_noise else None
+        legs, readings, speed = self._kinematics(seg, t, math, False)
+        row = self._noise_row() if self.imu_errors.has_noise else None
         imu = {}
         for i, key in enumerate(SENSORS):
             noise = None if row is None else row[6 * i : 6 * i + 6]
-            gyro, accel = apply_errors(ideal[i][0], ideal[i][1], self._errors[i], model, noise)
-            imu[key] = SegmentImu(gyro, accel)
+            omega, f_e, f_n = readings[i]
+            imu[key] = SegmentImu(*self._sensors[i].measure(omega, f_e, f_n, noise))
         truth = {}
         for parity, side in enumerate(SIDES):
             phase, walking, stride_index, m = self.planner.leg_truth(seg, t, parity)
@@ -262,13 +264,13 @@ class SyntheticGaitSource:
         planner = self.planner
         seg_idx = planner.segment_index(t)
         seg = _SegmentArrays(planner.segments, seg_idx)
-        legs, ideal, speed = self._kinematics(seg, t, np, True)
-        model = self.imu_errors
-        noise = self._noise_array(n) if model.has_noise else None
+        legs, readings, speed = self._kinematics(seg, t, np, True)
+        noise = self._noise_array(n) if self.imu_errors.has_noise else None
         out: dict[str, np.ndarray] = {"index": index, "t_s": t, "speed_mps": speed}
         for i, (side, segment) in enumerate(SENSORS):
             cols = None if noise is None else tuple(noise[:, 6 * i + j] for j in range(6))
-            gyro, accel = apply_errors(ideal[i][0], ideal[i][1], self._errors[i], model, cols)
+            omega, f_e, f_n = readings[i]
+            gyro, accel = self._sensors[i].measure(omega, f_e, f_n, cols)
             out[f"{side}_{segment}_gyro"] = _stack3(gyro, n)
             out[f"{side}_{segment}_accel"] = _stack3(accel, n)
         base, walking_tab, start_tab, end_tab, real_tab = planner.step_arrays()

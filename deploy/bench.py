@@ -1,0 +1,185 @@
+"""``exo bench``: medians and tails of the hot paths, and the full chain's latency.
+
+Each micro-benchmark times single calls with ``perf_counter_ns`` and reports p50/p99
+(medians are robust on a noisy shared machine). The full-chain entry runs a real
+``exo up`` and reports the per-sample IMU → CAN latency measured by the torque service.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+
+def time_calls(fn: Callable[[], object], iterations: int, warmup: int = 200) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    samples = np.empty(iterations)
+    for i in range(iterations):
+        start = time.perf_counter_ns()
+        fn()
+        samples[i] = time.perf_counter_ns() - start
+    us = samples / 1e3
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
+            "mean_us": float(us.mean()), "iterations": iterations}
+
+
+def bench_messages(n: int) -> dict[str, Any]:
+    from exolink.messages import ImuSample, PhaseEstimate
+
+    imu = ImuSample(side="left", segment="thigh", sim_time_s=1.0, gyro=(0.1, 0.2, 0.3),
+                    accel=(0.0, 9.8, 0.1), seq=1, stamp_ns=1)
+    phase = PhaseEstimate(side="left", phase_pct=42.0, seq=1, stamp_ns=1)
+    imu_bytes, phase_bytes = imu.encode(), phase.encode()
+    return {
+        "imu_encode": time_calls(imu.encode, n),
+        "imu_decode": time_calls(lambda: ImuSample.decode(imu_bytes), n),
+        "phase_decode": time_calls(lambda: PhaseEstimate.decode(phase_bytes), n),
+    }
+
+
+def bench_can_codec(n: int) -> dict[str, Any]:
+    from exolink.can_codec import (
+        AK80_9_V1,
+        MitCommand,
+        MitReply,
+        decode_reply,
+        encode_command,
+        encode_reply,
+    )
+
+    cmd = MitCommand(0.0, 0.0, 0.0, 0.0, 5.25)
+    reply = encode_reply(MitReply(1, 0.3, 1.2, 5.0, 30, 0), AK80_9_V1)
+    return {
+        "encode_command": time_calls(lambda: encode_command(cmd, AK80_9_V1), n),
+        "decode_reply": time_calls(lambda: decode_reply(reply, AK80_9_V1), n),
+    }
+
+
+def bench_phase_oscillator(n: int) -> dict[str, Any]:
+    from services.phase.oscillator_estimator import OscillatorEstimator
+
+    est = OscillatorEstimator()
+    state = {"k": 0}
+
+    def one() -> None:
+        k = state["k"]
+        state["k"] = k + 1
+        t = k / 500.0
+        theta = 0.35 * math.cos(2 * math.pi * t)
+        est.update(t, "thigh", (0.0, 0.0, -0.35 * 2 * math.pi * math.sin(2 * math.pi * t)),
+                   (9.81 * math.sin(theta), 9.81 * math.cos(theta), 0.0))
+
+    return {"oscillator_per_sample": time_calls(one, n)}
+
+
+def bench_torque_controller(n: int) -> dict[str, Any]:
+    from exolink.can_codec import MitReply
+    from exolink.messages import PhaseEstimate
+    from services.torque.controller import ControllerParams, LegController, LegInputs
+
+    ctl = LegController("right", ControllerParams())
+    ctl.enable(0.0)
+    clock = {"t": 0.0}
+    reply = MitReply(1, 0.0, 0.0, 0.0, 30, 0)
+
+    def one() -> None:
+        clock["t"] += 0.001
+        t = clock["t"]
+        phase = PhaseEstimate(phase_pct=(t * 100.0) % 100.0)
+        ctl.step(t, 0.001, LegInputs(phase, t, 1.0, t, reply, t))
+
+    return {"controller_step": time_calls(one, n)}
+
+
+def bench_emulator(n: int) -> dict[str, Any]:
+    try:
+        from services.motor_emul.core import MotorEmulatorCore
+
+        from exolink.can_codec import AK80_9_V1, MitCommand, encode_command
+    except ImportError as exc:
+        return {"skipped": f"emulator not available: {exc}"}
+    core = MotorEmulatorCore.default()  # type: ignore[attr-defined]
+    frame = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
+    clock = {"t": 0.0}
+
+    def one_ms() -> None:
+        clock["t"] += 0.001
+        core.advance_to(clock["t"])
+        core.handle_frame(clock["t"], 1, frame)
+
+    result = time_calls(one_ms, n)
+    result["real_time_factor"] = 1000.0 / result["p50_us"]
+    return {"emulator_1ms_step": result}
+
+
+def bench_optimizer() -> dict[str, Any]:
+    try:
+        from services.optimizer.solver import sweep  # type: ignore[attr-defined]
+    except ImportError as exc:
+        return {"skipped": f"optimizer not available: {exc}"}
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        sweep(np.arange(10.0, 100.5, 1.0))
+        times.append(time.perf_counter() - start)
+    return {"sweep_10_100_step1_s": {"median": float(np.median(times)), "runs": times}}
+
+
+def bench_full_chain(duration_s: float) -> dict[str, Any]:
+    from deploy.launcher import UpOptions, up
+
+    with tempfile.TemporaryDirectory() as tmp:
+        report, code = up(UpOptions(scenario="walk-1.0", duration_s=duration_s,
+                                    run_dir=Path(tmp) / "run",
+                                    overrides=["can.channel=ws://127.0.0.1:0/"]))
+    return {"exit_code": code, "imu_to_can_ms": report["latency_ms"],
+            "can": {k: report["can"].get(k) for k in ("commands_sent", "replies_received",
+                                                      "timeouts")},
+            "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"]}
+
+
+def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> dict[str, Any]:
+    console = console or Console()
+    n = 2_000 if quick else 20_000
+    results: dict[str, Any] = {"machine": {"python": platform.python_version(),
+                                           "processor": platform.processor(),
+                                           "quick": quick}}
+    steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
+        ("messages", lambda: bench_messages(n)),
+        ("can_codec", lambda: bench_can_codec(n)),
+        ("phase", lambda: bench_phase_oscillator(n)),
+        ("torque", lambda: bench_torque_controller(n)),
+        ("emulator", lambda: bench_emulator(n // 4)),
+        ("optimizer", bench_optimizer),
+        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0)),
+    ]
+    for name, step in steps:
+        console.print(f"[bold]bench[/] {name} …")
+        results[name] = step()
+    table = Table(title="exo bench")
+    table.add_column("benchmark")
+    table.add_column("p50 [µs]", justify="right")
+    table.add_column("p99 [µs]", justify="right")
+    for group, entries in results.items():
+        if not isinstance(entries, dict):
+            continue
+        for label, value in entries.items():
+            if isinstance(value, dict) and "p50_us" in value:
+                table.add_row(f"{group}.{label}", f"{value['p50_us']:.1f}",
+                              f"{value['p99_us']:.1f}")
+    latency = results["full_chain"].get("imu_to_can_ms", {})
+    if latency.get("imu_to_can_p50") is not None:
+        table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",
+                      f"{latency['imu_to_can_p99'] * 1e3:.0f}")
+    console.print(table)
+    return results
