@@ -181,7 +181,8 @@ class Stack:
             stale.unlink()
         names = [*self.services, "monitor"]
         ports = free_ports(len(names) + 1)
-        endpoints = {name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports, strict=False)}
+        endpoints = {name: f"tcp/127.0.0.1:{port}"
+                     for name, port in zip(names, ports, strict=False)}
         can = self.base.can.model_copy()
         if self._starts_can_server(can.interface, can.channel):
             port = urlparse(can.channel).port

@@ -10,10 +10,11 @@ Left heel strikes are at even ``s``, right ones at odd ``s``; the left leg's pha
 - ``STAND``: E = 0, the clock is frozen.
 - ``START``: E rises 0 → 1 over one nominal step: the first step after standing.
 
-Within a step the clock rate ds/dt is the quadratic ``r0(1−u) + r1·u + k·u(1−u)`` of
-``u = (t − t0)/T`` with ``k`` chosen so that the step integrates to exactly one; ``r0`` equals
-the previous step's end rate, so ds/dt is continuous and d²s/dt² finite (no impulses in the
-synthetic accelerometer) although every step has its own seeded duration.
+Within a step of duration T the clock rate is ``ds/dt = r0 + (r1 − r0)·S3(u) + k·u²(1−u)²``
+with ``u = (t − t0)/T`` and S3 the cubic smoothstep; ``k = 30·(1/T − (r0 + r1)/2)`` makes the
+step integrate to exactly one. ``r0`` is the previous step's end rate and d²s/dt² = 0 at
+every boundary, so the clock is C² although every step has its own seeded duration: joint
+angular accelerations, and hence the synthetic accelerometer, stay continuous.
 
 Speed commands ramp the gait speed ``v`` with a 1-s quintic; overlapping ramps superpose, so
 ``v`` stays twice differentiable. A command to speed 0 is a stop without a planned restart.
@@ -123,9 +124,15 @@ def clock_jet(seg: Segment, t: Num) -> Jet:
     dt = t - seg.t0
     u = dt / seg.duration  # 0 for an infinite stand
     dr = seg.r1 - seg.r0
-    s = seg.clock0 + dt * (seg.r0 + u * (0.5 * dr + seg.k * (0.5 - u / 3.0)))
-    sd = seg.r0 + u * (dr + seg.k * (1.0 - u))
-    sdd = (dr + seg.k * (1.0 - 2.0 * u)) / seg.duration
+    k = seg.k
+    u2 = u * u
+    # ∫ of S3 is u³ − u⁴/2, ∫ of u²(1−u)² is u³/3 − u⁴/2 + u⁵/5 (u² factored out).
+    s = seg.clock0 + dt * seg.r0 + seg.duration * u2 * (
+        dr * (u - 0.5 * u2) + k * (u / 3.0 - 0.5 * u2 + 0.2 * u2 * u)
+    )
+    w = u * (1.0 - u)
+    sd = seg.r0 + dr * u2 * (3.0 - 2.0 * u) + k * w * w
+    sdd = w * (6.0 * dr + 2.0 * k * (1.0 - 2.0 * u)) / seg.duration
     return (s, sd, sdd)
 
 
@@ -361,8 +368,12 @@ class GaitPlanner:
             mean_rate = 1.0 / cur.duration
             r0 = self._prev_r1 if self._prev_r1 is not None else mean_rate
             r1 = mean_rate if nxt.kind == SegmentKind.STAND else 0.5 * (mean_rate + 1.0 / nxt.duration)
-            k = 6.0 * (mean_rate - 0.5 * (r0 + r1))
-            if min(r0, r1) <= 0 or min(r0 + k * u * (1 - u) + (r1 - r0) * u for u in (0.25, 0.5, 0.75)) <= 0:
+            k = 30.0 * (mean_rate - 0.5 * (r0 + r1))
+            lowest = min(
+                r0 + (r1 - r0) * u * u * (3 - 2 * u) + k * (u * (1 - u)) ** 2
+                for u in (0.0, 0.25, 0.5, 0.75, 1.0)
+            )
+            if lowest <= 0:
                 raise ExoError(f"step clock would run backwards (r0={r0}, r1={r1}, k={k})")
             env0, env1 = {
                 SegmentKind.WALK: (1.0, 1.0),

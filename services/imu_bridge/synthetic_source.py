@@ -205,7 +205,8 @@ class SyntheticGaitSource:
             ((legs[0][0], legs[0][2]), (legs[1][0], legs[1][2])),
             self.body, self.mounting, xp,
         )
-        return legs, readings, env[0] * speed[0]
+        extra = (forward[0], vertical[0], pelvis[0]) if vectorised else None
+        return legs, readings, env[0] * speed[0], extra
 
     # --- noise stream -----------------------------------------------------------------
     def _refill(self) -> None:
@@ -237,7 +238,7 @@ class SyntheticGaitSource:
         k = self._k
         t = k / self.rate_hz
         seg = self.planner.segment_at(t)
-        legs, readings, speed = self._kinematics(seg, t, math, False)
+        legs, readings, speed, _ = self._kinematics(seg, t, math, False)
         row = self._noise_row() if self.imu_errors.has_noise else None
         imu = {}
         for i, key in enumerate(SENSORS):
@@ -264,9 +265,16 @@ class SyntheticGaitSource:
         planner = self.planner
         seg_idx = planner.segment_index(t)
         seg = _SegmentArrays(planner.segments, seg_idx)
-        legs, readings, speed = self._kinematics(seg, t, np, True)
+        legs, readings, speed, (hip_vx, hip_y, pelvis) = self._kinematics(seg, t, np, True)
         noise = self._noise_array(n) if self.imu_errors.has_noise else None
-        out: dict[str, np.ndarray] = {"index": index, "t_s": t, "speed_mps": speed}
+        out: dict[str, np.ndarray] = {
+            "index": index,
+            "t_s": t,
+            "speed_mps": speed,
+            "hip_forward_velocity_mps": hip_vx,
+            "hip_vertical_m": hip_y,
+            "pelvis_angle_rad": pelvis,
+        }
         for i, (side, segment) in enumerate(SENSORS):
             cols = None if noise is None else tuple(noise[:, 6 * i + j] for j in range(6))
             omega, f_e, f_n = readings[i]
@@ -314,7 +322,9 @@ def generate(
 ) -> dict[str, np.ndarray]:
     """``round(duration_s·rate_hz)`` samples from t = 0, vectorised; same as step() calls.
 
-    Keys: ``index``, ``t_s``, ``speed_mps``; ``{side}_{segment}_gyro`` / ``_accel`` (n, 3)
+    Keys: ``index``, ``t_s``, ``speed_mps``, ``hip_forward_velocity_mps``, ``hip_vertical_m``
+    (displacement from the standing height), ``pelvis_angle_rad``;
+    ``{side}_{segment}_gyro`` / ``_accel`` (n, 3)
     for the five sensors; per side ``{side}_phase_pct``, ``_walking``, ``_stride_index``,
     ``_heel_strike``, ``_knee_angle_rad``, ``_knee_velocity_rad_s``, ``_thigh_angle_rad``,
     ``_thigh_velocity_rad_s``, ``_shank_angle_rad``.

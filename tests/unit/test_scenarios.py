@@ -9,7 +9,7 @@ CONTRACT_SCENARIOS = {"walk-0.5", "walk-1.0", "walk-1.5", "walk-2.0", "speed-cha
 
 def test_every_contract_scenario_is_built_in():
     names = {s.name for s in list_builtin()}
-    assert CONTRACT_SCENARIOS <= names
+    assert names >= CONTRACT_SCENARIOS
 
 
 def test_abrupt_stop_has_a_one_to_three_second_stop():

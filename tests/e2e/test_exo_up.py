@@ -1,0 +1,144 @@
+"""End to end: ``exo up`` with every service as a real process on loopback."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from exolink.can_codec import AK80_9_V1, decode_command
+from exolink.dbc import load_dbc
+from tests.conftest import free_port, wait_until
+
+pytestmark = pytest.mark.e2e
+
+EXO = [sys.executable, "-m", "deploy.cli"]
+ENV = {**os.environ, "RERUN": "off"}
+
+
+def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, str]:
+    report = tmp_path / "report.json"
+    result = subprocess.run(
+        [*EXO, "up", "--report", str(report), "--run-dir", str(tmp_path / "run"), *args],
+        capture_output=True, text=True, timeout=timeout, env=ENV, check=False)
+    assert report.exists(), result.stdout + result.stderr
+    return json.loads(report.read_text()), result.stdout + result.stderr
+
+
+@pytest.fixture(scope="module")
+def walk_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("walk")
+    rrd = tmp / "walk.rrd"
+    report, output = run_exo_up(tmp, "--scenario", "walk-1.0", "--duration", "15",
+                                "--rerun-save", str(rrd), "--set", "can.channel=ws://127.0.0.1:0/")
+    return report, output, rrd
+
+
+def test_all_services_exit_cleanly(walk_run):
+    report, output, _ = walk_run
+    assert report["aborted"] is None, output
+    for name, service in report["services"].items():
+        assert service["exit_code"] == 0, f"{name}: {service}\n{output}"
+    assert set(report["services"]) == {"imu_bridge", "phase", "torque", "motor_emul", "optimizer"}
+
+
+def test_no_message_lost_or_malformed(walk_run):
+    report, _, _ = walk_run
+    assert report["messages"]["dropped"] == 0
+    assert report["messages"]["malformed"] == 0
+    assert report["messages"]["published"]["exo/right/imu/thigh"] >= 0.99 * 15 * 500
+
+
+def test_can_commands_and_replies(walk_run):
+    report, _, _ = walk_run
+    can_stats = report["can"]
+    walking_s = report["duration_s"]
+    assert can_stats["commands_sent"] >= 0.9 * 1000 * walking_s
+    assert can_stats["replies_received"] >= 0.95 * can_stats["commands_sent"]
+
+
+def test_torque_tracking(walk_run):
+    report, _, _ = walk_run
+    torque = report["torque"]
+    assert 5.0 <= torque["peak_desired_nm"] <= 12.0
+    assert torque["rms_error_pct_of_peak"] < 15.0
+    assert torque["max_abs_command_nm"] <= 12.0
+
+
+def test_latency_is_measured_per_sample(walk_run):
+    report, _, _ = walk_run
+    latency = report["latency_ms"]
+    assert latency["samples"] >= 0.9 * 15 * 500  # one per phase estimate of the right leg
+    assert 0 < latency["imu_to_can_p50"] <= latency["imu_to_can_p99"] < 50
+
+
+def test_rerun_recording_verifies(walk_run):
+    _, _, rrd = walk_run
+    rerun = Path(sys.executable).with_name("rerun")
+    result = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True,
+                            text=True, timeout=120, env=ENV, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
+    """Acceptance: the torque command reaches 0 within 50 ms of the phase process dying,
+    observed by python-can's own logger on the bus, decoded with the DBC."""
+    port = free_port()
+    channel = f"ws://127.0.0.1:{port}/"
+    trace = tmp_path / "trace.log"
+    report_path = tmp_path / "report.json"
+    stack = subprocess.Popen(
+        [*EXO, "up", "--scenario", "phase-kill", "--report", str(report_path),
+         "--run-dir", str(tmp_path / "run"), "--set", f"can.channel={channel}"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV)
+    logger = None
+    try:
+        import socket
+
+        def port_open() -> bool:
+            with socket.socket() as s:
+                return s.connect_ex(("127.0.0.1", port)) == 0
+
+        assert wait_until(port_open, 60, 0.05), "CAN server never came up"
+        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote",
+                                   "-c", channel, "-f", str(trace)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+        output, _ = stack.communicate(timeout=180)
+    finally:
+        if logger is not None:
+            logger.send_signal(signal.SIGINT)
+            logger.wait(timeout=20)
+        if stack.poll() is None:
+            stack.kill()
+    report = json.loads(report_path.read_text())
+    assert report["services"]["phase"]["killed_by_scenario"]
+    assert report["services"]["torque"]["exit_code"] == 0, output
+    kill_t = next(e["t_wall_s"] for e in report["events"]
+                  if e["event"] == "killed by scenario" and e["service"] == "phase")
+
+    dbc = load_dbc()
+    commands, replies, sensor = [], 0, 0
+    for frame in can.LogReader(str(trace)):
+        decoded = dbc.decode_message(frame.arbitration_id, frame.data)
+        assert decoded  # every frame on the bus is described by the DBC
+        if frame.arbitration_id == 1 and frame.data[:7] != b"\xff" * 7:
+            commands.append((frame.timestamp, decode_command(frame.data, AK80_9_V1).t_ff))
+        elif frame.arbitration_id == 0:
+            replies += 1
+        elif frame.arbitration_id == 0x101:
+            sensor += 1
+    assert len(commands) > 1000 and replies > 1000 and sensor > 1000
+    lsb = AK80_9_V1.lsb("t")
+    before = [t for ts, t in commands if kill_t - 1.0 < ts < kill_t]
+    assert max(abs(t) for t in before) > 1.0, "torque was not assisting before the kill"
+    late_nonzero = [(ts - kill_t, t) for ts, t in commands if ts > kill_t + 0.050
+                    and abs(t) > lsb]
+    assert not late_nonzero, f"non-zero torque after the kill: {late_nonzero[:5]}"
+    zero_at = min(ts for ts, t in commands if ts > kill_t and abs(t) <= lsb)
+    assert zero_at - kill_t <= 0.050
+    assert not math.isnan(zero_at)
