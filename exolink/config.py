@@ -106,8 +106,21 @@ class TorqueConfig(StrictModel):
 
 
 class MotorEmulConfig(StrictModel):
+    """The emulated actuators (services/motor_emul); defaults are the paper's Table 3 motor."""
+
     motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
     watchdog_s: float = Field(default=0.050, gt=0)
+    # A JSON file written by ActuatorParams.to_json; None means Table 3 at r_g 0.039 m, n 9.
+    actuator_file: str | None = None
+    # Human-exo coupling (Eq. 5) overrides; None keeps the actuator's (k_c 172, b_c 0).
+    k_c_nm_per_rad: float | None = Field(default=None, ge=0)
+    b_c_nms_per_rad: float | None = Field(default=None, ge=0)
+    physics_dt_s: float = Field(default=50e-6, gt=0, le=1e-3)
+    current_loop_bandwidth_hz: float = Field(default=1000.0, gt=0)
+    over_temperature_c: float = Field(default=100.0, gt=25)
+    torque_noise_std_nm: float = Field(default=0.02, ge=0)
+    # The CAN receive timeout bounds how late the watchdog and physics can run.
+    recv_timeout_s: float = Field(default=0.001, gt=0, le=0.001)
 
 
 class OptimizerConfig(StrictModel):

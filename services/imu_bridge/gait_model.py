@@ -319,10 +319,13 @@ def hip_kinematics(
     """
     wave = cos_jet(clock, HIP_LOW_POINT_STEP_FRACTION, xp)
     per_speed = HIP_VERTICAL_PER_FROUDE / math.sqrt(G * leg_m)
-    amplitude = (leg_m * (HIP_VERTICAL_BASE + per_speed * speed[0]), leg_m * per_speed * speed[1],
-                 leg_m * per_speed * speed[2])
-    moving_speed = jet_mul(envelope, speed)
-    forward = jet_mul(moving_speed, jet_add(jet_const(1.0), jet_scale(wave, HIP_FORWARD_FLUCTUATION)))
+    amplitude = (
+        leg_m * (HIP_VERTICAL_BASE + per_speed * speed[0]),
+        leg_m * per_speed * speed[1],
+        leg_m * per_speed * speed[2],
+    )
+    fluctuation = jet_add(jet_const(1.0), jet_scale(wave, HIP_FORWARD_FLUCTUATION))
+    forward = jet_mul(jet_mul(envelope, speed), fluctuation)
     vertical = jet_scale(jet_mul(envelope, jet_mul(amplitude, wave)), -1.0)
     return forward, vertical
 

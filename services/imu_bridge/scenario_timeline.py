@@ -47,8 +47,8 @@ import numpy as np
 
 from exolink.errors import ConfigError, ExoError
 from services.imu_bridge.gait_model import (
-    SPEED_RANGE_MPS,
     PATTERNS,
+    SPEED_RANGE_MPS,
     GaitParams,
     Jet,
     Num,
@@ -126,9 +126,10 @@ def clock_jet(seg: Segment, t: Num) -> Jet:
     dr = seg.r1 - seg.r0
     k = seg.k
     u2 = u * u
-    # ∫ of S3 is u³ − u⁴/2, ∫ of u²(1−u)² is u³/3 − u⁴/2 + u⁵/5 (u² factored out).
-    s = seg.clock0 + dt * seg.r0 + seg.duration * u2 * (
-        dr * (u - 0.5 * u2) + k * (u / 3.0 - 0.5 * u2 + 0.2 * u2 * u)
+    # ∫ of S3 is u³ − u⁴/2, ∫ of u²(1−u)² is u³/3 − u⁴/2 + u⁵/5; T·u² is written dt·u so
+    # that an infinite stand (u = 0) never forms inf·0.
+    s = seg.clock0 + dt * (
+        seg.r0 + u * (dr * (u - 0.5 * u2) + k * (u / 3.0 - 0.5 * u2 + 0.2 * u2 * u))
     )
     w = u * (1.0 - u)
     sd = seg.r0 + dr * u2 * (3.0 - 2.0 * u) + k * w * w
@@ -367,7 +368,10 @@ class GaitPlanner:
             nxt = self._decide_after(cur)
             mean_rate = 1.0 / cur.duration
             r0 = self._prev_r1 if self._prev_r1 is not None else mean_rate
-            r1 = mean_rate if nxt.kind == SegmentKind.STAND else 0.5 * (mean_rate + 1.0 / nxt.duration)
+            if nxt.kind == SegmentKind.STAND:
+                r1 = mean_rate
+            else:
+                r1 = 0.5 * (mean_rate + 1.0 / nxt.duration)
             k = 30.0 * (mean_rate - 0.5 * (r0 + r1))
             lowest = min(
                 r0 + (r1 - r0) * u * u * (3 - 2 * u) + k * (u * (1 - u)) ** 2
@@ -457,9 +461,9 @@ class GaitPlanner:
         Covers every clock a sample in the planned range can map to (two below the first
         step for the virtual stride before t = 0).
         """
-        clocks = sorted(self._steps)
-        base = clocks[0] - 2
-        n = clocks[-1] - base + 1
+        clocks = [seg.clock0 for seg in self.segments]
+        base = min(clocks) - 2
+        n = max(clocks) - base + 2
         walking = np.zeros(n, dtype=bool)
         start = np.full(n, np.nan)
         end = np.full(n, np.nan)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -37,6 +38,7 @@ from services.imu_bridge.gait_model import (
     BodySegments,
     GaitParams,
     GaitShape,
+    Jet,
     Num,
     hip_kinematics,
     jet_mul,
@@ -183,7 +185,14 @@ class SyntheticGaitSource:
         return self._k
 
     # --- shared kinematics ------------------------------------------------------------
-    def _kinematics(self, seg: Segment | _SegmentArrays, t: Num, xp, vectorised: bool):
+    def _kinematics(
+        self, seg: Segment | _SegmentArrays, t: Num, xp: ModuleType, vectorised: bool
+    ) -> tuple[list[tuple[Jet, Jet, Jet]], list[tuple[Num, Num, Num]], Num, tuple | None]:
+        """Per leg (thigh, knee, shank) jets, sagittal IMU readings, body speed, extras.
+
+        One code path for floats (``math``) and arrays (``numpy``): that is what makes
+        step() and step_many() produce the same samples.
+        """
         clock = clock_jet(seg, t)
         env = envelope_jet(seg, t)
         speed = self.planner.speed.jet(t, vectorised)
