@@ -18,6 +18,20 @@ from exolink.errors import ConfigError, ExoError
 FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})
 
 
+def _bus_io_errors() -> tuple[type[BaseException], ...]:
+    errors: tuple[type[BaseException], ...] = (can.CanError, OSError)
+    try:
+        # python-can-remote signals a vanished server with its own exception type.
+        from can_remote.websocket import WebsocketClosed
+    except ImportError:
+        return errors
+    return (*errors, WebsocketClosed)
+
+
+# What bus.recv()/bus.send() raise when the bus itself fails; catch these, not Exception.
+BUS_IO_ERRORS = _bus_io_errors()
+
+
 class CanBusError(ExoError, ConnectionError):
     """The CAN bus could not be opened or used (interface, driver or server problem)."""
 

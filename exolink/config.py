@@ -72,8 +72,26 @@ class RunConfig(StrictModel):
 
 
 class ImuBridgeConfig(StrictModel):
-    source: Literal["synthetic"] = "synthetic"
+    """The IMU stream (services/imu_bridge; docs/gait.md describes the sources)."""
+
+    # Which ImuSource feeds the stream: the synthetic gait model, a CSV recording replayed
+    # through the same IMU synthesis, or a live IMU through services/imu_bridge/live_driver.
+    source: Literal["synthetic", "csv", "live"] = "synthetic"
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
+    # Pacing: 1.0 streams in real time, 2.0 twice as fast. as_fast_as_possible skips pacing
+    # altogether (offline replays only: subscribers must keep up). A live source is paced
+    # by its hardware and ignores both.
+    replay_speed: float = Field(default=1.0, gt=0, le=1000)
+    as_fast_as_possible: bool = False
+    # source "csv": the recording, its column map (a YAML file or an inline mapping; None is
+    # the gait-real format) and whether to start over at the end (time keeps increasing).
+    csv_path: str | None = None
+    csv_columns: str | dict[str, Any] | None = None
+    loop: bool = False
+    # source "live": a serial device or a file/FIFO with the ASCII line format.
+    live_port: str | None = None
+    live_baudrate: int = Field(default=115200, gt=0)
+    live_timeout_s: float = Field(default=1.0, gt=0)
     speed_mps: float = Field(default=1.0, ge=0.0, le=2.5)
     height_m: float = Field(default=1.55, gt=0.5, lt=2.5)
     mass_kg: float = Field(default=45.0, gt=5, lt=200)
@@ -124,7 +142,17 @@ class MotorEmulConfig(StrictModel):
 
 
 class OptimizerConfig(StrictModel):
+    """Actuator-design queryable; docs/optimizer.md explains every modelling choice."""
+
     cache_size: int = Field(default=256, ge=1)
+    # K in V = K·(τ_r − τ_a): Eq. 6/8's k_p·k_i read as K·k_t (the paper's "k_p = 1").
+    controller_gain_v_per_nm: float = Field(default=1.0, ge=0)
+    # Wearable stiffness k_c; None calibrates Eq. 8 to calibration_hz at (0.039 m, 9:1).
+    k_c_nm_per_rad: float | None = Field(default=None, gt=0)
+    calibration_hz: float = Field(default=40.0, gt=0)
+    backdrive_metric: Literal["rms", "peak"] = "rms"
+    torque_limit: Literal["tau_m_max", "current"] = "tau_m_max"
+    knee_frequency_hz: float = Field(default=1.0, gt=0)
 
 
 class ExoConfig(StrictModel):

@@ -11,10 +11,14 @@ A scenario is a small YAML file::
       - {t: 8.0, action: stop, duration_s: 2.0}
       - {t: 12.0, action: speed, value: 1.5}
       - {t: 14.0, action: kill, service: phase}
+      - {t: 16.0, action: imu_fault, side: right, segment: thigh, fault: dropout,
+         duration_s: 0.5}
 
 Gait actions (``speed``, ``stop``) are executed by imu_bridge's gait source on the
-simulation clock; ``kill`` is executed by the launcher on the wall clock from the
-moment the IMU stream starts. Built-in scenarios live in ``deploy/scenarios``.
+simulation clock, and so are sensor faults (``imu_fault``: dropout, stuck, spike or nan on
+one sensor for ``duration_s``; services/imu_bridge/sensor_faults.py); ``kill`` is executed
+by the launcher on the wall clock from the moment the IMU stream starts. Built-in
+scenarios live in ``deploy/scenarios``.
 """
 
 from __future__ import annotations
@@ -30,7 +34,11 @@ from exolink.errors import ConfigError
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 
 GAIT_ACTIONS = ("speed", "stop")
+SENSOR_ACTIONS = ("imu_fault",)
 LAUNCHER_ACTIONS = ("kill",)
+# The sensors a fault can hit: (side, segment) as in docs/frames.md.
+IMU_SENSORS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
+               ("center", "pelvis"))
 
 
 class GaitSettings(BaseModel):
@@ -44,10 +52,13 @@ class GaitSettings(BaseModel):
 class ScenarioEvent(BaseModel):
     model_config = ConfigDict(extra="forbid")
     t: float = Field(ge=0.0)
-    action: Literal["speed", "stop", "kill"]
+    action: Literal["speed", "stop", "kill", "imu_fault"]
     value: float | None = None
     duration_s: float | None = Field(default=None, gt=0)
     service: str | None = None
+    side: Literal["left", "right", "center"] | None = None
+    segment: Literal["thigh", "shank", "pelvis"] | None = None
+    fault: Literal["dropout", "stuck", "spike", "nan"] | None = None
 
     @model_validator(mode="after")
     def _fields_for_action(self) -> ScenarioEvent:
@@ -57,6 +68,13 @@ class ScenarioEvent(BaseModel):
             raise ValueError("a stop event needs duration_s")
         if self.action == "kill" and not self.service:
             raise ValueError("a kill event needs service")
+        if self.action == "imu_fault":
+            if self.fault is None or self.duration_s is None:
+                raise ValueError("an imu_fault event needs fault and duration_s")
+            if (self.side, self.segment) not in IMU_SENSORS:
+                raise ValueError(f"an imu_fault event needs side/segment among {IMU_SENSORS}")
+        elif self.side is not None or self.segment is not None or self.fault is not None:
+            raise ValueError("side, segment and fault belong to imu_fault events only")
         return self
 
 
@@ -71,6 +89,9 @@ class Scenario(BaseModel):
 
     def gait_events(self) -> list[ScenarioEvent]:
         return sorted((e for e in self.events if e.action in GAIT_ACTIONS), key=lambda e: e.t)
+
+    def sensor_fault_events(self) -> list[ScenarioEvent]:
+        return sorted((e for e in self.events if e.action in SENSOR_ACTIONS), key=lambda e: e.t)
 
     def launcher_events(self) -> list[ScenarioEvent]:
         return sorted((e for e in self.events if e.action in LAUNCHER_ACTIONS),

@@ -69,6 +69,8 @@ class EmulatedMotor:
         self.firmware = MitFirmware(motor_id, params, firmware_config, t0_s=t0_s)
         self.sensor = TorqueSensor(motor_id, sensor_spec, seed=seed)
         self.human = HumanKnee(t_s=t0_s)
+        # False until the first knee sample: the exo is then aligned with the knee.
+        self.strapped = False
 
     def human_at(self, t_s: float) -> tuple[float, float]:
         """(θ_h, θ̇_h) at ``t_s``, extrapolated as the firmware's physics loop does."""
@@ -152,6 +154,11 @@ class MotorEmulatorCore:
         self.last_malformed: str | None = None
 
     @classmethod
+    def default(cls, t0_s: float = 0.0) -> MotorEmulatorCore:
+        """Table 3 actuators on motor ids 1 (right) and 2 (left), default firmware."""
+        return cls({"right": 1, "left": 2}, t0_s=t0_s)
+
+    @classmethod
     def from_config(
         cls, config: MotorEmulConfig, ranges: MitRanges, *, t0_s: float = 0.0, seed: int = 0
     ) -> MotorEmulatorCore:
@@ -221,12 +228,22 @@ class MotorEmulatorCore:
     def set_human_knee(
         self, side_or_motor_id: str | int, theta_h_rad: float, theta_h_dot_rad_s: float
     ) -> None:
-        """The wearer's knee angle now (the physics integrated so far is left untouched)."""
+        """The wearer's knee flexion now (the physics integrated so far is left untouched).
+
+        Sign convention: positive knee flexion is positive motor output angle and torque.
+        The first call for a motor also places the exo at that angle (see ``strapped``).
+        """
         if not (abs(theta_h_rad) < 10.0 and abs(theta_h_dot_rad_s) < 1000.0):
             raise ConfigError(
                 f"implausible knee state {theta_h_rad} rad, {theta_h_dot_rad_s} rad/s"
             )
         motor = self.motor(side_or_motor_id)
+        if not motor.strapped:
+            # The brace is strapped on at the wearer's angle: the coupling starts relaxed
+            # instead of snapping from the exo's zero to the knee with k_c·θ_h of torque.
+            n = motor.params.gear_ratio
+            motor.plant.set_state(0.0, n * theta_h_dot_rad_s, n * theta_h_rad)
+            motor.strapped = True
         motor.human = HumanKnee(float(theta_h_rad), float(theta_h_dot_rad_s), self.time_s)
 
     def handle_frame(

@@ -121,6 +121,7 @@ class MitFirmware:
         self.voltage_v = 0.0
         self.current_ref_a = 0.0
         self.commands_ignored = 0
+        self.watchdog_trips = 0
         self._integral_v = 0.0
         self._frozen_position: float | None = None
         w_c = 2.0 * math.pi * self.config.current_loop_bandwidth_hz
@@ -255,6 +256,7 @@ class MitFirmware:
                 until = math.ceil((deadline - (t_s + done * dt)) / dt - 1e-9)
                 if until <= 0:
                     self.watchdog_tripped = True
+                    self.watchdog_trips += 1
                     continue
                 segment = min(segment, until)
             age0 = theta_h_age_s + (done + 0.5) * dt

@@ -1,0 +1,173 @@
+"""IMU sources for the bridge: a protocol, a lazy registry, and the source layer's wrappers.
+
+A source yields :class:`GaitSample` objects (five sensors in the frames of docs/frames.md,
+plus ground truth when it knows any) one at a time; ``None`` ends the stream. The node only
+paces, publishes and stops; which source runs is configuration (``imu_bridge.source``):
+
+========== ==================================================== ===========================
+name       class                                                 what it is
+========== ==================================================== ===========================
+synthetic  ``sources.SyntheticImuSource``                        the seeded gait model
+csv        ``csv_replay.CsvReplaySource``                        a recorded walk, replayed
+live       ``live_driver.LiveImuSource``                         real IMUs via a driver
+========== ==================================================== ===========================
+
+As in python-can's interface table, entries are (module, class) names imported on first
+use, so one source's dependencies never slow down or break another; an import failure
+becomes a :class:`ConfigError` saying the source is not available. Packages can add
+sources through the ``exo.imu_sources`` entry-point group (value ``module:Class``).
+Every class provides ``from_config(config, scenario) -> ImuSource``.
+
+Scenario sensor faults (``imu_fault`` events) are applied here, in the source layer, by
+wrapping whichever source runs in a :class:`FaultInjectingSource`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+from typing import Protocol, runtime_checkable
+
+from exolink.config import ExoConfig
+from exolink.errors import ConfigError
+from exolink.scenario import Scenario
+from services.imu_bridge.scenario_timeline import GaitCommand
+from services.imu_bridge.sensor_faults import SensorFaultInjector, faults_from_scenario
+from services.imu_bridge.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource
+
+ENTRY_POINT_GROUP = "exo.imu_sources"
+
+SOURCES: dict[str, tuple[str, str]] = {
+    "synthetic": ("services.imu_bridge.sources", "SyntheticImuSource"),
+    "csv": ("services.imu_bridge.csv_replay", "CsvReplaySource"),
+    "live": ("services.imu_bridge.live_driver", "LiveImuSource"),
+}
+
+
+@runtime_checkable
+class ImuSource(Protocol):
+    """What the bridge node needs from a source.
+
+    - ``rate_hz``: nominal sample rate; sample k is due ``k / rate_hz`` after the start.
+    - ``self_paced``: True when ``step()`` blocks on real hardware, so the node must not
+      pace it again.
+    - ``step()``: the next sample, with non-decreasing ``t_s`` (strictly increasing for
+      the built-in sources), or None at the end of the stream.
+    """
+
+    rate_hz: float
+    self_paced: bool
+
+    def step(self) -> GaitSample | None: ...
+
+
+class ImuSourceFactory(Protocol):
+    @classmethod
+    def from_config(cls, config: ExoConfig, scenario: Scenario | None) -> ImuSource: ...
+
+
+def available_sources() -> list[str]:
+    names = set(SOURCES)
+    names.update(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
+    return sorted(names)
+
+
+def source_class(name: str) -> type[ImuSourceFactory]:
+    """The class registered as ``name``, imported now; ConfigError if unknown or broken."""
+    if name in SOURCES:
+        module_name, class_name = SOURCES[name]
+    else:
+        matches = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
+        if not matches:
+            raise ConfigError(f"unknown IMU source {name!r}; known: {available_sources()}")
+        module_name, _, class_name = matches[0].value.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(f"IMU source {name!r} is not available: {exc}") from exc
+    try:
+        return getattr(module, class_name)
+    except AttributeError as exc:
+        raise ConfigError(
+            f"IMU source {name!r} is not available: {module_name} has no {class_name}"
+        ) from exc
+
+
+def resolve_seed(config: ExoConfig, scenario: Scenario | None) -> int:
+    """imu_bridge.seed if set, else the scenario's seed, else run.seed."""
+    if config.imu_bridge.seed is not None:
+        return config.imu_bridge.seed
+    return scenario.seed if scenario is not None else config.run.seed
+
+
+def open_source(config: ExoConfig, scenario: Scenario | None = None) -> ImuSource:
+    """Build the configured source, with the scenario's sensor faults applied."""
+    source = source_class(config.imu_bridge.source).from_config(config, scenario)
+    faults = faults_from_scenario(scenario)
+    if faults:
+        injector = SensorFaultInjector(faults, source.rate_hz, resolve_seed(config, scenario))
+        source = FaultInjectingSource(source, injector)
+    return source
+
+
+def reject_gait_events(name: str, scenario: Scenario | None) -> None:
+    """A recorded or live walk cannot obey speed/stop commands: fail instead of ignoring."""
+    if scenario is not None and scenario.gait_events():
+        raise ConfigError(
+            f"scenario {scenario.name!r} commands the gait (speed/stop events), which the "
+            f"{name!r} IMU source cannot execute; use source 'synthetic'")
+
+
+def scenario_gait(scenario: Scenario) -> tuple[GaitParams, list[GaitCommand]]:
+    """The synthetic walker and command timeline a scenario describes."""
+    gait = scenario.gait
+    params = GaitParams(speed_mps=gait.speed_mps, height_m=gait.height_m,
+                        mass_kg=gait.mass_kg, pattern=gait.pattern)
+    timeline = [GaitCommand(t_s=e.t, action=e.action, value=e.value,  # type: ignore[arg-type]
+                            duration_s=e.duration_s) for e in scenario.gait_events()]
+    return params, timeline
+
+
+class SyntheticImuSource:
+    """The seeded synthetic gait model as an ImuSource (it never ends by itself)."""
+
+    self_paced = False
+
+    def __init__(self, inner: SyntheticGaitSource) -> None:
+        self.inner = inner
+        self.rate_hz = inner.rate_hz
+
+    @classmethod
+    def from_config(cls, config: ExoConfig, scenario: Scenario | None) -> SyntheticImuSource:
+        bridge = config.imu_bridge
+        if scenario is not None:
+            params, timeline = scenario_gait(scenario)
+        else:
+            params = GaitParams(speed_mps=bridge.speed_mps, height_m=bridge.height_m,
+                                mass_kg=bridge.mass_kg)
+            timeline = []
+        seed = resolve_seed(config, scenario)
+        return cls(SyntheticGaitSource(params, rate_hz=bridge.rate_hz, seed=seed,
+                                       timeline=timeline))
+
+    def step(self) -> GaitSample:
+        return self.inner.step()
+
+
+class FaultInjectingSource:
+    """Any source, with a :class:`SensorFaultInjector` applied to every sample."""
+
+    def __init__(self, inner: ImuSource, injector: SensorFaultInjector) -> None:
+        self.inner = inner
+        self.injector = injector
+        self.rate_hz = inner.rate_hz
+        self.self_paced = inner.self_paced
+
+    def step(self) -> GaitSample | None:
+        sample = self.inner.step()
+        return None if sample is None else self.injector.apply(sample)
+
+    def close(self) -> None:
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()

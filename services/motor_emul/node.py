@@ -1,0 +1,118 @@
+"""Motor emulator node: CAN frames in, replies + torque-sensor frames out, knee truth from Zenoh.
+
+The thin shell around :class:`~services.motor_emul.core.MotorEmulatorCore`. One loop on
+the main thread: receive a frame (timeout ≤ 1 ms, so physics and watchdog keep running
+with no traffic), advance the core to ``time.monotonic()``, take the newest knee truth
+``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import can
+
+from exolink import keys
+from exolink.can_bus import BUS_IO_ERRORS, CanBusError, open_bus
+from exolink.config import ExoConfig
+from exolink.firmware import ranges_for_firmware
+from exolink.messages import GaitTruth
+from exolink.node import NodeRuntime
+from exolink.zenoh_session import RateLimitedLog
+from services.motor_emul.core import MotorEmulatorCore
+
+log = logging.getLogger("exo.motor_emul")
+
+# Consecutive failed sends after which the bus is considered gone (fail loudly).
+MAX_CONSECUTIVE_SEND_ERRORS = 50
+
+
+def main(config: ExoConfig) -> int:
+    emul = config.motor_emul
+    ranges = ranges_for_firmware(config.can.firmware)
+    core = MotorEmulatorCore.from_config(
+        emul, ranges, t0_s=time.monotonic(), seed=config.run.seed
+    )
+    sides = list(emul.motor_ids)
+    malformed_log = RateLimitedLog(log)
+    send_log = RateLimitedLog(log)
+    received = sent = send_errors = consecutive_send_errors = 0
+    knee_updates = 0
+    max_step_s = 0.0
+
+    with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
+        truths = {side: rt.subscribe_latest(keys.truth(side), GaitTruth) for side in sides}
+        last_truth: dict[str, GaitTruth | None] = dict.fromkeys(sides)
+        rt.ready()
+        log.info(
+            "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",
+            emul.motor_ids, config.can.interface, config.can.channel,
+            core.motor(sides[0]).params.k_c, core.dt_s * 1e6,
+        )  # fmt: skip
+        try:
+            while not rt.stop_event.is_set():
+                try:
+                    msg = bus.recv(timeout=emul.recv_timeout_s)
+                except BUS_IO_ERRORS as exc:
+                    if rt.stop_event.is_set():
+                        break
+                    raise CanBusError(f"CAN receive failed: {exc!r}") from exc
+                now = time.monotonic()
+                started = time.perf_counter()
+                core.advance_to(now)
+                for side in sides:
+                    latest = truths[side].get()
+                    if latest is not None and latest[0] is not last_truth[side]:
+                        truth = latest[0]
+                        last_truth[side] = truth
+                        core.set_human_knee(side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
+                        knee_updates += 1
+                if msg is None:
+                    continue
+                received += 1
+                malformed_before = core.malformed
+                replies = core.handle_frame(
+                    now,
+                    msg.arbitration_id,
+                    bytes(msg.data),
+                    is_extended_id=msg.is_extended_id,
+                    is_remote_frame=msg.is_remote_frame,
+                    is_error_frame=msg.is_error_frame,
+                )
+                if core.malformed != malformed_before:
+                    malformed_log.warning("dropped malformed CAN frame: %s", core.last_malformed)
+                for arbitration_id, data in replies:
+                    try:
+                        bus.send(
+                            can.Message(arbitration_id=arbitration_id, data=data,
+                                        is_extended_id=False)
+                        )  # fmt: skip
+                    except BUS_IO_ERRORS as exc:
+                        send_errors += 1
+                        consecutive_send_errors += 1
+                        send_log.warning("CAN send failed: %s", exc)
+                        if consecutive_send_errors >= MAX_CONSECUTIVE_SEND_ERRORS:
+                            raise CanBusError(f"CAN send keeps failing: {exc}") from exc
+                    else:
+                        sent += 1
+                        consecutive_send_errors = 0
+                max_step_s = max(max_step_s, time.perf_counter() - started)
+        finally:
+            firmware = {m.motor_id: m.firmware for m in core.motors.values()}
+            rt.metrics.update(
+                frames_received=received,
+                frames_sent=sent,
+                malformed=core.malformed,
+                ignored=core.ignored,
+                handled=core.handled,
+                send_errors=send_errors,
+                knee_updates=knee_updates,
+                max_frame_processing_ms=max_step_s * 1e3,
+                watchdog_trips={mid: fw.watchdog_trips for mid, fw in firmware.items()},
+                commands_ignored={mid: fw.commands_ignored for mid, fw in firmware.items()},
+                motors=core.telemetry(),
+                k_c_nm_per_rad=core.motor(sides[0]).params.k_c,
+                physics_dt_s=core.dt_s,
+            )
+    return 0
