@@ -7,6 +7,7 @@ It is a Zenoh peer like any service, so what it counts is what crossed the wire.
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,8 @@ from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.messages import (
+    HEADER_SIZE,
+    AssistState,
     GaitState,
     GaitTruth,
     ImuSample,
@@ -30,6 +33,10 @@ from exolink.messages import (
 from exolink.zenoh_session import RateLimitedLog, TopicCounters, open_session
 
 log = logging.getLogger("exo.monitor")
+
+IMU_SIZE = HEADER_SIZE + ImuSample._BODY.size
+_SEQ = struct.Struct("<I")
+_SIM_TIME = struct.Struct("<d")
 
 
 @dataclass
@@ -44,6 +51,7 @@ class LegSeries:
     torque_measured: list[float] = field(default_factory=list)
     torque_command: list[float] = field(default_factory=list)
     torque_walking: list[bool] = field(default_factory=list)
+    torque_assisting: list[bool] = field(default_factory=list)
     walking_now: bool = False
 
 
@@ -133,6 +141,15 @@ class Monitor:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
+        if "/imu/" in key and len(payload) == IMU_SIZE:
+            # The highest-rate topic: count it from the header alone (the phase
+            # service validates every sample it uses), keeping the monitor light.
+            seq, = _SEQ.unpack_from(payload, 4)
+            self.counters.count_received(key, seq)
+            self._last_sim_t, = _SIM_TIME.unpack_from(payload, HEADER_SIZE + 2)
+            if not self.first_imu_event.is_set():
+                self.first_imu_event.set()
+            return
         try:
             if key.startswith("exo/status/"):
                 report = StatusReport.decode(payload)
@@ -184,6 +201,7 @@ class Monitor:
             leg.torque_measured.append(m.measured_nm)
             leg.torque_command.append(m.command_nm)
             leg.torque_walking.append(leg.walking_now)
+            leg.torque_assisting.append(m.assist_state == AssistState.ASSIST)
         if self._rerun:
             t = self._last_sim_t
             self._rerun.log_scalar(f"/{m.side}/torque/reference", t, m.ref_nm)
@@ -210,4 +228,4 @@ class Monitor:
             return {name: np.asarray(getattr(leg, name)) for name in (
                 "truth_t", "truth_phase", "truth_walking", "est_t", "est_phase",
                 "est_standing", "torque_ref", "torque_measured", "torque_command",
-                "torque_walking")}
+                "torque_walking", "torque_assisting")}

@@ -65,7 +65,9 @@ def _torque_section(stack: Stack, torque_stats: dict[str, Any]) -> dict[str, Any
         a = stack.monitor.arrays(side)
         if a["torque_ref"].size == 0:
             continue
-        walking = a["torque_walking"].astype(bool)
+        # Eq. 14 over the assisted walking part: the wearer walks (truth) and the
+        # torque service is in ASSIST.
+        walking = a["torque_walking"].astype(bool) & a["torque_assisting"].astype(bool)
         desired.append(a["torque_ref"][walking])
         actual.append(a["torque_measured"][walking])
         commands.append(a["torque_command"])

@@ -114,13 +114,22 @@ class TorqueConfig(StrictModel):
     rate_hz: float = Field(default=1000.0, gt=0, le=5000)
     peak_assist_nm: float = Field(default=7.5, ge=0, le=30)
     max_torque_nm: float = Field(default=12.0, gt=0, le=30)
-    max_rate_nm_per_s: float = Field(default=800.0, gt=0)
-    phase_timeout_s: float = Field(default=0.010, gt=0)
+    max_rate_nm_per_s: float = Field(default=2500.0, gt=0)
+    # Stale-phase deadline. A killed phase service is caught sooner, through its
+    # liveliness token; this bound covers a live but silent or stalled one.
+    phase_timeout_s: float = Field(default=0.050, gt=0)
     can_reply_timeout_s: float = Field(default=0.010, gt=0)
+    # A late reply zeroes that tick's torque at once; only silence this long latches
+    # FAULT, so one scheduling hiccup of a non-real-time host does not end a session.
+    can_fault_timeout_s: float = Field(default=0.250, gt=0)
     fade_time_s: float = Field(default=0.3, gt=0)
-    kp: float = 0.6
-    ki: float = 40.0
+    # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator.
+    kp: float = 2.0
+    ki: float = 400.0
     kd: float = 0.0
+    # Actuator frame = mounting_sign × assistance frame (Eq. 13 profile: extension
+    # positive; the emulator and an AK80-9 on a right knee: flexion positive).
+    mounting_sign: Literal[1, -1] = -1
 
 
 class MotorEmulConfig(StrictModel):

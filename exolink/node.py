@@ -140,6 +140,11 @@ class NodeRuntime:
             raise RuntimeError("NodeRuntime used outside its with-block")
         return self._session
 
+    def declare(self, handle: Any) -> Any:
+        """Keep a Zenoh entity alive until the node closes (then undeclare it)."""
+        self._declared.append(handle)
+        return handle
+
     def publisher(self, key: str, msg_type: type[M]) -> TypedPublisher[M]:
         pub = TypedPublisher(self.session, key, msg_type, self.counters)
         self._declared.append(pub)

@@ -109,7 +109,8 @@ def list_builtin() -> list[Scenario]:
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name, or a scenario file by path."""
     path = Path(name_or_path)
-    if not path.suffix:
+    if path.suffix not in (".yaml", ".yml") or not path.exists():
+        # Names like "walk-1.0" have a dot but are built-in names, not paths.
         path = BUILTIN_DIR / f"{name_or_path}.yaml"
         if not path.exists():
             known = ", ".join(p.stem for p in sorted(BUILTIN_DIR.glob("*.yaml")))

@@ -242,14 +242,16 @@ def _resample_phase(t_src: np.ndarray, phase: np.ndarray, t_out: np.ndarray) -> 
     with np.errstate(invalid="ignore"):
         wrap = defined & np.concatenate(([False], defined[:-1])) & (phase < prev)
     cycles = np.cumsum(wrap) + phase / 100.0  # NaN where undefined
-    j = np.clip(np.searchsorted(t_src, t_out, side="right") - 1, 0, len(t_src) - 1)
+    # Output times within 1 ns of a recorded sample are that sample (t0 + k/rate rounds).
+    tol = 1e-9
+    j = np.clip(np.searchsorted(t_src, t_out + tol, side="right") - 1, 0, len(t_src) - 1)
     k = np.minimum(j + 1, len(t_src) - 1)
-    exact = t_out == t_src[j]
+    exact = np.abs(t_out - t_src[j]) <= tol
     span = np.where(k > j, t_src[k] - t_src[j], 1.0)
     frac = np.where(exact, 0.0, (t_out - t_src[j]) / span)
     ok = defined[j] & (exact | (defined[k] & (k > j)))
     with np.errstate(invalid="ignore"):
-        u = cycles[j] + frac * (cycles[k] - cycles[j])
+        u = np.where(exact, cycles[j], cycles[j] + frac * (cycles[k] - cycles[j]))
     out = np.where(ok, 100.0 * np.mod(u, 1.0), np.nan)
     return np.minimum(out, np.nextafter(100.0, 0.0))
 
@@ -398,7 +400,7 @@ class CsvReplaySource:
             out[f"{side}_thigh_velocity_rad_s"] = thigh[1]
             out[f"{side}_shank_angle_rad"] = shank[0]
 
-        strikes = np.sort(np.concatenate(strikes_both))
+        strikes = np.unique(np.concatenate(strikes_both))  # sorted; a shared instant counts once
         forward, vertical, speed = _hip_jets(strikes - t0, t_s, self.body)
         if cm.pelvis_pitch is not None:
             pelvis = _jet(_angle_spline(table, cm.pelvis_pitch, t_src, to_rad), t_file)

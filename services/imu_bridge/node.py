@@ -1,8 +1,11 @@
 """imu_bridge node: streams IMU samples (and, in simulation, ground truth) over Zenoh.
 
-The synthetic source is paced on the wall clock at ``rate_hz``; it starts once the
-services named in ``imu_bridge.wait_for`` are alive and stops by itself after the
-scenario's duration, which is what ends an ``exo up`` run.
+The source (``imu_bridge.source``: synthetic, csv or live; services/imu_bridge/sources.py)
+is paced on the wall clock at ``rate_hz × replay_speed`` (not at all with
+``as_fast_as_possible``, nor for a self-paced live source); it starts once the services
+named in ``imu_bridge.wait_for`` are alive and stops by itself after the scenario's
+duration or at the end of the source's stream, which is what ends an ``exo up`` run.
+A sensor missing from a sample (a dropout fault) is not published for that sample.
 """
 
 from __future__ import annotations
@@ -14,11 +17,10 @@ import time
 from exolink import keys
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
-from exolink.errors import ConfigError
 from exolink.messages import GaitTruth, ImuSample
 from exolink.node import NodeRuntime
 from exolink.scenario import Scenario, load_scenario
-from services.imu_bridge.synthetic_source import GaitCommand, GaitParams, SyntheticGaitSource
+from services.imu_bridge.sources import ImuSource, open_source
 
 log = logging.getLogger("exo.imu_bridge")
 
@@ -26,21 +28,9 @@ IMU_CHANNELS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("righ
                 ("center", "pelvis"))
 
 
-def build_source(config: ExoConfig, scenario: Scenario | None) -> SyntheticGaitSource:
-    bridge = config.imu_bridge
-    if scenario is not None:
-        gait = scenario.gait
-        params = GaitParams(speed_mps=gait.speed_mps, height_m=gait.height_m,
-                            mass_kg=gait.mass_kg, pattern=gait.pattern)
-        timeline = [GaitCommand(t_s=e.t, action=e.action, value=e.value,  # type: ignore[arg-type]
-                                duration_s=e.duration_s) for e in scenario.gait_events()]
-    else:
-        params = GaitParams(speed_mps=bridge.speed_mps, height_m=bridge.height_m,
-                            mass_kg=bridge.mass_kg)
-        timeline = []
-    seed = bridge.seed if bridge.seed is not None else (
-        scenario.seed if scenario is not None else config.run.seed)
-    return SyntheticGaitSource(params, rate_hz=bridge.rate_hz, seed=seed, timeline=timeline)
+def build_source(config: ExoConfig, scenario: Scenario | None) -> ImuSource:
+    """The configured source from the registry, with the scenario's sensor faults."""
+    return open_source(config, scenario)
 
 
 class StandingTracker:
@@ -61,12 +51,21 @@ class StandingTracker:
 
 def main(config: ExoConfig) -> int:
     bridge = config.imu_bridge
-    if bridge.source != "synthetic":
-        raise ConfigError(f"imu source {bridge.source!r} is not available")
     scenario = load_scenario(bridge.scenario) if bridge.scenario else None
     duration_s = bridge.duration_s or (scenario.duration_s if scenario else math.inf)
     source = build_source(config, scenario)
+    try:
+        return _stream(config, scenario, source, duration_s)
+    finally:
+        close = getattr(source, "close", None)
+        if close is not None:
+            close()
 
+
+def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
+            duration_s: float) -> int:
+    bridge = config.imu_bridge
+    paced = not (bridge.as_fast_as_possible or source.self_paced)
     with NodeRuntime("imu_bridge", config) as rt:
         imu_pubs = {ch: rt.publisher(keys.imu(*ch), ImuSample) for ch in IMU_CHANNELS}
         truth_pubs = {side: rt.publisher(keys.truth(side), GaitTruth)
@@ -77,19 +76,25 @@ def main(config: ExoConfig) -> int:
             log.error("services never came up: %s", missing)
             rt.metrics["missing_peers"] = missing
             return 3
-        log.info("streaming %s at %.0f Hz for %.1f s", scenario.name if scenario else "walking",
-                 bridge.rate_hz, duration_s)
+        log.info("streaming %s from the %s source at %.0f Hz for %.1f s%s",
+                 scenario.name if scenario else "walking", bridge.source, source.rate_hz,
+                 duration_s, "" if paced else " (unpaced)")
         standing = StandingTracker()
-        loop = PacedLoop(1.0 / bridge.rate_hz, catch_up=True)
+        loop = PacedLoop(1.0 / (source.rate_hz * bridge.replay_speed), catch_up=True)
         started = time.monotonic()
         samples = 0
+        missing_samples = dict.fromkeys(IMU_CHANNELS, 0)
         while not rt.stop_event.is_set():
             sample = source.step()
-            if sample.t_s >= duration_s:
+            if sample is None or sample.t_s >= duration_s:
                 break
-            loop.next_tick()
+            if paced:
+                loop.next_tick()
             for channel in IMU_CHANNELS:
-                imu = sample.imu[channel]
+                imu = sample.imu.get(channel)
+                if imu is None:  # dropout: the sensor delivered nothing for this sample
+                    missing_samples[channel] += 1
+                    continue
                 imu_pubs[channel].put(ImuSample(side=channel[0], segment=channel[1],
                                                 sim_time_s=sample.t_s, gyro=imu.gyro,
                                                 accel=imu.accel))
@@ -104,7 +109,10 @@ def main(config: ExoConfig) -> int:
             samples += 1
         elapsed = time.monotonic() - started
         rt.metrics.update({
-            "samples": samples, "wall_s": elapsed, "sim_s": samples / bridge.rate_hz,
+            "samples": samples, "wall_s": elapsed, "sim_s": samples / source.rate_hz,
+            "source": bridge.source,
+            "imu_missing_samples": {f"{side}/{segment}": n
+                                    for (side, segment), n in missing_samples.items()},
             "overruns": loop.stats.overruns, "standing_intervals_s": standing.intervals,
             "scenario": scenario.name if scenario else None,
         })

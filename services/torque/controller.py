@@ -37,22 +37,27 @@ class BusAction(Enum):
 class ControllerParams:
     peak_assist_nm: float = 7.5
     max_torque_nm: float = 12.0
-    max_rate_nm_per_s: float = 800.0
-    phase_timeout_s: float = 0.015
+    max_rate_nm_per_s: float = 2500.0
+    phase_timeout_s: float = 0.050
     reply_timeout_s: float = 0.010
+    reply_fault_timeout_s: float = 0.250
     fade_time_s: float = 0.3
     min_confidence: float = 0.3
-    calibration_timeout_s: float = 2.0
-    kp: float = 0.6
-    ki: float = 40.0
+    calibration_timeout_s: float = 10.0
+    enter_retry_s: float = 0.020
+    kp: float = 2.0
+    ki: float = 400.0
     kd: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
             raise ConfigError("peak assistance must lie in [0, max_torque_nm]")
-        for name in ("phase_timeout_s", "reply_timeout_s", "fade_time_s", "max_rate_nm_per_s"):
+        for name in ("phase_timeout_s", "reply_timeout_s", "fade_time_s", "max_rate_nm_per_s",
+                     "enter_retry_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be positive")
+        if self.reply_fault_timeout_s < self.reply_timeout_s:
+            raise ConfigError("reply_fault_timeout_s must be at least reply_timeout_s")
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +70,9 @@ class LegInputs:
     sensor_received_s: float | None = None
     reply: MitReply | None = None
     reply_received_s: float | None = None
+    # False as soon as the phase service's liveliness token disappears: a dead
+    # estimator is detected in milliseconds, long before its data times out.
+    phase_source_alive: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +101,7 @@ class LegController:
         )
         self.assist_scale = 0.0
         self._calibration_started_s: float | None = None
+        self._last_enter_s = -math.inf
         self._zero_sent = False
         self._disable_requested = False
         self._exit_sent = False
@@ -124,13 +133,14 @@ class LegController:
             return self._leave_motor_mode(now_s)
         if state == S.CALIBRATING:
             return self._calibrate(now_s, inputs)
-        self._check_driver(now_s, inputs)
+        driver_fresh = self._check_driver(now_s, inputs)
         if self.safety.state == S.FAULT:
             return self._leave_motor_mode(now_s)
 
         phase = inputs.phase
         phase_fresh = (
             phase is not None
+            and inputs.phase_source_alive
             and _age(now_s, inputs.phase_received_s) <= self.params.phase_timeout_s
         )
         if self.safety.state == S.ASSIST and not phase_fresh:
@@ -139,7 +149,8 @@ class LegController:
             self.limiter.force_zero()
             self.pid.reset()
             self.assist_scale = 0.0
-            self.safety.transition(now_s, S.STANDBY, "phase stale")
+            reason = "phase stale" if inputs.phase_source_alive else "phase service gone"
+            self.safety.transition(now_s, S.STANDBY, reason)
         elif (
             self.safety.state == S.STANDBY
             and phase_fresh
@@ -149,7 +160,9 @@ class LegController:
         ):
             self.safety.transition(now_s, S.ASSIST, "fresh walking phase")
 
-        if self.safety.state != S.ASSIST or phase is None:
+        if self.safety.state != S.ASSIST or phase is None or not driver_fresh:
+            # A late reply means we do not know the actuator's state this tick:
+            # command zero, and FAULT if the silence lasts (see _check_driver).
             self.limiter.force_zero()
             self.pid.reset()
             if self._disable_requested:
@@ -187,16 +200,20 @@ class LegController:
         else:
             self.assist_scale = max(target, self.assist_scale - step)
 
-    def _check_driver(self, now_s: float, inputs: LegInputs) -> None:
-        if _age(now_s, inputs.reply_received_s) > self.params.reply_timeout_s:
-            self.limiter.force_zero()
-            self.safety.fault(now_s, "CAN replies stale")
-        elif _age(now_s, inputs.sensor_received_s) > self.params.reply_timeout_s:
-            self.limiter.force_zero()
-            self.safety.fault(now_s, "torque sensor stale")
-        elif inputs.reply is not None and inputs.reply.error != MitError.NONE:
-            self.limiter.force_zero()
+    def _check_driver(self, now_s: float, inputs: LegInputs) -> bool:
+        """FAULT on driver errors or lasting silence; return whether the data is fresh."""
+        reply_age = _age(now_s, inputs.reply_received_s)
+        sensor_age = _age(now_s, inputs.sensor_received_s)
+        if inputs.reply is not None and inputs.reply.error != MitError.NONE:
             self.safety.fault(now_s, f"driver error {MitError(inputs.reply.error).name}")
+        elif reply_age > self.params.reply_fault_timeout_s:
+            self.safety.fault(now_s, "CAN replies stale")
+        elif sensor_age > self.params.reply_fault_timeout_s:
+            self.safety.fault(now_s, "torque sensor stale")
+        fresh = max(reply_age, sensor_age) <= self.params.reply_timeout_s
+        if not fresh or self.safety.state == S.FAULT:
+            self.limiter.force_zero()
+        return fresh and self.safety.state != S.FAULT
 
     def _calibrate(self, now_s: float, inputs: LegInputs) -> LegOutput:
         started = self._calibration_started_s if self._calibration_started_s is not None else now_s
@@ -205,6 +222,9 @@ class LegController:
             if now_s - started > self.params.calibration_timeout_s:
                 self.safety.fault(now_s, "no reply to enter-motor-mode")
                 return self._leave_motor_mode(now_s)
+            if now_s - self._last_enter_s < self.params.enter_retry_s:
+                return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
+            self._last_enter_s = now_s
             return LegOutput(BusAction.ENTER_MOTOR_MODE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
         if not self._zero_sent:
             self._zero_sent = True

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 
 import can
 import numpy as np
+import zenoh
 
 from exolink import keys
 from exolink.can_bus import open_bus
@@ -32,7 +33,7 @@ from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
 from exolink.errors import CanProtocolError
 from exolink.firmware import ranges_for_firmware
-from exolink.messages import PhaseEstimate, TorqueMeasured, TorqueRef
+from exolink.messages import AssistState, PhaseEstimate, TorqueMeasured, TorqueRef
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import RateLimitedLog
 from services.torque.controller import (
@@ -54,10 +55,12 @@ class MotorLink:
     reply: tuple[MitReply, float] | None = None
     sensor: tuple[TorqueSensorReading, float] | None = None
     awaiting_reply: bool = False
+    sent_at_s: float = 0.0
     commands_sent: int = 0
     replies_received: int = 0
     sensor_frames: int = 0
     timeouts: int = 0
+    replies_after_next_command: int = 0
     latencies_ns: list[int] = field(default_factory=list)
     last_phase_seq: int = -1
 
@@ -70,13 +73,13 @@ class BusReader(threading.Thread):
         self._bus = bus
         self._ranges = ranges
         self._links = links
-        self._stop = stop
+        self._stop_requested = stop
         self.malformed = 0
         self.foreign = 0
         self._malformed_log = RateLimitedLog(log)
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self._stop_requested.is_set():
             try:
                 frame = self._bus.recv(timeout=0.05)
             except can.CanError as exc:
@@ -113,7 +116,24 @@ class BusReader(threading.Thread):
                     link.sensor_frames += 1
 
 
-def _controller_params(config: ExoConfig) -> ControllerParams:
+class PeerLiveliness:
+    """Tracks one peer's liveliness token (``exo/alive/{service}``)."""
+
+    def __init__(self, rt: NodeRuntime, service: str) -> None:
+        self.alive = False
+        self.lost = 0
+        rt.declare(rt.session.liveliness().declare_subscriber(
+            keys.alive(service), self._on_change, history=True))
+
+    def _on_change(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if self.alive and not alive:
+            self.lost += 1
+            log.warning("phase service liveliness lost")
+        self.alive = alive
+
+
+def controller_params(config: ExoConfig) -> ControllerParams:
     t = config.torque
     return ControllerParams(
         peak_assist_nm=t.peak_assist_nm,
@@ -130,12 +150,13 @@ def _controller_params(config: ExoConfig) -> ControllerParams:
 
 def main(config: ExoConfig) -> int:
     ranges = ranges_for_firmware(config.can.firmware)
-    params = _controller_params(config)
+    params = controller_params(config)
     sides = list(config.torque.sides)
     links = {
         config.torque.motor_ids[side]: MotorLink(config.torque.motor_ids[side]) for side in sides
     }
     controllers = {side: LegController(side, params) for side in sides}
+    sign = config.torque.mounting_sign
 
     with NodeRuntime("torque", config) as rt, open_bus(config.can) as bus:
         phases = {side: rt.subscribe_latest(keys.phase(side), PhaseEstimate) for side in sides}
@@ -143,10 +164,10 @@ def main(config: ExoConfig) -> int:
         meas_pubs = {
             side: rt.publisher(keys.torque_measured(side), TorqueMeasured) for side in sides
         }
+        phase_alive = PeerLiveliness(rt, "phase")
         reader_stop = threading.Event()
         reader = BusReader(bus, ranges, links, reader_stop)
         reader.start()
-        rt.ready()
 
         loop = PacedLoop(1.0 / config.torque.rate_hz)
         now = time.monotonic()
@@ -163,6 +184,7 @@ def main(config: ExoConfig) -> int:
             controller.safety.on_transition = on_transition
 
         last = now
+        announced = False
         shutdown_deadline: float | None = None
         while True:
             now = loop.next_tick()
@@ -175,23 +197,30 @@ def main(config: ExoConfig) -> int:
             for side in sides:
                 controller = controllers[side]
                 link = links[config.torque.motor_ids[side]]
+                if link.awaiting_reply and now - link.sent_at_s > params.reply_timeout_s:
+                    link.timeouts += 1  # no reply within the reply timeout
+                    link.awaiting_reply = False
                 latest_phase = phases[side].get()
                 reply = link.reply
                 sensor = link.sensor
+                # The core works in the assistance frame (extension positive).
+                measured_nm = sign * sensor[0].torque_nm if sensor else None
                 inputs = LegInputs(
                     phase=latest_phase[0] if latest_phase else None,
                     phase_received_s=latest_phase[1] if latest_phase else None,
-                    sensor_torque_nm=sensor[0].torque_nm if sensor else None,
+                    sensor_torque_nm=measured_nm,
                     sensor_received_s=sensor[1] if sensor else None,
                     reply=reply[0] if reply else None,
                     reply_received_s=reply[1] if reply else None,
+                    phase_source_alive=phase_alive.alive,
                 )
                 out = controller.step(now, dt, inputs)
-                data = _frame_for(out.action, out.command_nm, ranges)
+                data = frame_for(out.action, sign * out.command_nm, ranges)
                 if data is None:
                     continue
                 if link.awaiting_reply:
-                    link.timeouts += 1
+                    # The previous reply has not arrived yet (it may still come).
+                    link.replies_after_next_command += 1
                 try:
                     bus.send(
                         can.Message(arbitration_id=link.motor_id, data=data, is_extended_id=False)
@@ -201,6 +230,7 @@ def main(config: ExoConfig) -> int:
                     continue
                 send_ns = time.time_ns()
                 link.awaiting_reply = True
+                link.sent_at_s = now
                 link.commands_sent += 1
                 phase_msg = inputs.phase
                 if (
@@ -228,7 +258,7 @@ def main(config: ExoConfig) -> int:
                         motor_id=link.motor_id,
                         error_code=int(reply[0].error) if reply else 0,
                         assist_state=out.state,
-                        measured_nm=sensor[0].torque_nm if sensor else 0.0,
+                        measured_nm=measured_nm if measured_nm is not None else 0.0,
                         command_nm=out.command_nm,
                         ref_nm=out.ref_nm,
                         motor_position_rad=reply[0].position if reply else 0.0,
@@ -238,6 +268,12 @@ def main(config: ExoConfig) -> int:
                     )
                 )
             rt.state = "/".join(c.state.name for c in controllers.values())
+            if not announced and all(c.state != AssistState.CALIBRATING
+                                     for c in controllers.values()):
+                # Only a calibrated torque service counts as up, so the IMU stream
+                # (and thus assistance) starts on a ready actuator.
+                rt.ready()
+                announced = True
             if shutdown_deadline is not None and (
                 all(c.finished for c in controllers.values()) or now > shutdown_deadline
             ):
@@ -249,7 +285,7 @@ def main(config: ExoConfig) -> int:
     return 0
 
 
-def _frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
+def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
     if action == BusAction.COMMAND:
         return encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, torque_nm), ranges)
     if action == BusAction.ENTER_MOTOR_MODE:
@@ -281,6 +317,8 @@ def _record_metrics(
                 "replies_received": sum(link.replies_received for link in links.values()),
                 "sensor_frames": sum(link.sensor_frames for link in links.values()),
                 "timeouts": sum(link.timeouts for link in links.values()),
+            "replies_after_next_command": sum(link.replies_after_next_command
+                                              for link in links.values()),
                 "malformed": reader.malformed,
                 "foreign_commands": reader.foreign,
             },

@@ -77,6 +77,7 @@ def test_stale_phase_zeroes_torque_at_once():
     for _ in range(500):
         out = h.tick(phase=12.0)
     assert abs(out.command_nm) > 0.5
+    assert h.tick(phase=12.0, phase_age=0.014).command_nm != 0.0
     out = h.tick(phase=12.0, phase_age=0.020)
     assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
 
@@ -151,3 +152,37 @@ def test_transition_table_is_enforced():
     for state, targets in TRANSITIONS.items():
         if state != S.FAULT:
             assert S.FAULT in targets
+
+
+def test_a_late_reply_zeroes_the_tick_and_only_lasting_silence_faults():
+    h = Harness(reply_timeout_s=0.010, reply_fault_timeout_s=0.050)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    late = h.tick(phase=12.0, reply_age=0.020)
+    assert late.command_nm == 0.0 and h.ctl.state == S.ASSIST
+    h.tick(phase=12.0, reply_age=0.060)
+    assert h.ctl.state == S.FAULT
+
+
+def test_enter_motor_mode_is_retried_at_a_bounded_rate():
+    h = Harness(enter_retry_s=0.020)
+    actions = []
+    for _ in range(100):
+        h.now += DT
+        actions.append(h.ctl.step(h.now, DT, LegInputs()).action)
+    assert 4 <= actions.count(BusAction.ENTER_MOTOR_MODE) <= 6
+
+
+def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
+    h = Harness(phase_timeout_s=0.050)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    h.now += DT
+    out = h.ctl.step(h.now, DT, LegInputs(
+        phase=PhaseEstimate(phase_pct=12.0), phase_received_s=h.now,
+        sensor_torque_nm=0.0, sensor_received_s=h.now, reply=reply(),
+        reply_received_s=h.now, phase_source_alive=False))
+    assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
+    assert h.ctl.safety.events[-1].reason == "phase service gone"

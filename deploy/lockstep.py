@@ -1,0 +1,109 @@
+"""In-process lock-step simulation of the whole chain, on a simulated clock.
+
+The very same cores the processes run — gait source, phase estimator, torque
+controller, MIT codec, motor emulator — are stepped in one loop at 1 kHz, with the
+CAN round trip modelled as a reply that is available one control tick later (as
+in the distributed stack). No sockets, no sleeps: a 20 s walk takes a few seconds,
+so it serves tuning, training-data generation and fast tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from exolink.can_codec import MitReply, TorqueSensorReading, classify_frame
+from exolink.config import ExoConfig
+from exolink.firmware import ranges_for_firmware
+from exolink.messages import GaitState, PhaseEstimate
+from exolink.scenario import Scenario, load_scenario
+from services.imu_bridge.node import build_source
+from services.motor_emul.core import MotorEmulatorCore
+from services.phase.estimators import create_estimator
+from services.torque.controller import LegController, LegInputs
+from services.torque.node import controller_params, frame_for
+
+
+@dataclass
+class LockstepResult:
+    t_s: np.ndarray
+    ref_nm: np.ndarray
+    measured_nm: np.ndarray
+    command_nm: np.ndarray
+    walking: np.ndarray
+    true_phase: np.ndarray
+    est_phase: np.ndarray
+    states: list[str] = field(default_factory=list)
+
+    def tracking_error_pct(self) -> float:
+        """Eq. 14 over the assisted walking part, as in the exo up report."""
+        mask = self.walking.astype(bool) & (np.array(self.states) == "ASSIST")
+        peak = float(np.max(np.abs(self.ref_nm[mask])))
+        rms = float(np.sqrt(np.mean((self.measured_nm[mask] - self.ref_nm[mask]) ** 2)))
+        return 100.0 * rms / peak
+
+
+def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
+             duration_s: float | None = None) -> LockstepResult:
+    scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    duration = duration_s or scenario.duration_s
+    ranges = ranges_for_firmware(config.can.firmware)
+    source = build_source(config, scenario)
+    estimator = create_estimator(config.phase.estimator)
+    controller = LegController(side, controller_params(config))
+    emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
+    motor_id = config.torque.motor_ids[side]
+    sign = config.torque.mounting_sign
+    control_dt = 1.0 / config.torque.rate_hz
+    imu_dt = 1.0 / source.rate_hz
+
+    phase: PhaseEstimate | None = None
+    phase_t: float | None = None
+    reply: tuple[MitReply, float] | None = None
+    sensor: tuple[TorqueSensorReading, float] | None = None
+    pending: list[tuple[int, bytes]] = []
+    rows: list[tuple[float, ...]] = []
+    states: list[str] = []
+    sample = source.step()
+    truth = sample.truth[side]
+    controller.enable(0.0)
+    t = 0.0
+    while t < duration:
+        t += control_dt
+        # Frames the emulator sent after the previous command arrive now.
+        for arb_id, data in pending:
+            frame = classify_frame(arb_id, data, ranges)
+            if isinstance(frame, MitReply):
+                reply = (frame, t)
+            elif isinstance(frame, TorqueSensorReading):
+                sensor = (frame, t)
+        pending = []
+        while sample.t_s + imu_dt <= t:
+            sample = source.step()
+            truth = sample.truth[side]
+            emulator.set_human_knee(side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
+            imu = sample.imu[(side, "thigh")]
+            out = estimator.update(sample.t_s, "thigh", imu.gyro, imu.accel)
+            if out is not None:
+                phase = PhaseEstimate(
+                    side=side, phase_pct=out.phase_pct, confidence=out.confidence,
+                    state=GaitState.STANDING if out.standing else GaitState.WALKING)
+                phase_t = t
+        emulator.advance_to(t)
+        inputs = LegInputs(
+            phase=phase, phase_received_s=phase_t,
+            sensor_torque_nm=sign * sensor[0].torque_nm if sensor else None,
+            sensor_received_s=sensor[1] if sensor else None,
+            reply=reply[0] if reply else None, reply_received_s=reply[1] if reply else None)
+        out = controller.step(t, control_dt, inputs)
+        data = frame_for(out.action, sign * out.command_nm, ranges)
+        if data is not None:
+            pending = emulator.handle_frame(t, motor_id, data)
+        states.append(out.state.name)
+        measured = sign * sensor[0].torque_nm if sensor else 0.0
+        rows.append((t, out.ref_nm, measured, out.command_nm, float(truth.walking),
+                     truth.phase_pct, phase.phase_pct if phase else np.nan))
+    arr = np.array(rows)
+    return LockstepResult(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4] > 0.5,
+                          arr[:, 5], arr[:, 6], states)
