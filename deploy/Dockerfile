@@ -6,5 +6,5 @@ COPY exolink ./exolink
 COPY services ./services
 COPY deploy ./deploy
 RUN pip install --no-cache-dir . && rerun analytics disable || true
-ENV PYTHONUNBUFFERED=1 RERUN=off
+ENV PYTHONUNBUFFERED=1
 ENTRYPOINT ["exo"]

@@ -172,6 +172,15 @@ def bench(
     console.print(f"benchmarks written to {out}")
 
 
+def _register_subcommands() -> None:
+    from services.imu_bridge.cli import gait_app
+
+    app.add_typer(gait_app, name="gait", help="Gait datasets and calibration against real data.")
+
+
+_register_subcommands()
+
+
 def main() -> None:
     try:
         app()

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+import psutil
 import yaml
 
 from deploy.monitor import Monitor
@@ -79,6 +80,8 @@ class ManagedProcess:
     killed_by_scenario: bool = False
     forced: bool = False
     started_s: float = 0.0
+    cpu_s: float | None = None
+    wall_s: float | None = None
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -100,6 +103,7 @@ class ManagedProcess:
         if self.popen is None:
             return -1
         if self.popen.poll() is None:
+            self._sample_usage()
             self.popen.send_signal(signum)
             try:
                 self.popen.wait(timeout=timeout_s)
@@ -110,6 +114,16 @@ class ManagedProcess:
                 self.popen.kill()
                 self.popen.wait()
         return self.popen.returncode
+
+
+    def _sample_usage(self) -> None:
+        """CPU seconds used so far: tells a user which service loads the machine."""
+        try:
+            times = psutil.Process(self.popen.pid).cpu_times()  # type: ignore[union-attr]
+        except psutil.Error:
+            return
+        self.cpu_s = times.user + times.system
+        self.wall_s = time.monotonic() - self.started_s
 
 
 def free_ports(count: int) -> list[int]:
@@ -228,7 +242,6 @@ class Stack:
         env["PYTHONUNBUFFERED"] = "1"
         repo = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env.setdefault("RERUN", "off")
         return env
 
     # --- run ------------------------------------------------------------------

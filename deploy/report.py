@@ -130,7 +130,8 @@ def build_report(stack: Stack, codes: dict[str, int | None],
         "services": {
             name: {"exit_code": codes.get(name), "restarts": 0,
                    "killed_by_scenario": stack.processes[name].killed_by_scenario,
-                   "forced_kill": stack.processes[name].forced}
+                   "forced_kill": stack.processes[name].forced,
+                   "cpu_s": stack.processes[name].cpu_s, "wall_s": stack.processes[name].wall_s}
             for name in stack.processes
         },
         "phase": _phase_section(stack, stats),
@@ -141,6 +142,7 @@ def build_report(stack: Stack, codes: dict[str, int | None],
         "can": can,
         "truth": {"standing_intervals_s": bridge.get("standing_intervals_s", {})},
         "timing": {"imu_overruns": bridge.get("overruns"),
+                   "can_bus_cpu_s": stack.can_server.cpu_s if stack.can_server else None,
                    "torque_loop": torque_metrics.get("loop")},
         "events": stack.events,
         "aborted": stack.aborted,

@@ -201,5 +201,5 @@ def plot_comparison(cmp: Comparison, out: str | Path) -> Path:
                  "r: Pearson correlation of mean curves", fontsize=11)
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, metadata={"Software": None})
+    fig.savefig(path, dpi=100, metadata={"Software": None})
     return path

@@ -18,7 +18,7 @@ from tests.conftest import free_port, wait_until
 pytestmark = pytest.mark.e2e
 
 EXO = [sys.executable, "-m", "deploy.cli"]
-ENV = {**os.environ, "RERUN": "off"}
+ENV = dict(os.environ)
 
 
 def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, str]:
