@@ -48,6 +48,8 @@ class Topology:
     services: list[str]
     stop_order: list[str]
     can_channel: str
+    realtime: set[str] = field(default_factory=set)
+    realtime_priority: int = 20
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -56,7 +58,25 @@ class Topology:
         stop_order = list(tree.get("stop_order", list(reversed(services))))
         if sorted(stop_order) != sorted(services):
             raise ConfigError(f"{path}: stop_order must list every service exactly once")
-        return cls(services, stop_order, tree["can_bus"]["channel"])
+        realtime = {entry["name"] for entry in tree["services"] if entry.get("realtime")}
+        if tree["can_bus"].get("realtime"):
+            realtime.add("can_bus")
+        return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
+                   int(tree.get("realtime_priority", 20)))
+
+
+def request_realtime(pid: int, priority: int) -> str:
+    """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal")."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+        return "fifo"
+    except (PermissionError, OSError, AttributeError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, -5)
+        return "nice"
+    except (PermissionError, OSError):
+        return "normal"
 
 
 @dataclass
@@ -82,6 +102,7 @@ class ManagedProcess:
     started_s: float = 0.0
     cpu_s: float | None = None
     wall_s: float | None = None
+    scheduling: str = "normal"
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -254,13 +275,23 @@ class Stack:
                 "can_bus", remote_server_command(port, self.topology.can_channel),
                 self.run_dir / "logs" / "can_bus.log")
             self.can_server.start(env)
+            self._maybe_realtime(self.can_server)
             if not wait_for_port(port, 15.0):
                 raise LaunchError(f"CAN server did not open port {port}; "
                                   f"see {self.can_server.log_path}")
         self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save)
         for name in self.services:
             self.processes[name].start(env)
+            self._maybe_realtime(self.processes[name])
             self._event("started", name)
+
+    def _maybe_realtime(self, proc: ManagedProcess) -> None:
+        if proc.name not in self.topology.realtime or proc.popen is None:
+            return
+        proc.scheduling = request_realtime(proc.popen.pid, self.topology.realtime_priority)
+        if proc.scheduling != "fifo":
+            log.warning("%s runs with %s scheduling (no SCHED_FIFO privilege); expect "
+                        "more timing jitter", proc.name, proc.scheduling)
 
     def run_scenario(self) -> None:
         assert self.monitor is not None

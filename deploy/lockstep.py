@@ -45,7 +45,10 @@ class LockstepResult:
 
 
 def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
-             duration_s: float | None = None) -> LockstepResult:
+             duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
+             seed: int = 0) -> LockstepResult:
+    """Run the chain; each reply becomes visible after a delay drawn uniformly from
+    ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop."""
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
@@ -62,7 +65,9 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     phase_t: float | None = None
     reply: tuple[MitReply, float] | None = None
     sensor: tuple[TorqueSensorReading, float] | None = None
-    pending: list[tuple[int, bytes]] = []
+    pending: list[tuple[int, int, bytes]] = []  # (due tick, id, data)
+    rng = np.random.default_rng(seed)
+    tick = 0
     rows: list[tuple[float, ...]] = []
     states: list[str] = []
     sample = source.step()
@@ -71,14 +76,16 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     t = 0.0
     while t < duration:
         t += control_dt
-        # Frames the emulator sent after the previous command arrive now.
-        for arb_id, data in pending:
+        tick += 1
+        # Frames the emulator sent earlier arrive once their delay has passed.
+        arrived = [p for p in pending if p[0] <= tick]
+        pending = [p for p in pending if p[0] > tick]
+        for _, arb_id, data in arrived:
             frame = classify_frame(arb_id, data, ranges)
             if isinstance(frame, MitReply):
                 reply = (frame, t)
             elif isinstance(frame, TorqueSensorReading):
                 sensor = (frame, t)
-        pending = []
         while sample.t_s + imu_dt <= t:
             sample = source.step()
             truth = sample.truth[side]
@@ -99,7 +106,9 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
         out = controller.step(t, control_dt, inputs)
         data = frame_for(out.action, sign * out.command_nm, ranges)
         if data is not None:
-            pending = emulator.handle_frame(t, motor_id, data)
+            due = tick + int(rng.integers(reply_delay_ticks[0], reply_delay_ticks[1] + 1))
+            pending.extend((due, arb_id, frame_data)
+                           for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
         states.append(out.state.name)
         measured = sign * sensor[0].torque_nm if sensor else 0.0
         rows.append((t, out.ref_nm, measured, out.command_nm, float(truth.walking),

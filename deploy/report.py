@@ -131,7 +131,8 @@ def build_report(stack: Stack, codes: dict[str, int | None],
             name: {"exit_code": codes.get(name), "restarts": 0,
                    "killed_by_scenario": stack.processes[name].killed_by_scenario,
                    "forced_kill": stack.processes[name].forced,
-                   "cpu_s": stack.processes[name].cpu_s, "wall_s": stack.processes[name].wall_s}
+                   "cpu_s": stack.processes[name].cpu_s, "wall_s": stack.processes[name].wall_s,
+                   "scheduling": stack.processes[name].scheduling}
             for name in stack.processes
         },
         "phase": _phase_section(stack, stats),

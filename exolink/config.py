@@ -69,6 +69,7 @@ class RunConfig(StrictModel):
     stats_dir: str | None = None
     status_period_s: float = Field(default=0.5, gt=0)
     seed: int = 0
+    gil_switch_interval_s: float = Field(default=0.0002, gt=0, le=0.005)
 
 
 class ImuBridgeConfig(StrictModel):
@@ -123,9 +124,10 @@ class TorqueConfig(StrictModel):
     # FAULT, so one scheduling hiccup of a non-real-time host does not end a session.
     can_fault_timeout_s: float = Field(default=0.250, gt=0)
     fade_time_s: float = Field(default=0.3, gt=0)
-    # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator.
-    kp: float = 2.0
-    ki: float = 400.0
+    # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator for
+    # robustness to 1-5 ms of reply jitter, not for the best case (docs/torque.md).
+    kp: float = 0.5
+    ki: float = 200.0
     kd: float = 0.0
     # Actuator frame = mounting_sign × assistance frame (Eq. 13 profile: extension
     # positive; the emulator and an AK80-9 on a right knee: flexion positive).
@@ -148,6 +150,8 @@ class MotorEmulConfig(StrictModel):
     torque_noise_std_nm: float = Field(default=0.02, ge=0)
     # The CAN receive timeout bounds how late the watchdog and physics can run.
     recv_timeout_s: float = Field(default=0.001, gt=0, le=0.001)
+    # Jitter buffer between the truth stream and the emulated wearer's knee.
+    knee_playback_delay_s: float = Field(default=0.040, ge=0, le=0.5)
 
 
 class OptimizerConfig(StrictModel):

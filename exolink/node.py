@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -66,6 +67,10 @@ class NodeRuntime:
 
     # --- lifecycle ------------------------------------------------------
     def __enter__(self) -> NodeRuntime:
+        # CPython hands the GIL between threads every 5 ms by default; a 1 kHz loop
+        # sharing its process with Zenoh callbacks and a CAN reader thread would
+        # then wait whole periods for it. A short interval bounds that wait.
+        sys.setswitchinterval(self.config.run.gil_switch_interval_s)
         self._session = open_session(self.config.zenoh)
         self._status_pub = self._session.declare_publisher(keys.status(self.service))
         if self._handle_signals and threading.current_thread() is threading.main_thread():

@@ -85,7 +85,7 @@ class TypedPublisher(Generic[M]):
         # BLOCK, not DROP: a control stack must never lose a sample silently; on
         # loopback the queue never fills, and if it does the sequence gap shows it.
         self._publisher = session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
 
     def put(self, message: M, origin_ns: int | None = None) -> int:
         """Publish with the next sequence number; return that sequence number."""

@@ -9,6 +9,7 @@ with no traffic), advance the core to ``time.monotonic()``, take the newest knee
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import can
@@ -21,6 +22,7 @@ from exolink.messages import GaitTruth
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import RateLimitedLog
 from services.motor_emul.core import MotorEmulatorCore
+from services.motor_emul.knee_playback import KneePlayback
 
 log = logging.getLogger("exo.motor_emul")
 
@@ -42,8 +44,16 @@ def main(config: ExoConfig) -> int:
     max_step_s = 0.0
 
     with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
-        truths = {side: rt.subscribe_latest(keys.truth(side), GaitTruth) for side in sides}
-        last_truth: dict[str, GaitTruth | None] = dict.fromkeys(sides)
+        knees = {side: KneePlayback(delay_s=emul.knee_playback_delay_s) for side in sides}
+        knee_lock = threading.Lock()
+
+        def on_truth(truth: GaitTruth) -> None:
+            with knee_lock:
+                knees[truth.side].push(time.monotonic(), truth.sim_time_s,
+                                       truth.knee_angle_rad, truth.knee_velocity_rad_s)
+
+        for side in sides:
+            rt.subscribe(keys.truth(side), GaitTruth, on_truth)
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",
@@ -61,12 +71,11 @@ def main(config: ExoConfig) -> int:
                 now = time.monotonic()
                 started = time.perf_counter()
                 core.advance_to(now)
-                for side in sides:
-                    latest = truths[side].get()
-                    if latest is not None and latest[0] is not last_truth[side]:
-                        truth = latest[0]
-                        last_truth[side] = truth
-                        core.set_human_knee(side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
+                with knee_lock:
+                    states = [(side, knees[side].at(now)) for side in sides]
+                for side, state in states:
+                    if state is not None:
+                        core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
                         knee_updates += 1
                 if msg is None:
                     continue
@@ -108,6 +117,7 @@ def main(config: ExoConfig) -> int:
                 handled=core.handled,
                 send_errors=send_errors,
                 knee_updates=knee_updates,
+                knee_underflows={side: k.underflows for side, k in knees.items()},
                 max_frame_processing_ms=max_step_s * 1e3,
                 watchdog_trips={mid: fw.watchdog_trips for mid, fw in firmware.items()},
                 commands_ignored={mid: fw.commands_ignored for mid, fw in firmware.items()},

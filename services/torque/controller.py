@@ -44,9 +44,10 @@ class ControllerParams:
     fade_time_s: float = 0.3
     min_confidence: float = 0.3
     calibration_timeout_s: float = 10.0
+    max_feedback_dt_s: float = 0.005
     enter_retry_s: float = 0.020
-    kp: float = 2.0
-    ki: float = 400.0
+    kp: float = 0.5
+    ki: float = 200.0
     kd: float = 0.0
 
     def __post_init__(self) -> None:
@@ -101,6 +102,8 @@ class LegController:
         )
         self.assist_scale = 0.0
         self._calibration_started_s: float | None = None
+        self._last_feedback_s: float | None = None
+        self._correction = 0.0
         self._last_enter_s = -math.inf
         self._zero_sent = False
         self._disable_requested = False
@@ -147,7 +150,7 @@ class LegController:
             # Stale phase is an immediate hard zero, not a fade: we no longer know
             # where in the gait cycle the wearer is.
             self.limiter.force_zero()
-            self.pid.reset()
+            self._reset_feedback()
             self.assist_scale = 0.0
             reason = "phase stale" if inputs.phase_source_alive else "phase service gone"
             self.safety.transition(now_s, S.STANDBY, reason)
@@ -164,7 +167,7 @@ class LegController:
             # A late reply means we do not know the actuator's state this tick:
             # command zero, and FAULT if the silence lasts (see _check_driver).
             self.limiter.force_zero()
-            self.pid.reset()
+            self._reset_feedback()
             if self._disable_requested:
                 self.safety.transition(now_s, S.DISABLED, "disable requested")
                 return self._leave_motor_mode(now_s)
@@ -173,7 +176,17 @@ class LegController:
         self._update_fade(dt_s, phase)
         ref = reference_torque(phase.phase_pct, self.params.peak_assist_nm) * self.assist_scale
         measured = inputs.sensor_torque_nm if inputs.sensor_torque_nm is not None else 0.0
-        requested = self.pid.update(dt_s, ref, measured, feedforward=ref)
+        if inputs.sensor_received_s != self._last_feedback_s:
+            # The PID runs once per new torque-sensor reading, over the time since the
+            # previous one. Re-using a stale reading would integrate the same error
+            # again and again while the bus is late, and wind the loop into a limit cycle.
+            feedback_dt = (dt_s if self._last_feedback_s is None or inputs.sensor_received_s is None
+                           else min(inputs.sensor_received_s - self._last_feedback_s,
+                                    self.params.max_feedback_dt_s))
+            self._last_feedback_s = inputs.sensor_received_s
+            self._correction = self.pid.update(max(feedback_dt, 1e-6), ref, measured) \
+                if feedback_dt > 0 else self._correction
+        requested = ref + self._correction
         limited = self.limiter.apply(dt_s, requested)
         if self._disable_requested and self.assist_scale <= 0.0:
             self.safety.transition(now_s, S.DISABLED, "disable requested")
@@ -187,6 +200,9 @@ class LegController:
         )
 
     # --- helpers ------------------------------------------------------------
+    def _reset_feedback(self) -> None:
+        self.pid.reset()
+        self._correction = 0.0
     def _update_fade(self, dt_s: float, phase: PhaseEstimate) -> None:
         assisting = (
             phase.state == GaitState.WALKING

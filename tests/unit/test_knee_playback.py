@@ -1,0 +1,54 @@
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.motor_emul.knee_playback import KneePlayback
+
+
+def knee(t: float) -> tuple[float, float]:
+    return 0.5 * math.sin(2 * math.pi * t), 0.5 * 2 * math.pi * math.cos(2 * math.pi * t)
+
+
+def test_bursty_arrivals_play_back_smoothly():
+    """Samples produced at 500 Hz arrive in 30 ms bursts; playback stays on the curve."""
+    playback = KneePlayback(delay_s=0.040)
+    start = 100.0
+    errors = []
+    pending = []
+    for k in range(2000):
+        sim_t = k / 500.0
+        pending.append(sim_t)
+        now = start + sim_t + 0.001
+        if k % 15 == 14:  # a 30 ms stall, then everything at once
+            for t in pending:
+                playback.push(now, t, *knee(t))
+            pending = []
+        state = playback.at(now)
+        if state is not None and k > 100:
+            true_theta, _ = knee(now - start - 0.001 - 0.040)
+            errors.append(abs(state.theta_rad - true_theta))
+    assert max(errors) < 0.01  # rad: no freeze-and-jump
+    assert playback.underflows == 0
+
+
+def test_underflow_extrapolates_a_bounded_time():
+    playback = KneePlayback(delay_s=0.0, max_extrapolation_s=0.05)
+    playback.push(0.0, 0.0, 0.0, 1.0)
+    playback.push(0.01, 0.01, 0.01, 1.0)
+    state = playback.at(10.0)
+    assert state is not None and abs(state.theta_rad - 0.06) < 1e-9
+    assert playback.underflows == 1
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=20))
+def test_invalid_or_out_of_order_samples_are_rejected(values):
+    playback = KneePlayback()
+    playback.push(1.0, 1.0, 0.2, 0.0)
+    for v in values:
+        playback.push(1.0, 0.5, v, 0.0)  # older than the newest sample
+    playback.push(1.0, 2.0, math.nan, 0.0)
+    assert playback.rejected == len(values) + 1
+    state = playback.at(1.0)
+    assert state is not None and state.theta_rad == 0.2
