@@ -238,7 +238,8 @@ class Stack:
             if name == "imu_bridge":
                 config.imu_bridge.scenario = self.scenario.name
                 config.imu_bridge.duration_s = duration
-                config.imu_bridge.wait_for = [s for s in self.services if s != "imu_bridge"]
+                config.imu_bridge.wait_for = [
+                    *(s for s in self.services if s != "imu_bridge"), "monitor"]
             path = self.run_dir / f"config-{name}.json"
             dump_config(config, path)
             self.configs[name] = config
@@ -282,7 +283,6 @@ class Stack:
         self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save)
         for name in self.services:
             self.processes[name].start(env)
-            self._maybe_realtime(self.processes[name])
             self._event("started", name)
 
     def _maybe_realtime(self, proc: ManagedProcess) -> None:
@@ -295,11 +295,16 @@ class Stack:
 
     def run_scenario(self) -> None:
         assert self.monitor is not None
-        waiting_for = [s for s in self.services if s != "imu_bridge"]
-        missing = self.monitor.wait_alive(waiting_for, STARTUP_TIMEOUT_S)
+        missing = self.monitor.wait_alive(self.services, STARTUP_TIMEOUT_S)
         if missing:
             self.aborted = f"services never became alive: {missing}"
             return
+        # Real-time priority only now: CPU-bound imports at SCHED_FIFO would starve
+        # everything else during start-up.
+        for proc in self.processes.values():
+            self._maybe_realtime(proc)
+        # imu_bridge waits for the monitor too, so the report sees every sample.
+        self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
         if "imu_bridge" not in self.processes:
             time.sleep(duration)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import struct
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from exolink.zenoh_session import RateLimitedLog, TopicCounters, open_session
 log = logging.getLogger("exo.monitor")
 
 IMU_SIZE = HEADER_SIZE + ImuSample._BODY.size
+MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 _SEQ = struct.Struct("<I")
 _SIM_TIME = struct.Struct("<d")
 
@@ -115,11 +117,22 @@ class Monitor:
         self._malformed_log = RateLimitedLog(log)
         self._rerun = RerunSink(rerun_path) if rerun_path is not None else None
         self._session = open_session(zenoh_settings)
+        # Samples queue up in Zenoh's own FIFO (no GIL needed) and a drain thread
+        # handles them: a busy launcher then never back-pressures the control chain.
+        self._data = self._session.declare_subscriber(
+            keys.ALL_DATA, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
+        self._draining = True
+        self._drain_thread = threading.Thread(target=self._drain, name="monitor-drain",
+                                              daemon=True)
+        self._drain_thread.start()
         self._handles: list[Any] = [
-            self._session.declare_subscriber(keys.ALL_DATA, self._on_sample),
             self._session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_alive,
                                                           history=True),
         ]
+
+    def announce(self) -> None:
+        """Declare ``exo/alive/monitor`` (after the subscribers, so they are matched)."""
+        self._handles.append(self._session.liveliness().declare_token(keys.alive("monitor")))
 
     # --- liveliness -------------------------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -138,6 +151,16 @@ class Monitor:
             return [s for s in services if s not in self.alive]
 
     # --- data ---------------------------------------------------------------
+    def _drain(self) -> None:
+        while True:
+            sample = self._data.try_recv()
+            if sample is not None:
+                self._on_sample(sample)
+            elif not self._draining:
+                return
+            else:
+                time.sleep(0.002)
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
@@ -213,6 +236,9 @@ class Monitor:
 
     # --- end ----------------------------------------------------------------
     def close(self) -> None:
+        self._draining = False
+        self._drain_thread.join(timeout=30)
+        self._handles.append(self._data)
         for handle in self._handles:
             try:
                 handle.undeclare()

@@ -12,7 +12,8 @@ encoding (the torque service's safety layer does). NaN and infinities are never 
 Frame map (standard 11-bit ids only):
 
 * ``0x001..0x07F``  MIT command or special frame, arbitration id = motor id, DLC 8.
-* ``0x000``         MIT reply, data[0] = motor id (mini-cheetah firmware with CAN master id 0).
+* ``0x000``         MIT reply, data[0] = motor id (mini-cheetah firmware with CAN master id 0);
+                    DLC 8, or 6 from the original firmware (no temperature / error).
 * ``0x101..0x17F``  torque sensor reading of the sensor mounted on motor ``id - 0x100``.
 """
 

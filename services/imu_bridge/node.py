@@ -49,6 +49,14 @@ class StandingTracker:
         self._walking[side] = walking
 
 
+def _percentiles_us(samples_ns: list[int]) -> dict[str, float] | None:
+    if not samples_ns:
+        return None
+    ordered = sorted(samples_ns)
+    return {"p50": ordered[len(ordered) // 2] / 1e3,
+            "p99": ordered[int(len(ordered) * 0.99)] / 1e3, "max": ordered[-1] / 1e3}
+
+
 def main(config: ExoConfig) -> int:
     bridge = config.imu_bridge
     scenario = load_scenario(bridge.scenario) if bridge.scenario else None
@@ -84,12 +92,14 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
         started = time.monotonic()
         samples = 0
         missing_samples = dict.fromkeys(IMU_CHANNELS, 0)
+        work_ns: list[int] = []
         while not rt.stop_event.is_set():
             sample = source.step()
             if sample is None or sample.t_s >= duration_s:
                 break
             if paced:
                 loop.next_tick()
+            tick_started = time.perf_counter_ns()
             for channel in IMU_CHANNELS:
                 imu = sample.imu.get(channel)
                 if imu is None:  # dropout: the sensor delivered nothing for this sample
@@ -107,13 +117,16 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
                     stride_index=truth.stride_index, heel_strike=truth.heel_strike))
                 standing.update(side, sample.t_s, truth.walking)
             samples += 1
+            work_ns.append(time.perf_counter_ns() - tick_started)
         elapsed = time.monotonic() - started
         rt.metrics.update({
             "samples": samples, "wall_s": elapsed, "sim_s": samples / source.rate_hz,
             "source": bridge.source,
             "imu_missing_samples": {f"{side}/{segment}": n
                                     for (side, segment), n in missing_samples.items()},
-            "overruns": loop.stats.overruns, "standing_intervals_s": standing.intervals,
+            "overruns": loop.stats.overruns, "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
+            "publish_us": _percentiles_us(work_ns),
+            "standing_intervals_s": standing.intervals,
             "scenario": scenario.name if scenario else None,
         })
         log.info("streamed %d samples in %.2f s (%d overruns)", samples, elapsed,

@@ -5,16 +5,19 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
+import threading
 import timeit
 from pathlib import Path
 
+import can
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from exolink import can_codec as cc
 from exolink.dbc import load_dbc
-from exolink.errors import CanProtocolError, DecodeError
+from exolink.errors import CanProtocolError, ConfigError, DecodeError
 
 SHARED_DIR = Path(
     os.environ.get("EXO_SHARED_DIR", Path(__file__).resolve().parents[2].parent / "shared")
@@ -488,7 +491,8 @@ def load_dbc_cached():  # noqa: ANN201 - test helper
 def test_encode_plus_decode_is_fast() -> None:
     cmd = cc.MitCommand(0.3, -1.2, 20.0, 0.5, 4.0)
     reply = cc.MitReply(1, 0.3, -1.2, 4.0, 30.0)
-    number = 2000
+    # Best of many short runs: the minimum filters out other processes on a busy machine.
+    number = 200
 
     def command_pair() -> None:
         cc.decode_command(cc.encode_command(cmd, R), R)
@@ -497,5 +501,76 @@ def test_encode_plus_decode_is_fast() -> None:
         cc.decode_reply(cc.encode_reply(reply, R), R)
 
     for pair in (command_pair, reply_pair):
-        best = min(timeit.repeat(pair, number=number, repeat=5)) / number
+        best = min(timeit.repeat(pair, number=number, repeat=30)) / number
         assert best < 20e-6, f"{pair.__name__} took {best * 1e6:.1f} µs"
+
+
+# ----------------------------------------------------------------------------- bus
+
+
+def test_remote_server_command_is_loopback_only() -> None:
+    import sys
+
+    from exolink.can_bus import remote_channel_url, remote_server_command
+
+    argv = remote_server_command(54701)
+    assert argv == [
+        sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "exo",
+        "-H", "127.0.0.1", "-p", "54701",
+    ]  # fmt: skip
+    assert remote_server_command(1234, channel="other")[6] == "other"
+    assert remote_channel_url(1234) == "ws://127.0.0.1:1234/"
+    with pytest.raises(ConfigError):
+        remote_server_command(0)
+    with pytest.raises(ConfigError):
+        remote_server_command(70000)
+
+
+def test_open_bus_refuses_multicast_and_unknown_interfaces() -> None:
+    from exolink.can_bus import open_bus
+    from exolink.config import CanConfig
+
+    with pytest.raises(ValueError):
+        CanConfig(interface="udp_multicast")
+    sneaky = CanConfig.model_construct(interface="udp_multicast", channel="239.0.0.1")
+    with pytest.raises(ConfigError, match="forbidden"):
+        open_bus(sneaky)
+    with pytest.raises(ConfigError, match="not available"):
+        open_bus(CanConfig(interface="no_such_interface", channel="x"))
+
+
+def test_open_bus_reports_an_absent_remote_server() -> None:
+    from exolink.can_bus import CanBusError, open_bus
+    from exolink.config import CanConfig
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]  # nothing listens here once the probe is closed
+    with pytest.raises(CanBusError, match="cannot open CAN bus"):
+        open_bus(CanConfig(interface="remote", channel=f"ws://127.0.0.1:{port}/"))
+
+
+def test_open_bus_round_trip_through_a_loopback_remote_server() -> None:
+    from can_remote.server import RemoteServer
+
+    from exolink.can_bus import open_bus, remote_channel_url
+    from exolink.config import CanConfig
+
+    server = RemoteServer("127.0.0.1", 0, channel="exo-unit-test", interface="virtual")
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        config = CanConfig(channel=remote_channel_url(server.server_port))
+        with open_bus(config) as host, open_bus(config) as motor:
+            data = cc.encode_command(cc.MitCommand(0.1, 0.0, 5.0, 0.1, 1.0), R)
+            host.send(can.Message(arbitration_id=1, data=data, is_extended_id=False))
+            received = motor.recv(timeout=5.0)
+            assert received is not None
+            frame = cc.classify_frame(received.arbitration_id, bytes(received.data), R)
+            assert isinstance(frame, cc.MotorCommandFrame)
+            assert frame.command == cc.decode_command(data, R)
+            assert host.recv(timeout=0.05) is None  # no echo of our own frames by default
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5.0)

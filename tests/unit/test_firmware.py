@@ -442,3 +442,15 @@ def test_core_from_config_and_telemetry(tmp_path) -> None:  # noqa: ANN001
         MotorEmulatorCore({"right": 1, "left": 1})
     with pytest.raises(ConfigError):
         MotorEmulatorCore({"right": 200})
+
+
+def test_first_knee_sample_straps_the_exo_on_relaxed() -> None:
+    core = _core()
+    core.set_human_knee("right", 0.6, 0.0)
+    motor = core.motor("right")
+    assert motor.plant.theta_out == pytest.approx(0.6)
+    assert motor.tau_a_nm(core.time_s) == pytest.approx(0.0, abs=1e-9)
+    # Later samples move only the wearer; the coupling then carries torque.
+    core.set_human_knee("right", 0.62, 0.0)
+    assert motor.plant.theta_out == pytest.approx(0.6)
+    assert motor.tau_a_nm(core.time_s) == pytest.approx(-NOMINAL.k_c * 0.02)
