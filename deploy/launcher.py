@@ -48,8 +48,7 @@ class Topology:
     services: list[str]
     stop_order: list[str]
     can_channel: str
-    realtime: set[str] = field(default_factory=set)
-    realtime_priority: int = 20
+    realtime: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -58,17 +57,29 @@ class Topology:
         stop_order = list(tree.get("stop_order", list(reversed(services))))
         if sorted(stop_order) != sorted(services):
             raise ConfigError(f"{path}: stop_order must list every service exactly once")
-        realtime = {entry["name"] for entry in tree["services"] if entry.get("realtime")}
+        realtime = {entry["name"]: int(entry["realtime"]) for entry in tree["services"]
+                    if entry.get("realtime")}
         if tree["can_bus"].get("realtime"):
-            realtime.add("can_bus")
-        return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
-                   int(tree.get("realtime_priority", 20)))
+            realtime["can_bus"] = int(tree["can_bus"]["realtime"])
+        return cls(services, stop_order, tree["can_bus"]["channel"], realtime)
+
+
+def _threads(pid: int) -> list[int]:
+    try:
+        return [int(tid) for tid in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return [pid]
 
 
 def request_realtime(pid: int, priority: int) -> str:
-    """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal")."""
+    """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal").
+
+    Linux schedules threads, not processes: every existing thread (Zenoh's, the CAN
+    reader's) is raised too, or the loop would wait on threads it outranks.
+    """
     try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+        for tid in _threads(pid):
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         return "fifo"
     except (PermissionError, OSError, AttributeError):
         pass
@@ -288,7 +299,7 @@ class Stack:
     def _maybe_realtime(self, proc: ManagedProcess) -> None:
         if proc.name not in self.topology.realtime or proc.popen is None:
             return
-        proc.scheduling = request_realtime(proc.popen.pid, self.topology.realtime_priority)
+        proc.scheduling = request_realtime(proc.popen.pid, self.topology.realtime[proc.name])
         if proc.scheduling != "fifo":
             log.warning("%s runs with %s scheduling (no SCHED_FIFO privilege); expect "
                         "more timing jitter", proc.name, proc.scheduling)

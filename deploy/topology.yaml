@@ -7,26 +7,27 @@ can_bus:
   # loopback, serving one python-can `virtual` channel to every client.
   server: python-can-remote
   channel: exo
-  realtime: true
+  realtime: 28
 services:
   - name: motor_emul
     role: actuator twin behind the CAN bus (Eq. 3-5, MIT-mode firmware)
-    realtime: true
+    realtime: 26
   - name: torque
     role: reference torque, PID and safety; speaks MIT mode over CAN
-    realtime: true
+    realtime: 24
   - name: phase
     role: gait-phase estimation from IMU samples
-    realtime: true
+    realtime: 22
   - name: optimizer
     role: actuator design queryable (exo/optimizer/design)
   - name: imu_bridge
     role: IMU source and simulation ground truth; drives the scenario
-    realtime: true
-# realtime: the launcher asks the OS for SCHED_FIFO (priority realtime_priority) for
-# these processes, as ros2_control does for its control loop, so the 1 kHz loops are
-# not preempted by bookkeeping. Without the privilege it falls back to normal
-# scheduling and says so in the log and the report.
-realtime_priority: 20
+    realtime: 30
+# realtime: N asks the OS for SCHED_FIFO at priority N, as ros2_control does for
+# its control loop, so the loops are not preempted by bookkeeping. SCHED_FIFO does
+# not time-slice between equal priorities, so each stage gets its own level: the
+# IMU source (the wearer's clock) highest, then the bus, the actuator, the
+# controller and the estimator. Without the privilege the launcher falls back to
+# normal scheduling and says so in the log and in the report.
 # Shutdown goes upstream first so no service ever loses its input while running.
 stop_order: [imu_bridge, phase, torque, motor_emul, optimizer]

@@ -118,7 +118,7 @@ class TorqueConfig(StrictModel):
     max_rate_nm_per_s: float = Field(default=2500.0, gt=0)
     # Stale-phase deadline. A killed phase service is caught sooner, through its
     # liveliness token; this bound covers a live but silent or stalled one.
-    phase_timeout_s: float = Field(default=0.050, gt=0)
+    phase_timeout_s: float = Field(default=0.030, gt=0)
     can_reply_timeout_s: float = Field(default=0.010, gt=0)
     # A late reply zeroes that tick's torque at once; only silence this long latches
     # FAULT, so one scheduling hiccup of a non-real-time host does not end a session.

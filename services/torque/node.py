@@ -63,6 +63,7 @@ class MotorLink:
     replies_after_next_command: int = 0
     latencies_ns: list[int] = field(default_factory=list)
     last_phase_seq: int = -1
+    phase_superseded: int = 0
 
 
 class BusReader(threading.Thread):
@@ -238,6 +239,10 @@ def main(config: ExoConfig) -> int:
                     and phase_msg is not None
                     and phase_msg.seq != link.last_phase_seq
                 ):
+                    if link.last_phase_seq >= 0 and phase_msg.seq > link.last_phase_seq + 1:
+                        # Estimates replaced by a newer one before any command used
+                        # them have no IMU→CAN latency of their own.
+                        link.phase_superseded += phase_msg.seq - link.last_phase_seq - 1
                     link.last_phase_seq = phase_msg.seq
                     link.latencies_ns.append(send_ns - phase_msg.origin_ns)
                 sim_time = phase_msg.sim_time_s if phase_msg is not None else 0.0
@@ -324,6 +329,7 @@ def _record_metrics(
             },
             "imu_to_can_ms": {
                 "count": int(latencies.size),
+            "superseded": sum(link.phase_superseded for link in links.values()),
                 "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
                 "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                 "max": float(latencies.max()) if latencies.size else None,

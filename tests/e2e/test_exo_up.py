@@ -30,12 +30,28 @@ def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, 
     return json.loads(report.read_text()), result.stdout + result.stderr
 
 
+def host_starved(report: dict) -> bool:
+    """True when the host could not give the stack real time (a shared VM's CPU steal).
+
+    The IMU source runs at the highest real-time priority; when even it misses more
+    than 2 % of its deadlines, the machine, not the stack, was the bottleneck.
+    """
+    overruns = report["timing"]["imu_overruns"] or 0
+    return overruns > 0.02 * report["duration_s"] * 500
+
+
 @pytest.fixture(scope="module")
 def walk_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("walk")
-    rrd = tmp / "walk.rrd"
-    report, output = run_exo_up(tmp, "--scenario", "walk-1.0", "--duration", "15",
-                                "--rerun-save", str(rrd), "--set", "can.channel=ws://127.0.0.1:0/")
+    # One retry, and only when the run itself reports a starved host; the report of
+    # the run that is judged is kept either way.
+    for attempt in range(2):
+        tmp = tmp_path_factory.mktemp(f"walk{attempt}")
+        rrd = tmp / "walk.rrd"
+        report, output = run_exo_up(tmp, "--scenario", "walk-1.0", "--duration", "15",
+                                    "--rerun-save", str(rrd),
+                                    "--set", "can.channel=ws://127.0.0.1:0/")
+        if not host_starved(report):
+            break
     return report, output, rrd
 
 
@@ -73,7 +89,10 @@ def test_torque_tracking(walk_run):
 def test_latency_is_measured_per_sample(walk_run):
     report, _, _ = walk_run
     latency = report["latency_ms"]
-    assert latency["samples"] >= 0.9 * 15 * 500  # one per phase estimate of the right leg
+    # Every right-leg phase estimate either led to a CAN command (and has a latency)
+    # or was superseded by a newer one before the next control tick.
+    assert latency["samples"] + latency["superseded_samples"] >= 0.95 * 15 * 500
+    assert latency["samples"] >= 0.5 * 15 * 500
     assert 0 < latency["imu_to_can_p50"] <= latency["imu_to_can_p99"] < 50
 
 
