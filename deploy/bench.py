@@ -103,12 +103,15 @@ def bench_torque_controller(n: int) -> dict[str, Any]:
 
 def bench_emulator(n: int) -> dict[str, Any]:
     try:
-        from services.motor_emul.core import MotorEmulatorCore
-
         from exolink.can_codec import AK80_9_V1, MitCommand, encode_command
+        from services.motor_emul.core import MotorEmulatorCore
     except ImportError as exc:
         return {"skipped": f"emulator not available: {exc}"}
-    core = MotorEmulatorCore.default()  # type: ignore[attr-defined]
+    from exolink.can_codec import ENTER_MOTOR_MODE
+
+    core = MotorEmulatorCore.default()
+    for motor_id in (1, 2):  # both motors in motor mode: the full firmware + physics path
+        core.handle_frame(0.0, motor_id, ENTER_MOTOR_MODE)
     frame = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
     clock = {"t": 0.0}
 
@@ -116,6 +119,7 @@ def bench_emulator(n: int) -> dict[str, Any]:
         clock["t"] += 0.001
         core.advance_to(clock["t"])
         core.handle_frame(clock["t"], 1, frame)
+        core.handle_frame(clock["t"], 2, frame)
 
     result = time_calls(one_ms, n)
     result["real_time_factor"] = 1000.0 / result["p50_us"]
@@ -177,6 +181,9 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
             if isinstance(value, dict) and "p50_us" in value:
                 table.add_row(f"{group}.{label}", f"{value['p50_us']:.1f}",
                               f"{value['p99_us']:.1f}")
+    sweep = results["optimizer"].get("sweep_10_100_step1_s")
+    if sweep:
+        table.add_row("optimizer.sweep_10_100_kg_step_1 [s]", f"{sweep['median']:.3f}", "")
     latency = results["full_chain"].get("imu_to_can_ms", {})
     if latency.get("imu_to_can_p50") is not None:
         table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",
