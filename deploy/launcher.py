@@ -320,7 +320,7 @@ class Stack:
         if "imu_bridge" not in self.processes:
             time.sleep(duration)
             return
-        if not self.monitor.first_imu_event.wait(STARTUP_TIMEOUT_S):
+        if not self.monitor.stream_started.wait(STARTUP_TIMEOUT_S):
             self.aborted = "imu_bridge never started streaming"
             return
         stream_start = time.monotonic()

@@ -7,7 +7,6 @@ It is a Zenoh peer like any service, so what it counts is what crossed the wire.
 from __future__ import annotations
 
 import logging
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,11 +20,9 @@ from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.messages import (
-    HEADER_SIZE,
     AssistState,
     GaitState,
     GaitTruth,
-    ImuSample,
     PhaseEstimate,
     StatusReport,
     TorqueMeasured,
@@ -35,10 +32,11 @@ from exolink.zenoh_session import RateLimitedLog, TopicCounters, open_session
 
 log = logging.getLogger("exo.monitor")
 
-IMU_SIZE = HEADER_SIZE + ImuSample._BODY.size
+# What the report needs. IMU topics are left to their consumers (who count every
+# sample and every sequence gap): subscribing to 2500 samples/s here would only
+# load the machine the control chain runs on.
+WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/measured", "exo/status/*")
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
-_SEQ = struct.Struct("<I")
-_SIM_TIME = struct.Struct("<d")
 
 
 @dataclass
@@ -109,7 +107,7 @@ class Monitor:
         self.counters = TopicCounters()
         self.legs: dict[str, LegSeries] = {side: LegSeries() for side in keys.LEG_SIDES}
         self.status: dict[str, StatusReport] = {}
-        self.first_imu_event = threading.Event()
+        self.stream_started = threading.Event()
         self.alive: set[str] = set()
         self.alive_changed = threading.Condition()
         self._last_sim_t = 0.0
@@ -119,8 +117,9 @@ class Monitor:
         self._session = open_session(zenoh_settings)
         # Samples queue up in Zenoh's own FIFO (no GIL needed) and a drain thread
         # handles them: a busy launcher then never back-pressures the control chain.
-        self._data = self._session.declare_subscriber(
-            keys.ALL_DATA, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
+        self._watched = [zenoh.KeyExpr(k) for k in WATCHED_KEYS]
+        self._data = [self._session.declare_subscriber(k, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
+                      for k in WATCHED_KEYS]
         self._draining = True
         self._drain_thread = threading.Thread(target=self._drain, name="monitor-drain",
                                               daemon=True)
@@ -151,28 +150,28 @@ class Monitor:
             return [s for s in services if s not in self.alive]
 
     # --- data ---------------------------------------------------------------
+    def watches(self, key: str) -> bool:
+        """Whether the monitor subscribes to ``key`` (and so can vouch for its delivery)."""
+        expr = zenoh.KeyExpr(key)
+        return any(w.intersects(expr) for w in self._watched)
+
     def _drain(self) -> None:
         while True:
-            sample = self._data.try_recv()
-            if sample is not None:
-                self._on_sample(sample)
-            elif not self._draining:
-                return
-            else:
+            handled = 0
+            for subscriber in self._data:
+                sample = subscriber.try_recv()
+                while sample is not None:
+                    self._on_sample(sample)
+                    handled += 1
+                    sample = subscriber.try_recv()
+            if not handled:
+                if not self._draining:
+                    return
                 time.sleep(0.002)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        if "/imu/" in key and len(payload) == IMU_SIZE:
-            # The highest-rate topic: count it from the header alone (the phase
-            # service validates every sample it uses), keeping the monitor light.
-            seq, = _SEQ.unpack_from(payload, 4)
-            self.counters.count_received(key, seq)
-            self._last_sim_t, = _SIM_TIME.unpack_from(payload, HEADER_SIZE + 2)
-            if not self.first_imu_event.is_set():
-                self.first_imu_event.set()
-            return
         try:
             if key.startswith("exo/status/"):
                 report = StatusReport.decode(payload)
@@ -184,11 +183,10 @@ class Monitor:
             self._malformed_log.warning("monitor dropped malformed payload on %s: %s", key, exc)
             return
         self.counters.count_received(key, message.seq)
-        if isinstance(message, ImuSample):
-            if not self.first_imu_event.is_set():
-                self.first_imu_event.set()
+        if isinstance(message, GaitTruth):
+            if not self.stream_started.is_set():
+                self.stream_started.set()
             self._last_sim_t = message.sim_time_s
-        elif isinstance(message, GaitTruth):
             self._on_truth(message)
         elif isinstance(message, PhaseEstimate):
             self._on_phase(message)
@@ -238,7 +236,7 @@ class Monitor:
     def close(self) -> None:
         self._draining = False
         self._drain_thread.join(timeout=30)
-        self._handles.append(self._data)
+        self._handles.extend(self._data)
         for handle in self._handles:
             try:
                 handle.undeclare()

@@ -102,7 +102,8 @@ def _messages_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[st
         malformed += sum(service_stats.get("malformed", {}).values())
     # The monitor is up before the first publish and after the last: anything it
     # did not receive was lost on the way.
-    lost = sum(max(0, n - seen["received"].get(key, 0)) for key, n in published.items())
+    lost = sum(max(0, n - seen["received"].get(key, 0)) for key, n in published.items()
+               if stack.monitor.watches(key))
     return {"published": published, "received": received,
             "received_by_monitor": seen["received"], "dropped": gaps + lost,
             "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed}
