@@ -152,11 +152,24 @@ def optimize(
     plot: Annotated[Path | None, typer.Option(help="Write a figure (PNG) here.")] = None,
     emit_actuator: Annotated[Path | None, typer.Option(
         "--emit-actuator", help="Write the optimal design as an actuator file.")] = None,
+    objective: Annotated[str, typer.Option(
+        help="mass (the paper's) or energy (copper loss per gait cycle).")] = "mass",
+    max_actuator_mass: Annotated[float | None, typer.Option(
+        "--max-actuator-mass", help="Actuator mass budget in kg (needed to make "
+        "--objective energy useful).")] = None,
+    sensitivity: Annotated[bool, typer.Option(
+        "--sensitivity", help="Also vary k_c, knee amplitude and V_max by ±20 %.")] = False,
+    emit_k_c: Annotated[str, typer.Option(
+        "--emit-k-c", help="k_c in the actuator file: emulator (172, default) or "
+        "optimizer (the Eq. 8 calibration).")] = "emulator",
 ) -> None:
     """Actuator optimisation: lightest motor and gear ratio meeting Eq. 1's constraints."""
     from services.optimizer.cli import optimize_command
 
-    raise typer.Exit(optimize_command(mass, out, plot, emit_actuator))
+    raise typer.Exit(optimize_command(
+        mass, out, plot, emit_actuator, objective=objective,
+        max_actuator_mass_kg=max_actuator_mass, sensitivity_table_wanted=sensitivity,
+        emit_coupling=emit_k_c))
 
 
 @app.command()

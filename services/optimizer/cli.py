@@ -11,6 +11,7 @@ import math
 import re
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,10 @@ from services.optimizer.report import (
     actuator_file_dict,
     plot_results,
     results_to_dict,
+    sensitivity_to_dict,
     write_json,
 )
+from services.optimizer.sensitivity import PARAMETERS, SensitivityRow, sensitivity
 from services.optimizer.solver import Design, evaluate_grid, optimize_mass
 
 _NUMBER = r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
@@ -38,8 +41,9 @@ MAX_MASSES = 10_000
 # Table-only labels for the active set, matching the column headers (JSON keeps the names).
 _SHORT = {"torque": "τ_a", "speed": "ω", "bandwidth": "Ω_n", "backdrive": "τ_b",
           "gap_radius_min": "r_g min", "gap_radius_max": "r_g max", "gear_ratio_min": "n min",
-          "gear_ratio_max": "n max"}
+          "gear_ratio_max": "n max", "mass_budget": "m budget"}
 PROGRESS_THRESHOLD = 20
+_PARAM_SHORT = {"k_c": "k_c", "knee_amplitude": "knee amp.", "v_max": "V_max"}
 
 
 def parse_mass_spec(spec: str) -> np.ndarray:
@@ -78,7 +82,9 @@ def _pct(margin: float) -> str:
 
 
 def design_table(designs: Sequence[Design]) -> Table:
-    table = Table(title="Minimum-mass actuator designs (Eq. 1): value and margin per constraint",
+    kind = ("Least-copper-loss" if designs and designs[0].objective == "energy"
+            else "Minimum-mass")
+    table = Table(title=f"{kind} actuator designs (Eq. 1): value and margin per constraint",
                   header_style="bold", pad_edge=False)
     for header in ("W kg", "r_g mm", "n", "m kg", "τ_a,max N·m", "ω_max rad/s", "Ω_n Hz",
                    "τ_b N·m", "active"):
@@ -95,6 +101,27 @@ def design_table(designs: Sequence[Design]) -> Table:
             ", ".join(_SHORT.get(a, a) for a in d.active) if d.feasible else "INFEASIBLE",
             style=None if d.feasible else "red",
         )
+    return table
+
+
+def sensitivity_table(rows: Sequence[SensitivityRow]) -> Table:
+    base = rows[0].design
+    table = Table(title=f"Sensitivity of the optimum at {base.body_mass_kg:g} kg "
+                        f"({base.objective} objective)", header_style="bold", pad_edge=False)
+    for header in ("input", "factor", "value", "r_g mm", "n", "m kg", "Δm", "loss J",
+                   "active"):
+        table.add_column(header, justify="left" if header in ("input", "active") else "right")
+    for row in rows:
+        d = row.design
+        label = _PARAM_SHORT.get(row.parameter, row.parameter)
+        unit = PARAMETERS[row.parameter][1] if row.parameter in PARAMETERS else ""
+        value = "" if not math.isfinite(row.value) else f"{row.value:.3g} {unit}"
+        table.add_row(
+            label, f"×{row.factor:g}", value, f"{d.gap_radius_m * 1e3:.2f}",
+            f"{d.gear_ratio:.2f}", f"{d.mass_kg:.3f}", _pct(row.mass_change),
+            f"{d.copper_loss_j:.2f}",
+            ", ".join(_SHORT.get(a, a) for a in d.active) if d.feasible else "INFEASIBLE",
+            style=None if d.feasible else "red")
     return table
 
 
@@ -119,28 +146,56 @@ def run_sweep(masses: np.ndarray, settings: DesignSettings,
 def optimize_command(mass: str, out: Path | None, plot: Path | None,
                      emit_actuator: Path | None = None, *,
                      settings: DesignSettings | None = None,
-                     console: Console | None = None) -> int:
-    """Entry point behind ``exo optimize``; returns the process exit code."""
+                     console: Console | None = None,
+                     objective: str | None = None,
+                     max_actuator_mass_kg: float | None = None,
+                     sensitivity_table_wanted: bool = False,
+                     emit_coupling: str = "emulator") -> int:
+    """Entry point behind ``exo optimize``; returns the process exit code.
+
+    ``objective`` / ``max_actuator_mass_kg`` override those fields of ``settings``;
+    ``sensitivity_table_wanted`` adds the sensitivity study (single mass only);
+    ``emit_coupling`` picks the k_c written to the actuator file (report.py).
+    """
     console = console or Console(emoji=False)
     err = Console(stderr=True, emoji=False, highlight=False)
     try:
         masses = parse_mass_spec(mass)
+        settings = settings or DesignSettings()
+        if objective is not None or max_actuator_mass_kg is not None:
+            settings = replace(settings, objective=objective or settings.objective,
+                               max_actuator_mass_kg=(max_actuator_mass_kg
+                                                     if max_actuator_mass_kg is not None
+                                                     else settings.max_actuator_mass_kg))
+        if emit_coupling not in ("emulator", "optimizer"):
+            raise ConfigError(f"--emit-k-c must be 'emulator' or 'optimizer', got "
+                              f"{emit_coupling!r}")
     except ConfigError as exc:
         err.print(f"[bold red]error:[/] {exc}")
         return 2
-    if emit_actuator is not None and len(masses) != 1:
-        err.print(f"[bold red]error:[/] --emit-actuator needs a single body mass, "
-                  f"--mass {mass!r} gives {len(masses)}")
-        return 2
-    settings = settings or DesignSettings()
+    for flag, wanted in (("--emit-actuator", emit_actuator is not None),
+                         ("--sensitivity", sensitivity_table_wanted)):
+        if wanted and len(masses) != 1:
+            err.print(f"[bold red]error:[/] {flag} needs a single body mass, "
+                      f"--mass {mass!r} gives {len(masses)}")
+            return 2
     designs, elapsed = run_sweep(masses, settings, console)
     console.print(design_table(designs))
-    console.print(f"{len(designs)} mass(es) in {elapsed:.3f} s; k_c = {settings.stiffness:.2f} "
-                  f"N·m/rad, K = {settings.controller_gain:g} V/(N·m), backdrive metric "
+    console.print(f"{len(designs)} mass(es) in {elapsed:.3f} s; objective {settings.objective}"
+                  + (f" (actuator ≤ {settings.max_actuator_mass_kg:g} kg)"
+                     if settings.max_actuator_mass_kg is not None else "")
+                  + f"; k_c = {settings.stiffness:.2f} N·m/rad, K = "
+                  f"{settings.controller_gain:g} V/(N·m), backdrive metric "
                   f"{settings.backdrive_metric}")
+    rows = sensitivity(float(masses[0]), settings) if sensitivity_table_wanted else None
+    if rows is not None:
+        console.print(sensitivity_table(rows))
     try:
         if out is not None:
-            write_json(out, results_to_dict(designs, settings, elapsed))
+            payload = results_to_dict(designs, settings, elapsed)
+            if rows is not None:
+                payload["sensitivity"] = sensitivity_to_dict(rows)
+            write_json(out, payload)
             console.print(f"results: {out}")
         if plot is not None:
             plot_results(designs, settings, plot)
@@ -150,7 +205,7 @@ def optimize_command(mass: str, out: Path | None, plot: Path | None,
                 err.print("[bold red]error:[/] no actuator file written: the design is "
                           "infeasible")
                 return 1
-            write_json(emit_actuator, actuator_file_dict(designs[0], settings))
+            write_json(emit_actuator, actuator_file_dict(designs[0], settings, emit_coupling))
             console.print(f"actuator file: {emit_actuator}")
     except OSError as exc:
         err.print(f"[bold red]error:[/] cannot write output: {exc}")

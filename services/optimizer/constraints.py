@@ -38,6 +38,7 @@ from services.optimizer.model import (
 CONSTRAINTS = ("torque", "speed", "bandwidth", "backdrive")
 BackdriveMetric = Literal["rms", "peak"]
 TorqueLimit = Literal["tau_m_max", "current"]
+Objective = Literal["mass", "energy"]
 
 #: Eq. 2 is a downward parabola fitted to 61 people; below ~7.4 kg it goes negative and
 #: past its vertex (165.5 kg) it falls again, so masses outside this range are rejected.
@@ -67,6 +68,11 @@ class DesignSettings:
     peak_samples: int = 256
     gap_radius_bounds_m: tuple[float, float] = (0.005, 0.12)
     gear_ratio_bounds: tuple[float, float] = (1.0, 30.0)
+    # Beyond the paper (energy.py): "energy" minimises the copper loss of one gait cycle;
+    # max_actuator_mass_kg caps the motor mass (without it the energy optimum runs to the
+    # largest radius in the box, since the loss falls as 1/r_g³).
+    objective: Objective = "mass"
+    max_actuator_mass_kg: float | None = None
 
     def __post_init__(self) -> None:
         positive = {"calibration_hz": self.calibration_hz,
@@ -75,6 +81,10 @@ class DesignSettings:
                     "tau_b_req": self.tau_b_req}
         if self.k_c is not None:
             positive["k_c"] = self.k_c
+        if self.max_actuator_mass_kg is not None:
+            positive["max_actuator_mass_kg"] = self.max_actuator_mass_kg
+        if self.objective not in ("mass", "energy"):
+            raise ConfigError(f"objective must be 'mass' or 'energy', got {self.objective!r}")
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"optimizer setting {name} must be finite and > 0, got {value}")

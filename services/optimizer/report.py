@@ -12,7 +12,14 @@ import numpy as np
 
 from services.optimizer.constraints import CONSTRAINTS, DesignSettings
 from services.optimizer.model import NOMINAL_GEAR_RATIO, motor_at
+from services.optimizer.sensitivity import PARAMETERS, SensitivityRow
 from services.optimizer.solver import Design, DesignGrid, evaluate_grid
+
+#: The motor emulator's wearable coupling (services/motor_emul/actuator.py
+#: DEFAULT_K_C_NM_PER_RAD), chosen there to reproduce the measured 40 Hz torque bandwidth
+#: under the emulator's current-loop physics; the torque loop gains are tuned against it.
+#: Copied rather than imported so the optimiser does not depend on another service.
+EMULATOR_K_C_NM_PER_RAD = 172.0
 
 #: What the paper reports for Fig. 6B (§3.5): body mass → (optimal r_g [m], optimal n).
 #: Only these points are given in the text; None where the text gives no value.
@@ -50,6 +57,8 @@ def design_to_dict(design: Design) -> dict[str, Any]:
         "backdrive_rms_nm": design.backdrive_rms_nm,
         "backdrive_peak_nm": design.backdrive_peak_nm,
         "refined": design.refined,
+        "objective": design.objective,
+        "copper_loss_j_per_cycle": _finite(design.copper_loss_j),
         "message": design.message,
     }
 
@@ -73,7 +82,18 @@ def settings_to_dict(settings: DesignSettings) -> dict[str, Any]:
                          "tau_b_req_nm": settings.tau_b_req, "tau_a_req": "Eq. 2"},
         "bounds": {"gap_radius_m": list(settings.gap_radius_bounds_m),
                    "gear_ratio": list(settings.gear_ratio_bounds)},
+        "objective": settings.objective,
+        "max_actuator_mass_kg": settings.max_actuator_mass_kg,
     }
+
+
+def sensitivity_to_dict(rows: Sequence[SensitivityRow]) -> list[dict[str, Any]]:
+    return [{"parameter": row.parameter,
+             "label": PARAMETERS[row.parameter][0] if row.parameter in PARAMETERS else "baseline",
+             "unit": PARAMETERS[row.parameter][1] if row.parameter in PARAMETERS else None,
+             "factor": row.factor, "value": _finite(row.value),
+             "mass_change": row.mass_change, "design": design_to_dict(row.design)}
+            for row in rows]
 
 
 def results_to_dict(designs: Sequence[Design], settings: DesignSettings,
@@ -93,15 +113,33 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
 
 
-def actuator_file_dict(design: Design, settings: DesignSettings) -> dict[str, float]:
-    """The design as a Table-3-style actuator file the motor emulator loads."""
+def actuator_file_dict(design: Design, settings: DesignSettings,
+                       coupling: str = "emulator") -> dict[str, float]:
+    """The design as a Table-3-style actuator file the motor emulator loads.
+
+    Two entries are not Table 3 scaled as printed, so that the emulator runs the actuator
+    the optimiser assumed (docs/optimizer.md, "Running the emulator on a design"):
+
+    * ``i_max_a``: under ``torque_limit="tau_m_max"`` the constraint credits the motor
+      with τ_m,max, so the current limit is τ_m,max/k_t (the emulator clamps current, and
+      the scaled I_max would cap the output at n·k_t·I_max, about half of that).
+    * ``k_c``: ``coupling="emulator"`` writes the emulator's 172 N·m/rad, the cuff its
+      physics and the torque loop gains are calibrated for (the cuff belongs to the
+      wearer, not to the motor design); ``"optimizer"`` writes the optimiser's k_c, the
+      Eq. 8 calibration the constraints were evaluated with.
+    """
+    if coupling not in ("emulator", "optimizer"):
+        raise ValueError(f"coupling must be 'emulator' or 'optimizer', got {coupling!r}")
     motor = motor_at(settings.motor, design.gap_radius_m)
     record: dict[str, float] = {"gap_radius_m": design.gap_radius_m,
                                 "gear_ratio": design.gear_ratio}
     record.update({target: float(getattr(motor, source))
                    for source, target in ACTUATOR_FILE_KEYS.items()})
+    if settings.torque_limit == "tau_m_max":
+        record["i_max_a"] = motor.tau_m_max / motor.k_t
+    k_c = EMULATOR_K_C_NM_PER_RAD if coupling == "emulator" else settings.stiffness
     # b_c = 0 as in the paper's Eq. 6–9 ("small in practice").
-    record.update({"k_c": settings.stiffness, "b_c": 0.0})
+    record.update({"k_c": k_c, "b_c": 0.0})
     return record
 
 

@@ -11,6 +11,10 @@ the bracket the grid provides. Torque is therefore always active at the optimum,
 with whichever constraint φ's root sits on. If φ's monotonicity assumption ever fails (the
 grid has a feasible cell the 1-D search cannot reach), the grid point is returned and
 flagged ``refined=False``.
+
+With ``settings.objective == "energy"`` (beyond the paper, see ``energy.py``) the copper
+loss is not monotonic in n, so the 1-D argument does not apply: the feasible grid cell
+of least loss is refined by a few rounds of zooming, finer grids around it.
 """
 
 from __future__ import annotations
@@ -32,11 +36,14 @@ from services.optimizer.constraints import (
     requirements_for_mass,
     torque_per_gear_ratio,
 )
+from services.optimizer.energy import cycle_copper_loss
 
 #: A constraint whose relative margin is within this of zero is reported as active.
 ACTIVE_TOLERANCE = 1e-3
 _FEASIBLE_SLACK = 1e-9
 _SCAN_POINTS = 257
+_ZOOM_POINTS = 61
+_ZOOM_ROUNDS = 4
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,8 @@ class Design:
     refined: bool
     backdrive_rms_nm: float
     backdrive_peak_nm: float
+    copper_loss_j: float = math.nan  # energy.py: ∫R·I² dt over one gait cycle
+    objective: str = "mass"
 
     @property
     def body_mass_kg(self) -> float:
@@ -146,11 +155,16 @@ def _make_design(settings: DesignSettings, req: Requirements, r: float, n: float
             active.append(f"{label}_min")
         elif math.isclose(value, hi, rel_tol=1e-9):
             active.append(f"{label}_max")
+    budget = settings.max_actuator_mass_kg
+    if budget is not None and math.isclose(mass, budget, rel_tol=ACTIVE_TOLERANCE):
+        active.append("mass_budget")
     if feasible and not message:
-        message = f"optimal; active: {', '.join(active) or 'none'}"
+        message = f"optimal ({settings.objective}); active: {', '.join(active) or 'none'}"
+    loss = float(cycle_copper_loss(settings.motor, settings.trajectory, req.body_mass_kg, r, n))
     return Design(requirements=req, feasible=feasible, gap_radius_m=float(r), gear_ratio=float(n),
                   mass_kg=mass, constraints=status, active=tuple(active), message=message,
-                  refined=refined, backdrive_rms_nm=rms, backdrive_peak_nm=peak)
+                  refined=refined, backdrive_rms_nm=rms, backdrive_peak_nm=peak,
+                  copper_loss_j=loss, objective=settings.objective)
 
 
 def _describe_infeasible(settings: DesignSettings, req: Requirements) -> Design:
@@ -186,10 +200,71 @@ def _describe_infeasible(settings: DesignSettings, req: Requirements) -> Design:
 
 def optimize_mass(body_mass_kg: float, settings: DesignSettings | None = None,
                   grid: DesignGrid | None = None) -> Design:
-    """The lightest feasible design for one body mass (see the module docstring)."""
+    """The best feasible design for one body mass under ``settings.objective`` (the
+    lightest by default; see the module docstring)."""
     settings = settings or DesignSettings()
     req = requirements_for_mass(body_mass_kg, settings)
     grid = grid if grid is not None else evaluate_grid(settings)
+    if settings.objective == "energy":
+        return _optimize_energy(settings, req, grid)
+    design = _optimize_lightest(settings, req, grid)
+    budget = settings.max_actuator_mass_kg
+    if design.feasible and budget is not None and design.mass_kg > budget * (1 + _FEASIBLE_SLACK):
+        return replace(design, feasible=False, message=(
+            f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
+            f"{design.mass_kg:.3f} kg, over the {budget:g} kg actuator mass budget"))
+    return design
+
+
+def _within_budget(settings: DesignSettings, mass_kg: np.ndarray) -> np.ndarray:
+    budget = settings.max_actuator_mass_kg
+    return np.ones(np.shape(mass_kg), bool) if budget is None else mass_kg <= budget
+
+
+def _optimize_energy(settings: DesignSettings, req: Requirements, grid: DesignGrid) -> Design:
+    """Least copper loss over the feasible set (and the mass budget), by zooming grids."""
+    lightest = _optimize_lightest(settings, req, grid)
+    if not lightest.feasible:
+        return replace(lightest, objective="energy")
+    (r_lo, r_hi), (n_lo, n_hi) = settings.gap_radius_bounds_m, settings.gear_ratio_bounds
+    if settings.max_actuator_mass_kg is not None:
+        r_hi = min(r_hi, settings.motor.gap_radius_m * settings.max_actuator_mass_kg
+                   / settings.motor.mass_kg)
+    if r_hi < lightest.gap_radius_m:
+        return _optimize_lightest_over_budget(settings, req, lightest)
+    # The lightest design is feasible by construction: it seeds the search, so a budget
+    # that leaves no feasible grid cell still has an answer.
+    best_r, best_n = lightest.gap_radius_m, lightest.gear_ratio
+    best_loss = float(cycle_copper_loss(settings.motor, settings.trajectory,
+                                        req.body_mass_kg, best_r, best_n))
+    radii, ratios = np.linspace(r_lo, r_hi, grid.gap_radius_m.size), grid.gear_ratio
+    for _ in range(_ZOOM_ROUNDS + 1):
+        values = evaluate(settings, radii[:, None], ratios[None, :])
+        margins = values.margins(req)
+        ok = np.logical_and.reduce([margins[name] >= 0 for name in CONSTRAINTS])
+        ok &= _within_budget(settings, np.broadcast_to(values.mass_kg, ok.shape))
+        loss = cycle_copper_loss(settings.motor, settings.trajectory, req.body_mass_kg,
+                                 radii[:, None], ratios[None, :])
+        loss = np.where(ok, loss, np.inf)
+        i, j = np.unravel_index(int(np.argmin(loss)), loss.shape)
+        if math.isfinite(loss[i, j]) and loss[i, j] < best_loss:
+            best_r, best_n, best_loss = float(radii[i]), float(ratios[j]), float(loss[i, j])
+        dr = 2.0 * (radii[1] - radii[0])
+        dn = 2.0 * (ratios[1] - ratios[0])
+        radii = np.linspace(max(r_lo, best_r - dr), min(r_hi, best_r + dr), _ZOOM_POINTS)
+        ratios = np.linspace(max(n_lo, best_n - dn), min(n_hi, best_n + dn), _ZOOM_POINTS)
+    return _make_design(settings, req, best_r, best_n, feasible=True, refined=True)
+
+
+def _optimize_lightest_over_budget(settings: DesignSettings, req: Requirements,
+                                   lightest: Design) -> Design:
+    return replace(lightest, feasible=False, objective="energy", message=(
+        f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
+        f"{lightest.mass_kg:.3f} kg, over the {settings.max_actuator_mass_kg:g} kg actuator "
+        "mass budget"))
+
+
+def _optimize_lightest(settings: DesignSettings, req: Requirements, grid: DesignGrid) -> Design:
     (r_lo, r_hi) = settings.gap_radius_bounds_m
     coarse = _coarse_optimum(grid, req)
     # Scan up to the coarse optimum (the root lies below it), or the whole range.

@@ -159,5 +159,7 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
                     and abs(t) > lsb]
     assert not late_nonzero, f"non-zero torque after the kill: {late_nonzero[:5]}"
     zero_at = min(ts for ts, t in commands if ts > kill_t and abs(t) <= lsb)
+    print(f"torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms after the phase kill; "
+          f"{len(commands)} commands, {replies} replies, {sensor} sensor frames on the trace")
     assert zero_at - kill_t <= 0.050
     assert not math.isnan(zero_at)
