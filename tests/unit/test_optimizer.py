@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import threading
-import time
 
 import control
 import numpy as np
@@ -19,6 +18,7 @@ from exolink.config import ExoConfig, OptimizerConfig, ZenohConfig
 from exolink.errors import ConfigError
 from exolink.node import NodeRuntime
 from services.optimizer.cli import optimize_command, parse_mass_spec
+from services.optimizer.energy import assistance_peak, cycle_copper_loss
 from services.optimizer.constraints import (
     CONSTRAINTS,
     DesignSettings,
@@ -42,8 +42,10 @@ from services.optimizer.model import (
     torque_loop_coefficients,
 )
 from services.optimizer.node import DesignResponder, parse_parameters, settings_from_config
-from services.optimizer.report import ACTUATOR_FILE_KEYS
+from services.optimizer.report import ACTUATOR_FILE_KEYS, EMULATOR_K_C_NM_PER_RAD
+from services.optimizer.sensitivity import sensitivity
 from services.optimizer.solver import evaluate_grid, optimize_mass, sweep
+from services.torque.knee_moment_profile import normalised_knee_moment
 from tests.conftest import free_port, wait_until
 
 DEFAULT = DesignSettings()
@@ -296,12 +298,80 @@ def test_infeasible_requirements_name_the_constraint():
     assert not tiny.feasible and "torque" in tiny.message
 
 
-def test_full_sweep_is_fast():
-    start = time.perf_counter()
-    designs = sweep(np.arange(10.0, 100.5, 1.0))
-    elapsed = time.perf_counter() - start
+def test_full_sweep_gives_a_refined_feasible_design_per_mass():
+    # Speed is measured by `exo bench` (deploy/bench.py times this very sweep), not here.
+    masses = np.arange(10.0, 100.5, 1.0)
+    designs = sweep(masses)
     assert len(designs) == 91 and all(d.feasible and d.refined for d in designs)
-    assert elapsed < 5.0
+    assert [d.body_mass_kg for d in designs] == pytest.approx(masses.tolist())
+    assert all({"torque"} <= set(d.active) for d in designs)
+
+
+# --------------------------------------------------------------------------- beyond the paper
+
+
+def test_copper_loss_closed_form_matches_a_direct_integral():
+    w, r, n = 45.0, 0.03, 11.0
+    motor = scale_motor(TABLE3_MOTOR, r)
+    t = np.linspace(0.0, 1.0, 20000, endpoint=False)
+    traj = NORMATIVE_KNEE_FLEXION
+    vel = traj.velocity(t)
+    acc = np.gradient(vel, t[1] - t[0])
+    assist = -assistance_peak(w) * normalised_knee_moment(100.0 * t)
+    current = (assist / n + n * (motor.b_m * vel + motor.J_m * acc)) / motor.k_t
+    direct = float(np.mean(motor.R * current**2))  # one 1 s cycle
+    assert cycle_copper_loss(TABLE3_MOTOR, traj, w, r, n) == pytest.approx(direct, rel=2e-3)
+    assert assistance_peak(45.0) == pytest.approx(required_torque(45.0) / 2)
+
+
+def test_energy_objective_trades_mass_for_less_copper_loss():
+    lightest = optimize_mass(45.0)
+    budget = 1.3 * lightest.mass_kg
+    frugal = optimize_mass(45.0, DesignSettings(objective="energy", max_actuator_mass_kg=budget))
+    assert frugal.feasible and frugal.objective == "energy"
+    # Copper loss per N·m falls with motor size (R/k_t² ∝ 1/r_g³), so the budget binds.
+    assert frugal.mass_kg == pytest.approx(budget, rel=1e-3) and "mass_budget" in frugal.active
+    assert frugal.gap_radius_m > lightest.gap_radius_m
+    assert frugal.copper_loss_j < 0.6 * lightest.copper_loss_j
+    # A bigger motor needs less gear for the torque; the drag term n²·b_m keeps n lower.
+    assert frugal.gear_ratio < lightest.gear_ratio
+    assert all(s.margin >= -1e-9 for s in frugal.constraints.values())
+    # The least-loss point is a local minimum: nearby feasible points lose more.
+    for dn in (-0.05, 0.05):
+        r, n = frugal.gap_radius_m * (1 - 1e-4), frugal.gear_ratio + dn
+        margins = evaluate(frugal_settings := DesignSettings(), r, n).margins(
+            requirements_for_mass(45.0, frugal_settings))
+        if all(float(m) >= 0 for m in margins.values()):
+            loss = cycle_copper_loss(TABLE3_MOTOR, NORMATIVE_KNEE_FLEXION, 45.0, r, n)
+            assert loss >= frugal.copper_loss_j * (1 - 1e-3)
+    unbounded = optimize_mass(45.0, DesignSettings(objective="energy"))
+    assert "gap_radius_max" in unbounded.active
+    assert not optimize_mass(45.0, DesignSettings(max_actuator_mass_kg=0.2)).feasible
+
+
+def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path, capsys):
+    rows = sensitivity(45.0)
+    assert rows[0].parameter == "baseline" and rows[0].mass_change == 0.0
+    by = {(row.parameter, row.factor): row for row in rows[1:]}
+    assert set(by) == {(p, f) for p in ("k_c", "knee_amplitude", "v_max") for f in (0.8, 1.2)}
+    assert by["k_c", 1.2].value == pytest.approx(1.2 * DEFAULT.stiffness)
+    # A stiffer cuff or a bigger knee swing makes backdrive harder: heavier, lower n.
+    for name in ("k_c", "knee_amplitude"):
+        assert by[name, 1.2].design.mass_kg > rows[0].design.mass_kg > by[name, 0.8].design.mass_kg
+        assert by[name, 1.2].design.gear_ratio < rows[0].design.gear_ratio
+    # Softer: k_c·RMS(θ_h) drops below 4 N·m, backdrive cannot bind and speed takes over.
+    assert set(by["k_c", 0.8].design.active) == {"torque", "speed"}
+    # Neither the speed nor the voltage cap is active at 45 kg, so V_max does not matter.
+    assert by["v_max", 0.8].design.gap_radius_m == pytest.approx(rows[0].design.gap_radius_m)
+    out = tmp_path / "s.json"
+    assert optimize_command("45", out, None, sensitivity_table_wanted=True) == 0
+    table = capsys.readouterr().out
+    assert "Sensitivity" in table and "knee amp." in table
+    payload = json.loads(out.read_text())
+    assert len(payload["sensitivity"]) == 7
+    assert payload["sensitivity"][1]["design"]["active"] == ["torque", "speed"]
+    assert optimize_command("40:50:10", None, None, sensitivity_table_wanted=True) == 2
+    assert optimize_command("45", None, None, objective="power") == 2
 
 
 # --------------------------------------------------------------------------- CLI
@@ -344,6 +414,12 @@ def test_cli_writes_json_plot_and_an_actuator_file_the_emulator_loads(tmp_path):
     design = optimize_mass(45.0)
     assert params.gap_radius_m == pytest.approx(design.gap_radius_m)
     assert params.gear_ratio == pytest.approx(design.gear_ratio)
+    # The emulator's current limit delivers the n·τ_m,max the torque constraint assumed,
+    # and the file carries the emulator's own cuff unless asked for the optimiser's.
+    assert params.torque_limit_nm == pytest.approx(design.constraints["torque"].value)
+    assert params.k_c == EMULATOR_K_C_NM_PER_RAD == emulator.DEFAULT_K_C_NM_PER_RAD
+    assert optimize_command("45", None, None, act, emit_coupling="optimizer") == 0
+    assert emulator.ActuatorParams.from_json(act).k_c == pytest.approx(DEFAULT.stiffness)
 
 
 # --------------------------------------------------------------------------- node
