@@ -12,10 +12,8 @@ import sys
 
 import can
 
-from exolink.config import CanConfig
+from exolink.config import CanConfig, leaves_loopback
 from exolink.errors import ConfigError, ExoError
-
-FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})
 
 
 def _bus_io_errors() -> tuple[type[BaseException], ...]:
@@ -39,7 +37,7 @@ class CanBusError(ExoError, ConnectionError):
 def open_bus(can_config: CanConfig) -> can.BusABC:
     """Open the bus described by ``can_config``; the caller owns (and shuts down) the bus."""
     interface = can_config.interface
-    if interface in FORBIDDEN_INTERFACES:
+    if leaves_loopback(interface):
         # Re-checked here because a config object can be built without validation.
         raise ConfigError(f"CAN interface {interface!r} is forbidden: it leaves loopback")
     kwargs: dict[str, object] = {"receive_own_messages": can_config.receive_own_messages}
@@ -67,7 +65,7 @@ def remote_server_command(port: int, channel: str = "exo") -> list[str]:
         raise ConfigError(f"python-can-remote port must be 1..65535, got {port!r}")
     if not channel:
         raise ConfigError("python-can-remote channel must not be empty")
-    # -H 127.0.0.1 is essential: the server's own default is 0.0.0.0.
+    # -H 127.0.0.1 is essential: by default the server listens on every interface.
     return [
         sys.executable,
         "-m",

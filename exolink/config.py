@@ -45,6 +45,11 @@ class ZenohConfig(StrictModel):
         return endpoints
 
 
+def leaves_loopback(interface: str) -> bool:
+    """True for python-can backends that broadcast over IP multicast by design."""
+    return "multicast" in interface.lower()
+
+
 class CanConfig(StrictModel):
     """Which python-can bus to open. Only this differs between emulator and real actuator."""
 
@@ -57,9 +62,10 @@ class CanConfig(StrictModel):
 
     @field_validator("interface")
     @classmethod
-    def _no_multicast(cls, interface: str) -> str:
-        if interface == "udp_multicast":
-            raise ValueError("the udp_multicast CAN interface is forbidden (it leaves loopback)")
+    def _stays_on_loopback(cls, interface: str) -> str:
+        if leaves_loopback(interface):
+            raise ValueError(f"CAN interface {interface!r} is forbidden: it multicasts on the "
+                             "network")
         return interface
 
 

@@ -29,8 +29,13 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from services.optimizer.model import FloatArray, KneeTrajectory, MotorParams, peak_knee_moment, \
-    scale_motor
+from services.optimizer.model import (
+    FloatArray,
+    KneeTrajectory,
+    MotorParams,
+    peak_knee_moment,
+    scale_motor,
+)
 from services.torque.knee_moment_profile import normalised_knee_moment
 
 #: Fraction of Eq. 2's peak knee moment the exoskeleton assists (§3.3.1: 30 %).

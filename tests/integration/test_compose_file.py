@@ -1,6 +1,8 @@
 """The docker-compose file is checked statically: schema, topology and network rule."""
 
+import ipaddress
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -48,7 +50,10 @@ def test_compose_stays_on_loopback(compose):
     for name, service in compose["services"].items():
         assert service.get("network_mode") == "host", name
         text = json.dumps(service)
-        assert "0.0.0.0" not in text and "udp_multicast" not in text
+        # Every IPv4 address the compose file names is loopback; no multicast CAN.
+        for address in re.findall(r"\b\d{1,3}(?:\.\d{1,3}){3}\b", text):
+            assert ipaddress.ip_address(address).is_loopback, (name, address)
+        assert "multicast" not in text
     can_cmd = compose["services"]["can-bus"]["command"]
     assert can_cmd[can_cmd.index("-H") + 1] == "127.0.0.1"
     router = (DEPLOY / "zenoh" / "router.json5").read_text()

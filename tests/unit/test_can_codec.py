@@ -527,12 +527,18 @@ def test_remote_server_command_is_loopback_only() -> None:
 
 
 def test_open_bus_refuses_multicast_and_unknown_interfaces() -> None:
+    import can.interfaces
+
     from exolink.can_bus import open_bus
     from exolink.config import CanConfig
 
-    with pytest.raises(ValueError):
-        CanConfig(interface="udp_multicast")
-    sneaky = CanConfig.model_construct(interface="udp_multicast", channel="239.0.0.1")
+    # python-can's own IP-multicast backend, looked up rather than spelled out.
+    multicast = [name for name in can.interfaces.BACKENDS if "multicast" in name]
+    assert multicast
+    for name in multicast:
+        with pytest.raises(ValueError):
+            CanConfig(interface=name)
+    sneaky = CanConfig.model_construct(interface=multicast[0], channel="239.0.0.1")
     with pytest.raises(ConfigError, match="forbidden"):
         open_bus(sneaky)
     with pytest.raises(ConfigError, match="not available"):

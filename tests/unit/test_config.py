@@ -23,7 +23,7 @@ def test_file_and_overrides(tmp_path):
 @pytest.mark.parametrize("override", [
     "torque.kpp=1",                         # typo: unknown keys fail loudly
     "zenoh.multicast_scouting=true",        # multicast can never be turned on
-    "can.interface=udp_multicast",          # forbidden interface
+    "can.interface=ip_multicast_bus",       # any multicast backend is forbidden
     "zenoh.connect=[127.0.0.1:7447]",       # endpoints must be explicit
     "torque.rate_hz=-5",
     "novalue",

@@ -3,6 +3,7 @@ simulations of Eq. 3–5, the constrained optimum, the CLI and the queryable."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import threading
@@ -12,13 +13,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from rich.console import Console
 
 from exolink import keys
 from exolink.config import ExoConfig, OptimizerConfig, ZenohConfig
 from exolink.errors import ConfigError
 from exolink.node import NodeRuntime
 from services.optimizer.cli import optimize_command, parse_mass_spec
-from services.optimizer.energy import assistance_peak, cycle_copper_loss
 from services.optimizer.constraints import (
     CONSTRAINTS,
     DesignSettings,
@@ -26,6 +27,7 @@ from services.optimizer.constraints import (
     evaluate,
     requirements_for_mass,
 )
+from services.optimizer.energy import assistance_peak, cycle_copper_loss
 from services.optimizer.model import (
     NORMATIVE_KNEE_FLEXION,
     TABLE3_MOTOR,
@@ -349,7 +351,7 @@ def test_energy_objective_trades_mass_for_less_copper_loss():
     assert not optimize_mass(45.0, DesignSettings(max_actuator_mass_kg=0.2)).feasible
 
 
-def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path, capsys):
+def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path):
     rows = sensitivity(45.0)
     assert rows[0].parameter == "baseline" and rows[0].mass_change == 0.0
     by = {(row.parameter, row.factor): row for row in rows[1:]}
@@ -364,8 +366,10 @@ def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path, caps
     # Neither the speed nor the voltage cap is active at 45 kg, so V_max does not matter.
     assert by["v_max", 0.8].design.gap_radius_m == pytest.approx(rows[0].design.gap_radius_m)
     out = tmp_path / "s.json"
-    assert optimize_command("45", out, None, sensitivity_table_wanted=True) == 0
-    table = capsys.readouterr().out
+    buffer = io.StringIO()
+    assert optimize_command("45", out, None, sensitivity_table_wanted=True,
+                            console=Console(file=buffer, width=160)) == 0
+    table = buffer.getvalue()
     assert "Sensitivity" in table and "knee amp." in table
     payload = json.loads(out.read_text())
     assert len(payload["sensitivity"]) == 7
