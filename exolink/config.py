@@ -14,7 +14,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from exolink.errors import ConfigError
 
@@ -140,6 +147,51 @@ class TorqueConfig(StrictModel):
     mounting_sign: Literal[1, -1] = -1
 
 
+CanFaultKind = Literal["drop", "delay", "silence", "encoder_stuck", "current_bias",
+                      "over_temperature"]
+CAN_FAULT_KINDS: tuple[str, ...] = ("drop", "delay", "silence", "encoder_stuck", "current_bias",
+                                    "over_temperature")
+
+
+def check_can_fault(kind: str, value: float | None, duration_s: float | None) -> None:
+    """The value rules of one emulator fault (docs/can.md, "Fault injection"); raises ValueError.
+
+    drop: probability in (0, 1]; delay: ms > 0; current_bias: amperes (non-zero);
+    over_temperature: optional heating ramp °C/s > 0; silence and encoder_stuck take no value.
+    """
+    if kind not in CAN_FAULT_KINDS:
+        raise ValueError(f"unknown CAN fault kind {kind!r}; known: {CAN_FAULT_KINDS}")
+    if duration_s is not None and not duration_s > 0:
+        raise ValueError(f"CAN fault {kind}: duration_s must be > 0, got {duration_s}")
+    if kind == "drop" and (value is None or not 0.0 < value <= 1.0):
+        raise ValueError("a drop fault needs value = drop probability in (0, 1]")
+    if kind == "delay" and (value is None or not 0.0 < value <= 1000.0):
+        raise ValueError("a delay fault needs value = delay in ms, in (0, 1000]")
+    if kind == "current_bias" and (value is None or value == 0.0 or abs(value) > 100.0):
+        raise ValueError("a current_bias fault needs value = bias in A, non-zero, |value| <= 100")
+    if kind == "over_temperature" and value is not None and not 0.0 < value <= 1000.0:
+        raise ValueError("an over_temperature fault's value is a heating ramp in °C/s, > 0")
+    if kind in ("silence", "encoder_stuck") and value is not None:
+        raise ValueError(f"a {kind} fault takes no value")
+
+
+class CanFaultConfig(StrictModel):
+    """One injected emulator fault, on the emulator's clock (seconds since the node started)."""
+
+    kind: CanFaultKind
+    start_s: float = Field(default=0.0, ge=0)
+    # None: until the end of the run.
+    duration_s: float | None = Field(default=None, gt=0)
+    value: float | None = None
+    # None: every emulated motor.
+    side: Side | None = None
+
+    @model_validator(mode="after")
+    def _value_for_kind(self) -> CanFaultConfig:
+        check_can_fault(self.kind, self.value, self.duration_s)
+        return self
+
+
 class MotorEmulConfig(StrictModel):
     """The emulated actuators (services/motor_emul); defaults are the paper's Table 3 motor."""
 
@@ -158,6 +210,10 @@ class MotorEmulConfig(StrictModel):
     recv_timeout_s: float = Field(default=0.001, gt=0, le=0.001)
     # Jitter buffer between the truth stream and the emulated wearer's knee.
     knee_playback_delay_s: float = Field(default=0.040, ge=0, le=0.5)
+    # Injected faults (services/motor_emul/faults.py); scenario files add can_fault events.
+    faults: list[CanFaultConfig] = Field(default_factory=list)
+    # A stuck encoder is reported as ENCODER this long after it freezes (docs/can.md).
+    encoder_fault_detect_s: float = Field(default=0.005, ge=0, le=1.0)
 
 
 class OptimizerConfig(StrictModel):

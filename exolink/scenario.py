@@ -16,7 +16,10 @@ A scenario is a small YAML file::
 
 Gait actions (``speed``, ``stop``) are executed by imu_bridge's gait source on the
 simulation clock, and so are sensor faults (``imu_fault``: dropout, stuck, spike or nan on
-one sensor for ``duration_s``; services/imu_bridge/sensor_faults.py); ``kill`` is executed
+one sensor for ``duration_s``; services/imu_bridge/sensor_faults.py); ``can_fault`` (an
+emulated-driver fault: ``fault`` one of exolink.config.CAN_FAULT_KINDS, ``value``,
+``duration_s``, optional ``side``) is executed by motor_emul on the same simulation clock,
+mapped from its own clock through the knee playback offset; ``kill`` is executed
 by the launcher on the wall clock from the moment the IMU stream starts. Built-in
 scenarios live in ``deploy/scenarios``.
 """
@@ -29,12 +32,16 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from exolink.config import CAN_FAULT_KINDS, check_can_fault
 from exolink.errors import ConfigError
 
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 
 GAIT_ACTIONS = ("speed", "stop")
 SENSOR_ACTIONS = ("imu_fault",)
+# Emulated-driver faults, executed by motor_emul on the simulation clock (docs/can.md).
+CAN_ACTIONS = ("can_fault",)
+IMU_FAULTS = ("dropout", "stuck", "spike", "nan")
 LAUNCHER_ACTIONS = ("kill",)
 # The sensors a fault can hit: (side, segment) as in docs/frames.md.
 IMU_SENSORS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
@@ -52,13 +59,15 @@ class GaitSettings(BaseModel):
 class ScenarioEvent(BaseModel):
     model_config = ConfigDict(extra="forbid")
     t: float = Field(ge=0.0)
-    action: Literal["speed", "stop", "kill", "imu_fault"]
+    action: Literal["speed", "stop", "kill", "imu_fault", "can_fault"]
     value: float | None = None
     duration_s: float | None = Field(default=None, gt=0)
     service: str | None = None
     side: Literal["left", "right", "center"] | None = None
     segment: Literal["thigh", "shank", "pelvis"] | None = None
-    fault: Literal["dropout", "stuck", "spike", "nan"] | None = None
+    # imu_fault: dropout/stuck/spike/nan; can_fault: a kind of exolink.config.CAN_FAULT_KINDS.
+    fault: Literal["dropout", "stuck", "spike", "nan", "drop", "delay", "silence",
+                   "encoder_stuck", "current_bias", "over_temperature"] | None = None
 
     @model_validator(mode="after")
     def _fields_for_action(self) -> ScenarioEvent:
@@ -68,13 +77,20 @@ class ScenarioEvent(BaseModel):
             raise ValueError("a stop event needs duration_s")
         if self.action == "kill" and not self.service:
             raise ValueError("a kill event needs service")
+        if self.action == "can_fault":
+            if self.fault not in CAN_FAULT_KINDS:
+                raise ValueError(f"a can_fault event needs fault among {CAN_FAULT_KINDS}")
+            if self.side == "center" or self.segment is not None:
+                raise ValueError("a can_fault event takes side left/right (or none: all motors)")
+            check_can_fault(self.fault, self.value, self.duration_s)
+            return self
         if self.action == "imu_fault":
-            if self.fault is None or self.duration_s is None:
+            if self.fault not in IMU_FAULTS or self.duration_s is None:
                 raise ValueError("an imu_fault event needs fault and duration_s")
             if (self.side, self.segment) not in IMU_SENSORS:
                 raise ValueError(f"an imu_fault event needs side/segment among {IMU_SENSORS}")
         elif self.side is not None or self.segment is not None or self.fault is not None:
-            raise ValueError("side, segment and fault belong to imu_fault events only")
+            raise ValueError("side, segment and fault belong to imu_fault/can_fault events only")
         return self
 
 
@@ -92,6 +108,9 @@ class Scenario(BaseModel):
 
     def sensor_fault_events(self) -> list[ScenarioEvent]:
         return sorted((e for e in self.events if e.action in SENSOR_ACTIONS), key=lambda e: e.t)
+
+    def can_fault_events(self) -> list[ScenarioEvent]:
+        return sorted((e for e in self.events if e.action in CAN_ACTIONS), key=lambda e: e.t)
 
     def launcher_events(self) -> list[ScenarioEvent]:
         return sorted((e for e in self.events if e.action in LAUNCHER_ACTIONS),

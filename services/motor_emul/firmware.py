@@ -25,6 +25,10 @@ Additions we document rather than copy:
   ``over_temperature_c``) turn the gate off and are reported in every reply. Injected
   faults stay until :meth:`MitFirmware.clear_fault`; over-temperature clears itself once
   the winding cools ``over_temperature_hysteresis_c`` below the threshold.
+* Hardware faults set by the fault injector (services/motor_emul/faults.py):
+  ``current_bias_a`` is added to the measured current (loop and reply), and
+  ``heating_c_per_s`` heats the winding on top of I²R; ``freeze_encoder`` holds the
+  reported position until the injector latches ENCODER.
 * Temperature: one thermal RC, C·dT/dt = I²R − (T − T_amb)/R_th, starting at T_amb.
   R_th = 1.5 K/W and C = 60 J/K (time constant 90 s) are assumptions, not paper values:
   nominal current (τ_m 1.22 N·m ⇒ 5.3 A) settles at ≈ 64 °C, I_max (7 A) at ≈ 94 °C.
@@ -124,6 +128,9 @@ class MitFirmware:
         self.watchdog_trips = 0
         self._integral_v = 0.0
         self._frozen_position: float | None = None
+        # Injected hardware faults (0 = healthy); see services/motor_emul/faults.py.
+        self.current_bias_a = 0.0
+        self.heating_c_per_s = 0.0
         w_c = 2.0 * math.pi * self.config.current_loop_bandwidth_hz
         self._kp_i = params.l_h * w_c
         self._ki_i = params.r_ohm * w_c
@@ -175,7 +182,8 @@ class MitFirmware:
             motor_id=self.motor_id,
             position=position,
             velocity=velocity,
-            torque=self.params.k_t * self.params.gear_ratio * plant.current_a,
+            # What the current sensor reads, so a biased sensor shows up here.
+            torque=self.params.k_t * self.params.gear_ratio * (plant.current_a + self.current_bias_a),
             temperature_c=self.temperature_c,
             error=self.error,
         )
@@ -215,6 +223,16 @@ class MitFirmware:
         if code is MitError.ENCODER and plant is not None:
             # A dead encoder leaves the last good position in the replies.
             self._frozen_position = self.measured_position_velocity(plant)[0]
+
+    def freeze_encoder(self, plant: ActuatorPhysics) -> None:
+        """The encoder stops updating: replies carry the last reading and zero velocity."""
+        if self._frozen_position is None:
+            self._frozen_position = self.measured_position_velocity(plant)[0]
+
+    def release_encoder(self) -> None:
+        """The encoder reads again (unless an ENCODER fault has been latched meanwhile)."""
+        if self.injected_fault is not MitError.ENCODER:
+            self._frozen_position = None
 
     def clear_fault(self) -> None:
         self.injected_fault = MitError.NONE
@@ -318,6 +336,7 @@ class MitFirmware:
         v_max = p.v_max
         kp_i, ki_dt = self._kp_i, self._ki_i * dt
         amps_per_nm = self._amps_per_nm
+        bias = self.current_bias_a
         integral = self._integral_v
         position_loop = cmd.kp != 0.0 or cmd.kd != 0.0
         kp, kd, p_des, v_des, t_ff = cmd.kp, cmd.kd, cmd.p_des, cmd.v_des, cmd.t_ff
@@ -339,7 +358,7 @@ class MitFirmware:
                 tau = kp * (p_des - (position - zero)) + kd * (v_des - w * inv_n) + t_ff
                 i_ref = tau * amps_per_nm
                 i_ref = i_max if i_ref > i_max else -i_max if i_ref < -i_max else i_ref
-            e = i_ref - i
+            e = i_ref - (i + bias)
             v = kp_i * e + integral
             # Conditional integration: while clamped, integrate only errors that unwind.
             if v > v_max:
@@ -373,7 +392,7 @@ class MitFirmware:
         tau_s = c.thermal_resistance_k_per_w * c.thermal_capacitance_j_per_k
         self.temperature_c = steady_c + (self.temperature_c - steady_c) * math.exp(
             -duration_s / tau_s
-        )
+        ) + self.heating_c_per_s * duration_s
         if self.temperature_c > c.over_temperature_c:
             self.over_temperature = True
         elif self.temperature_c < c.over_temperature_c - c.over_temperature_hysteresis_c:

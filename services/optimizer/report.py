@@ -201,6 +201,35 @@ def pick_contour_design(designs: Sequence[Design]) -> Design:
     return min(feasible, key=lambda d: abs(d.body_mass_kg - 50.0))
 
 
+def _save_single_panel(draw: Any, path: Path, figsize: tuple[float, float]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=figsize)
+    draw(ax)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_contours(design: Design, settings: DesignSettings, path: Path,
+                  grid: DesignGrid | None = None) -> Path:
+    """Fig. 6A alone: the constraint contours at ``design``'s body mass, optimum marked."""
+    grid = grid if grid is not None else evaluate_grid(settings)
+    return _save_single_panel(lambda ax: _contour_panel(ax, grid, design), path, (7.5, 5.5))
+
+
+def plot_vs_mass(designs: Sequence[Design], path: Path) -> Path:
+    """Fig. 6B alone: optimal r_g and n against body mass, with the paper's points."""
+    if not any(d.feasible for d in designs):
+        raise ValueError("nothing to plot: no feasible designs")
+    return _save_single_panel(lambda ax: _sweep_panel(ax, designs), path, (7.5, 5.0))
+
+
 def plot_results(designs: Sequence[Design], settings: DesignSettings, path: Path,
                  grid: DesignGrid | None = None) -> Path:
     """Contours at one mass (Fig. 6A) and, for a sweep, r_g and n against mass (Fig. 6B)."""

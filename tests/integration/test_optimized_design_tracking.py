@@ -12,6 +12,7 @@ test pins that explanation down.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from rich.console import Console
 
 from deploy.lockstep import simulate
 from exolink.config import load_config
+from exolink.firmware import ranges_for_firmware
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore
 from services.optimizer.cli import optimize_command
@@ -29,7 +31,7 @@ DURATION_S = 6.0
 
 
 def _emit(mass: str, path: Path) -> ActuatorParams:
-    quiet = Console(file=open("/dev/null", "w"), width=160)  # noqa: SIM115 - closed by GC
+    quiet = Console(file=io.StringIO(), width=160)
     assert optimize_command(mass, None, None, path, console=quiet) == 0
     return ActuatorParams.from_json(path)
 
@@ -51,10 +53,9 @@ def test_emulator_tracks_assistance_on_an_optimised_design(tmp_path):
     assert abs(params.gear_ratio - table3.gear_ratio) > 2.0
     assert params.r_ohm != pytest.approx(table3.r_ohm)
     config = load_config(overrides=[f"motor_emul.actuator_file={path}"])
-    from exolink.firmware import ranges_for_firmware
-
-    core = MotorEmulatorCore.from_config(config.motor_emul, ranges_for_firmware(config.can.firmware))
-    assert core.params == params
+    core = MotorEmulatorCore.from_config(config.motor_emul,
+                                         ranges_for_firmware(config.can.firmware))
+    assert {motor.params for motor in core.motors.values()} == {params}
     # It can deliver the 7.5 N·m peak assistance with room for the loop to correct.
     assert params.torque_limit_nm > 2 * config.torque.peak_assist_nm
     error = _track(path)

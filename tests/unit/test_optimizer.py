@@ -339,10 +339,10 @@ def test_energy_objective_trades_mass_for_less_copper_loss():
     assert frugal.gear_ratio < lightest.gear_ratio
     assert all(s.margin >= -1e-9 for s in frugal.constraints.values())
     # The least-loss point is a local minimum: nearby feasible points lose more.
+    req = requirements_for_mass(45.0, DEFAULT)
     for dn in (-0.05, 0.05):
         r, n = frugal.gap_radius_m * (1 - 1e-4), frugal.gear_ratio + dn
-        margins = evaluate(frugal_settings := DesignSettings(), r, n).margins(
-            requirements_for_mass(45.0, frugal_settings))
+        margins = evaluate(DEFAULT, r, n).margins(req)
         if all(float(m) >= 0 for m in margins.values()):
             loss = cycle_copper_loss(TABLE3_MOTOR, NORMATIVE_KNEE_FLEXION, 45.0, r, n)
             assert loss >= frugal.copper_loss_j * (1 - 1e-3)
