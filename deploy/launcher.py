@@ -308,7 +308,15 @@ class Stack:
 
     def run_scenario(self) -> None:
         assert self.monitor is not None
-        missing = self.monitor.wait_alive(self.services, STARTUP_TIMEOUT_S)
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        missing = self.monitor.wait_alive(self.services, 0.1)
+        while missing and time.monotonic() < deadline:
+            dead = [name for name, proc in self.processes.items() if proc.returncode is not None]
+            if dead:
+                logs = ", ".join(str(self.processes[name].log_path) for name in dead)
+                self.aborted = f"{', '.join(dead)} exited during start-up; see {logs}"
+                return
+            missing = self.monitor.wait_alive(self.services, 0.1)
         if missing:
             self.aborted = f"services never became alive: {missing}"
             return

@@ -6,6 +6,11 @@ lets the addressed motor's firmware act on it, and returns that motor's MIT repl
 its torque-sensor frame (the sensor is a separate node on the real bus; here it reports
 right after each reply so the host always pairs a command with a fresh τ_a).
 
+Injected faults (:class:`~services.motor_emul.faults.FaultInjector`, times relative to
+``t0_s``) act here: a lost or silenced frame is never seen by the firmware and gets no
+reply; a delayed reply is held and returned by a later ``handle_frame``/``poll`` call once
+due; hardware faults are applied to the firmware at every ``advance_to``.
+
 Frames that are malformed are counted in ``malformed`` and dropped, never acted on.
 Well-formed frames that are not for us (other motor ids, other nodes' replies or sensor
 frames) are counted in ``ignored``.
@@ -13,6 +18,7 @@ frames) are counted in ``ignored``.
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -30,6 +36,7 @@ from exolink.can_codec import (
 from exolink.config import MotorEmulConfig
 from exolink.errors import CanProtocolError, ConfigError, ExoError
 from services.motor_emul.actuator import ActuatorParams
+from services.motor_emul.faults import CanFault, FaultInjector
 from services.motor_emul.firmware import FirmwareConfig, FirmwareMode, MitFirmware
 from services.motor_emul.physics import ActuatorPhysics
 from services.motor_emul.torque_sensor import TorqueSensor, TorqueSensorSpec
@@ -118,6 +125,7 @@ class MotorEmulatorCore:
         dt_s: float = 50e-6,
         t0_s: float = 0.0,
         seed: int = 0,
+        faults: FaultInjector | None = None,
     ) -> None:
         if not motor_ids:
             raise ConfigError("the emulator needs at least one motor")
@@ -151,7 +159,12 @@ class MotorEmulatorCore:
         self.malformed = 0
         self.ignored = 0
         self.handled = 0
+        self.lost = 0  # frames for us that a drop/silence fault kept from the firmware
         self.last_malformed: str | None = None
+        self.faults = faults if faults is not None else FaultInjector(seed=seed)
+        # Delayed frames: (due time, sequence, arbitration id, data, side).
+        self._delayed: list[tuple[float, int, int, bytes, str | None]] = []
+        self._delayed_seq = 0
 
     @classmethod
     def default(cls, t0_s: float = 0.0) -> MotorEmulatorCore:
@@ -181,6 +194,11 @@ class MotorEmulatorCore:
             dt_s=config.physics_dt_s,
             t0_s=t0_s,
             seed=seed,
+            faults=FaultInjector(
+                (CanFault.from_config(f) for f in config.faults),
+                encoder_detect_s=config.encoder_fault_detect_s,
+                seed=seed,
+            ),
         )
 
     # ------------------------------------------------------------------ time
@@ -195,6 +213,8 @@ class MotorEmulatorCore:
         if t_s < self._last_request_s:
             raise ClockError(f"time went backwards: {t_s} after {self._last_request_s}")
         self._last_request_s = t_s
+        if self.faults:
+            self._apply_motor_faults(t_s)
         target_steps = int((t_s - self._t0_s) / self.dt_s + 1e-9)
         steps = target_steps - self._steps_done
         if steps <= 0:
@@ -211,6 +231,38 @@ class MotorEmulatorCore:
                 theta_h_age_s=start - human.t_s,
             )
         self._steps_done = target_steps
+
+    def _apply_motor_faults(self, t_s: float) -> None:
+        # Applied at each call for the interval that follows (≤ 1 ms in the node).
+        rel = t_s - self._t0_s
+        for motor in self.motors.values():
+            state = self.faults.motor_state(rel, motor.side)
+            firmware = motor.firmware
+            firmware.current_bias_a = state.current_bias_a
+            firmware.heating_c_per_s = state.heating_c_per_s
+            if state.encoder_frozen:
+                firmware.freeze_encoder(motor.plant)
+            else:
+                firmware.release_encoder()
+            if state.encoder_error and firmware.injected_fault is MitError.NONE:
+                firmware.inject_fault(MitError.ENCODER, motor.plant)
+
+    def schedule_fault(self, fault: CanFault) -> None:
+        """Add a fault (times relative to ``t0_s``), e.g. from a scenario's can_fault event."""
+        self.faults.add(fault)
+
+    def poll(self, t_s: float) -> list[tuple[int, bytes]]:
+        """Delayed frames due by ``t_s`` (frames a bus-off driver cannot send are lost)."""
+        due: list[tuple[int, bytes]] = []
+        while self._delayed and self._delayed[0][0] <= t_s:
+            due_s, _, arbitration_id, data, side = heapq.heappop(self._delayed)
+            if self.faults.transmits(due_s - self._t0_s, side):
+                due.append((arbitration_id, data))
+        return due
+
+    @property
+    def pending_frames(self) -> int:
+        return len(self._delayed)
 
     # ------------------------------------------------------------------ inputs
 
@@ -256,8 +308,10 @@ class MotorEmulatorCore:
         is_remote_frame: bool = False,
         is_error_frame: bool = False,
     ) -> list[tuple[int, bytes]]:
-        """Process one received frame at time ``t_s``; returns the (id, data) frames to send."""
+        """Process one received frame at time ``t_s``; returns the (id, data) frames to send
+        now (the replies, after any delayed frames that have fallen due)."""
         self.advance_to(t_s)
+        out = self.poll(t_s)
         try:
             frame = classify_frame(
                 arbitration_id,
@@ -270,23 +324,35 @@ class MotorEmulatorCore:
         except CanProtocolError as exc:
             self.malformed += 1
             self.last_malformed = str(exc)
-            return []
+            return out
         if not isinstance(frame, MotorCommandFrame | MotorSpecialFrame):
             self.ignored += 1
-            return []
+            return out
         motor = self.motors.get(frame.motor_id)
         if motor is None:
             self.ignored += 1
-            return []
+            return out
+        rel = self.time_s - self._t0_s
+        if self.faults and not self.faults.receives(rel, motor.side):
+            self.lost += 1
+            return out
         self.handled += 1
         now = self.time_s
         motor.firmware.receive(now, frame, motor.plant)
         reply = encode_reply(motor.firmware.reply(motor.plant), self.ranges)
         sensor = motor.sensor.frame(motor.tau_a_nm(now))
-        return [
+        replies = [
             (REPLY_ARBITRATION_ID, reply),
             (torque_sensor_arbitration_id(motor.motor_id), sensor),
         ]
+        delay = self.faults.reply_delay_s(rel, motor.side) if self.faults else 0.0
+        if delay <= 0.0:
+            return out + replies
+        for arbitration_id, data in replies:
+            self._delayed_seq += 1
+            heapq.heappush(self._delayed,
+                           (now + delay, self._delayed_seq, arbitration_id, data, motor.side))
+        return out
 
     # ------------------------------------------------------------------ telemetry
 
@@ -300,6 +366,7 @@ class MotorEmulatorCore:
                 "temperature_c": motor.temperature_c,
                 "mode": motor.mode.value,
                 "error": motor.error.name,
+                "current_bias_a": motor.firmware.current_bias_a,
             }
             for motor_id, motor in self.motors.items()
         }

@@ -183,7 +183,9 @@ class MitFirmware:
             position=position,
             velocity=velocity,
             # What the current sensor reads, so a biased sensor shows up here.
-            torque=self.params.k_t * self.params.gear_ratio * (plant.current_a + self.current_bias_a),
+            torque=self.params.k_t
+            * self.params.gear_ratio
+            * (plant.current_a + self.current_bias_a),
             temperature_c=self.temperature_c,
             error=self.error,
         )

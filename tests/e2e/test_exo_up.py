@@ -163,3 +163,17 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
           f"{len(commands)} commands, {replies} replies, {sensor} sensor frames on the trace")
     assert zero_at - kill_t <= 0.050
     assert not math.isnan(zero_at)
+
+
+def test_a_service_failing_at_start_up_aborts_the_run_with_its_log(tmp_path):
+    result = subprocess.run(
+        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "3", "--run-dir",
+         str(tmp_path / "run"), "--report", str(tmp_path / "r.json"),
+         "--set", "can.channel=ws://127.0.0.1:0/",
+         "--set", f"motor_emul.actuator_file={tmp_path / 'missing.json'}"],
+        capture_output=True, text=True, timeout=120, env=ENV, check=False)
+    assert result.returncode == 1
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert "motor_emul exited during start-up" in report["aborted"]
+    assert "motor_emul.log" in result.stderr + result.stdout
+    assert all(s["exit_code"] is not None for s in report["services"].values())

@@ -435,7 +435,7 @@ def test_core_from_config_and_telemetry(tmp_path) -> None:  # noqa: ANN001
     assert cc.decode_reply(frames[0][1], cc.AK80_9_V2).motor_id == 3
     telemetry = core.telemetry()[3]
     assert set(telemetry) == {
-        "current_a", "voltage_v", "tau_a_nm", "temperature_c", "mode", "error"
+        "current_a", "voltage_v", "tau_a_nm", "temperature_c", "mode", "error", "current_bias_a"
     }
     assert telemetry["mode"] == "motor" and telemetry["error"] == "NONE"
     with pytest.raises(ConfigError):
