@@ -23,7 +23,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 scenario_app = typer.Typer(no_args_is_help=True, help="Built-in and custom scenarios.")
 app.add_typer(scenario_app, name="scenario")
 console = Console()
-err_console = Console(stderr=True)
+# soft_wrap: paths in messages must stay copy-pasteable, never broken across lines.
+err_console = Console(stderr=True, soft_wrap=True)
 
 # Service name → module with ``main(config) -> int``; imported lazily so that one
 # service's dependencies never slow down or break another's start-up.
@@ -127,10 +128,10 @@ def _print_summary(report: dict) -> None:
     console.print(table)
     if report.get("aborted"):
         err_console.print(f"[bold red]run aborted:[/] {report['aborted']}")
-    console.print(f"report: {report['paths']['report']}")
+    console.print(f"report: {report['paths']['report']}", soft_wrap=True)
     if report["paths"].get("rerun"):
-        console.print(f"rerun recording: {report['paths']['rerun']}")
-    console.print(f"logs: {report['paths']['logs']}")
+        console.print(f"rerun recording: {report['paths']['rerun']}", soft_wrap=True)
+    console.print(f"logs: {report['paths']['logs']}", soft_wrap=True)
 
 
 @scenario_app.command("list")
