@@ -187,9 +187,11 @@ def bench(
 
 
 def _register_subcommands() -> None:
+    from deploy.can_tools import can_app
     from services.imu_bridge.cli import gait_app
 
     app.add_typer(gait_app, name="gait", help="Gait datasets and calibration against real data.")
+    app.add_typer(can_app, name="can", help="CAN bus tools (decoded live view).")
 
 
 _register_subcommands()

@@ -204,6 +204,11 @@ class MotorEmulatorCore:
     # ------------------------------------------------------------------ time
 
     @property
+    def t0_s(self) -> float:
+        """The clock reading fault times are relative to."""
+        return self._t0_s
+
+    @property
     def time_s(self) -> float:
         """Time the physics has been integrated to (a whole number of steps)."""
         return self._t0_s + self._steps_done * self.dt_s

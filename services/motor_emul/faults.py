@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 from exolink.config import CAN_FAULT_KINDS, CanFaultConfig, check_can_fault
 from exolink.errors import ConfigError
+from exolink.scenario import Scenario, ScenarioEvent
 
 DEFAULT_HEATING_C_PER_S = 20.0
 MOTOR_KINDS = ("encoder_stuck", "current_bias", "over_temperature")
@@ -143,3 +144,40 @@ class FaultInjector:
             current_bias_a=bias,
             heating_c_per_s=heating,
         )
+
+
+class ScenarioFaultSchedule:
+    """A scenario's ``can_fault`` events, released on the simulation clock.
+
+    The node only knows its own clock; the knee playback maps it onto the simulation
+    clock of the truth stream (``sim = now − offset − delay``: the instant whose knee the
+    emulator is playing). An event at scenario time ``t`` is released once that mapped
+    time reaches ``t`` and is back-dated to it, so a late check does not lengthen it.
+    """
+
+    def __init__(self, events: Iterable[ScenarioEvent]) -> None:
+        self._pending: list[ScenarioEvent] = sorted(
+            (e for e in events if e.action == "can_fault"), key=lambda e: e.t)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario | None) -> ScenarioFaultSchedule:
+        return cls(scenario.can_fault_events() if scenario is not None else ())
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def due(self, sim_now_s: float, emulator_now_s: float) -> list[CanFault]:
+        """Faults whose scenario time has come, with start_s on the emulator clock."""
+        released: list[CanFault] = []
+        while self._pending and self._pending[0].t <= sim_now_s:
+            event = self._pending.pop(0)
+            late = sim_now_s - event.t
+            released.append(CanFault(
+                kind=str(event.fault),
+                start_s=max(0.0, emulator_now_s - late),
+                duration_s=event.duration_s,
+                value=event.value,
+                side=event.side,
+            ))
+        return released

@@ -4,6 +4,12 @@ The thin shell around :class:`~services.motor_emul.core.MotorEmulatorCore`. One 
 the main thread: receive a frame (timeout ≤ 1 ms, so physics and watchdog keep running
 with no traffic), advance the core to ``time.monotonic()``, take the newest knee truth
 ``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at once.
+
+Faults: ``motor_emul.faults`` are scheduled on the emulator clock (seconds since start)
+by the core itself; a scenario's ``can_fault`` events (``imu_bridge.scenario``) are
+released here once the knee playback's simulation time reaches them (the playback offset
+maps this clock onto the truth stream's simulation clock). Delayed replies are sent by
+``core.poll`` on every loop turn, so their timing is good to the ≤ 1 ms receive timeout.
 """
 
 from __future__ import annotations
@@ -20,8 +26,10 @@ from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import GaitTruth
 from exolink.node import NodeRuntime
+from exolink.scenario import load_scenario
 from exolink.zenoh_session import RateLimitedLog
 from services.motor_emul.core import MotorEmulatorCore
+from services.motor_emul.faults import ScenarioFaultSchedule
 from services.motor_emul.knee_playback import KneePlayback
 
 log = logging.getLogger("exo.motor_emul")
@@ -37,10 +45,15 @@ def main(config: ExoConfig) -> int:
         emul, ranges, t0_s=time.monotonic(), seed=config.run.seed
     )
     sides = list(emul.motor_ids)
+    scenario_name = config.imu_bridge.scenario
+    scenario_faults = ScenarioFaultSchedule.from_scenario(
+        load_scenario(scenario_name) if scenario_name else None
+    )
     malformed_log = RateLimitedLog(log)
     send_log = RateLimitedLog(log)
     received = sent = send_errors = consecutive_send_errors = 0
     knee_updates = 0
+    faults_released = 0
     max_step_s = 0.0
 
     with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
@@ -60,6 +73,25 @@ def main(config: ExoConfig) -> int:
             emul.motor_ids, config.can.interface, config.can.channel,
             core.motor(sides[0]).params.k_c, core.dt_s * 1e6,
         )  # fmt: skip
+
+        def send_all(frames: list[tuple[int, bytes]]) -> None:
+            nonlocal sent, send_errors, consecutive_send_errors
+            for arbitration_id, data in frames:
+                try:
+                    bus.send(
+                        can.Message(arbitration_id=arbitration_id, data=data,
+                                    is_extended_id=False)
+                    )  # fmt: skip
+                except BUS_IO_ERRORS as exc:
+                    send_errors += 1
+                    consecutive_send_errors += 1
+                    send_log.warning("CAN send failed: %s", exc)
+                    if consecutive_send_errors >= MAX_CONSECUTIVE_SEND_ERRORS:
+                        raise CanBusError(f"CAN send keeps failing: {exc}") from exc
+                else:
+                    sent += 1
+                    consecutive_send_errors = 0
+
         try:
             while not rt.stop_event.is_set():
                 try:
@@ -73,10 +105,19 @@ def main(config: ExoConfig) -> int:
                 core.advance_to(now)
                 with knee_lock:
                     states = [(side, knees[side].at(now)) for side in sides]
+                    offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
+                delay_s = emul.knee_playback_delay_s
                 for side, state in states:
                     if state is not None:
                         core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
                         knee_updates += 1
+                if scenario_faults.pending and offsets:
+                    sim_now = now - min(offsets) - delay_s
+                    for fault in scenario_faults.due(sim_now, now - core.t0_s):
+                        core.schedule_fault(fault)
+                        faults_released += 1
+                        log.warning("scenario fault at sim t %.3f s: %s", sim_now, fault)
+                send_all(core.poll(now))
                 if msg is None:
                     continue
                 received += 1
@@ -91,21 +132,7 @@ def main(config: ExoConfig) -> int:
                 )
                 if core.malformed != malformed_before:
                     malformed_log.warning("dropped malformed CAN frame: %s", core.last_malformed)
-                for arbitration_id, data in replies:
-                    try:
-                        bus.send(
-                            can.Message(arbitration_id=arbitration_id, data=data,
-                                        is_extended_id=False)
-                        )  # fmt: skip
-                    except BUS_IO_ERRORS as exc:
-                        send_errors += 1
-                        consecutive_send_errors += 1
-                        send_log.warning("CAN send failed: %s", exc)
-                        if consecutive_send_errors >= MAX_CONSECUTIVE_SEND_ERRORS:
-                            raise CanBusError(f"CAN send keeps failing: {exc}") from exc
-                    else:
-                        sent += 1
-                        consecutive_send_errors = 0
+                send_all(replies)
                 max_step_s = max(max_step_s, time.perf_counter() - started)
         finally:
             firmware = {m.motor_id: m.firmware for m in core.motors.values()}
@@ -115,6 +142,11 @@ def main(config: ExoConfig) -> int:
                 malformed=core.malformed,
                 ignored=core.ignored,
                 handled=core.handled,
+                lost_to_faults=core.lost,
+                faults_dropped=core.faults.dropped,
+                faults_silenced=core.faults.silenced,
+                faults_delayed=core.faults.delayed,
+                scenario_faults_released=faults_released,
                 send_errors=send_errors,
                 knee_updates=knee_updates,
                 knee_underflows={side: k.underflows for side, k in knees.items()},

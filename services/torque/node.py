@@ -142,6 +142,7 @@ def controller_params(config: ExoConfig) -> ControllerParams:
         max_rate_nm_per_s=t.max_rate_nm_per_s,
         phase_timeout_s=t.phase_timeout_s,
         reply_timeout_s=t.can_reply_timeout_s,
+        reply_fault_timeout_s=t.can_fault_timeout_s,
         fade_time_s=t.fade_time_s,
         kp=t.kp,
         ki=t.ki,

@@ -186,3 +186,19 @@ def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
         reply_received_s=h.now, phase_source_alive=False))
     assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
     assert h.ctl.safety.events[-1].reason == "phase service gone"
+
+
+def test_every_torque_setting_reaches_the_controller():
+    from exolink.config import load_config
+    from services.torque.node import controller_params
+
+    overrides = {"peak_assist_nm": 6.0, "max_torque_nm": 11.0, "max_rate_nm_per_s": 900.0,
+                 "phase_timeout_s": 0.02, "can_reply_timeout_s": 0.012,
+                 "can_fault_timeout_s": 0.3, "fade_time_s": 0.4, "kp": 0.7, "ki": 150.0,
+                 "kd": 0.001}
+    params = controller_params(load_config(overrides=[f"torque.{k}={v}"
+                                                      for k, v in overrides.items()]))
+    assert (params.peak_assist_nm, params.max_torque_nm, params.max_rate_nm_per_s) == (6, 11, 900)
+    assert (params.phase_timeout_s, params.reply_timeout_s) == (0.02, 0.012)
+    assert params.reply_fault_timeout_s == 0.3 and params.fade_time_s == 0.4
+    assert (params.kp, params.ki, params.kd) == (0.7, 150.0, 0.001)
