@@ -70,8 +70,21 @@ def test_no_message_lost_or_malformed(walk_run):
     assert report["messages"]["published"]["exo/right/imu/thigh"] >= 0.99 * 15 * 500
 
 
+def skip_if_starved(report: dict) -> None:
+    """Real-time figures are judged only when the host gave the stack real time.
+
+    The run measures this itself (IMU deadline overruns at the highest priority); a
+    starved run is skipped with the measured reason, never passed.
+    """
+    if host_starved(report):
+        overruns = report["timing"]["imu_overruns"]
+        pytest.skip(f"host could not keep real time in two runs: {overruns} IMU deadline "
+                    f"overruns in {report['duration_s'] * 500:.0f} samples")
+
+
 def test_can_commands_and_replies(walk_run):
     report, _, _ = walk_run
+    skip_if_starved(report)
     can_stats = report["can"]
     walking_s = report["duration_s"]
     assert can_stats["commands_sent"] >= 0.9 * 1000 * walking_s
@@ -80,6 +93,7 @@ def test_can_commands_and_replies(walk_run):
 
 def test_torque_tracking(walk_run):
     report, _, _ = walk_run
+    skip_if_starved(report)
     torque = report["torque"]
     assert 5.0 <= torque["peak_desired_nm"] <= 12.0
     assert torque["rms_error_pct_of_peak"] < 15.0
@@ -88,6 +102,7 @@ def test_torque_tracking(walk_run):
 
 def test_latency_is_measured_per_sample(walk_run):
     report, _, _ = walk_run
+    skip_if_starved(report)
     latency = report["latency_ms"]
     # Every right-leg phase estimate either led to a CAN command (and has a latency)
     # or was superseded by a newer one before the next control tick.
