@@ -242,14 +242,18 @@ class Stack:
                     f"CAN server port {port} is in use (another exo up?); set "
                     "--set can.channel=ws://127.0.0.1:0/ to pick a free port")
         duration = self.options.duration_s or self.scenario.duration_s
+        given = Path(self.options.scenario)
+        scenario_ref = str(given.resolve()) if given.is_file() else self.scenario.name
         for name in self.services:
             config = self.base.model_copy(deep=True)
             config.zenoh = mesh(endpoints, name)
             config.can = can
             config.run.stats_dir = str(self.run_dir / "stats")
             config.run.seed = self.scenario.seed
+            # Every service sees the run's scenario: imu_bridge plays its gait and
+            # sensor events, motor_emul its CAN faults.
+            config.imu_bridge.scenario = scenario_ref
             if name == "imu_bridge":
-                config.imu_bridge.scenario = self.scenario.name
                 config.imu_bridge.duration_s = duration
                 config.imu_bridge.wait_for = [
                     *(s for s in self.services if s != "imu_bridge"), "monitor"]
