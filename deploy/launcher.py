@@ -220,6 +220,7 @@ class Stack:
         self.events: list[dict[str, Any]] = []
         self.aborted: str | None = None
         self.configs: dict[str, ExoConfig] = {}
+        self.launcher_scheduling = "normal"
 
     # --- setup ----------------------------------------------------------------
     def prepare(self) -> None:
@@ -328,6 +329,13 @@ class Stack:
         # everything else during start-up.
         for proc in self.processes.values():
             self._maybe_realtime(proc)
+        # The monitor subscribes to the chain's topics, and Zenoh publishers block
+        # (never drop) when a subscriber's socket fills. A monitor starved by the
+        # real-time services would therefore stall them: it gets the lowest
+        # real-time level, below every stage of the chain.
+        if self.topology.realtime:
+            self.launcher_scheduling = request_realtime(
+                os.getpid(), min(self.topology.realtime.values()) - 2)
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
@@ -377,6 +385,12 @@ class Stack:
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
         time.sleep(0.2)  # let the last samples of the stream drain through the chain
+        if self.launcher_scheduling == "fifo":
+            for tid in _threads(os.getpid()):
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                except OSError as exc:  # a thread may have ended meanwhile
+                    log.debug("could not reset scheduling of %d: %s", tid, exc)
         for name in self.topology.stop_order:
             proc = self.processes.get(name)
             if proc is None or proc.popen is None:
