@@ -116,12 +116,11 @@ def build_report(stack: Stack, codes: dict[str, int | None],
     can = dict(torque_metrics.get("can", {}))
     can.setdefault("interface", stack.can_interface)
     can.setdefault("channel", stack.can_channel)
-    for key in ("commands_sent", "replies_received", "timeouts"):
+    for key in ("commands_sent", "replies_received", "timeouts", "malformed"):
         can.setdefault(key, 0)
     emul = stats.get("motor_emul", {}).get("metrics", {})
     if emul:
         can["emulator"] = emul
-    can["malformed"] = can.get("malformed", 0)
     latency = torque_metrics.get("imu_to_can_ms", {})
     bridge = stats.get("imu_bridge", {}).get("metrics", {})
     report = {

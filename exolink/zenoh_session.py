@@ -82,8 +82,10 @@ class TypedPublisher(Generic[M]):
         self.msg_type = msg_type
         self._counters = counters
         self._seq = 0
-        # BLOCK, not DROP: a control stack must never lose a sample silently; on
-        # loopback the queue never fills, and if it does the sequence gap shows it.
+        # BLOCK, not DROP: a control stack must never lose a sample silently, so a
+        # full queue waits instead (subscribers must therefore never stall; see the
+        # launcher's monitor). Not express: batching on the link costs far less CPU
+        # per sample at 500-1000 Hz than one socket write each.
         self._publisher = session.declare_publisher(
             key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
 

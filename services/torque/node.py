@@ -121,6 +121,7 @@ class PeerLiveliness:
     """Tracks one peer's liveliness token (``exo/alive/{service}``)."""
 
     def __init__(self, rt: NodeRuntime, service: str) -> None:
+        self.service = service
         self.alive = False
         self.lost = 0
         rt.declare(rt.session.liveliness().declare_subscriber(
@@ -130,7 +131,7 @@ class PeerLiveliness:
         alive = sample.kind == zenoh.SampleKind.PUT
         if self.alive and not alive:
             self.lost += 1
-            log.warning("phase service liveliness lost")
+            log.warning("%s service liveliness lost", self.service)
         self.alive = alive
 
 
@@ -288,6 +289,7 @@ def main(config: ExoConfig) -> int:
         reader_stop.set()
         reader.join(timeout=1.0)
         _record_metrics(rt, links, reader, loop, safety_events, config)
+        rt.metrics["phase_service_lost"] = phase_alive.lost
     return 0
 
 
