@@ -7,7 +7,6 @@ Each micro-benchmark times single calls with ``perf_counter_ns`` and reports p50
 
 from __future__ import annotations
 
-import math
 import platform
 import tempfile
 import time
@@ -65,21 +64,17 @@ def bench_can_codec(n: int) -> dict[str, Any]:
     }
 
 
-def bench_phase_oscillator(n: int) -> dict[str, Any]:
-    from services.phase.oscillator_estimator import OscillatorEstimator
+def bench_phase(quick: bool) -> dict[str, Any]:
+    """Every estimator through its live ``update()`` path, batch 1 (services/phase/bench)."""
+    from services.phase.bench import bench_phase_inference
 
-    est = OscillatorEstimator()
-    state = {"k": 0}
-
-    def one() -> None:
-        k = state["k"]
-        state["k"] = k + 1
-        t = k / 500.0
-        theta = 0.35 * math.cos(2 * math.pi * t)
-        est.update(t, "thigh", (0.0, 0.0, -0.35 * 2 * math.pi * math.sin(2 * math.pi * t)),
-                   (9.81 * math.sin(theta), 9.81 * math.cos(theta), 0.0))
-
-    return {"oscillator_per_sample": time_calls(one, n)}
+    result = bench_phase_inference(quick=quick)
+    # Flatten to the table's {label: {p50_us, p99_us}} shape; keep the full detail too.
+    for name in ("oscillator", "stride_timer", "lstm", "cnn"):
+        entry = result.get(name)
+        if isinstance(entry, dict) and "p50" in entry:
+            result[f"{name}_per_sample"] = {"p50_us": entry["p50"], "p99_us": entry["p99"]}
+    return result
 
 
 def bench_torque_controller(n: int) -> dict[str, Any]:
@@ -139,17 +134,46 @@ def bench_optimizer() -> dict[str, Any]:
     return {"sweep_10_100_step1_s": {"median": float(np.median(times)), "runs": times}}
 
 
-def bench_full_chain(duration_s: float) -> dict[str, Any]:
+def bench_torque_loop(quick: bool) -> dict[str, Any]:
+    """Closed-loop bandwidth at 16 N·m (deploy/torque_bench.py), the open-loop torque-mode
+    bandwidth of the emulated actuator, and its unpowered backdrive torque."""
+    from deploy.torque_bench import closed_loop_bandwidth, slew_limited_bandwidth_hz
+    from exolink.config import load_config
+    from services.motor_emul.characterise import backdrive_rms, torque_chirp_bandwidth
+
+    config = load_config()
+    duration = 4.0 if quick else 8.0
+    closed = closed_loop_bandwidth(config, duration_s=duration)
+    jittered = closed_loop_bandwidth(config, duration_s=duration, reply_delay_ticks=(1, 3))
+    wearing = closed_loop_bandwidth(config, duration_s=duration,
+                                    max_rate_nm_per_s=config.torque.max_rate_nm_per_s)
+    backdrive = backdrive_rms(strides=5 if quick else 10)
+    return {
+        "closed_loop_16nm": {k: v for k, v in closed.to_dict().items() if k != "gain_curve"},
+        "closed_loop_16nm_bandwidth_hz": closed.result.bandwidth_hz,
+        "closed_loop_16nm_reply_jitter_1_3_ticks_hz": jittered.result.bandwidth_hz,
+        "closed_loop_16nm_wearing_rate_limit_hz": wearing.result.bandwidth_hz,
+        "slew_limit_16nm_hz": slew_limited_bandwidth_hz(16.0, config.torque.max_rate_nm_per_s),
+        "open_loop_torque_mode_16nm_hz": torque_chirp_bandwidth(
+            duration_s=4.0 if quick else 6.0).bandwidth_hz,
+        "backdrive_rms_nm_at_1mps": backdrive.rms_nm,
+    }
+
+
+def bench_full_chain(duration_s: float, estimator: str = "oscillator") -> dict[str, Any]:
     from deploy.launcher import UpOptions, up
 
     with tempfile.TemporaryDirectory() as tmp:
         report, code = up(UpOptions(scenario="walk-1.0", duration_s=duration_s,
                                     run_dir=Path(tmp) / "run",
-                                    overrides=["can.channel=ws://127.0.0.1:0/"]))
+                                    overrides=["can.channel=ws://127.0.0.1:0/",
+                                               f"phase.estimator={estimator}"]))
     return {"exit_code": code, "imu_to_can_ms": report["latency_ms"],
             "can": {k: report["can"].get(k) for k in ("commands_sent", "replies_received",
                                                       "timeouts")},
-            "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"]}
+            "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"],
+            "estimator": estimator,
+            "imu_overruns": report.get("timing", {}).get("imu_overruns")}
 
 
 def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> dict[str, Any]:
@@ -161,11 +185,12 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
     steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
         ("messages", lambda: bench_messages(n)),
         ("can_codec", lambda: bench_can_codec(n)),
-        ("phase", lambda: bench_phase_oscillator(n)),
+        ("phase", lambda: bench_phase(quick)),
         ("torque", lambda: bench_torque_controller(n)),
         ("emulator", lambda: bench_emulator(n // 4)),
         ("optimizer", bench_optimizer),
-        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0)),
+        ("torque_loop", lambda: bench_torque_loop(quick)),
+        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm")),
     ]
     for name, step in steps:
         console.print(f"[bold]bench[/] {name} …")
@@ -184,6 +209,11 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
     sweep = results["optimizer"].get("sweep_10_100_step1_s")
     if sweep:
         table.add_row("optimizer.sweep_10_100_kg_step_1 [s]", f"{sweep['median']:.3f}", "")
+    loop = results["torque_loop"]
+    table.add_row("torque_loop.closed_loop_bandwidth_16nm [Hz]",
+                  f"{loop['closed_loop_16nm_bandwidth_hz']:.1f}", "")
+    table.add_row("torque_loop.backdrive_rms_1mps [N m]",
+                  f"{loop['backdrive_rms_nm_at_1mps']:.2f}", "")
     latency = results["full_chain"].get("imu_to_can_ms", {})
     if latency.get("imu_to_can_p50") is not None:
         table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",

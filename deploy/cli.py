@@ -79,6 +79,11 @@ def up(
     config: ConfigOption = None,
     set_: SetOption = None,
     run_dir: Annotated[Path | None, typer.Option(help="Directory for logs and stats.")] = None,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="Record every topic and CAN frame into this MCAP file.")] = None,
+    rerun: Annotated[bool, typer.Option(
+        "--rerun", help="Stream the dashboard live to a rerun viewer on 127.0.0.1 "
+        "(start it with `rerun --bind 127.0.0.1`).")] = False,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
     from deploy.launcher import UpOptions
@@ -87,7 +92,7 @@ def up(
     configure_logging("launcher")
     options = UpOptions(scenario=scenario, duration_s=duration, report=report,
                         rerun_save=rerun_save, config=config, overrides=set_ or [],
-                        run_dir=run_dir)
+                        run_dir=run_dir, record=record, rerun=rerun)
     try:
         result, code = bring_up(options)
     except ExoError as exc:
@@ -129,6 +134,11 @@ def _print_summary(report: dict) -> None:
     if report.get("aborted"):
         err_console.print(f"[bold red]run aborted:[/] {report['aborted']}")
     console.print(f"report: {report['paths']['report']}", soft_wrap=True)
+    if report["paths"].get("recording"):
+        rec = report.get("recording") or {}
+        console.print(f"recording: {report['paths']['recording']} "
+                      f"({rec.get('messages')} messages, {rec.get('sequence_gaps')} sequence "
+                      "gaps)", soft_wrap=True)
     if report["paths"].get("rerun"):
         console.print(f"rerun recording: {report['paths']['rerun']}", soft_wrap=True)
     console.print(f"logs: {report['paths']['logs']}", soft_wrap=True)
@@ -188,10 +198,19 @@ def bench(
 
 def _register_subcommands() -> None:
     from deploy.can_tools import can_app
+    from deploy.eval_cli import eval_app
+    from deploy.torque_cli import torque_app
     from services.imu_bridge.cli import gait_app
+    from services.phase.cli import phase_app
 
     app.add_typer(gait_app, name="gait", help="Gait datasets and calibration against real data.")
     app.add_typer(can_app, name="can", help="CAN bus tools (decoded live view).")
+    app.add_typer(eval_app, name="eval", help="System evaluations: torque tracking at four speeds.")
+    app.add_typer(torque_app, name="torque", help="Enable, disable or reset a running torque loop.")
+    app.add_typer(phase_app, name="phase", help="Gait-phase estimators: train, evaluate.")
+    from deploy.recording.cli import register as register_recording
+
+    register_recording(app)
 
 
 _register_subcommands()

@@ -22,11 +22,13 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+import numpy as np
 import psutil
 import yaml
 
 from deploy.monitor import Monitor
 from deploy.report import build_report
+from exolink import keys
 from exolink.can_bus import remote_server_command
 from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
 from exolink.errors import ConfigError, ExoError
@@ -61,6 +63,10 @@ class Topology:
                     if entry.get("realtime")}
         if tree["can_bus"].get("realtime"):
             realtime["can_bus"] = int(tree["can_bus"]["realtime"])
+        # The recorder (exo up --record) is not a service of the topology, but it is
+        # scheduled like one; see topology.yaml.
+        if (tree.get("recorder") or {}).get("realtime"):
+            realtime["recorder"] = int(tree["recorder"]["realtime"])
         return cls(services, stop_order, tree["can_bus"]["channel"], realtime)
 
 
@@ -90,6 +96,17 @@ def request_realtime(pid: int, priority: int) -> str:
         return "normal"
 
 
+def lower_priority(tid: int, priority: int | None) -> None:
+    """Move one consumer thread below its process's I/O threads (None: SCHED_OTHER)."""
+    try:
+        if priority is None:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        else:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:  # the thread may have ended
+        log.debug("could not reset scheduling of %d: %s", tid, exc)
+
+
 @dataclass
 class UpOptions:
     scenario: str = "walk-1.0"
@@ -100,6 +117,15 @@ class UpOptions:
     overrides: list[str] = field(default_factory=list)
     run_dir: Path | None = None
     services: list[str] | None = None
+    # exo up --record PATH.mcap: the recorder process (deploy/recording) runs alongside.
+    record: Path | None = None
+    # exo up --rerun: stream the dashboard to a rerun viewer on loopback.
+    rerun: bool = False
+    rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
+
+
+RECORDER = "recorder"
+RECORDER_STOP_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -220,6 +246,7 @@ class Stack:
         self.events: list[dict[str, Any]] = []
         self.aborted: str | None = None
         self.configs: dict[str, ExoConfig] = {}
+        self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
 
     # --- setup ----------------------------------------------------------------
@@ -228,7 +255,8 @@ class Stack:
         (self.run_dir / "stats").mkdir(exist_ok=True)
         for stale in (self.run_dir / "stats").glob("*.json"):
             stale.unlink()
-        names = [*self.services, "monitor"]
+        recording = self.options.record is not None
+        names = [*self.services, "monitor", *([RECORDER] if recording else [])]
         ports = free_ports(len(names) + 1)
         endpoints = {name: f"tcp/127.0.0.1:{port}"
                      for name, port in zip(names, ports, strict=False)}
@@ -257,7 +285,8 @@ class Stack:
             if name == "imu_bridge":
                 config.imu_bridge.duration_s = duration
                 config.imu_bridge.wait_for = [
-                    *(s for s in self.services if s != "imu_bridge"), "monitor"]
+                    *(s for s in self.services if s != "imu_bridge"), "monitor",
+                    *([RECORDER] if recording else [])]
             path = self.run_dir / f"config-{name}.json"
             dump_config(config, path)
             self.configs[name] = config
@@ -265,8 +294,25 @@ class Stack:
                 name, [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
                 self.run_dir / "logs" / f"{name}.log")
         self.monitor_zenoh = mesh(endpoints, "monitor")
+        if recording:
+            self._prepare_recorder(mesh(endpoints, RECORDER), can)
         self.can_interface = can.interface
         self.can_channel = can.channel
+
+    def _prepare_recorder(self, zenoh_config: ZenohConfig, can: Any) -> None:
+        assert self.options.record is not None
+        config = self.base.model_copy(deep=True)
+        config.zenoh = zenoh_config
+        config.can = can
+        config.run.stats_dir = str(self.run_dir / "stats")
+        path = self.run_dir / f"config-{RECORDER}.json"
+        dump_config(config, path)
+        self.configs[RECORDER] = config
+        self.record_path = self.options.record.resolve()
+        self.processes[RECORDER] = ManagedProcess(
+            RECORDER, [sys.executable, "-m", "deploy.cli", "record", "--config", str(path),
+                       "--out", str(self.record_path)],
+            self.run_dir / "logs" / f"{RECORDER}.log")
 
     def _starts_can_server(self, interface: str, channel: str) -> bool:
         if interface != "remote":
@@ -298,10 +344,19 @@ class Stack:
             if not wait_for_port(port, 15.0):
                 raise LaunchError(f"CAN server did not open port {port}; "
                                   f"see {self.can_server.log_path}")
-        self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save)
+        self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save,
+                               rerun_url=self.options.rerun_url if self.options.rerun else None)
+        if RECORDER in self.processes:
+            # First, so that it is subscribed before anything is published.
+            self.processes[RECORDER].start(env)
+            self._event("started", RECORDER)
         for name in self.services:
             self.processes[name].start(env)
             self._event("started", name)
+
+    def _chain_floor(self) -> int:
+        """The lowest real-time level of the control chain (the recorder is not in it)."""
+        return min(v for k, v in self.topology.realtime.items() if k != RECORDER)
 
     def _maybe_realtime(self, proc: ManagedProcess) -> None:
         if proc.name not in self.topology.realtime or proc.popen is None:
@@ -314,14 +369,15 @@ class Stack:
     def run_scenario(self) -> None:
         assert self.monitor is not None
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        missing = self.monitor.wait_alive(self.services, 0.1)
+        expected = [*self.services, *([RECORDER] if RECORDER in self.processes else [])]
+        missing = self.monitor.wait_alive(expected, 0.1)
         while missing and time.monotonic() < deadline:
             dead = [name for name, proc in self.processes.items() if proc.returncode is not None]
             if dead:
                 logs = ", ".join(str(self.processes[name].log_path) for name in dead)
                 self.aborted = f"{', '.join(dead)} exited during start-up; see {logs}"
                 return
-            missing = self.monitor.wait_alive(self.services, 0.1)
+            missing = self.monitor.wait_alive(expected, 0.1)
         if missing:
             self.aborted = f"services never became alive: {missing}"
             return
@@ -329,13 +385,24 @@ class Stack:
         # everything else during start-up.
         for proc in self.processes.values():
             self._maybe_realtime(proc)
+        recorder = self.processes.get(RECORDER)
+        if recorder is not None and recorder.scheduling == "fifo" and recorder.popen:
+            # Its Zenoh and CAN threads keep the sockets drained, so the chain's
+            # BLOCKing publishers never wait (Zenoh closes a link that stays blocked
+            # for seconds). Its writer, the main thread, runs below every Zenoh
+            # thread of the stack, the monitor's included: a backlog then queues up
+            # instead of starving them, and the writer still outranks normal work.
+            lower_priority(recorder.popen.pid, self._chain_floor() - 5)
         # The monitor subscribes to the chain's topics, and Zenoh publishers block
         # (never drop) when a subscriber's socket fills. A monitor starved by the
         # real-time services would therefore stall them: it gets the lowest
         # real-time level, below every stage of the chain.
         if self.topology.realtime:
-            self.launcher_scheduling = request_realtime(
-                os.getpid(), min(self.topology.realtime.values()) - 2)
+            self.launcher_scheduling = request_realtime(os.getpid(), self._chain_floor() - 3)
+            if self.launcher_scheduling == "fifo" and self.monitor.drain_tid is not None:
+                # Same reason as the recorder's writer: the Python consumer must not
+                # keep the monitor's own Zenoh threads (same process) from running.
+                lower_priority(self.monitor.drain_tid, self._chain_floor() - 4)
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
@@ -397,6 +464,12 @@ class Stack:
                 continue
             codes[name] = proc.stop(signal.SIGTERM)
             self._event(f"exited with {codes[name]}", name)
+        recorder = self.processes.get(RECORDER)
+        if recorder is not None and recorder.popen is not None:
+            # Last of all (it must see everything) but before the CAN server, whose
+            # frames it reads; it drains its queue and writes the MCAP summary.
+            codes[RECORDER] = recorder.stop(signal.SIGTERM, timeout_s=RECORDER_STOP_TIMEOUT_S)
+            self._event(f"exited with {codes[RECORDER]}", RECORDER)
         if self.can_server is not None:
             # python-can-remote shuts down cleanly on SIGINT (KeyboardInterrupt).
             self.can_server.stop(signal.SIGINT, timeout_s=3.0)
@@ -426,6 +499,21 @@ def _read_stats(stats_dir: Path) -> dict[str, dict[str, Any]]:
     return stats
 
 
+SIGNALS_FILE = "signals.npz"
+
+
+def _save_signals(stack: Stack) -> Path:
+    """The monitor's per-leg series (truth, phase, torque), for plots and evaluations:
+    ``{side}/{name}`` arrays, e.g. ``right/torque_ref`` (deploy/torque_eval.py reads it)."""
+    assert stack.monitor is not None
+    arrays = {f"{side}/{name}": values
+              for side in keys.LEG_SIDES
+              for name, values in stack.monitor.arrays(side).items()}
+    path = stack.run_dir / SIGNALS_FILE
+    np.savez_compressed(path, **arrays)
+    return path
+
+
 def up(options: UpOptions) -> tuple[dict[str, Any], int]:
     """Bring the stack up, run the scenario, bring it down; return (report, exit code)."""
     with Stack(options) as stack:
@@ -441,6 +529,7 @@ def up(options: UpOptions) -> tuple[dict[str, Any], int]:
         stats = _read_stats(stack.run_dir / "stats")
         assert stack.monitor is not None
         report = build_report(stack, codes, stats)
+        report.setdefault("paths", {})["signals"] = str(_save_signals(stack))
     report_path = options.report or stack.run_dir / "report.json"
     report_path.parent.mkdir(parents=True, exist_ok=True)
     report_path.write_text(json.dumps(report, indent=2))

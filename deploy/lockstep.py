@@ -44,16 +44,24 @@ class LockstepResult:
         return 100.0 * rms / peak
 
 
+class TruthPhase:
+    """An oracle "estimator" that reads the ground truth: it isolates the torque loop
+    from phase errors when tuning (never a service option: truth exists only here)."""
+
+    required_segments: tuple[str, ...] = ()
+
+
 def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
              duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
-             seed: int = 0) -> LockstepResult:
+             seed: int = 0, oracle_phase: bool = False) -> LockstepResult:
     """Run the chain; each reply becomes visible after a delay drawn uniformly from
-    ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop."""
+    ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
+    ``oracle_phase`` replaces the configured estimator with the true phase."""
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
     source = build_source(config, scenario)
-    estimator = create_estimator(config.phase.estimator)
+    estimator = TruthPhase() if oracle_phase else create_estimator(config.phase.estimator)
     controller = LegController(side, controller_params(config))
     emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
     motor_id = config.torque.motor_ids[side]
@@ -90,19 +98,28 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
             sample = source.step()
             truth = sample.truth[side]
             emulator.set_human_knee(side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
-            imu = sample.imu[(side, "thigh")]
-            out = estimator.update(sample.t_s, "thigh", imu.gyro, imu.accel)
-            if out is not None:
+            if isinstance(estimator, TruthPhase):
+                walking = truth.walking and truth.phase_pct == truth.phase_pct
                 phase = PhaseEstimate(
-                    side=side, phase_pct=out.phase_pct, confidence=out.confidence,
-                    state=GaitState.STANDING if out.standing else GaitState.WALKING)
+                    side=side, phase_pct=truth.phase_pct if walking else 0.0, confidence=1.0,
+                    state=GaitState.WALKING if walking else GaitState.STANDING)
                 phase_t = t
+            for segment in estimator.required_segments:
+                imu = sample.imu[(side, segment)]
+                out = estimator.update(sample.t_s, segment, imu.gyro, imu.accel)
+                if out is not None:
+                    phase = PhaseEstimate(
+                        side=side, phase_pct=out.phase_pct, confidence=out.confidence,
+                        state=GaitState.STANDING if out.standing else GaitState.WALKING)
+                    phase_t = t
         emulator.advance_to(t)
         inputs = LegInputs(
             phase=phase, phase_received_s=phase_t,
             sensor_torque_nm=sign * sensor[0].torque_nm if sensor else None,
             sensor_received_s=sensor[1] if sensor else None,
-            reply=reply[0] if reply else None, reply_received_s=reply[1] if reply else None)
+            reply=reply[0] if reply else None, reply_received_s=reply[1] if reply else None,
+            output_velocity_rad_s=sign * reply[0].velocity if reply else None,
+            knee_flexion_rad=-sign * reply[0].position if reply else None)
         out = controller.step(t, control_dt, inputs)
         data = frame_for(out.action, sign * out.command_nm, ranges)
         if data is not None:

@@ -1,7 +1,10 @@
-"""The launcher's observer: subscribes to every topic, counts, keeps the signals the
-report needs, and optionally streams a decimated copy to a rerun ``.rrd``.
+"""The launcher's observer: subscribes to the chain's topics, counts, keeps the signals
+the report needs, and optionally feeds the rerun dashboard
+(:mod:`deploy.recording.dashboard`: saved to an ``.rrd`` or streamed to a viewer on
+loopback).
 
 It is a Zenoh peer like any service, so what it counts is what crossed the wire.
+With a dashboard it also subscribes to the IMU and torque-reference topics.
 """
 
 from __future__ import annotations
@@ -16,10 +19,13 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from deploy.recording.dashboard import DashboardSink
 from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.messages import (
+    HEADER,
+    HEADER_SIZE,
     AssistState,
     GaitState,
     GaitTruth,
@@ -36,7 +42,10 @@ log = logging.getLogger("exo.monitor")
 # sample and every sequence gap): subscribing to 2500 samples/s here would only
 # load the machine the control chain runs on.
 WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/measured", "exo/status/*")
+DASHBOARD_KEYS = ("exo/*/imu/*", "exo/*/torque/ref")
+IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
+DRAIN_TIMEOUT_S = 120.0
 
 
 @dataclass
@@ -55,55 +64,9 @@ class LegSeries:
     walking_now: bool = False
 
 
-class RerunSink:
-    """A decimated live copy of the main signals in a rerun recording saved to disk."""
-
-    def __init__(self, path: Path, decimation: int = 5) -> None:
-        import rerun as rr
-
-        self._rr = rr
-        self._rec = rr.RecordingStream("exo")
-        self._rec.save(str(path))
-        self._decimation = decimation
-        self._counts: dict[str, int] = {}
-        self._lock = threading.Lock()
-        self._send_blueprint()
-
-    def _send_blueprint(self) -> None:
-        import rerun.blueprint as rrb
-
-        views = []
-        for side in keys.LEG_SIDES:
-            views.append(rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"/{side}/phase", name=f"{side}: phase est vs true"),
-                rrb.TimeSeriesView(origin=f"/{side}/torque",
-                                   name=f"{side}: torque ref vs measured"),
-                rrb.TimeSeriesView(origin=f"/{side}/knee", name=f"{side}: knee angle"),
-                name=side))
-        self._rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views)))
-
-    def log_scalar(self, path: str, t_s: float, value: float, *, every: bool = False) -> None:
-        with self._lock:
-            n = self._counts.get(path, 0)
-            self._counts[path] = n + 1
-            if not every and n % self._decimation:
-                return
-            self._rec.set_time("sim_time", duration=t_s)
-            self._rec.log(path, self._rr.Scalars(value))
-
-    def log_text(self, path: str, t_s: float, text: str) -> None:
-        with self._lock:
-            self._rec.set_time("sim_time", duration=t_s)
-            self._rec.log(path, self._rr.TextLog(text))
-
-    def close(self) -> None:
-        with self._lock:
-            self._rec.flush()
-            self._rec.disconnect()
-
-
 class Monitor:
-    def __init__(self, zenoh_settings: ZenohConfig, rerun_path: Path | None = None) -> None:
+    def __init__(self, zenoh_settings: ZenohConfig, rerun_path: Path | None = None, *,
+                 rerun_url: str | None = None) -> None:
         self.counters = TopicCounters()
         self.legs: dict[str, LegSeries] = {side: LegSeries() for side in keys.LEG_SIDES}
         self.status: dict[str, StatusReport] = {}
@@ -113,14 +76,27 @@ class Monitor:
         self._last_sim_t = 0.0
         self._lock = threading.Lock()
         self._malformed_log = RateLimitedLog(log)
-        self._rerun = RerunSink(rerun_path) if rerun_path is not None else None
+        self._dashboard: DashboardSink | None = None
+        self._imu_seen: dict[str, int] = {}
+        if rerun_path is not None or rerun_url is not None:
+            # No CAN reader here: a python-can client costs the launcher ~10 % of a
+            # core at the stack's frame rate, so the CAN panels count the commands
+            # the torque service reports (one TorqueMeasured per command frame).
+            self._dashboard = DashboardSink(save=rerun_path, connect_url=None if rerun_path
+                                            else rerun_url, can_from_torque=True,
+                                            decimation={"imu": 1})
         self._session = open_session(zenoh_settings)
         # Samples queue up in Zenoh's own FIFO (no GIL needed) and a drain thread
         # handles them: a busy launcher then never back-pressures the control chain.
-        self._watched = [zenoh.KeyExpr(k) for k in WATCHED_KEYS]
+        watched = WATCHED_KEYS + (DASHBOARD_KEYS if self._dashboard is not None else ())
+        self._watched = [zenoh.KeyExpr(k) for k in watched]
         self._data = [self._session.declare_subscriber(k, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
-                      for k in WATCHED_KEYS]
+                      for k in watched]
+
         self._draining = True
+        # The launcher runs this consumer one real-time level below the process's
+        # Zenoh threads, so a backlog never keeps them from draining the sockets.
+        self.drain_tid: int | None = None
         self._drain_thread = threading.Thread(target=self._drain, name="monitor-drain",
                                               daemon=True)
         self._drain_thread.start()
@@ -156,6 +132,8 @@ class Monitor:
         return any(w.intersects(expr) for w in self._watched)
 
     def _drain(self) -> None:
+        self.drain_tid = threading.get_native_id()
+        quiet_since: float | None = None
         while True:
             handled = 0
             for subscriber in self._data:
@@ -164,18 +142,42 @@ class Monitor:
                     self._on_sample(sample)
                     handled += 1
                     sample = subscriber.try_recv()
-            if not handled:
-                if not self._draining:
+            if handled:
+                quiet_since = None
+                continue
+            if not self._draining:
+                # Stop after 0.3 s of silence, not at the first empty poll: samples
+                # still in flight when the stack stopped belong to the report too.
+                now = time.monotonic()
+                quiet_since = now if quiet_since is None else quiet_since
+                if now - quiet_since > 0.3:
                     return
-                time.sleep(0.002)
+            time.sleep(0.002)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
+        if "/imu/" in key and self._dashboard is not None:
+            # IMU samples are here only for the dashboard: count every one from its
+            # header, decode only the ones the dashboard draws.
+            if len(payload) < HEADER_SIZE:
+                self.counters.count_malformed(key)
+                return
+            self.counters.count_received(key, HEADER.unpack_from(payload)[3])
+            n = self._imu_seen.get(key, 0)
+            self._imu_seen[key] = n + 1
+            if n % IMU_DASHBOARD_DECIMATION == 0:
+                try:
+                    self._dashboard.on_message(decode_any(payload))
+                except DecodeError:
+                    self.counters.count_malformed(key)
+            return
         try:
             if key.startswith("exo/status/"):
                 report = StatusReport.decode(payload)
                 self.status[report.service] = report
+                if self._dashboard is not None:
+                    self._dashboard.on_status(report)
                 return
             message = decode_any(payload)
         except DecodeError as exc:
@@ -183,6 +185,8 @@ class Monitor:
             self._malformed_log.warning("monitor dropped malformed payload on %s: %s", key, exc)
             return
         self.counters.count_received(key, message.seq)
+        if self._dashboard is not None:
+            self._dashboard.on_message(message)
         if isinstance(message, GaitTruth):
             if not self.stream_started.is_set():
                 self.stream_started.set()
@@ -200,11 +204,6 @@ class Monitor:
             leg.truth_phase.append(m.phase_pct if m.walking else np.nan)
             leg.truth_walking.append(m.walking)
             leg.walking_now = m.walking
-        if self._rerun:
-            self._rerun.log_scalar(f"/{m.side}/phase/true", m.sim_time_s,
-                                   m.phase_pct if m.walking else np.nan)
-            self._rerun.log_scalar(f"/{m.side}/knee/angle_deg", m.sim_time_s,
-                                   float(np.degrees(m.knee_angle_rad)))
 
     def _on_phase(self, m: PhaseEstimate) -> None:
         leg = self.legs[m.side]
@@ -212,8 +211,6 @@ class Monitor:
             leg.est_t.append(m.sim_time_s)
             leg.est_phase.append(m.phase_pct)
             leg.est_standing.append(m.state == GaitState.STANDING)
-        if self._rerun:
-            self._rerun.log_scalar(f"/{m.side}/phase/estimate", m.sim_time_s, m.phase_pct)
 
     def _on_torque(self, m: TorqueMeasured) -> None:
         leg = self.legs[m.side]
@@ -223,19 +220,23 @@ class Monitor:
             leg.torque_command.append(m.command_nm)
             leg.torque_walking.append(leg.walking_now)
             leg.torque_assisting.append(m.assist_state == AssistState.ASSIST)
-        if self._rerun:
-            t = self._last_sim_t
-            self._rerun.log_scalar(f"/{m.side}/torque/reference", t, m.ref_nm)
-            self._rerun.log_scalar(f"/{m.side}/torque/measured", t, m.measured_nm)
 
     def log_event(self, text: str) -> None:
-        if self._rerun:
-            self._rerun.log_text("/events", self._last_sim_t, text)
+        if self._dashboard is not None:
+            self._dashboard.log_event(text)
 
     # --- end ----------------------------------------------------------------
     def close(self) -> None:
         self._draining = False
-        self._drain_thread.join(timeout=30)
+        # The report is built from what the monitor drained; on a starved host (and
+        # more so with the dashboard on) it can be tens of seconds behind the stream.
+        started = time.monotonic()
+        self._drain_thread.join(timeout=DRAIN_TIMEOUT_S)
+        if self._drain_thread.is_alive():
+            log.error("monitor still %s behind after %.0f s; the report misses messages",
+                      "draining", DRAIN_TIMEOUT_S)
+        elif time.monotonic() - started > 5:
+            log.warning("monitor needed %.1f s to drain its queue", time.monotonic() - started)
         self._handles.extend(self._data)
         for handle in self._handles:
             try:
@@ -243,8 +244,8 @@ class Monitor:
             except Exception as exc:  # noqa: BLE001 - shutting down anyway
                 log.debug("undeclare failed: %s", exc)
         self._session.close()
-        if self._rerun:
-            self._rerun.close()
+        if self._dashboard is not None:
+            self._dashboard.close()
 
     def arrays(self, side: str) -> dict[str, np.ndarray]:
         leg = self.legs[side]

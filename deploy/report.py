@@ -6,14 +6,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deploy.metrics import (
+from exolink import keys
+from exolink.metrics import (
     circular_rmse_pct,
     json_safe,
     pearson_r,
     stop_detection,
     tracking_error_pct,
 )
-from exolink import keys
 
 if TYPE_CHECKING:
     from deploy.launcher import Stack
@@ -109,6 +109,21 @@ def _messages_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[st
             "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed}
 
 
+def _recording_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """exo up --record: what the recorder wrote, per topic, with its sequence gaps."""
+    if stack.options.record is None:
+        return None
+    recording = dict(stats.get("recorder", {}).get("metrics", {}).get("recording", {}))
+    if not recording:
+        return {"path": str(stack.record_path), "error": "the recorder wrote no statistics"}
+    topics = recording.pop("topics", {})
+    recording["messages_per_topic"] = {key: t["messages"] for key, t in topics.items()}
+    recording["gaps_per_topic"] = {key: t["gaps"] for key, t in topics.items() if t["gaps"]}
+    recording["first_seq_per_topic"] = {key: t["first_seq"] for key, t in topics.items()
+                                        if t["first_seq"] != 1}
+    return recording
+
+
 def build_report(stack: Stack, codes: dict[str, int | None],
                  stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
     torque_stats = stats.get("torque", {})
@@ -147,10 +162,12 @@ def build_report(stack: Stack, codes: dict[str, int | None],
                    "can_bus_cpu_s": stack.can_server.cpu_s if stack.can_server else None,
                    "launcher_scheduling": stack.launcher_scheduling,
                    "torque_loop": torque_metrics.get("loop")},
+        "recording": _recording_section(stack, stats),
         "events": stack.events,
         "aborted": stack.aborted,
         "paths": {"run_dir": str(stack.run_dir),
                   "rerun": str(stack.options.rerun_save) if stack.options.rerun_save else None,
+                  "recording": str(stack.record_path) if stack.record_path else None,
                   "logs": str(stack.run_dir / "logs")},
     }
     return json_safe(report)  # type: ignore[return-value]

@@ -23,6 +23,15 @@ services:
   - name: imu_bridge
     role: IMU source and simulation ground truth; drives the scenario
     realtime: 30
+# exo up --record starts the MCAP recorder (deploy/recording) before every service and
+# stops it after all of them. It subscribes to every topic, so, like the launcher's
+# monitor, it must never stall the chain: the lowest real-time level, below phase, for
+# the threads that drain its sockets. The launcher (its monitor) runs at 19, the
+# monitor's consumer thread at 18 and the recorder's writer at 17: consumers run below
+# every thread that reads a socket, so a backlog queues instead of blocking publishers.
+recorder:
+  role: MCAP recorder of every Zenoh topic and CAN frame
+  realtime: 21
 # realtime: N asks the OS for SCHED_FIFO at priority N, as ros2_control does for
 # its control loop, so the loops are not preempted by bookkeeping. SCHED_FIFO does
 # not time-slice between equal priorities, so each stage gets its own level: the

@@ -89,8 +89,9 @@ class ImuBridgeConfig(StrictModel):
     """The IMU stream (services/imu_bridge; docs/gait.md describes the sources)."""
 
     # Which ImuSource feeds the stream: the synthetic gait model, a CSV recording replayed
-    # through the same IMU synthesis, or a live IMU through services/imu_bridge/live_driver.
-    source: Literal["synthetic", "csv", "live"] = "synthetic"
+    # through the same IMU synthesis, a live IMU through services/imu_bridge/live_driver,
+    # or the IMU topics of an MCAP recording made by `exo record` (mcap_replay.py).
+    source: Literal["synthetic", "csv", "live", "mcap"] = "synthetic"
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
     # Pacing: 1.0 streams in real time, 2.0 twice as fast. as_fast_as_possible skips pacing
     # altogether (offline replays only: subscribers must keep up). A live source is paced
@@ -102,6 +103,8 @@ class ImuBridgeConfig(StrictModel):
     csv_path: str | None = None
     csv_columns: str | dict[str, Any] | None = None
     loop: bool = False
+    # source "mcap": the recording (IMU and truth topics are replayed; loop applies too).
+    mcap_path: str | None = None
     # source "live": a serial device or a file/FIFO with the ASCII line format.
     live_port: str | None = None
     live_baudrate: int = Field(default=115200, gt=0)
@@ -118,8 +121,12 @@ class ImuBridgeConfig(StrictModel):
 
 
 class PhaseConfig(StrictModel):
-    estimator: Literal["oscillator"] = "oscillator"
+    # services/phase/estimators.py REGISTRY; docs/phase.md compares them.
+    estimator: Literal["oscillator", "stride_timer", "lstm", "cnn"] = "oscillator"
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
+    # lstm/cnn: a trained bundle (.npz with its .json model card); None = the committed
+    # weights in services/phase/weights/. Input set, window and rates come from its card.
+    model_path: str | None = None
 
 
 class TorqueConfig(StrictModel):
@@ -142,6 +149,18 @@ class TorqueConfig(StrictModel):
     kp: float = 0.5
     ki: float = 200.0
     kd: float = 0.0
+    # Feed-forward of the actuator's own drag n²·b_m and inertia n²·J_m, driven by the
+    # wearer's knee velocity θ̇_2 − τ̇_a/k_c (services/torque/feed_forward.py). Defaults:
+    # Table 3's motor at n = 9 (b_m 0.01, J_m 8.05e-6) and k_c 172, i.e. the emulator's
+    # actuator; set them from your actuator's file (docs/torque.md), 0 turns them off.
+    velocity_ff_nms_per_rad: float = Field(default=0.81, ge=0, le=10)
+    inertia_ff_kgm2: float = Field(default=0.00065, ge=0, le=0.1)
+    velocity_ff_cutoff_hz: float = Field(default=20.0, gt=0, le=500)
+    coupling_stiffness_nm_per_rad: float = Field(default=172.0, ge=0, le=10000)
+    # Knee range of motion from the encoder (flexion positive, 0 = zeroed extended):
+    # outside it the leg FAULTs (mis-mounted exo, or a joint forced out of its range).
+    knee_min_rad: float = Field(default=-0.35, ge=-1.0, le=0.0)
+    knee_max_rad: float = Field(default=2.1, gt=0.5, le=2.6)
     # Actuator frame = mounting_sign × assistance frame (Eq. 13 profile: extension
     # positive; the emulator and an AK80-9 on a right knee: flexion positive).
     mounting_sign: Literal[1, -1] = -1

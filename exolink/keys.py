@@ -52,3 +52,5 @@ ALL_ALIVE = f"{ROOT}/alive/*"
 ALL_STATUS = f"{ROOT}/status/*"
 ALL_DATA = f"{ROOT}/**"
 OPTIMIZER_DESIGN = f"{ROOT}/optimizer/design"
+# Queryable of the torque service: ?action=enable|disable|reset|status[&side=left|right]
+TORQUE_CONTROL = f"{ROOT}/torque/control"

@@ -329,6 +329,9 @@ class StatusReport:
     seq: int
     stamp_ns: int
     counters: dict[str, Any] = field(default_factory=dict)
+    # Events since the last report, e.g. safety transitions ({t_s, from_state, to_state,
+    # reason, ...}); a report carrying events is sent at once, not at the next period.
+    events: list[dict[str, Any]] = field(default_factory=list)
 
     def encode(self) -> bytes:
         return json.dumps({"schema": STATUS_SCHEMA, "version": STATUS_VERSION,
@@ -347,6 +350,7 @@ class StatusReport:
         try:
             return cls(service=str(tree["service"]), state=str(tree["state"]),
                        seq=int(tree["seq"]), stamp_ns=int(tree["stamp_ns"]),
-                       counters=dict(tree.get("counters", {})))
+                       counters=dict(tree.get("counters", {})),
+                       events=[dict(e) for e in tree.get("events", [])])
         except (KeyError, TypeError, ValueError) as exc:
             raise DecodeError(f"status payload is incomplete: {exc}") from exc

@@ -73,6 +73,7 @@ class NodeRuntime:
         sys.setswitchinterval(self.config.run.gil_switch_interval_s)
         self._session = open_session(self.config.zenoh)
         self._status_pub = self._session.declare_publisher(keys.status(self.service))
+        self._status_lock = threading.Lock()  # the status thread and the control loop
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT):
                 self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
@@ -176,11 +177,18 @@ class NodeRuntime:
 
     _status_seq = 0
 
-    def _publish_status(self) -> None:
-        self._status_seq += 1
+    def publish_event(self, event: dict[str, Any]) -> None:
+        """Publish a status report carrying ``event`` now (safety transitions must be
+        seen when they happen, not up to a status period later)."""
+        self._publish_status([event])
+
+    def _publish_status(self, events: list[dict[str, Any]] | None = None) -> None:
+        with self._status_lock:
+            self._status_seq += 1
+            seq = self._status_seq
         snapshot = self.counters.snapshot()
         report = StatusReport(
-            service=self.service, state=self.state, seq=self._status_seq,
+            service=self.service, state=self.state, seq=seq,
             stamp_ns=time.time_ns(),
             counters={
                 "published": sum(snapshot["published"].values()),
@@ -188,6 +196,7 @@ class NodeRuntime:
                 "malformed": sum(snapshot["malformed"].values()),
                 "gaps": sum(snapshot["gaps"].values()),
             },
+            events=events or [],
         )
         try:
             self._status_pub.put(report.encode())

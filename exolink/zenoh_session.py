@@ -89,13 +89,18 @@ class TypedPublisher(Generic[M]):
         self._publisher = session.declare_publisher(
             key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
 
-    def put(self, message: M, origin_ns: int | None = None) -> int:
-        """Publish with the next sequence number; return that sequence number."""
+    def put(self, message: M, origin_ns: int | None = None,
+            stamp_ns: int | None = None) -> int:
+        """Publish with the next sequence number; return that sequence number.
+
+        ``stamp_ns`` defaults to now; a node may pass the time of the event the message
+        reports (the torque service stamps a TorqueRef with its CAN command's send time).
+        """
         if type(message) is not self.msg_type:
             raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
                             f"not {type(message).__name__}")
         self._seq += 1
-        stamp_ns = time.time_ns()
+        stamp_ns = time.time_ns() if stamp_ns is None else stamp_ns
         self._publisher.put(message.encode_with(
             self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns))
         self._counters.count_published(self.key)

@@ -10,6 +10,7 @@ name       class                                                 what it is
 synthetic  ``sources.SyntheticImuSource``                        the seeded gait model
 csv        ``csv_replay.CsvReplaySource``                        a recorded walk, replayed
 live       ``live_driver.LiveImuSource``                         real IMUs via a driver
+mcap       ``mcap_replay.McapReplaySource``                      an ``exo record`` MCAP
 ========== ==================================================== ===========================
 
 As in python-can's interface table, entries are (module, class) names imported on first
@@ -41,6 +42,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "synthetic": ("services.imu_bridge.sources", "SyntheticImuSource"),
     "csv": ("services.imu_bridge.csv_replay", "CsvReplaySource"),
     "live": ("services.imu_bridge.live_driver", "LiveImuSource"),
+    "mcap": ("services.imu_bridge.mcap_replay", "McapReplaySource"),
 }
 
 

@@ -131,11 +131,8 @@ def torque_chirp_bandwidth(
     duration_s: float = 6.0,
     command_rate_hz: float = 4000.0,
 ) -> BandwidthResult:
-    """−3 dB bandwidth of τ_a/t_ff from a logarithmic chirp sent as MIT frames.
-
-    The gain is the ratio of the chirp's spectra, averaged in 1/12-octave bands and
-    normalised to the bands below 3·f0 (so a clipped amplitude does not shift it).
-    """
+    """−3 dB bandwidth of τ_a/t_ff from a logarithmic chirp sent as MIT frames (open loop:
+    the firmware's current loop only, no torque feedback)."""
     params = params or ActuatorParams.from_table3()
     core = MotorEmulatorCore({"right": 1}, params, sensor_spec=QUIET)
     core.set_human_knee(1, 0.0, 0.0)
@@ -152,7 +149,20 @@ def torque_chirp_bandwidth(
             cc.MitCommand(0.0, 0.0, 0.0, 0.0, float(command[i])), core.ranges))
         measured[i] = motor.tau_a_nm(core.time_s)
         peak = max(peak, abs(motor.firmware.current_ref_a) * params.k_t * params.gear_ratio)
-    freqs = np.fft.rfftfreq(n, 1.0 / command_rate_hz)
+    return bandwidth_from_chirp(command, measured, command_rate_hz, f0_hz, f1_hz, peak)
+
+
+def bandwidth_from_chirp(command: np.ndarray, measured: np.ndarray, rate_hz: float,
+                         f0_hz: float, f1_hz: float, peak_command_nm: float) -> BandwidthResult:
+    """−3 dB point of measured/command for a logarithmic chirp from f0 to f1.
+
+    The gain is the ratio of the spectra, averaged in 1/12-octave bands and normalised to
+    the bands below 3·f0 (so a clipped amplitude does not shift it).
+    """
+    n = command.size
+    amplitude_nm = float(np.max(np.abs(command)))
+    peak = peak_command_nm
+    freqs = np.fft.rfftfreq(n, 1.0 / rate_hz)
     ratio = np.fft.rfft(measured) / np.fft.rfft(command)
     edges = f0_hz * 2.0 ** (np.arange(0, 12 * math.log2(f1_hz / f0_hz) + 1) / 12.0)
     centres, gains = [], []

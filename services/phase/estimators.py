@@ -28,10 +28,16 @@ class LegPhaseEstimator(Protocol):
 
 REGISTRY: dict[str, tuple[str, str]] = {
     "oscillator": ("services.phase.oscillator_estimator", "OscillatorEstimator"),
+    "stride_timer": ("services.phase.stride_timer", "StrideTimerEstimator"),
+    "lstm": ("services.phase.learned_estimator", "LstmEstimator"),
+    "cnn": ("services.phase.learned_estimator", "CnnEstimator"),
 }
+# Estimators that load a trained network and accept ``model_path`` (None: committed weights).
+LEARNED = ("lstm", "cnn")
 
 
-def create_estimator(name: str) -> LegPhaseEstimator:
+def create_estimator(name: str, model_path: str | None = None) -> LegPhaseEstimator:
+    """A fresh estimator; ``model_path`` selects other weights for a learned one."""
     try:
         module_name, class_name = REGISTRY[name]
     except KeyError:
@@ -41,4 +47,8 @@ def create_estimator(name: str) -> LegPhaseEstimator:
     except ImportError as exc:
         raise ConfigError(f"phase estimator {name!r} is not available: {exc}") from exc
     factory = getattr(module, class_name)
+    if name in LEARNED:
+        return factory(model_path)
+    if model_path is not None:
+        raise ConfigError(f"phase estimator {name!r} takes no model_path")
     return factory()

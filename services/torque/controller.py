@@ -16,6 +16,7 @@ from exolink.can_codec import MitError, MitReply
 from exolink.errors import ConfigError
 from exolink.messages import AssistState, GaitState, PhaseEstimate
 from services.torque.command_limits import CommandLimiter
+from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
 from services.torque.knee_moment_profile import reference_torque
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine
@@ -46,9 +47,22 @@ class ControllerParams:
     calibration_timeout_s: float = 10.0
     max_feedback_dt_s: float = 0.005
     enter_retry_s: float = 0.020
+    # The knee's range of motion from the encoder (flexion positive, 0 where the leg was
+    # zeroed, extended): outside it the exo is mis-mounted or the wearer is hurt — FAULT.
+    knee_min_rad: float = -0.35
+    knee_max_rad: float = 2.1
     kp: float = 0.5
     ki: float = 200.0
     kd: float = 0.0
+    # Drag the actuator adds at its output, n²·b_m (N·m per rad/s of knee velocity), fed
+    # forward from the wearer's knee velocity; 0 turns it off (services/torque/feed_forward).
+    velocity_ff_nms_per_rad: float = 0.0
+    # Reflected rotor inertia n²·J_m (kg·m²), fed forward from the encoder velocity's
+    # finite difference; small next to the drag, so 0 by default.
+    inertia_ff_kgm2: float = 0.0
+    velocity_ff_cutoff_hz: float = 20.0
+    # k_c, to take the coupling's deflection rate out of the encoder velocity.
+    coupling_stiffness_nm_per_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
@@ -57,6 +71,10 @@ class ControllerParams:
                      "enter_retry_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be positive")
+        if self.velocity_ff_nms_per_rad < 0 or self.inertia_ff_kgm2 < 0:
+            raise ConfigError("feed-forward gains must be >= 0")
+        if not self.knee_min_rad < self.knee_max_rad:
+            raise ConfigError("knee_min_rad must be below knee_max_rad")
         if self.reply_fault_timeout_s < self.reply_timeout_s:
             raise ConfigError("reply_fault_timeout_s must be at least reply_timeout_s")
 
@@ -71,6 +89,10 @@ class LegInputs:
     sensor_received_s: float | None = None
     reply: MitReply | None = None
     reply_received_s: float | None = None
+    # The encoder's output velocity (rad/s) in the assistance frame, from the same reply.
+    output_velocity_rad_s: float | None = None
+    # The encoder's output angle as knee flexion (rad), from the same reply.
+    knee_flexion_rad: float | None = None
     # False as soon as the phase service's liveliness token disappears: a dead
     # estimator is detected in milliseconds, long before its data times out.
     phase_source_alive: bool = True
@@ -108,22 +130,46 @@ class LegController:
         self._zero_sent = False
         self._disable_requested = False
         self._exit_sent = False
+        self.feed_forward = KneeMotionFeedForward(FeedForwardParams(
+            params.velocity_ff_nms_per_rad, params.inertia_ff_kgm2,
+            params.coupling_stiffness_nm_per_rad, params.velocity_ff_cutoff_hz))
 
     @property
     def state(self) -> AssistState:
         return self.safety.state
 
     # --- commands from the node -------------------------------------------
-    def enable(self, now_s: float) -> None:
+    def enable(self, now_s: float, *, set_zero: bool = True) -> None:
+        """Enter motor mode; ``set_zero`` makes the current angle the encoder's zero (at
+        start-up, leg extended). A re-enable keeps the first zero: the wearer's knee may
+        be bent now, and the range limit is measured from that zero."""
         self.safety.transition(now_s, S.CALIBRATING, "enable requested")
         self._calibration_started_s = now_s
-        self._zero_sent = False
+        self._zero_sent = not set_zero
         self._disable_requested = False
         self._exit_sent = False
 
     def request_disable(self) -> None:
-        """Fade assistance out, then leave motor mode (used on shutdown)."""
+        """Fade assistance out, then leave motor mode (shutdown, or a user's disable)."""
         self._disable_requested = True
+
+    def request_enable(self, now_s: float) -> str:
+        """A user's enable: from DISABLED only (re-calibrates); a FAULT must be reset
+        first, so that nobody re-enables a fault without seeing it."""
+        if self.state == S.DISABLED:
+            self.enable(now_s, set_zero=False)
+            return "enabling"
+        if self.state == S.FAULT:
+            return "refused: in FAULT (reset it first)"
+        self._disable_requested = False
+        return f"already {self.state.name}"
+
+    def reset_fault(self, now_s: float, reason: str = "fault reset by user") -> str:
+        if self.state != S.FAULT:
+            return f"not in FAULT ({self.state.name})"
+        self.safety.transition(now_s, S.DISABLED, reason)
+        self._exit_sent = True
+        return "reset to DISABLED"
 
     @property
     def finished(self) -> bool:
@@ -175,6 +221,35 @@ class LegController:
 
         self._update_fade(dt_s, phase)
         ref = reference_torque(phase.phase_pct, self.params.peak_assist_nm) * self.assist_scale
+        limited_nm = self._track(dt_s, ref, inputs, self.assist_scale)
+        if self._disable_requested and self.assist_scale <= 0.0:
+            self.safety.transition(now_s, S.DISABLED, "disable requested")
+        return LegOutput(
+            BusAction.COMMAND,
+            limited_nm,
+            ref,
+            self.assist_scale,
+            self.safety.state,
+            phase.phase_pct,
+        )
+
+    def track_reference(self, now_s: float, dt_s: float, ref_nm: float,
+                        inputs: LegInputs) -> LegOutput:
+        """Bench mode: follow ``ref_nm`` directly instead of Eq. 13 — the same feedback,
+        feed-forward and limits, and the same driver supervision, but no phase (used to
+        measure the closed-loop bandwidth with the output locked)."""
+        state = self.safety.state
+        if state in (S.DISABLED, S.FAULT):
+            return self._leave_motor_mode(now_s)
+        if state == S.CALIBRATING:
+            return self._calibrate(now_s, inputs)
+        if not self._check_driver(now_s, inputs):
+            return LegOutput(BusAction.COMMAND, 0.0, 0.0, 0.0, self.safety.state, math.nan)
+        return LegOutput(BusAction.COMMAND, self._track(dt_s, ref_nm, inputs, 1.0), ref_nm, 1.0,
+                         self.safety.state, math.nan)
+
+    def _track(self, dt_s: float, ref: float, inputs: LegInputs, scale: float) -> float:
+        """Reference + PID on the torque sensor + feed-forward, through the limiter."""
         measured = inputs.sensor_torque_nm if inputs.sensor_torque_nm is not None else 0.0
         if inputs.sensor_received_s != self._last_feedback_s:
             # The PID runs once per new torque-sensor reading, over the time since the
@@ -186,23 +261,27 @@ class LegController:
             self._last_feedback_s = inputs.sensor_received_s
             self._correction = self.pid.update(max(feedback_dt, 1e-6), ref, measured) \
                 if feedback_dt > 0 else self._correction
-        requested = ref + self._correction
-        limited = self.limiter.apply(dt_s, requested)
-        if self._disable_requested and self.assist_scale <= 0.0:
-            self.safety.transition(now_s, S.DISABLED, "disable requested")
-        return LegOutput(
-            BusAction.COMMAND,
-            limited.torque_nm,
-            ref,
-            self.assist_scale,
-            self.safety.state,
-            phase.phase_pct,
-        )
+        requested = ref + self._correction + self._feed_forward(inputs) * scale
+        return self.limiter.apply(dt_s, requested).torque_nm
 
     # --- helpers ------------------------------------------------------------
     def _reset_feedback(self) -> None:
         self.pid.reset()
         self._correction = 0.0
+
+
+    def _feed_forward(self, inputs: LegInputs) -> float:
+        """Scaled by the fade by the caller, so a faded leg commands exactly zero."""
+        if not self.feed_forward.params.enabled:
+            return 0.0
+        if inputs.sensor_received_s is not None and inputs.sensor_torque_nm is not None:
+            self.feed_forward.observe_torque(inputs.sensor_received_s, inputs.sensor_torque_nm)
+        velocity = inputs.output_velocity_rad_s
+        if (inputs.reply_received_s is not None and velocity is not None
+                and math.isfinite(velocity)):
+            self.feed_forward.observe_velocity(inputs.reply_received_s, velocity)
+        return self.feed_forward.torque_nm()
+
     def _update_fade(self, dt_s: float, phase: PhaseEstimate) -> None:
         assisting = (
             phase.state == GaitState.WALKING
@@ -220,8 +299,12 @@ class LegController:
         """FAULT on driver errors or lasting silence; return whether the data is fresh."""
         reply_age = _age(now_s, inputs.reply_received_s)
         sensor_age = _age(now_s, inputs.sensor_received_s)
+        knee = inputs.knee_flexion_rad
         if inputs.reply is not None and inputs.reply.error != MitError.NONE:
             self.safety.fault(now_s, f"driver error {MitError(inputs.reply.error).name}")
+        elif knee is not None and not self.params.knee_min_rad <= knee <= self.params.knee_max_rad:
+            self.safety.fault(now_s, f"knee angle {knee:.2f} rad outside "
+                                     f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]")
         elif reply_age > self.params.reply_fault_timeout_s:
             self.safety.fault(now_s, "CAN replies stale")
         elif sensor_age > self.params.reply_fault_timeout_s:
@@ -234,10 +317,16 @@ class LegController:
     def _calibrate(self, now_s: float, inputs: LegInputs) -> LegOutput:
         started = self._calibration_started_s if self._calibration_started_s is not None else now_s
         answered = inputs.reply_received_s is not None and inputs.reply_received_s >= started
-        if not answered:
+        # The torque sensor is a separate node whose first frame may trail the driver's
+        # reply: leaving calibration before it is heard would fault on "sensor stale".
+        sensed = inputs.sensor_received_s is not None and inputs.sensor_received_s >= started
+        if not (answered and (sensed or not self._zero_sent)):
             if now_s - started > self.params.calibration_timeout_s:
-                self.safety.fault(now_s, "no reply to enter-motor-mode")
+                self.safety.fault(now_s, "no reply to enter-motor-mode" if not answered
+                                  else "no torque-sensor reading")
                 return self._leave_motor_mode(now_s)
+            if answered:
+                return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
             if now_s - self._last_enter_s < self.params.enter_retry_s:
                 return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)
             self._last_enter_s = now_s

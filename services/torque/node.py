@@ -36,6 +36,7 @@ from exolink.firmware import ranges_for_firmware
 from exolink.messages import AssistState, PhaseEstimate, TorqueMeasured, TorqueRef
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import RateLimitedLog
+from services.torque import user_control
 from services.torque.controller import (
     BusAction,
     ControllerParams,
@@ -148,6 +149,12 @@ def controller_params(config: ExoConfig) -> ControllerParams:
         kp=t.kp,
         ki=t.ki,
         kd=t.kd,
+        velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad,
+        inertia_ff_kgm2=t.inertia_ff_kgm2,
+        velocity_ff_cutoff_hz=t.velocity_ff_cutoff_hz,
+        coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
+        knee_min_rad=t.knee_min_rad,
+        knee_max_rad=t.knee_max_rad,
     )
 
 
@@ -168,6 +175,9 @@ def main(config: ExoConfig) -> int:
             side: rt.publisher(keys.torque_measured(side), TorqueMeasured) for side in sides
         }
         phase_alive = PeerLiveliness(rt, "phase")
+        # Polled by the loop (no callback): user commands run on the control thread.
+        control_queries = rt.declare(rt.session.declare_queryable(keys.TORQUE_CONTROL))
+        control_answered = 0
         reader_stop = threading.Event()
         reader = BusReader(bus, ranges, links, reader_stop)
         reader.start()
@@ -182,6 +192,7 @@ def main(config: ExoConfig) -> int:
         def on_transition(event: SafetyEvent) -> None:
             safety_events.append(asdict(event))
             log.info("safety: %s", safety_events[-1])
+            rt.publish_event({"kind": "safety", **safety_events[-1]})
 
         for controller in controllers.values():
             controller.safety.on_transition = on_transition
@@ -193,6 +204,17 @@ def main(config: ExoConfig) -> int:
             now = loop.next_tick()
             dt = now - last
             last = now
+            query = control_queries.try_recv()
+            while query is not None:
+                control_answered += 1
+                ok, payload = user_control.handle(str(query.parameters), controllers, now)
+                log.info("control %s → %s", query.parameters, payload.decode())
+                if ok:
+                    query.reply(query.key_expr, payload)
+                else:
+                    query.reply_err(payload)
+                query.drop()
+                query = control_queries.try_recv()
             if rt.stop_event.is_set() and shutdown_deadline is None:
                 for controller in controllers.values():
                     controller.request_disable()
@@ -215,6 +237,8 @@ def main(config: ExoConfig) -> int:
                     sensor_received_s=sensor[1] if sensor else None,
                     reply=reply[0] if reply else None,
                     reply_received_s=reply[1] if reply else None,
+                    output_velocity_rad_s=sign * reply[0].velocity if reply else None,
+                    knee_flexion_rad=-sign * reply[0].position if reply else None,
                     phase_source_alive=phase_alive.alive,
                 )
                 out = controller.step(now, dt, inputs)
@@ -258,6 +282,9 @@ def main(config: ExoConfig) -> int:
                         sim_time_s=sim_time,
                     ),
                     origin_ns=phase_msg.origin_ns if phase_msg is not None else None,
+                    # The stamp is the CAN send time, so a recording's IMU→CAN latency
+                    # (exo trace) is exactly the one this node measures.
+                    stamp_ns=send_ns,
                 )
                 meas_pubs[side].put(
                     TorqueMeasured(
@@ -290,6 +317,7 @@ def main(config: ExoConfig) -> int:
         reader.join(timeout=1.0)
         _record_metrics(rt, links, reader, loop, safety_events, config)
         rt.metrics["phase_service_lost"] = phase_alive.lost
+        rt.metrics["control_queries"] = control_answered
     return 0
 
 

@@ -88,6 +88,11 @@ def test_status_round_trip_and_rejection():
     report = StatusReport(service="phase", state="running", seq=2, stamp_ns=5,
                           counters={"published": 3})
     assert StatusReport.decode(report.encode()) == report
+    event = {"kind": "safety", "side": "right", "from_state": "ASSIST", "to_state": "FAULT",
+             "reason": "CAN replies stale", "t_s": 12.5}
+    with_event = StatusReport(service="torque", state="FAULT", seq=3, stamp_ns=6,
+                              events=[event])
+    assert StatusReport.decode(with_event.encode()).events == [event]
     for bad in (b"not json", b"{}", b'{"schema": "exo.status", "version": 9}'):
         with pytest.raises(DecodeError):
             StatusReport.decode(bad)

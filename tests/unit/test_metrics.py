@@ -2,7 +2,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from deploy.metrics import circular_rmse_pct, onsets, pearson_r, stop_detection, tracking_error_pct
+from exolink.metrics import circular_rmse_pct, onsets, pearson_r, stop_detection, tracking_error_pct
 
 
 def test_pearson_perfect_and_wrap_penalty():

@@ -1,0 +1,65 @@
+"""Re-running the phase estimator offline against a recording's IMU samples.
+
+The samples go through the phase service's own :class:`~services.phase.node.LegPipeline`
+(the code the live node runs), with a collecting publisher in place of Zenoh. With
+the same estimator and config, the estimates must equal the recorded ones bit for
+bit: :func:`phase_signature` is every body byte of a PhaseEstimate (state, phase,
+confidence, sample time, IMU sequence number); only the header's send stamps differ
+between runs.
+
+Samples are fed per leg in the order the recorder received them, which for a
+single-key estimator (the oscillator reads the thigh IMU only) is the order the
+live node saw them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from deploy.recording.reading import iter_messages
+from exolink import keys
+from exolink.config import ExoConfig
+from exolink.messages import HEADER_SIZE, ImuSample, PhaseEstimate
+
+
+def phase_signature(message: PhaseEstimate) -> bytes:
+    """The body bytes of an estimate: what must match bit for bit."""
+    return message.encode_with(0, 0, 0)[HEADER_SIZE:]
+
+
+class CollectingPublisher:
+    """Stands where the node's TypedPublisher stands; keeps what would be published."""
+
+    def __init__(self) -> None:
+        self.messages: list[PhaseEstimate] = []
+
+    def put(self, message: PhaseEstimate, origin_ns: int | None = None) -> int:
+        self.messages.append(message)
+        return len(self.messages)
+
+
+def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]:
+    """{(side, imu_seq): phase_signature} from re-running the estimator on ``path``."""
+    from services.phase.estimators import create_estimator
+    from services.phase.node import LegPipeline
+
+    pipelines: dict[str, Any] = {}
+    publishers: dict[str, CollectingPublisher] = {}
+    routes: dict[str, Any] = {}
+    for side in config.phase.sides:
+        model_path = getattr(config.phase, "model_path", None)
+        estimator = (create_estimator(config.phase.estimator, model_path) if model_path
+                     else create_estimator(config.phase.estimator))
+        publishers[side] = CollectingPublisher()
+        pipelines[side] = LegPipeline(side, estimator, publishers[side])  # type: ignore[arg-type]
+        for segment in estimator.required_segments:
+            routes[keys.imu(side, segment)] = pipelines[side]
+    for msg in iter_messages(path, tolerant=True):
+        pipeline = routes.get(msg.topic)
+        if pipeline is not None:
+            sample = msg.message()
+            assert isinstance(sample, ImuSample)
+            pipeline.on_imu(sample)
+    return {(m.side, m.imu_seq): phase_signature(m)
+            for pub in publishers.values() for m in pub.messages}

@@ -1,0 +1,68 @@
+"""Soak benchmark: a long full-stack ``exo up --record`` run, then the recording checked.
+
+    python -m deploy.recording.soak_bench --duration 600 --out runs/soak
+
+runs ``walk-1.0`` (IMU 5 × 500 Hz, torque 1 kHz, CAN command/reply/sensor frames)
+for ``--duration`` seconds with the recorder, and writes ``soak.json``: the
+recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
+lagged), ``exo check``'s validation of the file, and the host-timing section of
+the report (a shared VM's CPU steal shows there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from deploy.recording.trace import trace
+from deploy.recording.validate import validate
+
+
+def run(duration_s: float, out: Path, scenario: str = "walk-1.0") -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    mcap = out / "soak.mcap"
+    report_path = out / "report.json"
+    started = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--duration",
+         str(duration_s), "--record", str(mcap), "--report", str(report_path), "--run-dir",
+         str(out / "run"), "--set", "can.channel=ws://127.0.0.1:0/"],
+        capture_output=True, text=True, check=False, timeout=duration_s + 600)
+    wall = time.monotonic() - started
+    report = json.loads(report_path.read_text())
+    check = validate(mcap)
+    hops = trace(mcap)["hops_ms"]
+    recording = report.get("recording") or {}
+    result = {
+        "duration_s": duration_s, "scenario": scenario, "exo_up_exit_code": proc.returncode,
+        "wall_s": wall, "aborted": report.get("aborted"),
+        "recording": {k: v for k, v in recording.items() if k != "messages_per_topic"},
+        "messages_per_topic": recording.get("messages_per_topic"),
+        "check": {k: v for k, v in check.items() if k != "topics"},
+        "recorder_lag_ms": hops["imu_publish_to_recorder"],
+        "latency_ms": report.get("latency_ms"), "timing": report.get("timing"),
+        "services_cpu_s": {name: s.get("cpu_s") for name, s in report["services"].items()},
+        "messages_dropped": report["messages"]["dropped"],
+    }
+    (out / "soak.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=600.0)
+    parser.add_argument("--out", type=Path, default=Path("runs/soak"))
+    parser.add_argument("--scenario", default="walk-1.0")
+    args = parser.parse_args()
+    result = run(args.duration, args.out, args.scenario)
+    print(json.dumps({k: result[k] for k in ("exo_up_exit_code", "recording", "check",
+                                            "messages_dropped")}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

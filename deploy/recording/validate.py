@@ -1,0 +1,64 @@
+"""The reader's own validation of a recording (``exo check``).
+
+Checks what a consumer relies on: magic, every record and chunk CRC, a summary with
+statistics and a chunk index that agree with the data, non-decreasing log times,
+and per-topic sequence numbers without gaps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+
+from deploy.recording.core import SequenceBook
+from deploy.recording.reading import TRUNCATION_ERRORS, ReadState, iter_messages
+from deploy.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
+
+
+def validate(path: Path) -> dict[str, Any]:
+    problems: list[str] = []
+    state = ReadState()
+    book = SequenceBook()
+    messages = can_frames = backwards = 0
+    last_log = 0
+    try:
+        for msg in iter_messages(path, state=state):
+            messages += 1
+            if msg.log_time_ns < last_log:
+                backwards += 1
+            last_log = msg.log_time_ns
+            if msg.schema == CAN_FRAME_SCHEMA_NAME:
+                can_frames += 1
+            elif msg.schema != RAW_SCHEMA_NAME:
+                book.observe(msg.topic, classify_payload(msg.topic, msg.data)[1])
+    except TRUNCATION_ERRORS as exc:
+        problems.append(f"unreadable after {messages} messages: {type(exc).__name__}: {exc}")
+    except OSError as exc:
+        problems.append(f"cannot read: {exc}")
+    if backwards:
+        problems.append(f"{backwards} messages with a log time earlier than the previous one")
+    if not state.complete and not problems:
+        problems.append("no footer: the recording was not finished (try exo recover)")
+    summary = None
+    if not problems:
+        with path.open("rb") as stream:
+            try:
+                summary = make_reader(stream).get_summary()
+            except TRUNCATION_ERRORS as exc:
+                problems.append(f"summary unreadable: {exc}")
+        if summary is None or summary.statistics is None:
+            problems.append("no summary statistics")
+        elif summary.statistics.message_count != messages:
+            problems.append(f"summary counts {summary.statistics.message_count} messages, "
+                            f"the data section {messages}")
+        elif not summary.chunk_indexes:
+            problems.append("no chunk index")
+    gaps = book.total_gaps
+    if gaps:
+        problems.append(f"{gaps} messages missing (sequence gaps)")
+    return {"path": str(path), "ok": not problems, "problems": problems, "messages": messages,
+            "can_frames": can_frames, "sequence_gaps": gaps,
+            "chunks": len(summary.chunk_indexes) if summary is not None else None,
+            "topics": book.as_dict()}

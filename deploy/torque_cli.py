@@ -1,0 +1,106 @@
+"""``exo torque``: enable, disable, reset a fault, or ask the state of a running torque
+service, over its Zenoh queryable ``exo/torque/control``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import zenoh
+from rich.console import Console
+
+from exolink import keys
+from exolink.config import ZenohConfig, load_config
+from exolink.errors import ConfigError
+from exolink.zenoh_session import open_session
+
+torque_app = typer.Typer(no_args_is_help=True, help="Command a running torque service.")
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)
+
+
+def _endpoint(connect: str | None, run_dir: Path | None) -> str:
+    if connect:
+        return connect
+    if run_dir is None:
+        raise ConfigError("give --connect tcp/127.0.0.1:PORT or --run-dir of a running exo up")
+    config_path = run_dir / "config-torque.json"
+    if not config_path.exists():
+        raise ConfigError(f"{config_path} not found: is {run_dir} the run dir of an exo up?")
+    listen = load_config(config_path).zenoh.listen
+    if not listen:
+        raise ConfigError(f"the torque service in {config_path} listens on no endpoint")
+    return listen[0]
+
+
+def _query(action: str, side: str, connect: str | None, run_dir: Path | None) -> None:
+    try:
+        endpoint = _endpoint(connect, run_dir)
+        session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+    except ConfigError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from exc
+    except zenoh.ZError as exc:
+        err_console.print(f"[bold red]error:[/] cannot reach {endpoint}: {exc}")
+        raise typer.Exit(1) from exc
+    try:
+        # A fresh session learns the service's queryable a moment after it connects; a
+        # query sent before then matches nothing and is retried (it was never delivered).
+        deadline = time.monotonic() + 3.0
+        replies: list[zenoh.Reply] = []
+        while not replies and time.monotonic() < deadline:
+            replies = list(session.get(f"{keys.TORQUE_CONTROL}?action={action}&side={side}",
+                                       timeout=1.0))
+            if not replies:
+                time.sleep(0.05)
+    finally:
+        session.close()
+    if not replies:
+        err_console.print(f"[bold red]error:[/] no torque service answered on {endpoint}")
+        raise typer.Exit(1)
+    for reply in replies:
+        if reply.ok is not None:
+            answer = json.loads(bytes(reply.ok.payload))
+            for leg, state in answer["sides"].items():
+                console.print(f"{leg}: {state['state']} — {state['result']}")
+        else:
+            err_console.print(f"[bold red]refused:[/] {bytes(reply.err.payload).decode()}")
+            raise typer.Exit(1)
+
+
+ConnectOption = Annotated[str | None, typer.Option(
+    help="Zenoh endpoint of the torque service, e.g. tcp/127.0.0.1:7447.")]
+RunDirOption = Annotated[Path | None, typer.Option(
+    help="Run dir of an exo up (its config-torque.json gives the endpoint).")]
+SideOption = Annotated[str, typer.Option(help="left, right or all.")]
+
+
+@torque_app.command()
+def enable(side: SideOption = "all", connect: ConnectOption = None,
+           run_dir: RunDirOption = None) -> None:
+    """Enter motor mode again after a disable (a FAULT needs `reset` first)."""
+    _query("enable", side, connect, run_dir)
+
+
+@torque_app.command()
+def disable(side: SideOption = "all", connect: ConnectOption = None,
+            run_dir: RunDirOption = None) -> None:
+    """Fade assistance out and leave motor mode."""
+    _query("disable", side, connect, run_dir)
+
+
+@torque_app.command()
+def reset(side: SideOption = "all", connect: ConnectOption = None,
+          run_dir: RunDirOption = None) -> None:
+    """Clear a latched FAULT (to DISABLED; then `enable`)."""
+    _query("reset", side, connect, run_dir)
+
+
+@torque_app.command()
+def status(side: SideOption = "all", connect: ConnectOption = None,
+           run_dir: RunDirOption = None) -> None:
+    """Each leg's safety state."""
+    _query("status", side, connect, run_dir)

@@ -1,0 +1,176 @@
+"""Offline evaluation of leg estimators through their live ``update()`` path.
+
+Every estimator is fed exactly what the phase node would feed it (one segment per call,
+thigh then shank, 500 Hz), and scored with the report's metric functions
+(``exolink.metrics``: Pearson r of wrapped phase, circular RMSE, stop-detection latency;
+CONTRACTS.md). Nothing is unwrapped, shifted or dropped: every sample where the true
+phase is defined counts.
+
+Cases: steady walking at each built-in speed, ``abrupt-stop`` and ``cp-crouch`` on held-out
+seeds (training uses scenario seeds from 10 000 on), and the real recordings in
+``gait-real`` (never used in training), replayed through ``csv_replay`` (IMU signals
+derived from the recorded thigh and shank pitch).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exolink.metrics import circular_rmse_pct, pearson_r, stop_detection
+from exolink.scenario import load_scenario
+from services.imu_bridge.datasets import generate_arrays, load_dataset
+from services.phase.estimators import LegPhaseEstimator
+
+SIDES = ("left", "right")
+STEADY = ("walk-0.5", "walk-1.0", "walk-1.5", "walk-2.0")
+SYNTHETIC_CASES = (*STEADY, "abrupt-stop", "cp-crouch")
+EVAL_SEEDS = (101, 102, 103)
+REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "gait-real"
+
+EstimatorFactory = Callable[[], LegPhaseEstimator]
+
+
+@dataclass
+class LegTrace:
+    """One leg of one run: truth per input sample and estimates per emitted sample."""
+
+    t_s: np.ndarray
+    true_phase: np.ndarray  # NaN while standing / undefined
+    true_standing: np.ndarray
+    est_t_s: np.ndarray
+    est_phase: np.ndarray
+    est_standing: np.ndarray
+    est_confidence: np.ndarray
+
+    def matched(self) -> tuple[np.ndarray, np.ndarray]:
+        """(estimate, truth) at the estimate times (they are input sample times)."""
+        idx = np.searchsorted(self.t_s, self.est_t_s - 1e-9)
+        idx = np.clip(idx, 0, len(self.t_s) - 1)
+        return self.est_phase, self.true_phase[idx]
+
+
+def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side: str
+            ) -> LegTrace:
+    t = np.asarray(arrays["t_s"], dtype=np.float64)
+    feeds = [(seg, np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
+              np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist())
+             for seg in ("thigh", "shank") if seg in estimator.required_segments]
+    est_t, est_phase, est_stand, est_conf = [], [], [], []
+    update = estimator.update
+    for i, ti in enumerate(t.tolist()):
+        for seg, gyro, accel in feeds:
+            out = update(ti, seg, gyro[i], accel[i])
+            if out is not None:
+                est_t.append(ti)
+                est_phase.append(out.phase_pct)
+                est_stand.append(out.standing)
+                est_conf.append(out.confidence)
+    walking = np.asarray(arrays[f"{side}_walking"], dtype=bool)
+    phase = np.where(walking, np.asarray(arrays[f"{side}_phase_pct"], dtype=np.float64), np.nan)
+    return LegTrace(t, phase, ~walking, np.array(est_t), np.array(est_phase),
+                    np.array(est_stand, dtype=bool), np.array(est_conf))
+
+
+def score(traces: Iterable[LegTrace]) -> dict[str, Any]:
+    """Pooled metrics over legs and runs (as the live report pools both legs)."""
+    est, tru, lats, false_rates = [], [], [], []
+    for tr in traces:
+        e, t = tr.matched()
+        est.append(e)
+        tru.append(t)
+        lat, false_rate = stop_detection(tr.t_s, tr.true_standing, tr.est_t_s, tr.est_standing)
+        lats.extend(lat)
+        if false_rate is not None:
+            false_rates.append(false_rate)
+    e_all, t_all = np.concatenate(est), np.concatenate(tru)
+    detected = [v for v in lats if v is not None]
+    return {
+        "pearson_r": pearson_r(e_all, t_all),
+        "rmse_pct": circular_rmse_pct(e_all, t_all),
+        "stop_detect_latency_ms": float(np.mean(detected)) if detected else None,
+        "stop_detect_latency_max_ms": float(np.max(detected)) if detected else None,
+        "stops": len(lats),
+        "stops_missed": sum(1 for v in lats if v is None),
+        "false_stops_per_min": float(np.mean(false_rates)) if false_rates else None,
+        "samples": int(np.isfinite(t_all).sum()),
+    }
+
+
+def synthetic_arrays(scenario: str, seed: int) -> dict[str, np.ndarray]:
+    sc = load_scenario(scenario)
+    return generate_arrays(sc, seed)
+
+
+def real_arrays(path: Path, seed: int = 0) -> dict[str, np.ndarray]:
+    from services.imu_bridge.csv_replay import CsvReplaySource
+
+    return CsvReplaySource(path, rate_hz=500.0, seed=seed).arrays()
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    runs: tuple[Callable[[], dict[str, np.ndarray]], ...]
+    real: bool = False
+
+
+def synthetic_case(scenario: str, seeds: Iterable[int]) -> Case:
+    return Case(scenario, tuple((lambda s=s: synthetic_arrays(scenario, s)) for s in seeds))
+
+
+def real_cases(directory: Path) -> list[Case]:
+    files = sorted(directory.glob("*.csv"))
+    return [Case(f"gait-real/{f.stem}", ((lambda f=f: real_arrays(f)),), real=True)
+            for f in files]
+
+
+def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DIR
+                    ) -> list[Case]:
+    """``synthetic-all``, ``synthetic-<scenario>``, ``real``, ``all``, or a path (a
+    gait-real style CSV, a directory of them, or an ``exo gait generate`` .npz)."""
+    seeds = tuple(seeds)
+    if dataset in ("all", "synthetic-all"):
+        cases = [synthetic_case(s, seeds) for s in SYNTHETIC_CASES]
+        if dataset == "all" and real_dir.is_dir():
+            cases += real_cases(real_dir)
+        return cases
+    if dataset.startswith("synthetic-"):
+        return [synthetic_case(dataset.removeprefix("synthetic-"), seeds)]
+    if dataset == "real":
+        return real_cases(real_dir)
+    path = Path(dataset)
+    if path.is_dir():
+        return real_cases(path)
+    if path.suffix == ".npz":
+        return [Case(path.stem, ((lambda: load_dataset(path)),))]
+    return [Case(path.stem, ((lambda: real_arrays(path)),), real=True)]
+
+
+def evaluate(cases: list[Case], estimators: Mapping[str, EstimatorFactory],
+             on_case: Callable[[str, str, dict[str, Any]], None] | None = None
+             ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, list[LegTrace]]]]:
+    """Scores per case and estimator, plus the traces (for plots)."""
+    results: dict[str, dict[str, Any]] = {}
+    traces: dict[str, dict[str, list[LegTrace]]] = {}
+    for case in cases:
+        runs = [make() for make in case.runs]
+        results[case.name] = {}
+        traces[case.name] = {}
+        for name, factory in estimators.items():
+            legs = [run_leg(factory(), arrays, side) for arrays in runs for side in SIDES]
+            traces[case.name][name] = legs
+            results[case.name][name] = score(legs)
+            if on_case is not None:
+                on_case(case.name, name, results[case.name][name])
+    return results, traces
+
+
+def pooled(traces: dict[str, dict[str, list[LegTrace]]], names: Iterable[str],
+           estimator: str) -> dict[str, Any] | None:
+    legs = [tr for n in names if n in traces for tr in traces[n].get(estimator, [])]
+    return score(legs) if legs else None

@@ -1,0 +1,167 @@
+"""The LSTM / CNN as a live leg estimator (pure: time comes in with each sample).
+
+1. **Frames.** Thigh and shank arrive as separate messages with equal timestamps; a
+   :class:`FrameAssembler` emits one frame when every required segment of one instant is
+   in. A segment missing at an instant (dropout) drops that frame; a non-finite reading
+   gives the held phase with confidence 0.
+2. **Features and network** run every ``decimation`` frames (100 Hz at 500 Hz IMUs): one
+   streaming LSTM step with carried state, or one CNN pass over its window.
+3. **Per sample** the phase is the last network phase advanced at the current phase rate
+   (an average of the network's own phase increments), so every input sample gets an
+   estimate and the heel-strike wrap lands between network steps, where it belongs.
+4. **Stop state** is the standing head (probability > 0.5); while standing the last walking
+   phase is held and confidence is 0, so the torque service fades assistance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from services.phase.features import StreamingFeatures
+from services.phase.model_bundle import ModelBundle, default_path, load_bundle
+from services.phase.numpy_models import decode_head
+from services.phase.oscillator import PhaseOutput
+
+# Bounds on the phase rate used between network steps: 0.2–4 s strides.
+_MIN_RATE_PCT_S = 25.0
+_MAX_RATE_PCT_S = 500.0
+_RATE_SMOOTHING = 0.2
+_STAND_ENTER = 0.5
+_STAND_LEAVE = 0.5
+
+
+class FrameAssembler:
+    """Collects one reading per segment at one timestamp.
+
+    The segments are separate subscriptions (own threads), so the thigh of t+k may arrive
+    before the shank of t. Up to ``max_pending`` instants (0.5 s at 500 Hz) wait for their
+    other segments; an instant still incomplete when it falls out of that window, or older
+    than the last frame emitted, is dropped (counted in ``dropped``), so frames always come
+    out in time order.
+    """
+
+    def __init__(self, segments: Sequence[str], max_pending: int = 250) -> None:
+        self.segments = tuple(segments)
+        self._max_pending = max_pending
+        self._pending: dict[int, dict[str, tuple[Sequence[float], Sequence[float]]]] = {}
+        self._last_emitted: int | None = None
+        self.dropped = 0
+
+    def add(self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+            ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
+        if segment not in self.segments:
+            return None
+        key = round(t_s * 1e6)  # equal timestamps, whatever the float formatting
+        if self._last_emitted is not None and key <= self._last_emitted:
+            self.dropped += 1
+            return None
+        parts = self._pending.setdefault(key, {})
+        parts[segment] = (gyro, accel)
+        if len(parts) < len(self.segments):
+            while len(self._pending) > self._max_pending:
+                del self._pending[min(self._pending)]
+                self.dropped += 1
+            return None
+        del self._pending[key]
+        for older in [k for k in self._pending if k < key]:
+            del self._pending[older]  # its other segment will not come any more
+            self.dropped += 1
+        self._last_emitted = key
+        return parts
+
+
+def _finite(frame: dict[str, tuple[Sequence[float], Sequence[float]]]) -> bool:
+    return all(math.isfinite(float(v)) for g, a in frame.values() for v in (*g, *a))
+
+
+class LearnedPhaseEstimator:
+    """LegPhaseEstimator over a trained LSTM or CNN bundle."""
+
+    def __init__(self, bundle: ModelBundle) -> None:
+        self.bundle = bundle
+        self.required_segments = bundle.spec.segments
+        self._assembler = FrameAssembler(self.required_segments)
+        self._features = StreamingFeatures(bundle.spec)
+        self._net = bundle.network()
+        self._mean = bundle.norm_mean
+        self._inv_std = 1.0 / bundle.norm_std
+        self._warmup_steps = max(1, round(bundle.spec.model_rate_hz))  # one second
+        self._steps = 0
+        self._anchor_t = 0.0
+        self._anchor_phase = 0.0
+        self._rate_pct_s = 100.0
+        self._last_net_phase: float | None = None
+        self._standing = True
+        self._confidence = 0.0
+        self._phase = 0.0
+        self.rejected = 0
+
+    @classmethod
+    def from_path(cls, path: str | Path) -> LearnedPhaseEstimator:
+        return cls(load_bundle(path))
+
+    def _held(self) -> PhaseOutput:
+        return PhaseOutput(self._phase, self._standing, 0.0)
+
+    def update(self, t_s: float, segment: str, gyro: Sequence[float],
+               accel: Sequence[float]) -> PhaseOutput | None:
+        frame = self._assembler.add(t_s, segment, gyro, accel)
+        if frame is None:
+            return None
+        if not _finite(frame):
+            # A corrupt reading must not enter the filter or the network state.
+            self.rejected += 1
+            return self._held()
+        row = self._features.update(frame)
+        if row is not None:
+            self._network_step(t_s, row)
+        if self._standing:
+            return PhaseOutput(self._phase, True, 0.0)
+        phase = (self._anchor_phase + self._rate_pct_s * (t_s - self._anchor_t)) % 100.0
+        if phase >= 100.0:
+            phase = 0.0
+        self._phase = phase
+        return PhaseOutput(phase, False, self._confidence)
+
+    def _network_step(self, t_s: float, row: np.ndarray) -> None:
+        out = self._net.step((row - self._mean) * self._inv_std)
+        phase, p_stand, magnitude = decode_head(self.bundle.head, out)
+        self._steps += 1
+        if self._standing:
+            self._standing = p_stand >= _STAND_LEAVE
+        else:
+            self._standing = p_stand > _STAND_ENTER
+        if self._last_net_phase is not None and not self._standing:
+            step_pct = (phase - self._last_net_phase + 50.0) % 100.0 - 50.0
+            rate = step_pct * self.bundle.spec.model_rate_hz
+            if _MIN_RATE_PCT_S <= rate <= _MAX_RATE_PCT_S:
+                self._rate_pct_s += _RATE_SMOOTHING * (rate - self._rate_pct_s)
+        self._last_net_phase = phase
+        self._anchor_t = t_s
+        self._anchor_phase = phase
+        confidence = (1.0 - p_stand) * min(1.0, magnitude)
+        if self._steps < self._warmup_steps:
+            confidence *= 0.5
+        self._confidence = min(max(confidence, 0.0), 1.0)
+        if self._standing:
+            self._confidence = 0.0
+        else:
+            self._phase = phase
+
+
+class LstmEstimator(LearnedPhaseEstimator):
+    """The committed LSTM (services/phase/weights/lstm.npz) unless a path is given."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        super().__init__(load_bundle(path if path is not None else default_path("lstm")))
+
+
+class CnnEstimator(LearnedPhaseEstimator):
+    """The committed CNN (services/phase/weights/cnn.npz) unless a path is given."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        super().__init__(load_bundle(path if path is not None else default_path("cnn")))

@@ -1,0 +1,110 @@
+"""The committed networks as live estimators: registry, frame assembly, accuracy on a
+short held-out walk, stop state, and the real recordings (skipped without /work/shared)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from exolink.config import PhaseConfig
+from exolink.errors import ConfigError
+from exolink.scenario import load_scenario
+from services.imu_bridge.datasets import generate_arrays
+from services.phase.estimators import REGISTRY, create_estimator
+from services.phase.evaluation import run_leg, score
+from services.phase.learned_estimator import FrameAssembler
+from services.phase.model_bundle import default_path, load_bundle
+
+NETWORKS = ["lstm", "cnn"]
+
+
+def test_every_registered_estimator_is_a_config_choice() -> None:
+    for name in REGISTRY:
+        assert PhaseConfig(estimator=name).estimator == name  # type: ignore[arg-type]
+    with pytest.raises(ConfigError):
+        create_estimator("kalman")
+    with pytest.raises(ConfigError):
+        create_estimator("oscillator", "some/weights.npz")
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_committed_weights_load_with_a_model_card(name: str) -> None:
+    bundle = load_bundle(default_path(name))
+    card = bundle.card
+    assert card["architecture"]["model"] == name
+    assert "seed" in card["training"] and "data" in card["training"]
+    assert bundle.norm_mean.shape == (len(bundle.spec.channels),)
+    assert create_estimator(name).required_segments == ("thigh", "shank")
+
+
+def test_frame_assembler_emits_once_per_complete_instant() -> None:
+    fa = FrameAssembler(("thigh", "shank"))
+    g, a = [0.0, 0.0, 0.0], [0.0, 9.81, 0.0]
+    assert fa.add(0.0, "thigh", g, a) is None
+    frame = fa.add(0.0, "shank", g, a)
+    assert frame is not None and set(frame) == {"thigh", "shank"}
+    # Separate subscriptions: the thigh of the next instant may overtake the shank.
+    assert fa.add(0.002, "thigh", g, a) is None
+    assert fa.add(0.004, "thigh", g, a) is None
+    assert fa.add(0.002, "shank", g, a) is not None
+    assert fa.add(0.004, "shank", g, a) is not None
+    assert fa.dropped == 0
+    assert fa.add(0.006, "thigh", g, a) is None  # its shank never comes
+    assert fa.add(0.008, "thigh", g, a) is None
+    assert fa.add(0.008, "shank", g, a) is not None
+    assert fa.dropped == 1
+    assert fa.add(0.006, "shank", g, a) is None  # too late: frames stay in time order
+    assert fa.add(0.010, "pelvis", g, a) is None
+
+
+@pytest.fixture(scope="module")
+def held_out_stop() -> dict[str, np.ndarray]:
+    # Seed 7 is neither a training seed (>= 10000) nor one of the report's (101-103).
+    return generate_arrays(load_scenario("abrupt-stop"), seed=7, duration_s=13.0)
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_committed_network_tracks_phase_and_detects_the_stop(name: str, held_out_stop) -> None:
+    legs = [run_leg(create_estimator(name), held_out_stop, side) for side in ("left", "right")]
+    s = score(legs)
+    assert s["pearson_r"] is not None and s["pearson_r"] > 0.95, s
+    assert s["rmse_pct"] < 4.0, s
+    assert s["stops"] == 2 and s["stops_missed"] == 0, s
+    assert s["stop_detect_latency_ms"] < 300.0, s
+    for leg in legs:
+        standing = leg.est_standing
+        assert not standing[(leg.est_t_s > 3.0) & (leg.est_t_s < 7.0)].any()  # walking
+        conf = leg.est_confidence[standing]
+        assert conf.size and np.all(conf == 0.0)  # the torque service fades on this
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_outputs_are_valid_and_a_corrupt_sample_is_rejected(name: str) -> None:
+    est = create_estimator(name)
+    arrays = generate_arrays(load_scenario("walk-1.0"), seed=8, duration_s=3.0)
+    out = None
+    for i in range(len(arrays["t_s"])):
+        for seg in ("thigh", "shank"):
+            out = est.update(float(arrays["t_s"][i]), seg, arrays[f"left_{seg}_gyro"][i],
+                             arrays[f"left_{seg}_accel"][i])
+    assert out is not None and 0.0 <= out.phase_pct < 100.0
+    t = float(arrays["t_s"][-1]) + 0.002
+    est.update(t, "thigh", [math.nan, 0.0, 0.0], [0.0, 9.81, 0.0])
+    bad = est.update(t, "shank", [0.0, 0.0, 0.0], [0.0, 9.81, 0.0])
+    assert bad is not None and bad.confidence == 0.0 and bad.phase_pct == out.phase_pct
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_real_recording_never_seen_in_training(name: str, shared) -> None:
+    from services.phase.evaluation import real_arrays
+
+    path = shared / "data" / "gait-real" / "healthy_young.csv"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    arrays = real_arrays(path)
+    cut = {k: v[: 500 * 20] for k, v in arrays.items()}  # 20 s keep the test fast
+    legs = [run_leg(create_estimator(name), cut, side) for side in ("left", "right")]
+    s = score(legs)
+    assert s["pearson_r"] is not None and s["pearson_r"] > 0.9, s
