@@ -365,7 +365,7 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
     names = can_name_table()
     stop = threading.Event()
     bus = open_bus(config.can) if read_can else None
-    tap = CanTap(bus, stop) if bus is not None else None
+    tap = CanTap(bus, stop, capacity=300_000) if bus is not None else None
     if tap is not None:
         tap.start()
     deadline = None if duration_s is None else time.monotonic() + duration_s

@@ -3,9 +3,13 @@
 It is its own OS process, so it can be started, SIGKILLed and restarted like any
 service. Threads and why:
 
-- Zenoh samples queue in Zenoh's own FIFO channel (Rust side, no GIL): a busy
-  recorder never back-pressures the control chain's BLOCKing publishers.
-- A CAN reader thread only reads frames and appends them to a deque.
+- Zenoh samples queue in Zenoh's own ring channel (Rust side, no GIL): a busy
+  recorder never back-pressures the control chain's BLOCKing publishers. The ring
+  is bounded (``queue_capacity``): a writer that falls that far behind loses the
+  oldest samples, which then show as sequence gaps, instead of growing without bound
+  (a 4-million-sample FIFO took 12.6 GB and was OOM-killed on a CPU-starved host).
+- A CAN reader thread only reads frames and appends them to a bounded deque; frames
+  that find it full are counted (``can_frames_dropped``).
 - The main thread drains both, hands the bytes to :class:`RecordingCore` and owns
   the MCAP writer (:class:`~deploy.recording.mcap_writer.FastMcapWriter`). Under
   ``exo up`` the launcher gives the process's Zenoh and CAN threads real-time
@@ -53,7 +57,8 @@ class RecorderOptions:
     record_can: bool = True
     decode_can: bool = False
     key_expr: str = keys.ALL_DATA
-    queue_capacity: int = 4_000_000
+    queue_capacity: int = 300_000  # samples (~3 KB each queued): about 1 GB at most
+    can_queue_capacity: int = 300_000
     duration_s: float | None = None
     compression: str = "lz4"
 
@@ -67,10 +72,12 @@ class RecorderOptions:
 class CanTap(threading.Thread):
     """Reads every frame on the bus into a deque (append is atomic under the GIL)."""
 
-    def __init__(self, bus: Any, stop: threading.Event) -> None:
+    def __init__(self, bus: Any, stop: threading.Event, capacity: int) -> None:
         super().__init__(name="can-tap", daemon=True)
         self.bus = bus
         self.frames: deque[CanFrameIn] = deque()
+        self.capacity = capacity
+        self.dropped = 0
         self._stop_requested = stop
         self.errors = 0
 
@@ -85,6 +92,9 @@ class CanTap(threading.Thread):
                     return
                 continue
             if msg is None:
+                continue
+            if len(self.frames) >= self.capacity:
+                self.dropped += 1
                 continue
             self.frames.append(CanFrameIn(
                 time.time_ns(), msg.arbitration_id, bytes(msg.data),
@@ -125,10 +135,10 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
         core = RecordingCore(writer, can_channel=config.can.channel if options.record_can else "",
                              can_names=_can_names())
         subscriber = rt.declare(rt.session.declare_subscriber(
-            options.key_expr, zenoh.handlers.FifoChannel(options.queue_capacity)))
+            options.key_expr, zenoh.handlers.RingChannel(options.queue_capacity)))
         tap_stop = threading.Event()
         bus = open_bus(config.can) if options.record_can else None
-        tap = CanTap(bus, tap_stop) if bus is not None else None
+        tap = CanTap(bus, tap_stop, options.can_queue_capacity) if bus is not None else None
         if tap is not None:
             tap.start()
         writer.add_metadata("exo", {"config": config.model_dump_json(), "key_expr":
@@ -159,6 +169,7 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
             "writer_capacity_msgs_per_s": messages / counts["busy_s"] if counts["busy_s"]
             else None,
             "can_read_errors": tap.errors if tap is not None else 0,
+            "can_frames_dropped": tap.dropped if tap is not None else 0,
             **core.summary()}
         log.info("recorded %d messages (%d gaps) into %s: %.1f MB in %.1f s", messages,
                  core.sequences.total_gaps, options.out, size / 1e6, elapsed)
