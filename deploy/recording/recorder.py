@@ -8,6 +8,7 @@ service. Threads and why:
   is bounded (``queue_capacity``): a writer that falls that far behind loses the
   oldest samples, which then show as sequence gaps, instead of growing without bound
   (a 4-million-sample FIFO took 12.6 GB and was OOM-killed on a CPU-starved host).
+  Queued samples can each pin a Zenoh receive batch, so the bound is in samples, small.
 - A CAN reader thread only reads frames and appends them to a bounded deque; frames
   that find it full are counted (``can_frames_dropped``).
 - The main thread drains both, hands the bytes to :class:`RecordingCore` and owns
@@ -57,7 +58,9 @@ class RecorderOptions:
     record_can: bool = True
     decode_can: bool = False
     key_expr: str = keys.ALL_DATA
-    queue_capacity: int = 300_000  # samples (~3 KB each queued): about 1 GB at most
+    # A queued Zenoh sample can pin its whole receive batch: 300 000 of them reached
+    # 8 GB. 50 000 is 5 s of the full stack's traffic, a few hundred MB at most.
+    queue_capacity: int = 50_000
     can_queue_capacity: int = 300_000
     duration_s: float | None = None
     compression: str = "lz4"
