@@ -148,11 +148,7 @@ def closed_loop_bandwidth(
         if tick > n + 20 * rate:
             raise RuntimeError("the controller never left calibration")
     result = bandwidth_from_chirp(refs, measured, rate, f0_hz, f1_hz, peak)
-    low = _instantaneous_frequency(np.arange(n) * dt, f0_hz, k) < 10.0
+    low = f0_hz * np.exp(k * np.arange(n) * dt) < 10.0  # the chirp's frequency below 10 Hz
     error = float(np.sqrt(np.mean((measured[low] - refs[low]) ** 2)))
     return ClosedLoopBandwidth(result, rate, reply_delay_ticks, max_rate_nm_per_s,
                                actuator.i_max_a, error)
-
-
-def _instantaneous_frequency(t: np.ndarray, f0_hz: float, k: float) -> np.ndarray:
-    return f0_hz * np.exp(k * t)

@@ -56,9 +56,6 @@ class KneeMotionFeedForward:
         self._human_velocity = 0.0
         self._acceleration = 0.0
 
-    def reset(self) -> None:
-        self.__init__(self.params)  # type: ignore[misc]
-
     def observe_torque(self, received_s: float, torque_nm: float) -> None:
         last = self._last_torque
         if last is not None and received_s > last[0]:
