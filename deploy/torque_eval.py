@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.launcher import UpOptions, up
+from deploy.launcher import SIGNALS_FILE, UpOptions, up
 from exolink.config import load_config
 from exolink.errors import ConfigError
 
@@ -28,7 +28,6 @@ log = logging.getLogger("exo.eval.torque")
 # Fig. 9B of the paper: tracking RMS error in % of peak at 0.5 / 1.0 / 1.5 / 2.0 m/s.
 PAPER_TRACKING_PCT = {0.5: 4.6, 1.0: 3.0, 1.5: 3.7, 2.0: 3.9}
 TARGET_PCT = 3.0
-SIGNALS_FILE = "signals.npz"
 
 
 @dataclass(frozen=True)

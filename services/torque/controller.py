@@ -57,8 +57,8 @@ class ControllerParams:
     # Drag the actuator adds at its output, n²·b_m (N·m per rad/s of knee velocity), fed
     # forward from the wearer's knee velocity; 0 turns it off (services/torque/feed_forward).
     velocity_ff_nms_per_rad: float = 0.0
-    # Reflected rotor inertia n²·J_m (kg·m²), fed forward from the encoder velocity's
-    # finite difference; small next to the drag, so 0 by default.
+    # Reflected rotor inertia n²·J_m (kg·m²), fed forward from the difference of that
+    # knee velocity; small next to the drag (TorqueConfig sets both from the actuator).
     inertia_ff_kgm2: float = 0.0
     velocity_ff_cutoff_hz: float = 20.0
     # k_c, to take the coupling's deflection rate out of the encoder velocity.
@@ -269,9 +269,8 @@ class LegController:
         self.pid.reset()
         self._correction = 0.0
 
-
     def _feed_forward(self, inputs: LegInputs) -> float:
-        """Scaled by the fade by the caller, so a faded leg commands exactly zero."""
+        """Scaled by the fade by the caller, so a faded leg gets no feed-forward."""
         if not self.feed_forward.params.enabled:
             return 0.0
         if inputs.sensor_received_s is not None and inputs.sensor_torque_nm is not None:
