@@ -62,6 +62,7 @@ def read_trace(path: Path) -> CanTrace:
 def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tuple[dict, CanTrace,
                                                                                  str]:
     """``exo up ARGS`` on a free CAN port, the bus recorded by ``python -m can.logger``."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     port = free_port()
     channel = f"ws://127.0.0.1:{port}/"
     trace_path = tmp_path / "trace.log"

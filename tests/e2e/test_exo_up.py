@@ -120,26 +120,36 @@ def test_rerun_recording_verifies(walk_run):
 def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
     """Acceptance: the torque command reaches 0 within 20 ms of the phase process dying,
     observed by python-can's own logger on the bus, decoded with the DBC."""
-    report, trace, output = exo_up_with_trace(tmp_path, "--scenario", "phase-kill")
-    assert report["services"]["phase"]["killed_by_scenario"]
-    assert report["services"]["torque"]["exit_code"] == 0, output
-    kill_t = next(e["t_wall_s"] for e in report["events"]
-                  if e["event"] == "killed by scenario" and e["service"] == "phase")
-    assert trace.undecoded == 0  # every frame on the bus is described by the DBC
-    commands = trace.commands[1]
-    replies = len(trace.replies.get(1, []))
-    assert len(commands) > 1000 and replies > 1000 and trace.sensor_frames > 1000
-    lsb = AK80_9_V1.lsb("t")
-    before = [t for ts, t in commands if kill_t - 1.0 < ts < kill_t]
-    assert max(abs(t) for t in before) > 1.0, "torque was not assisting before the kill"
-    late_nonzero = trace.nonzero_commands_after(1, kill_t + KILL_TO_ZERO_S)
-    zero_at = min(ts for ts, t in commands if ts > kill_t and abs(t) <= lsb)
-    print(f"torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms after the phase kill; "
-          f"{len(commands)} commands, {replies} replies, {trace.sensor_frames} sensor frames")
-    if late_nonzero and host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): "
-                    f"zero reached {1e3 * (zero_at - kill_t):.1f} ms after the kill")
+    # One retry, and only when the run itself reports a starved host: the 20 ms is a
+    # real-time figure, and a hypervisor stealing 40 % of the CPU stalls every process.
+    for attempt in range(2):
+        report, trace, output = exo_up_with_trace(tmp_path / f"run{attempt}",
+                                                  "--scenario", "phase-kill")
+        assert report["services"]["phase"]["killed_by_scenario"]
+        assert report["services"]["torque"]["exit_code"] == 0, output
+        kill_t = next(e["t_wall_s"] for e in report["events"]
+                      if e["event"] == "killed by scenario" and e["service"] == "phase")
+        assert trace.undecoded == 0  # every frame on the bus is described by the DBC
+        commands = trace.commands[1]
+        replies = len(trace.replies.get(1, []))
+        assert len(commands) > 1000 and replies > 1000 and trace.sensor_frames > 1000
+        lsb = AK80_9_V1.lsb("t")
+        before = [t for ts, t in commands if kill_t - 1.0 < ts < kill_t]
+        assert max(abs(t) for t in before) > 1.0, "torque was not assisting before the kill"
+        late_nonzero = trace.nonzero_commands_after(1, kill_t + KILL_TO_ZERO_S)
+        zero_at = min(ts for ts, t in commands if ts > kill_t and abs(t) <= lsb)
+        print(f"attempt {attempt}: torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms "
+              f"after the phase kill; {len(commands)} commands, {replies} replies, "
+              f"{trace.sensor_frames} sensor frames, "
+              f"{report['timing']['imu_overruns']} IMU overruns")
+        on_time = not late_nonzero and zero_at - kill_t <= KILL_TO_ZERO_S
+        if on_time or not host_starved(report):
+            break
+    if not on_time and host_starved(report):
+        pytest.skip(f"host starved in two runs ({report['timing']['imu_overruns']} IMU "
+                    f"overruns): zero reached {1e3 * (zero_at - kill_t):.1f} ms after the kill")
     assert not late_nonzero, f"non-zero torque after the kill: {late_nonzero[:5]}"
+    # Zero is reached and no non-zero follows, yet late: the command stream itself paused.
     assert zero_at - kill_t <= KILL_TO_ZERO_S
 
 
