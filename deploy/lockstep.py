@@ -44,6 +44,16 @@ class LockstepResult:
         return 100.0 * rms / peak
 
 
+def _read(seen: tuple | None, latest: tuple | None, t: float, after_stall: bool) -> tuple | None:
+    """The controller's copy of a (value, arrival time) pair: something that arrived
+    while the process was frozen is read, and so stamped, only now."""
+    if latest is None or latest[0] is None:
+        return latest
+    if seen is not None and latest[0] is seen[0]:
+        return seen
+    return (latest[0], t) if after_stall else latest
+
+
 class TruthPhase:
     """An oracle "estimator" that reads the ground truth: it isolates the torque loop
     from phase errors when tuning (never a service option: truth exists only here)."""
@@ -53,10 +63,21 @@ class TruthPhase:
 
 def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
              duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
-             seed: int = 0, oracle_phase: bool = False) -> LockstepResult:
+             seed: int = 0, oracle_phase: bool = False,
+             stall_probability: float = 0.0, stall_ticks: tuple[int, int] = (5, 20),
+             ) -> LockstepResult:
     """Run the chain; each reply becomes visible after a delay drawn uniformly from
     ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
-    ``oracle_phase`` replaces the configured estimator with the true phase."""
+    ``oracle_phase`` replaces the configured estimator with the true phase.
+
+    ``stall_probability`` models a host that deschedules the controller: at each tick
+    the loop may freeze for a number of ticks drawn from ``stall_ticks`` (inclusive).
+    The physics, the wearer and the phase estimator go on meanwhile, the motor holding
+    its last command. The whole torque process is frozen: phase estimates and CAN
+    frames that arrive meanwhile are read (and stamped) one tick after the loop
+    resumes, and the loop resumes with the whole gap as its time step (as
+    ``PacedLoop`` does).
+    """
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
@@ -82,9 +103,17 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     truth = sample.truth[side]
     controller.enable(0.0)
     t = 0.0
+    stalled_until = 0
+    last_step_t = 0.0
+    # What the controller has read: (value, when it was read).
+    seen_phase: tuple[PhaseEstimate | None, float | None] = (None, None)
+    seen_reply: tuple[MitReply, float] | None = None
+    seen_sensor: tuple[TorqueSensorReading, float] | None = None
     while t < duration:
         t += control_dt
         tick += 1
+        if stall_probability > 0 and tick > stalled_until and rng.random() < stall_probability:
+            stalled_until = tick + int(rng.integers(stall_ticks[0], stall_ticks[1] + 1))
         # Frames the emulator sent earlier arrive once their delay has passed.
         arrived = [p for p in pending if p[0] <= tick]
         pending = [p for p in pending if p[0] > tick]
@@ -102,7 +131,8 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
                 walking = truth.walking and truth.phase_pct == truth.phase_pct
                 phase = PhaseEstimate(
                     side=side, phase_pct=truth.phase_pct if walking else 0.0, confidence=1.0,
-                    state=GaitState.WALKING if walking else GaitState.STANDING)
+                    state=GaitState.WALKING if walking else GaitState.STANDING,
+                    sim_time_s=sample.t_s)
                 phase_t = t
             for segment in estimator.required_segments:
                 imu = sample.imu[(side, segment)]
@@ -110,17 +140,29 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
                 if out is not None:
                     phase = PhaseEstimate(
                         side=side, phase_pct=out.phase_pct, confidence=out.confidence,
-                        state=GaitState.STANDING if out.standing else GaitState.WALKING)
+                        state=GaitState.STANDING if out.standing else GaitState.WALKING,
+                        sim_time_s=sample.t_s)
                     phase_t = t
         emulator.advance_to(t)
+        if tick <= stalled_until:
+            continue
+        if tick > stalled_until + 1:  # the receive threads ran since the last tick
+            resumed = t - last_step_t > 1.5 * control_dt
+            seen_phase = _read(seen_phase, (phase, phase_t), t, resumed)  # type: ignore[arg-type]
+            seen_reply = _read(seen_reply, reply, t, resumed)
+            seen_sensor = _read(seen_sensor, sensor, t, resumed)
+        phase_view, phase_seen_t = seen_phase
+        reply_view, sensor_view = seen_reply, seen_sensor
         inputs = LegInputs(
-            phase=phase, phase_received_s=phase_t,
-            sensor_torque_nm=sign * sensor[0].torque_nm if sensor else None,
-            sensor_received_s=sensor[1] if sensor else None,
-            reply=reply[0] if reply else None, reply_received_s=reply[1] if reply else None,
-            output_velocity_rad_s=sign * reply[0].velocity if reply else None,
-            knee_flexion_rad=-sign * reply[0].position if reply else None)
-        out = controller.step(t, control_dt, inputs)
+            phase=phase_view, phase_received_s=phase_seen_t,
+            sensor_torque_nm=sign * sensor_view[0].torque_nm if sensor_view else None,
+            sensor_received_s=sensor_view[1] if sensor_view else None,
+            reply=reply_view[0] if reply_view else None,
+            reply_received_s=reply_view[1] if reply_view else None,
+            output_velocity_rad_s=sign * reply_view[0].velocity if reply_view else None,
+            knee_flexion_rad=-sign * reply_view[0].position if reply_view else None)
+        out = controller.step(t, t - last_step_t, inputs)
+        last_step_t = t
         data = frame_for(out.action, sign * out.command_nm, ranges)
         if data is not None:
             due = tick + int(rng.integers(reply_delay_ticks[0], reply_delay_ticks[1] + 1))

@@ -157,6 +157,8 @@ class TorqueConfig(StrictModel):
     inertia_ff_kgm2: float = Field(default=0.00065, ge=0, le=0.1)
     velocity_ff_cutoff_hz: float = Field(default=20.0, gt=0, le=500)
     coupling_stiffness_nm_per_rad: float = Field(default=172.0, ge=0, le=10000)
+    # Advance each phase estimate by its age at the wearer's cadence (≤ phase_timeout_s).
+    phase_extrapolation: bool = True
     # Knee range of motion from the encoder (flexion positive, 0 = zeroed extended):
     # outside it the leg FAULTs (mis-mounted exo, or a joint forced out of its range).
     knee_min_rad: float = Field(default=-0.35, ge=-1.0, le=0.0)

@@ -18,6 +18,7 @@ from exolink.messages import AssistState, GaitState, PhaseEstimate
 from services.torque.command_limits import CommandLimiter
 from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
 from services.torque.knee_moment_profile import reference_torque
+from services.torque.phase_extrapolation import PhaseExtrapolator
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine
 
@@ -63,6 +64,9 @@ class ControllerParams:
     velocity_ff_cutoff_hz: float = 20.0
     # k_c, to take the coupling's deflection rate out of the encoder velocity.
     coupling_stiffness_nm_per_rad: float = 0.0
+    # Advance the phase estimate by its age at the wearer's cadence before Eq. 13
+    # (services/torque/phase_extrapolation); never by more than phase_timeout_s.
+    phase_extrapolation: bool = True
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
@@ -130,6 +134,12 @@ class LegController:
         self._zero_sent = False
         self._disable_requested = False
         self._exit_sent = False
+        # When the oldest command still waiting for its reply and sensor reading was
+        # issued (None: all answered). The driver is judged late only against commands
+        # it was sent: a loop the host descheduled for 20 ms sent none, and its last
+        # reply being 20 ms old then says nothing about the driver.
+        self._unanswered_since_s: float | None = None
+        self.phase_extrapolator = PhaseExtrapolator(params.phase_timeout_s)
         self.feed_forward = KneeMotionFeedForward(FeedForwardParams(
             params.velocity_ff_nms_per_rad, params.inertia_ff_kgm2,
             params.coupling_stiffness_nm_per_rad, params.velocity_ff_cutoff_hz))
@@ -177,6 +187,14 @@ class LegController:
 
     # --- the tick -----------------------------------------------------------
     def step(self, now_s: float, dt_s: float, inputs: LegInputs) -> LegOutput:
+        return self._issued(now_s, self._step(now_s, dt_s, inputs))
+
+    def _issued(self, now_s: float, out: LegOutput) -> LegOutput:
+        if out.action == BusAction.COMMAND and self._unanswered_since_s is None:
+            self._unanswered_since_s = now_s
+        return out
+
+    def _step(self, now_s: float, dt_s: float, inputs: LegInputs) -> LegOutput:
         state = self.safety.state
         if state == S.DISABLED or state == S.FAULT:
             return self._leave_motor_mode(now_s)
@@ -220,7 +238,12 @@ class LegController:
             return LegOutput(BusAction.COMMAND, 0.0, 0.0, 0.0, self.safety.state, math.nan)
 
         self._update_fade(dt_s, phase)
-        ref = reference_torque(phase.phase_pct, self.params.peak_assist_nm) * self.assist_scale
+        phase_pct = phase.phase_pct
+        if self.params.phase_extrapolation:
+            self.phase_extrapolator.observe(phase)
+            phase_pct = self.phase_extrapolator.phase_at(
+                phase, _age(now_s, inputs.phase_received_s))
+        ref = reference_torque(phase_pct, self.params.peak_assist_nm) * self.assist_scale
         limited_nm = self._track(dt_s, ref, inputs, self.assist_scale)
         if self._disable_requested and self.assist_scale <= 0.0:
             self.safety.transition(now_s, S.DISABLED, "disable requested")
@@ -230,7 +253,7 @@ class LegController:
             ref,
             self.assist_scale,
             self.safety.state,
-            phase.phase_pct,
+            phase_pct,
         )
 
     def track_reference(self, now_s: float, dt_s: float, ref_nm: float,
@@ -238,6 +261,10 @@ class LegController:
         """Bench mode: follow ``ref_nm`` directly instead of Eq. 13 — the same feedback,
         feed-forward and limits, and the same driver supervision, but no phase (used to
         measure the closed-loop bandwidth with the output locked)."""
+        return self._issued(now_s, self._track_reference(now_s, dt_s, ref_nm, inputs))
+
+    def _track_reference(self, now_s: float, dt_s: float, ref_nm: float,
+                         inputs: LegInputs) -> LegOutput:
         state = self.safety.state
         if state in (S.DISABLED, S.FAULT):
             return self._leave_motor_mode(now_s)
@@ -295,20 +322,29 @@ class LegController:
             self.assist_scale = max(target, self.assist_scale - step)
 
     def _check_driver(self, now_s: float, inputs: LegInputs) -> bool:
-        """FAULT on driver errors or lasting silence; return whether the data is fresh."""
-        reply_age = _age(now_s, inputs.reply_received_s)
-        sensor_age = _age(now_s, inputs.sensor_received_s)
+        """FAULT on driver errors or lasting silence; return whether the data is fresh.
+
+        Silence is the age of the oldest command not yet followed by both a reply and
+        a torque-sensor reading: the driver answers commands, so only commands it was
+        sent can be overdue.
+        """
+        pending = self._unanswered_since_s
+        reply_s = -math.inf if inputs.reply_received_s is None else inputs.reply_received_s
+        sensor_s = -math.inf if inputs.sensor_received_s is None else inputs.sensor_received_s
+        if pending is not None and min(reply_s, sensor_s) >= pending:
+            pending = self._unanswered_since_s = None
+        silence = 0.0 if pending is None else now_s - pending
         knee = inputs.knee_flexion_rad
         if inputs.reply is not None and inputs.reply.error != MitError.NONE:
             self.safety.fault(now_s, f"driver error {MitError(inputs.reply.error).name}")
         elif knee is not None and not self.params.knee_min_rad <= knee <= self.params.knee_max_rad:
             self.safety.fault(now_s, f"knee angle {knee:.2f} rad outside "
                                      f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]")
-        elif reply_age > self.params.reply_fault_timeout_s:
-            self.safety.fault(now_s, "CAN replies stale")
-        elif sensor_age > self.params.reply_fault_timeout_s:
-            self.safety.fault(now_s, "torque sensor stale")
-        fresh = max(reply_age, sensor_age) <= self.params.reply_timeout_s
+        elif silence > self.params.reply_fault_timeout_s:
+            late_reply = pending is not None and reply_s < pending
+            self.safety.fault(now_s, "CAN replies stale" if late_reply else "torque sensor stale")
+        fresh = (inputs.reply is not None and inputs.sensor_torque_nm is not None
+                 and silence <= self.params.reply_timeout_s)
         if not fresh or self.safety.state == S.FAULT:
             self.limiter.force_zero()
         return fresh and self.safety.state != S.FAULT

@@ -155,6 +155,7 @@ def controller_params(config: ExoConfig) -> ControllerParams:
         coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
         knee_min_rad=t.knee_min_rad,
         knee_max_rad=t.knee_max_rad,
+        phase_extrapolation=t.phase_extrapolation,
     )
 
 

@@ -28,15 +28,18 @@ class Harness:
         self.ctl.enable(self.now)
 
     def tick(self, *, phase: float | None = 20.0, state: GaitState = GaitState.WALKING,
-             phase_age: float = 0.0, reply_age: float = 0.0, error: int = 0,
-             sensor: float = 0.0, confidence: float = 1.0):
-        self.now += DT
+             phase_age: float = 0.0, reply_at: float | None = None, error: int = 0,
+             sensor: float = 0.0, confidence: float = 1.0, dt: float = DT):
+        """One control tick ``dt`` after the last; the driver's reply and the sensor
+        reading arrive with it unless ``reply_at`` (absolute) says when they last did."""
+        self.now += dt
         est = None if phase is None else PhaseEstimate(phase_pct=phase, state=state,
                                                        confidence=confidence)
-        return self.ctl.step(self.now, DT, LegInputs(
+        received = self.now if reply_at is None else reply_at
+        return self.ctl.step(self.now, dt, LegInputs(
             phase=est, phase_received_s=None if est is None else self.now - phase_age,
-            sensor_torque_nm=sensor, sensor_received_s=self.now - reply_age,
-            reply=reply(error), reply_received_s=self.now - reply_age))
+            sensor_torque_nm=sensor, sensor_received_s=received,
+            reply=reply(error), reply_received_s=received))
 
     def to_assist(self) -> None:
         for _ in range(5):
@@ -85,8 +88,12 @@ def test_stale_phase_zeroes_torque_at_once():
 def test_stale_replies_fault_and_leave_motor_mode():
     h = Harness()
     h.to_assist()
-    out = h.tick(reply_age=0.5)
-    assert h.ctl.state == S.FAULT and out.action == BusAction.EXIT_MOTOR_MODE
+    silent_from = h.now
+    outs = [h.tick(reply_at=silent_from) for _ in range(300)]
+    faulted = next(i for i, o in enumerate(outs) if o.action == BusAction.EXIT_MOTOR_MODE)
+    # The first unanswered command went out one tick after the last reply.
+    assert faulted * DT == pytest.approx(h.params.reply_fault_timeout_s, abs=2 * DT)
+    assert h.ctl.state == S.FAULT
     later = [h.tick() for _ in range(50)]
     assert all(o.command_nm == 0.0 and o.action == BusAction.NONE for o in later)
 
@@ -159,10 +166,25 @@ def test_a_late_reply_zeroes_the_tick_and_only_lasting_silence_faults():
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
-    late = h.tick(phase=12.0, reply_age=0.020)
-    assert late.command_nm == 0.0 and h.ctl.state == S.ASSIST
-    h.tick(phase=12.0, reply_age=0.060)
+    silent_from = h.now
+    outs = [h.tick(phase=12.0, reply_at=silent_from) for _ in range(20)]
+    assert all(o.command_nm != 0.0 for o in outs[:9])  # within the 10 ms reply timeout
+    assert outs[-1].command_nm == 0.0 and h.ctl.state == S.ASSIST
+    for _ in range(40):
+        h.tick(phase=12.0, reply_at=silent_from)
     assert h.ctl.state == S.FAULT
+
+
+def test_a_descheduled_loop_does_not_blame_the_driver():
+    """The host stalls the control loop for 30 ms: no command went out, so the driver
+    owed no reply, and the first tick after the stall still assists."""
+    h = Harness(reply_timeout_s=0.010, reply_fault_timeout_s=0.020)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    answered = h.now + 0.0015  # the reply to the last command, before the stall
+    out = h.tick(phase=12.0, dt=0.030, reply_at=answered)
+    assert out.command_nm != 0.0 and h.ctl.state == S.ASSIST
 
 
 def test_enter_motor_mode_is_retried_at_a_bounded_rate():
