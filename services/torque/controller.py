@@ -112,6 +112,10 @@ class LegOutput:
     phase_pct: float
 
 
+# The hard bound on an estimate's age, in phase timeouts (see the phase watchdog).
+STALE_PHASE_LIMIT = 3.0
+
+
 def _age(now_s: float, received_s: float | None) -> float:
     return math.inf if received_s is None else now_s - received_s
 
@@ -140,6 +144,11 @@ class LegController:
         # reply being 20 ms old then says nothing about the driver.
         self._unanswered_since_s: float | None = None
         self.phase_extrapolator = PhaseExtrapolator(params.phase_timeout_s)
+        # The phase watchdog counts only time this loop was running to see estimates:
+        # after the host froze the whole process, the estimates that arrived meanwhile
+        # are still in the socket, read one tick later by the subscriber thread.
+        self._last_step_s: float | None = None
+        self._observing_since_s = -math.inf
         self.feed_forward = KneeMotionFeedForward(FeedForwardParams(
             params.velocity_ff_nms_per_rad, params.inertia_ff_kgm2,
             params.coupling_stiffness_nm_per_rad, params.velocity_ff_cutoff_hz))
@@ -205,10 +214,17 @@ class LegController:
             return self._leave_motor_mode(now_s)
 
         phase = inputs.phase
+        timeout = self.params.phase_timeout_s
+        if self._last_step_s is not None and now_s - self._last_step_s > timeout / 3:
+            self._observing_since_s = now_s
+        self._last_step_s = now_s
+        phase_age = _age(now_s, inputs.phase_received_s)
         phase_fresh = (
             phase is not None
             and inputs.phase_source_alive
-            and _age(now_s, inputs.phase_received_s) <= self.params.phase_timeout_s
+            and min(phase_age, now_s - self._observing_since_s) <= timeout
+            # However the loop was starved, an estimate this old is never used.
+            and phase_age <= STALE_PHASE_LIMIT * timeout
         )
         if self.safety.state == S.ASSIST and not phase_fresh:
             # Stale phase is an immediate hard zero, not a fade: we no longer know

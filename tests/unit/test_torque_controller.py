@@ -29,7 +29,8 @@ class Harness:
 
     def tick(self, *, phase: float | None = 20.0, state: GaitState = GaitState.WALKING,
              phase_age: float = 0.0, reply_at: float | None = None, error: int = 0,
-             sensor: float = 0.0, confidence: float = 1.0, dt: float = DT):
+             sensor: float = 0.0, confidence: float = 1.0, dt: float = DT,
+             phase_at: float | None = None):
         """One control tick ``dt`` after the last; the driver's reply and the sensor
         reading arrive with it unless ``reply_at`` (absolute) says when they last did."""
         self.now += dt
@@ -37,7 +38,8 @@ class Harness:
                                                        confidence=confidence)
         received = self.now if reply_at is None else reply_at
         return self.ctl.step(self.now, dt, LegInputs(
-            phase=est, phase_received_s=None if est is None else self.now - phase_age,
+            phase=est, phase_received_s=None if est is None
+            else (self.now - phase_age if phase_at is None else phase_at),
             sensor_torque_nm=sensor, sensor_received_s=received,
             reply=reply(error), reply_received_s=received))
 
@@ -224,3 +226,33 @@ def test_every_torque_setting_reaches_the_controller():
     assert (params.phase_timeout_s, params.reply_timeout_s) == (0.02, 0.012)
     assert params.reply_fault_timeout_s == 0.3 and params.fade_time_s == 0.4
     assert (params.kp, params.ki, params.kd) == (0.7, 150.0, 0.001)
+
+
+def test_a_frozen_process_reads_the_waiting_phase_before_judging_it_stale():
+    """The host froze the whole torque process for 40 ms (longer than the 30 ms phase
+    timeout): the estimates sent meanwhile are read one tick after it resumes. The loop
+    stays in ASSIST, and still drops to STANDBY if no estimate follows."""
+    h = Harness(phase_timeout_s=0.030, reply_timeout_s=0.010, reply_fault_timeout_s=0.5)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    h.tick(phase=12.0, dt=0.040, phase_age=0.040, reply_at=h.now + 0.001)
+    assert h.ctl.state == S.ASSIST
+    h.tick(phase=16.0)  # the waiting estimate, read now
+    read_at = h.now
+    assert h.ctl.state == S.ASSIST
+    for _ in range(29):
+        h.tick(phase=16.0, phase_at=read_at)  # and then no newer one
+    assert h.ctl.state == S.ASSIST
+    for _ in range(3):
+        h.tick(phase=16.0, phase_at=read_at)
+    assert h.ctl.state == S.STANDBY
+
+
+def test_an_estimate_older_than_three_timeouts_is_stale_even_after_a_freeze():
+    h = Harness(phase_timeout_s=0.030, reply_fault_timeout_s=0.5)
+    h.to_assist()
+    for _ in range(300):
+        h.tick(phase=12.0)
+    out = h.tick(phase=12.0, dt=0.100, phase_age=0.100, reply_at=h.now + 0.001)
+    assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
