@@ -160,6 +160,82 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
     }
 
 
+# The full stack's traffic per second at the default rates (walk-1.0, torque 1 kHz):
+# 5 IMUs, 2 truth and 2 phase topics at 500 Hz, TorqueRef + TorqueMeasured at 1 kHz,
+# and per command a command, a reply and a torque-sensor CAN frame.
+STACK_ZENOH_MSGS_PER_S = 9 * 500 + 2 * 1000
+STACK_CAN_FRAMES_PER_S = 3 * 1000
+
+
+def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
+    """The recorder's own work per message (header check, sequence book, MCAP record,
+    LZ4 chunks) on the stack's traffic mix, into a real file: what it needs of a core.
+    Receiving from Zenoh and the CAN server comes on top (see docs/recording.md)."""
+    import os
+
+    from deploy.recording.core import CanFrameIn, RecordingCore
+    from deploy.recording.mcap_writer import FastMcapWriter
+    from exolink.can_codec import AK80_9_V1, MitCommand, MitReply, encode_command, encode_reply
+    from exolink.messages import GaitTruth, ImuSample, PhaseEstimate, TorqueMeasured, TorqueRef
+
+    imu = [(f"exo/{side}/imu/{seg}", ImuSample(side=side, segment=seg, gyro=(0.1, 0.2, 0.3),
+                                               accel=(0.0, 9.8, 0.1)))
+           for side, seg in (("left", "thigh"), ("left", "shank"), ("right", "thigh"),
+                             ("right", "shank"), ("center", "pelvis"))]
+    per_imu_tick = [*imu,
+                    *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
+                    *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0))
+                      for s in ("left", "right"))]
+    per_torque_tick = [("exo/right/torque/ref", TorqueRef(side="right")),
+                       ("exo/right/torque/measured", TorqueMeasured(side="right"))]
+    command = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
+    reply = encode_reply(MitReply(1, 0.3, 1.2, 3.0, 30, 0), AK80_9_V1)
+    sensor = bytes(8)
+    ticks = round(seconds_of_traffic * 1000)
+    seqs: dict[str, int] = {}
+
+    def payload(key: str, message: Any, now: int) -> bytes:
+        seqs[key] = seqs.get(key, 0) + 1
+        return message.encode_with(seqs[key], now, now)
+
+    # Encoding belongs to the publishers: prepare the traffic before timing.
+    traffic: list[tuple[str, bytes] | CanFrameIn] = []
+    for tick in range(ticks):
+        now = 1_000_000 * tick
+        if tick % 2 == 0:
+            traffic += [(k, payload(k, m, now)) for k, m in per_imu_tick]
+        traffic += [(k, payload(k, m, now)) for k, m in per_torque_tick]
+        traffic += [CanFrameIn(now, 1, command), CanFrameIn(now + 300_000, 0, reply),
+                    CanFrameIn(now + 310_000, 0x101, sensor)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        with path.open("wb") as stream:
+            writer = FastMcapWriter(stream)
+            writer.start(profile="exo")
+            core = RecordingCore(writer, can_channel="bench")
+            flush_every = 50  # ticks: the recorder's 50 ms flush period
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            for i, item in enumerate(traffic):
+                if isinstance(item, CanFrameIn):
+                    core.on_can(item)
+                else:
+                    core.on_payload(item[0], item[1], i)
+                if i % (flush_every * 20) == 0:
+                    writer.flush()
+            writer.finish()
+            cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        size = os.path.getsize(path)
+    messages = len(traffic)
+    needed = STACK_ZENOH_MSGS_PER_S + STACK_CAN_FRAMES_PER_S
+    capacity = messages / cpu
+    return {"messages": messages, "seconds_of_traffic": seconds_of_traffic,
+            "cpu_us_per_message": 1e6 * cpu / messages, "wall_s": wall,
+            "capacity_msgs_per_s_of_cpu": capacity, "stack_rate_msgs_per_s": needed,
+            "core_share_at_stack_rate": needed / capacity,
+            "mb_per_s_of_traffic": size / 1e6 / seconds_of_traffic,
+            "gaps": core.sequences.total_gaps}
+
+
 def bench_full_chain(duration_s: float, estimator: str = "oscillator") -> dict[str, Any]:
     from deploy.launcher import UpOptions, up
 
@@ -190,6 +266,7 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
         ("emulator", lambda: bench_emulator(n // 4)),
         ("optimizer", bench_optimizer),
         ("torque_loop", lambda: bench_torque_loop(quick)),
+        ("recorder", lambda: bench_recorder(2.0 if quick else 20.0)),
         ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm")),
     ]
     for name, step in steps:
@@ -214,6 +291,10 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
                   f"{loop['closed_loop_16nm_bandwidth_hz']:.1f}", "")
     table.add_row("torque_loop.backdrive_rms_1mps [N m]",
                   f"{loop['backdrive_rms_nm_at_1mps']:.2f}", "")
+    rec = results["recorder"]
+    table.add_row("recorder.cpu_per_message [µs]", f"{rec['cpu_us_per_message']:.1f}", "")
+    table.add_row("recorder.core_share_at_stack_rate [%]",
+                  f"{100 * rec['core_share_at_stack_rate']:.1f}", "")
     latency = results["full_chain"].get("imu_to_can_ms", {})
     if latency.get("imu_to_can_p50") is not None:
         table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",
