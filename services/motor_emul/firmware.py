@@ -50,7 +50,12 @@ from exolink.can_codec import (
 )
 from exolink.errors import ConfigError
 from services.motor_emul.actuator import ActuatorParams
+from services.motor_emul.driven_blocks import DrivenBlocks
 from services.motor_emul.physics import OPEN_MACRO_STEPS, ActuatorPhysics
+
+# Block updates are exact only while the PI voltage is unclamped; this margin keeps
+# every step inside a block (where it is not checked) away from the clamp.
+BLOCK_VOLTAGE_MARGIN = 0.75
 
 ENCODER_BITS = 14
 
@@ -136,6 +141,8 @@ class MitFirmware:
         self._ki_i = params.r_ohm * w_c
         self._counts_per_rad = (1 << ENCODER_BITS) / (2.0 * math.pi)
         self._amps_per_nm = 1.0 / (params.k_t * params.gear_ratio)
+        # (key, blocks, the matrices they were built from, kept alive so the id holds)
+        self._blocks_cache: tuple[tuple, DrivenBlocks, object] | None = None
 
     # ------------------------------------------------------------------ protocol side
 
@@ -328,9 +335,11 @@ class MitFirmware:
     ) -> float:
         """Closed-loop steps; returns the winding's I²R energy over them (J).
 
-        The plant update is inlined (same arithmetic as ActuatorPhysics.step_driven, in the
-        same order, so results are bit-identical) because this loop runs 20 000 times per
-        second per motor and Python method calls would dominate its cost.
+        In torque mode the steps go in exact blocks (services/motor_emul/driven_blocks.py)
+        while the PI voltage stays well inside its clamp. Otherwise the plant update is
+        inlined (same arithmetic as ActuatorPhysics.step_driven, in the same order, so
+        results are bit-identical) because this loop runs 20 000 times per second per
+        motor and Python method calls would dominate its cost.
         """
         p = self.params
         cmd = _ZERO_COMMAND if self.watchdog_tripped else self.command
@@ -348,13 +357,36 @@ class MitFirmware:
         inv_n = 1.0 / p.gear_ratio
         zero = self.zero_offset_rad
         floor = math.floor
+        blocks = self._driven_blocks(plant, kp_i, ki_dt, dt)
         a00, a01, a02, a10, a11, a12, a20, a21, a22, b00, b01, b02, b10, b11, b12, b20, b21, b22 = (
-            plant.driven_coefficients()
+            blocks.coefficients
         )
         i, w, th_m = plant.current_a, plant.omega_m, plant.theta_m
         i_squared_sum = 0.0
         v = self.voltage_v
-        for k in range(steps):
+        start = 0
+        if not position_loop and age0 + steps * dt < horizon:
+            # Torque mode: whole blocks of steps at once while the PI stays unclamped.
+            r = i_ref - bias
+            th_h0 = theta_h + theta_h_dot * age0
+            state = (i, w, th_m, integral, th_h0)
+            v_limit = BLOCK_VOLTAGE_MARGIN * v_max
+            apply = blocks.apply
+            for n, coefficients in blocks.blocks:
+                while steps - start >= n:
+                    if abs(kp_i * (r - state[0]) + state[3]) > v_limit:
+                        break
+                    after = apply(coefficients, state, r, theta_h_dot)
+                    if abs(kp_i * (r - after[0]) + after[3]) > v_limit:
+                        break
+                    # The I²R energy by the trapezoid over the block (the thermal time
+                    # constant is 90 s; the winding current is smooth within 0.8 ms).
+                    i_squared_sum += 0.5 * n * (state[0] * state[0] + after[0] * after[0])
+                    state = after
+                    start += n
+            i, w, th_m, integral = state[0], state[1], state[2], state[3]
+            v = kp_i * (r - i) + integral
+        for k in range(start, steps):
             if position_loop:
                 position = floor(th_m * counts_per_rad) / counts_per_rad * inv_n
                 tau = kp * (p_des - (position - zero)) + kd * (v_des - w * inv_n) + t_ff
@@ -386,6 +418,16 @@ class MitFirmware:
         self.voltage_v = v
         self.current_ref_a = i_ref
         return i_squared_sum * p.r_ohm * dt
+
+    def _driven_blocks(self, plant: ActuatorPhysics, kp_i: float, ki_dt: float,
+                       dt: float) -> DrivenBlocks:
+        # The plant's matrices are replaced, never mutated, when its parameters change.
+        key = (id(plant.driven_matrices), kp_i, ki_dt, dt)
+        cached = self._blocks_cache
+        if cached is None or cached[0] != key:
+            blocks = DrivenBlocks(plant.driven_coefficients(), kp_i, ki_dt, dt)
+            cached = self._blocks_cache = (key, blocks, plant.driven_matrices)
+        return cached[1]
 
     def _update_thermal(self, energy_j: float, duration_s: float) -> None:
         c = self.config

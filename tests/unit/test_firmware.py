@@ -454,3 +454,44 @@ def test_first_knee_sample_straps_the_exo_on_relaxed() -> None:
     core.set_human_knee("right", 0.62, 0.0)
     assert motor.plant.theta_out == pytest.approx(0.6)
     assert motor.tau_a_nm(core.time_s) == pytest.approx(-NOMINAL.k_c * 0.02)
+
+
+def _reference_torque_mode(params: ActuatorParams, config: FirmwareConfig, t_ff: float,
+                           steps: int, theta_h: float, theta_h_dot: float,
+                           plant: ActuatorPhysics) -> None:
+    """Step-by-step torque mode with the PI clamp and conditional integration."""
+    w_c = 2 * math.pi * config.current_loop_bandwidth_hz
+    kp_i, ki_dt = params.l_h * w_c, params.r_ohm * w_c * plant.dt_s
+    i_ref = max(-params.i_max_a, min(params.i_max_a, t_ff / (params.k_t * params.gear_ratio)))
+    integral = 0.0
+    for k in range(steps):
+        error = i_ref - plant.current_a
+        voltage = kp_i * error + integral
+        if voltage > params.v_max:
+            voltage = params.v_max
+            integral += ki_dt * error if error < 0 else 0.0
+        elif voltage < -params.v_max:
+            voltage = -params.v_max
+            integral += ki_dt * error if error > 0 else 0.0
+        else:
+            integral += ki_dt * error
+        plant.step_driven(voltage, theta_h + theta_h_dot * (k + 0.5) * plant.dt_s, theta_h_dot)
+
+
+@pytest.mark.parametrize("t_ff, theta_h_dot", [(1.5, 0.3), (-4.0, 6.0), (30.0, -8.0)])
+def test_torque_mode_blocks_equal_step_by_step(t_ff, theta_h_dot) -> None:
+    """Torque mode takes exact multi-step blocks while the PI is unclamped (the last case
+    saturates the voltage at first and steps one by one there)."""
+    params = NOMINAL.with_coupling(b_c=0.03)
+    config = FirmwareConfig(human_extrapolation_s=1.0)
+    firmware = MitFirmware(1, params, config)
+    plant = ActuatorPhysics(params, 50e-6)
+    reference = ActuatorPhysics(params, 50e-6)
+    firmware.receive(0.0, cc.MotorSpecialFrame(1, cc.SpecialCommand.ENTER_MOTOR_MODE), plant)
+    firmware.receive(0.0, cc.MotorCommandFrame(1, cc.MitCommand(0.0, 0.0, 0.0, 0.0, t_ff)),
+                     plant)
+    steps, theta_h = 300, 0.05
+    firmware.run(plant, 0.0, steps, theta_h, theta_h_dot)
+    _reference_torque_mode(params, config, t_ff, steps, theta_h, theta_h_dot, reference)
+    assert (plant.current_a, plant.omega_m, plant.theta_m) == pytest.approx(
+        (reference.current_a, reference.omega_m, reference.theta_m), rel=1e-9, abs=1e-12)
