@@ -42,8 +42,21 @@ def train_cmd(
     max_folds: Annotated[int | None, typer.Option(help="kfold/loto: stop after N folds")] = None,
     out: Annotated[Path | None, typer.Option(help="bundle path (.npz); default: committed")] = None,
     max_minutes: Annotated[float | None, typer.Option(help="wall-clock cap per training")] = None,
+    lr: Annotated[float, typer.Option(help="Adam learning rate")] = 0.01,
+    threads: Annotated[int, typer.Option(help="torch threads (1 or 2)")] = 1,
+    init: Annotated[Path | None, typer.Option(
+        help="fine-tune from this bundle (keeps its normalisation)")] = None,
+    real_dir: Annotated[Path | None, typer.Option(
+        help="loso: directory of gait-real CSVs (default: the shared gait-real)")] = None,
+    real_copies: Annotated[int, typer.Option(help="loso: augmented replays per real file")] = 6,
+    held_out: Annotated[str | None, typer.Option(
+        help="loso: comma list of file stems to train folds for (default: all)")] = None,
 ) -> None:
-    """Train a network on seeded synthetic walks (deterministic on CPU)."""
+    """Train a network on seeded synthetic walks (deterministic on CPU).
+
+    ``--mode loso`` trains one model per real recording, on the synthetic corpus plus the
+    other recordings, and saves it as ``{model}_loso_{held-out stem}.npz`` in ``--out``
+    (a directory; default the committed weights directory)."""
     from services.phase.features import FeatureSpec
     from services.phase.model_bundle import default_path
     from services.phase.train_pipeline import PipelineConfig, run
@@ -53,11 +66,26 @@ def train_cmd(
         spec = FeatureSpec(input_set=input_set)
         window = max(7, round(window_ms * spec.model_rate_hz / 1000.0))
         cfg = TrainConfig(model=model, head=head, max_epochs=max_epochs, seed=seed,
-                          window_frames=window, max_minutes=max_minutes)
-        pipe = PipelineConfig(n_trials=trials, mode=mode, k=k, max_folds=max_folds)
+                          window_frames=window, max_minutes=max_minutes, lr=lr,
+                          threads=threads, init_from=None if init is None else str(init))
+        real_files: tuple[str, ...] = ()
+        if mode == "loso":
+            from services.phase.evaluation import REAL_DIR
+
+            directory = real_dir if real_dir is not None else REAL_DIR
+            real_files = tuple(str(p) for p in sorted(directory.glob("*.csv")))
+            if len(real_files) < 2:
+                raise ConfigError(f"--mode loso needs >= 2 CSV files in {directory}")
+        pipe = PipelineConfig(
+            n_trials=trials, mode=mode, k=k, max_folds=max_folds, real_files=real_files,
+            real_copies=real_copies,
+            only_held_out=tuple(s.strip() for s in held_out.split(",")) if held_out else ())
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    target = out if out is not None else default_path(model)
+    if mode == "loso":
+        target = out if out is not None else default_path(model).parent
+    else:
+        target = out if out is not None else default_path(model)
     started = time.monotonic()
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}"),
                TimeElapsedColumn())
@@ -69,20 +97,58 @@ def train_cmd(
                 f"{model} loss {train_loss:.4f} val {val_loss:.4f} best {best:.4f}"))
 
         def on_fold(i: int, n: int, score: dict[str, object]) -> None:
-            bar.console.print(f"fold {i + 1}/{n}: r={score['pearson_r']:.4f} "
-                              f"rmse={score['rmse_pct']:.2f}%")
+            if mode == "loso":
+                bar.console.print(f"fold {i + 1}/{n}: held out {score['held_out']}, saved "
+                                  f"{score['path']} after {score['epochs']} epochs "
+                                  f"({score['train_seconds']} s), validation "
+                                  f"{score['validation']}, lag {score['output_lag_samples']}")
+            else:
+                bar.console.print(f"fold {i + 1}/{n}: r={score['pearson_r']:.4f} "
+                                  f"rmse={score['rmse_pct']:.2f}%")
             bar.reset(task)
 
-        summary = run(target if mode == "single" else None, cfg, pipe, spec, on_epoch, on_fold)
+        summary = run(target if mode in ("single", "loso") else None, cfg, pipe, spec,
+                      on_epoch, on_fold)
     minutes = (time.monotonic() - started) / 60.0
     if mode == "single":
         card = summary["card"]
         console.print(f"saved {target} (+ .json card) after {card['training']['epochs']} epochs, "
-                      f"{minutes:.1f} min; validation {card['validation_metrics']}")
+                      f"{minutes:.1f} min; validation {card['validation_metrics']}; output lag "
+                      f"{summary['calibration']['output_lag_samples']} samples")
+    elif mode == "loso":
+        console.print(f"loso: {len(summary['folds'])} folds, {minutes:.1f} min")
     else:
         console.print(f"{mode}: mean r = {summary['mean_pearson_r']:.4f}, mean RMSE = "
                       f"{summary['mean_rmse_pct']:.2f}% over {len(summary['folds'])} folds, "
                       f"{minutes:.1f} min")
+
+
+@phase_app.command("calibrate")
+def calibrate_cmd(
+    model: Annotated[str, typer.Option(help="lstm or cnn")] = "lstm",
+    weights: Annotated[Path | None, typer.Option(help="bundle (.npz); default: committed")] = None,
+    trials: Annotated[int, typer.Option(help="training trials of the card to fit on")] = 12,
+) -> None:
+    """Fit a bundle's output lag on its own training data (card) and store it in the card.
+
+    ``exo phase train`` does this itself; this re-fits an existing bundle."""
+    from services.phase.model_bundle import default_path, load_bundle
+    from services.phase.train_pipeline import PipelineConfig, calibrate
+
+    path = weights if weights is not None else default_path(model)
+    try:
+        card = load_bundle(path).card
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    training = card["training"]
+    real = card.get("loso", {}).get("real_training_files", [])
+    from services.phase.evaluation import REAL_DIR
+
+    pipe = PipelineConfig(calibrate_trials=trials)
+    fit = calibrate(path, load_bundle(path).spec, pipe, training["train_trials"],
+                    [REAL_DIR / f"{stem}.csv" for stem in real])
+    console.print(f"{path}: output lag {fit['output_lag_samples']} samples "
+                  f"({fit['output_lag_s'] * 1000:.1f} ms), fitted on {fit['fitted_on']}")
 
 
 def _parse_estimators(spec: str) -> list[str]:
@@ -105,11 +171,26 @@ def eval_cmd(
         DEFAULT_PLOT),
     lstm_weights: Annotated[Path | None, typer.Option(help="other LSTM bundle")] = None,
     cnn_weights: Annotated[Path | None, typer.Option(help="other CNN bundle")] = None,
+    real_weights: Annotated[str, typer.Option(
+        help="real recordings: 'loso' (each scored by the {model}_loso_{file}.npz that never "
+             "saw it) or 'default' (the --lstm/cnn-weights or committed bundles)")] = "loso",
+    loso_dir: Annotated[Path | None, typer.Option(
+        help="directory of the leave-one-subject-out bundles (default: committed)")] = None,
 ) -> None:
-    """Score estimators through their live update() path; write JSON (+ plot)."""
+    """Score estimators through their live update() path; write JSON (+ plot).
+
+    Every real-recording figure of the LSTM / CNN comes from a model whose card shows that
+    the recording was not in its training data (checked; the report lists the bundle)."""
     from services.phase.estimators import create_estimator
     from services.phase.eval_report import plot_stop, summary_rows, write_json
-    from services.phase.evaluation import EVAL_SEEDS, evaluate, resolve_dataset
+    from services.phase.evaluation import (
+        EVAL_SEEDS,
+        check_never_seen,
+        evaluate,
+        loso_bundle_path,
+        resolve_dataset,
+    )
+    from services.phase.model_bundle import WEIGHTS_DIR, default_path, load_bundle
 
     names = _parse_estimators(estimator)
     seed_list = [int(s) for s in seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
@@ -119,10 +200,34 @@ def eval_cmd(
         path = paths.get(name)
         return lambda: create_estimator(name, None if path is None else str(path))
 
+    if real_weights not in ("loso", "default"):
+        raise typer.BadParameter("--real-weights must be loso or default")
+    models: dict[str, dict[str, object]] = {}
+
+    def bundle_path(case: str, name: str) -> Path:
+        stem = case.removeprefix("gait-real/")
+        if real_weights == "loso" and case.startswith("gait-real/"):
+            return loso_bundle_path(loso_dir or WEIGHTS_DIR, name, stem)
+        path = paths.get(name)
+        return Path(path) if path is not None else default_path(name)
+
+    def per_case(case: str, name: str):  # noqa: ANN202 - factory or None
+        if name not in paths:
+            return None
+        path = bundle_path(case, name)
+        info: dict[str, object] = {"bundle": str(path)}
+        if case.startswith("gait-real/"):
+            info.update(check_never_seen(load_bundle(path).card, case.removeprefix("gait-real/")))
+        models.setdefault(case, {})[name] = info
+        return lambda: create_estimator(name, str(path))
+
     try:
         for name in names:  # fail before minutes of evaluation, not after
             factory(name)()
         cases = resolve_dataset(dataset, seed_list)
+        for case in cases:
+            for name in names:
+                per_case(case.name, name)
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
     started = time.monotonic()
@@ -130,14 +235,20 @@ def eval_cmd(
         cases, {n: factory(n) for n in names},
         on_case=lambda case, est, s: console.print(
             f"{case:28s} {est:13s} r={_fmt(s['pearson_r'], 4)} rmse={_fmt(s['rmse_pct'], 2)}% "
-            f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms"))
+            f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms"),
+        per_case=per_case)
     rows = summary_rows(results, traces, names)
     payload = {
         "format": "exo-phase-eval/1",
         "estimators": names,
         "synthetic_seeds": seed_list,
         "note": ("Synthetic cases use held-out seeds (training uses scenario seeds >= 10000). "
-                 "gait-real files were never used in training or tuning of the networks."),
+                 "Each gait-real figure of a network comes from the bundle listed in 'models' "
+                 "for that case; its model card shows that the file was not in its training "
+                 "data (leave-one-subject-out: trained on the synthetic corpus plus the other "
+                 "real files, or synthetic-only)."),
+        "real_weights": real_weights,
+        "models": models,
         "summary": rows,
         "cases": results,
         "seconds": round(time.monotonic() - started, 1),

@@ -152,22 +152,51 @@ def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DI
 
 
 def evaluate(cases: list[Case], estimators: Mapping[str, EstimatorFactory],
-             on_case: Callable[[str, str, dict[str, Any]], None] | None = None
+             on_case: Callable[[str, str, dict[str, Any]], None] | None = None,
+             per_case: Callable[[str, str], EstimatorFactory | None] | None = None
              ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, list[LegTrace]]]]:
-    """Scores per case and estimator, plus the traces (for plots)."""
+    """Scores per case and estimator, plus the traces (for plots).
+
+    ``per_case(case, estimator)`` may return another factory for one case (the
+    leave-one-subject-out model that never saw that recording), or None for the default.
+    """
     results: dict[str, dict[str, Any]] = {}
     traces: dict[str, dict[str, list[LegTrace]]] = {}
     for case in cases:
         runs = [make() for make in case.runs]
         results[case.name] = {}
         traces[case.name] = {}
-        for name, factory in estimators.items():
+        for name, default_factory in estimators.items():
+            special = per_case(case.name, name) if per_case is not None else None
+            factory = special or default_factory
             legs = [run_leg(factory(), arrays, side) for arrays in runs for side in SIDES]
             traces[case.name][name] = legs
             results[case.name][name] = score(legs)
             if on_case is not None:
                 on_case(case.name, name, results[case.name][name])
     return results, traces
+
+
+def loso_bundle_path(directory: Path, estimator: str, stem: str) -> Path:
+    return directory / f"{estimator}_loso_{stem}.npz"
+
+
+def check_never_seen(card: Mapping[str, Any], stem: str) -> dict[str, Any]:
+    """Provenance of a model evaluated on recording ``stem``; raises if it trained on it."""
+    from exolink.errors import ConfigError
+
+    loso = card.get("loso")
+    data = str(card.get("training", {}).get("data", ""))
+    if loso is None:
+        if "no real recordings" not in data:
+            raise ConfigError(f"model card does not show that {stem} was never trained on")
+        return {"held_out_real_file": None, "real_training_files": [],
+                "note": "synthetic-only model (no real recordings in training)"}
+    if loso.get("held_out_real_file") != stem or stem in loso.get("real_training_files", []):
+        raise ConfigError(f"model held out {loso.get('held_out_real_file')!r}, trained on "
+                          f"{loso.get('real_training_files')}: not valid for {stem}")
+    return {"held_out_real_file": stem,
+            "real_training_files": list(loso.get("real_training_files", []))}
 
 
 def pooled(traces: dict[str, dict[str, list[LegTrace]]], names: Iterable[str],

@@ -193,10 +193,16 @@ class StreamingFeatures:
         dt_s = 1.0 / spec.rate_hz
         self._pitch = {seg: StreamingPitch(spec.filter_weight, dt_s) for seg in spec.segments}
         self._channels = spec.channels
-        self._sum = np.zeros(len(self._channels))
         self._count = 0
         self._angle_idx = [i for i, ch in enumerate(self._channels) if ch.endswith("_angle")]
         self._raw_axes = any(ch[-1] in "xyz" for ch in self._channels)
+        # Per-sample work is the live path's cost: key names and the channel order are
+        # resolved once, not per sample.
+        self._keys = {seg: (f"{seg}_rate", f"{seg}_ae", f"{seg}_an", f"{seg}_angle")
+                      for seg in spec.segments}
+        self._raw_keys = {seg: [(q, i, f"{seg}_{q}{ax}") for q in ("gyro", "accel")
+                                for i, ax in enumerate("xyz")] for seg in spec.segments}
+        self._acc = [0.0] * len(self._channels)
 
     def update(self, frame: Mapping[str, tuple[Sequence[float], Sequence[float]]]
                ) -> np.ndarray | None:
@@ -205,19 +211,24 @@ class StreamingFeatures:
         for seg in self.spec.segments:
             gyro, accel = frame[seg]
             rate, ae, an = sagittal(seg, gyro, accel)
-            values[f"{seg}_rate"], values[f"{seg}_ae"], values[f"{seg}_an"] = rate, ae, an
-            values[f"{seg}_angle"] = self._pitch[seg].update(rate, ae, an)
+            k_rate, k_ae, k_an, k_angle = self._keys[seg]
+            values[k_rate] = rate
+            values[k_ae] = ae
+            values[k_an] = an
+            values[k_angle] = self._pitch[seg].update(rate, ae, an)
             if self._raw_axes:
-                for q, arr in (("gyro", gyro), ("accel", accel)):
-                    for i, ax in enumerate("xyz"):
-                        values[f"{seg}_{q}{ax}"] = float(arr[i])
-        self._sum += [values[ch] for ch in self._channels]
+                for q, i, key in self._raw_keys[seg]:
+                    values[key] = float((gyro if q == "gyro" else accel)[i])
+        row = [values[ch] for ch in self._channels]
+        acc = self._acc
+        for i, v in enumerate(row):
+            acc[i] += v
         self._count += 1
         if self._count < self.spec.decimation:
             return None
-        out = self._sum / self._count
+        out = np.array(acc) / self._count
         for i in self._angle_idx:
-            out[i] = values[self._channels[i]]
-        self._sum[:] = 0.0
+            out[i] = row[i]
+        self._acc = [0.0] * len(self._channels)
         self._count = 0
         return out

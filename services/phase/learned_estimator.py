@@ -81,8 +81,12 @@ def _finite(frame: dict[str, tuple[Sequence[float], Sequence[float]]]) -> bool:
 class LearnedPhaseEstimator:
     """LegPhaseEstimator over a trained LSTM or CNN bundle."""
 
-    def __init__(self, bundle: ModelBundle) -> None:
+    def __init__(self, bundle: ModelBundle, output_lag_s: float | None = None) -> None:
         self.bundle = bundle
+        # Reported phase = the network's phase extrapolated to t − lag (calibration.py;
+        # fitted on training data and stored in the model card, 0 for older cards).
+        self.output_lag_s = (float(bundle.card.get("calibration", {}).get("output_lag_s", 0.0))
+                             if output_lag_s is None else float(output_lag_s))
         self.required_segments = bundle.spec.segments
         self._assembler = FrameAssembler(self.required_segments)
         self._features = StreamingFeatures(bundle.spec)
@@ -104,6 +108,11 @@ class LearnedPhaseEstimator:
     def from_path(cls, path: str | Path) -> LearnedPhaseEstimator:
         return cls(load_bundle(path))
 
+    @property
+    def rate_pct_s(self) -> float:
+        """The phase rate used between network steps."""
+        return self._rate_pct_s
+
     def _held(self) -> PhaseOutput:
         return PhaseOutput(self._phase, self._standing, 0.0)
 
@@ -121,7 +130,8 @@ class LearnedPhaseEstimator:
             self._network_step(t_s, row)
         if self._standing:
             return PhaseOutput(self._phase, True, 0.0)
-        phase = (self._anchor_phase + self._rate_pct_s * (t_s - self._anchor_t)) % 100.0
+        phase = (self._anchor_phase
+                 + self._rate_pct_s * (t_s - self._anchor_t - self.output_lag_s)) % 100.0
         if phase >= 100.0:
             phase = 0.0
         self._phase = phase

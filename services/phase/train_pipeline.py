@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import platform
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,15 @@ from services.phase.training import (
     state_arrays,
     train,
 )
-from services.phase.training_data import DEFAULT_SEED_BASE, Sequence, make_trials
+from services.phase.training_data import (
+    DEFAULT_SEED_BASE,
+    REAL_TRIAL_BASE,
+    Sequence,
+    make_real_trials,
+    make_trials,
+    real_trial_arrays,
+    trial_arrays,
+)
 
 
 @dataclass(frozen=True)
@@ -32,9 +40,15 @@ class PipelineConfig:
     trial_duration_s: float = 30.0
     seed_base: int = DEFAULT_SEED_BASE
     val_fraction: float = 0.1
-    mode: str = "single"  # "single", "kfold", "loto"
+    mode: str = "single"  # "single", "kfold", "loto", "loso"
     k: int = 10
     max_folds: int | None = None  # loto/kfold: stop after this many folds (time budget)
+    # loso: real recordings (gait-real CSVs); each fold trains on the synthetic corpus plus
+    # every file but one and is saved as {model}_loso_{held-out stem}.npz in out_dir.
+    real_files: tuple[str, ...] = ()
+    real_copies: int = 6
+    only_held_out: tuple[str, ...] = ()  # loso: train only these folds (stems)
+    calibrate_trials: int = 12  # training trials used to fit the output lag
 
 
 def _select(seqs: list[Sequence], trials: list[int]) -> list[Sequence]:
@@ -59,10 +73,120 @@ def fold_score(result: TrainResult, seqs: list[Sequence], cfg: TrainConfig,
     return {"pearson_r": pearson_r(e, t), "rmse_pct": circular_rmse_pct(e, t)}
 
 
+def calibrate(path: Path, spec: FeatureSpec, pipe: PipelineConfig, train_trials: list[int],
+              real_paths: Iterable[Path] = ()) -> dict[str, Any]:
+    """Fit the output lag of a saved bundle on training data only and store it in its card
+    (services/phase/calibration.py): the first ``calibrate_trials`` synthetic training
+    trials plus the un-warped first copy of each real training file."""
+    import json
+
+    from services.phase.calibration import fit_output_lag
+    from services.phase.model_bundle import load_bundle
+
+    bundle = load_bundle(path)
+    synthetic = [t for t in train_trials if t < REAL_TRIAL_BASE][: pipe.calibrate_trials]
+    recordings = [trial_arrays(t, spec, pipe.seed_base, pipe.trial_duration_s) for t in synthetic]
+    recordings += [real_trial_arrays(p, 0, spec, 0) for p in real_paths]
+    fit = fit_output_lag(bundle, recordings)
+    fit["fitted_on"] = {"synthetic_train_trials": synthetic,
+                        "real_train_files": [p.stem for p in real_paths]}
+    card_path = Path(path).with_suffix(".json")
+    card = json.loads(card_path.read_text())
+    card["calibration"] = fit
+    card_path.write_text(json.dumps(card, indent=2, allow_nan=False) + "\n")
+    return fit
+
+
+def _card(cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec, result: TrainResult,
+          tr_trials: list[int], va_trials: list[int], val_score: dict[str, Any],
+          mode: str, data: str) -> dict[str, Any]:
+    return {
+        "architecture": {"model": cfg.model, "head": cfg.head,
+                         "window_frames": cfg.window_frames if cfg.model == "cnn" else 0},
+        "features": spec.to_dict(),
+        "channels": list(spec.channels),
+        "training": {
+            **config_dict(cfg),
+            "mode": mode,
+            "data": data,
+            "train_trials": tr_trials,
+            "validation_trials": va_trials,
+            "epochs": result.epochs,
+            "stop_reason": result.stop_reason,
+            "best_validation_loss": result.best_val_loss,
+            "train_seconds": round(result.train_seconds, 1),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        "validation_metrics": val_score,
+    }
+
+
+def _synthetic_data_text(pipe: PipelineConfig) -> str:
+    return (f"{pipe.n_trials} augmented synthetic trials of "
+            f"{pipe.trial_duration_s:g} s from "
+            "services.phase.training_data.random_scenario (children to adults, "
+            "0.3-2.0 m/s, normal and crouch gait, abrupt stops, speed changes), "
+            f"scenario seeds {pipe.seed_base}..{pipe.seed_base + pipe.n_trials - 1}")
+
+
+def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec,
+             progress: Progress | None = None,
+             on_fold: Callable[[int, int, dict[str, Any]], None] | None = None
+             ) -> dict[str, Any]:
+    """Leave one real recording out: per file, train on synthetic + the other files."""
+    paths = [Path(p) for p in pipe.real_files]
+    if len(paths) < 2:
+        raise ValueError("loso needs at least two real files")
+    seqs = make_trials(pipe.n_trials, spec, pipe.seed_base, pipe.trial_duration_s)
+    trials = sorted({s.trial for s in seqs})
+    syn_tr, syn_va = split_trials(trials, pipe.val_fraction, cfg.seed)
+    real = make_real_trials(paths, pipe.real_copies, spec, cfg.seed)
+    folds_out = []
+    held_list = [p for p in paths if not pipe.only_held_out or p.stem in pipe.only_held_out]
+    for i, held in enumerate(held_list):
+        fid_held = paths.index(held)
+        others = [p for p in paths if p != held]
+        # Every copy of the training files trains, except the last copy of each, which
+        # validates (with the synthetic validation trials) for early stopping. The
+        # held-out file is in neither.
+        tr_real = sorted({s.trial for s in real if (s.trial - REAL_TRIAL_BASE) // 100 != fid_held
+                          and (s.trial - REAL_TRIAL_BASE) % 100 < pipe.real_copies - 1})
+        va_real = sorted({s.trial for s in real if (s.trial - REAL_TRIAL_BASE) // 100 != fid_held
+                          and (s.trial - REAL_TRIAL_BASE) % 100 == pipe.real_copies - 1})
+        pool = seqs + [s for s in real if s.trial in set(tr_real) | set(va_real)]
+        tr_trials, va_trials = syn_tr + tr_real, syn_va + va_real
+        result = train(_select(pool, tr_trials), _select(pool, va_trials), cfg, spec, progress)
+        val_score = fold_score(result, _select(pool, va_trials), cfg, spec)
+        data = (_synthetic_data_text(pipe) + f"; plus {pipe.real_copies - 1} augmented replays "
+                f"(time warp, mounting, misalignment, noise; training_data.real_trial_arrays) "
+                f"of each of the real recordings {[p.stem for p in others]} "
+                f"(one more replay each for validation); {held.stem} NOT used")
+        card = _card(cfg, pipe, spec, result, tr_trials, va_trials, val_score,
+                     "leave-one-subject-out fold (real recordings), trial-level "
+                     "train/validation split with early stopping", data)
+        card["loso"] = {"held_out_real_file": held.stem,
+                        "real_training_files": [p.stem for p in others],
+                        "real_file_ids": {p.stem: k for k, p in enumerate(paths)}}
+        target = out_dir / f"{cfg.model}_loso_{held.stem}.npz"
+        save_bundle(target, state_arrays(result), card)
+        fit = calibrate(target, spec, pipe, tr_trials, others)
+        score = {"held_out": held.stem, "path": str(target), "epochs": result.epochs,
+                 "train_seconds": round(result.train_seconds, 1), "validation": val_score,
+                 "output_lag_samples": fit["output_lag_samples"]}
+        folds_out.append(score)
+        if on_fold is not None:
+            on_fold(i, len(held_list), score)
+    return {"mode": "loso", "folds": folds_out}
+
+
 def run(out_path: Path | None, cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec,
         progress: Progress | None = None,
         on_fold: Callable[[int, int, dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Train as configured; save the single-split model (``out_path``) with its card."""
+    if pipe.mode == "loso":
+        assert out_path is not None
+        return run_loso(out_path, cfg, pipe, spec, progress, on_fold)
     seqs = make_trials(pipe.n_trials, spec, pipe.seed_base, pipe.trial_duration_s)
     trials = sorted({s.trial for s in seqs})
     summary: dict[str, Any] = {"mode": pipe.mode}
@@ -87,32 +211,11 @@ def run(out_path: Path | None, cfg: TrainConfig, pipe: PipelineConfig, spec: Fea
     tr_trials, va_trials = split_trials(trials, pipe.val_fraction, cfg.seed)
     result = train(_select(seqs, tr_trials), _select(seqs, va_trials), cfg, spec, progress)
     val_score = fold_score(result, _select(seqs, va_trials), cfg, spec)
-    card = {
-        "architecture": {"model": cfg.model, "head": cfg.head,
-                         "window_frames": cfg.window_frames if cfg.model == "cnn" else 0},
-        "features": spec.to_dict(),
-        "channels": list(spec.channels),
-        "training": {
-            **config_dict(cfg),
-            "mode": "single train/validation split (trial level) with early stopping",
-            "data": (f"{pipe.n_trials} augmented synthetic trials of "
-                     f"{pipe.trial_duration_s:g} s from "
-                     "services.phase.training_data.random_scenario (children to adults, "
-                     "0.3-2.0 m/s, normal and crouch gait, abrupt stops, speed changes), "
-                     f"scenario seeds {pipe.seed_base}..{pipe.seed_base + pipe.n_trials - 1}; "
-                     "no real recordings"),
-            "train_trials": tr_trials,
-            "validation_trials": va_trials,
-            "epochs": result.epochs,
-            "stop_reason": result.stop_reason,
-            "best_validation_loss": result.best_val_loss,
-            "train_seconds": round(result.train_seconds, 1),
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
-        "validation_metrics": val_score,
-    }
+    card = _card(cfg, pipe, spec, result, tr_trials, va_trials, val_score,
+                 "single train/validation split (trial level) with early stopping",
+                 _synthetic_data_text(pipe) + "; no real recordings")
     summary.update(card=card, result=result)
     if out_path is not None:
         save_bundle(out_path, state_arrays(result), card)
+        summary["calibration"] = calibrate(out_path, spec, pipe, tr_trials)
     return summary

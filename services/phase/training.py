@@ -60,6 +60,9 @@ class TrainConfig:
     # Wall-clock cap (None: none). It makes the epoch count machine-dependent, so the card
     # records the epochs run; --max-epochs with that number reproduces the weights exactly.
     max_minutes: float | None = None
+    # Fine-tuning: start from this bundle's weights and keep its normalisation (None: a
+    # fresh network, normalisation from the training split).
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.model not in ("lstm", "cnn"):
@@ -170,11 +173,22 @@ def train(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig
     """Train one network; returns the weights of the best validation epoch."""
     set_deterministic(cfg.seed, cfg.threads)
     started = time.monotonic()
-    mean, std = normalisation(train_seqs)  # training data only
+    model = build_model(cfg, len(spec.channels))
+    if cfg.init_from is not None:
+        from services.phase.model_bundle import load_bundle
+
+        base = load_bundle(cfg.init_from)
+        if base.kind != cfg.model or base.spec != spec or base.head != cfg.head:
+            raise ConfigError(f"{cfg.init_from}: not a {cfg.model}/{cfg.head} model over "
+                              f"{spec.input_set}")
+        mean, std = base.norm_mean.copy(), base.norm_std.copy()
+        model.load_state_dict({k: torch.tensor(v) for k, v in base.weights.items()
+                               if not k.startswith("norm_")})
+    else:
+        mean, std = normalisation(train_seqs)  # training data only
     make = _chunks if cfg.model == "lstm" else _windows
     tr = make(train_seqs, cfg, mean, std)
     va = make(val_seqs, cfg, mean, std)
-    model = build_model(cfg, len(spec.channels))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5,
                                                        patience=cfg.lr_patience)

@@ -20,6 +20,7 @@ A trial yields two *sequences*, one per leg: feature frames, the true phase at e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -131,4 +132,78 @@ def make_trials(n_trials: int, spec: FeatureSpec, seed_base: int = DEFAULT_SEED_
     for i in range(n_trials):
         arrays = trial_arrays(i, spec, seed_base, duration_s, augment)
         sequences.extend(sequences_from_arrays(arrays, spec, trial=i))
+    return sequences
+
+
+# --- Real recordings (gait-real style CSVs) as extra training data -------------------
+#
+# Only for the leave-one-subject-out mode (train_pipeline ``loso``): the files a fold
+# trains on never include the file it is evaluated on. Each file is replayed through
+# ``CsvReplaySource`` (the same 200 Hz → 500 Hz IMU synthesis as the evaluation) several
+# times, each copy with its own augmentation: a time warp (the recording's clock scaled by
+# 0.85-1.15, i.e. a faster or slower walk with the same joint curves and contact-flag
+# phase), IMU position along the segments, 0-8 degrees misalignment, +-10 degrees sagittal
+# mounting pitch per sensor, a body height of 1.5-1.95 m (the hip motion csv_replay adds),
+# and fresh sensor noise.
+
+REAL_TRIAL_BASE = 100_000  # trial ids of real copies: base + 100 * file index + copy
+MAX_TIME_WARP = 0.15
+
+
+def _warped_csv(path: Path, factor: float, directory: Path) -> Path:
+    """A copy of ``path`` with its time column (the first) multiplied by ``factor``."""
+    lines = path.read_text().splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        if not line:
+            continue
+        t, rest = line.split(",", 1)
+        out.append(f"{float(t) * factor:.9g},{rest}")
+    target = directory / f"{path.stem}_w{factor:.4f}.csv"
+    target.write_text("\n".join(out) + "\n")
+    return target
+
+
+def real_trial_arrays(path: Path, copy: int, spec: FeatureSpec, seed: int,
+                      augment: bool = True) -> dict[str, np.ndarray]:
+    """One augmented 500 Hz replay of a real recording (copy ``copy``)."""
+    import tempfile
+
+    from services.imu_bridge.csv_replay import CsvReplaySource
+
+    if not augment:
+        return CsvReplaySource(path, rate_hz=spec.rate_hz, seed=seed).arrays()
+    rng = np.random.default_rng([seed, copy, 7])
+    warp = float(rng.uniform(1.0 - MAX_TIME_WARP, 1.0 + MAX_TIME_WARP)) if copy > 0 else 1.0
+    mounting = ImuMounting(thigh_fraction=float(rng.uniform(0.25, 0.75)),
+                           shank_fraction=float(rng.uniform(0.25, 0.75)))
+    errors = ImuErrorModel(misalignment_deg=float(rng.uniform(0.0, 8.0)))
+    height = float(rng.uniform(1.5, 1.95))
+    with tempfile.TemporaryDirectory() as tmp:
+        source_path = _warped_csv(path, warp, Path(tmp)) if warp != 1.0 else path
+        arrays = CsvReplaySource(source_path, rate_hz=spec.rate_hz, seed=seed * 1000 + copy,
+                                 height_m=height, imu_errors=errors,
+                                 mounting=mounting).arrays()
+    offsets = {(side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
+               for side in SIDES for seg in ("thigh", "shank")}
+    return pitch_mounting(arrays, offsets)
+
+
+def make_real_trials(paths: list[Path], copies: int, spec: FeatureSpec, seed: int = 0,
+                     file_ids: list[int] | None = None) -> list[Sequence]:
+    """``copies`` augmented replays of each file; trial id base + 100·file id + copy."""
+    ids = file_ids if file_ids is not None else list(range(len(paths)))
+    sequences: list[Sequence] = []
+    for fid, path in zip(ids, paths, strict=True):
+        for c in range(copies):
+            arrays = real_trial_arrays(path, c, spec, seed)
+            trial = REAL_TRIAL_BASE + 100 * fid + c
+            for seq in sequences_from_arrays(arrays, spec, trial=trial):
+                # The phase is undefined before the first and after the last heel strike
+                # of a recording, but the person walks: cut those frames rather than
+                # teach the standing head that they are standing.
+                defined = np.flatnonzero(np.isfinite(seq.phase_pct))
+                keep = slice(int(defined[0]), int(defined[-1]) + 1)
+                sequences.append(Sequence(seq.trial, seq.side, seq.features[keep],
+                                          seq.phase_pct[keep], seq.walking[keep]))
     return sequences

@@ -98,13 +98,27 @@ def test_outputs_are_valid_and_a_corrupt_sample_is_rejected(name: str) -> None:
 
 @pytest.mark.parametrize("name", NETWORKS)
 def test_real_recording_never_seen_in_training(name: str, shared) -> None:
-    from services.phase.evaluation import real_arrays
+    """healthy_young through the leave-one-subject-out model that never saw it."""
+    from services.phase.evaluation import check_never_seen, loso_bundle_path, real_arrays
+    from services.phase.model_bundle import WEIGHTS_DIR
 
     path = shared / "data" / "gait-real" / "healthy_young.csv"
     if not path.is_file():
         pytest.skip(f"{path} not found")
+    bundle = loso_bundle_path(WEIGHTS_DIR, name, "healthy_young")
+    assert check_never_seen(load_bundle(bundle).card, "healthy_young")["held_out_real_file"]
     arrays = real_arrays(path)
     cut = {k: v[: 500 * 20] for k, v in arrays.items()}  # 20 s keep the test fast
-    legs = [run_leg(create_estimator(name), cut, side) for side in ("left", "right")]
+    legs = [run_leg(create_estimator(name, str(bundle)), cut, side) for side in ("left", "right")]
     s = score(legs)
     assert s["pearson_r"] is not None and s["pearson_r"] > 0.9, s
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_committed_default_never_saw_the_file_it_holds_out(name: str) -> None:
+    from services.phase.evaluation import check_never_seen
+
+    card = load_bundle(default_path(name)).card
+    held = card["loso"]["held_out_real_file"]
+    assert held not in card["loso"]["real_training_files"]
+    assert check_never_seen(card, held)["held_out_real_file"] == held
