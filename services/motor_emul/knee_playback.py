@@ -28,12 +28,18 @@ class KneeState:
 
 class KneePlayback:
     def __init__(self, delay_s: float = 0.040, horizon_s: float = 1.0,
-                 max_extrapolation_s: float = 0.1, offset_drift_s_per_s: float = 0.002) -> None:
+                 max_extrapolation_s: float = 0.1, offset_drift_s_per_s: float = 0.002,
+                 extrapolation_decay_s: float = 0.020) -> None:
         if delay_s < 0 or horizon_s <= delay_s or max_extrapolation_s < 0:
             raise ConfigError("need 0 <= delay_s < horizon_s and max_extrapolation_s >= 0")
         self.delay_s = delay_s
         self.horizon_s = horizon_s
         self.max_extrapolation_s = max_extrapolation_s
+        # Past the newest sample the knee coasts to a stop with this time constant, so
+        # it moves at most θ̇·decay (0.16 rad at 8 rad/s) however long the stream
+        # stalls: straight-line extrapolation at swing velocity for 100 ms swept the
+        # knee 0.8 rad, past full extension.
+        self.extrapolation_decay_s = extrapolation_decay_s
         # The offset estimate may creep up this fast, so a source that runs slightly
         # slower than real time is followed instead of starving the buffer.
         self.offset_drift_s_per_s = offset_drift_s_per_s
@@ -85,7 +91,13 @@ class KneePlayback:
         if target >= times[-1]:
             self.underflows += 1
             ahead = min(target - times[-1], self.max_extrapolation_s)
-            return KneeState(self._theta[-1] + self._theta_dot[-1] * ahead, self._theta_dot[-1])
+            tau = self.extrapolation_decay_s
+            if tau <= 0:
+                return KneeState(self._theta[-1] + self._theta_dot[-1] * ahead,
+                                 self._theta_dot[-1])
+            fading = math.exp(-ahead / tau)
+            return KneeState(self._theta[-1] + self._theta_dot[-1] * tau * (1.0 - fading),
+                             self._theta_dot[-1] * fading)
         i = bisect.bisect_right(times, target)
         t0, t1 = times[i - 1], times[i]
         w = (target - t0) / (t1 - t0)

@@ -33,12 +33,28 @@ def test_bursty_arrivals_play_back_smoothly():
 
 
 def test_underflow_extrapolates_a_bounded_time():
-    playback = KneePlayback(delay_s=0.0, max_extrapolation_s=0.05)
+    playback = KneePlayback(delay_s=0.0, max_extrapolation_s=0.05, extrapolation_decay_s=0.0)
     playback.push(0.0, 0.0, 0.0, 1.0)
     playback.push(0.01, 0.01, 0.01, 1.0)
     state = playback.at(10.0)
     assert state is not None and abs(state.theta_rad - 0.06) < 1e-9
     assert playback.underflows == 1
+
+
+@given(st.floats(-10.0, 10.0), st.floats(0.0, 5.0))
+def test_a_stalled_stream_coasts_the_knee_to_a_stop(velocity, stall_s):
+    """However long the truth stream stalls, the knee moves at most θ̇·decay past the
+    newest sample, starting at the sample's velocity and slowing smoothly."""
+    playback = KneePlayback(delay_s=0.0, extrapolation_decay_s=0.020)
+    playback.push(0.0, 0.0, 0.5, velocity)
+    playback.push(0.002, 0.002, 0.5 + 0.002 * velocity, velocity)
+    newest = 0.5 + 0.002 * velocity
+    state = playback.at(0.002 + stall_s)
+    assert state is not None
+    assert abs(state.theta_rad - newest) <= abs(velocity) * 0.020 + 1e-12
+    assert abs(state.theta_dot_rad_s) <= abs(velocity)
+    early = playback.at(0.002 + 1e-4)
+    assert early is not None and abs(early.theta_rad - (newest + velocity * 1e-4)) < 1e-5
 
 
 @settings(max_examples=50, deadline=None)
