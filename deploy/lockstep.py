@@ -65,6 +65,7 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
              duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
              seed: int = 0, oracle_phase: bool = False,
              stall_probability: float = 0.0, stall_ticks: tuple[int, int] = (5, 20),
+             late_reply_probability: float = 0.0, late_reply_ticks: tuple[int, int] = (10, 40),
              ) -> LockstepResult:
     """Run the chain; each reply becomes visible after a delay drawn uniformly from
     ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
@@ -77,6 +78,10 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     frames that arrive meanwhile are read (and stamped) one tick after the loop
     resumes, and the loop resumes with the whole gap as its time step (as
     ``PacedLoop`` does).
+
+    ``late_reply_probability`` models the bus side of a starved host (the CAN server or
+    the emulator descheduled): a command's reply and sensor frame then come
+    ``late_reply_ticks`` late, and replies to later commands queue behind them.
     """
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = duration_s or scenario.duration_s
@@ -166,6 +171,10 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
         data = frame_for(out.action, sign * out.command_nm, ranges)
         if data is not None:
             due = tick + int(rng.integers(reply_delay_ticks[0], reply_delay_ticks[1] + 1))
+            if late_reply_probability > 0 and rng.random() < late_reply_probability:
+                due += int(rng.integers(late_reply_ticks[0], late_reply_ticks[1] + 1))
+            if pending:
+                due = max(due, max(p[0] for p in pending))  # one bus: frames stay in order
             pending.extend((due, arb_id, frame_data)
                            for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
         states.append(out.state.name)

@@ -139,9 +139,13 @@ class TorqueConfig(StrictModel):
     # Stale-phase deadline. A killed phase service is caught sooner, through its
     # liveliness token; this bound covers a live but silent or stalled one.
     phase_timeout_s: float = Field(default=0.030, gt=0)
-    can_reply_timeout_s: float = Field(default=0.010, gt=0)
-    # A late reply zeroes that tick's torque at once; only silence this long latches
-    # FAULT, so one scheduling hiccup of a non-real-time host does not end a session.
+    # A command unanswered this long zeroes the torque. 30 ms, like the phase deadline:
+    # the round trip through the emulated bus of a starved host passes 10 ms now and
+    # then, and each needless hard zero cost more tracking than the late reply itself
+    # (lock-step, 0.3 % of replies 8-25 ms late: 11.3 % of peak at 10 ms, 2.9 % at 30 ms).
+    can_reply_timeout_s: float = Field(default=0.030, gt=0)
+    # Only silence this long latches FAULT, so one scheduling hiccup of a non-real-time
+    # host does not end a session.
     can_fault_timeout_s: float = Field(default=0.250, gt=0)
     fade_time_s: float = Field(default=0.3, gt=0)
     # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator for

@@ -41,7 +41,7 @@ class ControllerParams:
     max_torque_nm: float = 12.0
     max_rate_nm_per_s: float = 2500.0
     phase_timeout_s: float = 0.030
-    reply_timeout_s: float = 0.010
+    reply_timeout_s: float = 0.030
     reply_fault_timeout_s: float = 0.250
     fade_time_s: float = 0.3
     min_confidence: float = 0.3
