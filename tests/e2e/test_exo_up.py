@@ -31,11 +31,12 @@ def host_starved(report: dict) -> bool:
     """True when the host could not give the stack real time (a shared VM's CPU steal).
 
     The IMU source runs at the highest real-time priority; when even it misses more
-    than 5 % of its deadlines, the machine, not the stack, was the bottleneck (healthy
-    runs here miss 0.1–2 %, starved ones 13–27 %).
+    than 2 % of its deadlines, the machine, not the stack, was the bottleneck: healthy
+    runs here miss 0.1–2 %, starved ones 5–27 % (a phase kill measured 29 ms at 4.8 %,
+    10.7 ms and 16.6 ms on healthy runs).
     """
     overruns = report["timing"]["imu_overruns"] or 0
-    return overruns > 0.05 * report["duration_s"] * 500
+    return overruns > 0.02 * report["duration_s"] * 500
 
 
 @pytest.fixture(scope="module")
