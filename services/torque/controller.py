@@ -164,6 +164,7 @@ class LegController:
         be bent now, and the range limit is measured from that zero."""
         self.safety.transition(now_s, S.CALIBRATING, "enable requested")
         self._calibration_started_s = now_s
+        self._unanswered_since_s = None  # commands before a re-enable are not owed
         self._zero_sent = not set_zero
         self._disable_requested = False
         self._exit_sent = False
