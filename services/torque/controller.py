@@ -112,8 +112,10 @@ class LegOutput:
     phase_pct: float
 
 
-# The hard bound on an estimate's age, in phase timeouts (see the phase watchdog).
-STALE_PHASE_LIMIT = 3.0
+# The hard bound on an estimate's age, in phase timeouts (see the phase watchdog): it
+# is also how late the backstop for a live but silent phase service may come when the
+# host keeps freezing the loop (a killed one is caught through its liveliness token).
+STALE_PHASE_LIMIT = 2.0
 
 
 def _age(now_s: float, received_s: float | None) -> float:
@@ -216,7 +218,8 @@ class LegController:
 
         phase = inputs.phase
         timeout = self.params.phase_timeout_s
-        if self._last_step_s is not None and now_s - self._last_step_s > timeout / 3:
+        # Only a freeze close to the timeout can make waiting estimates look stale.
+        if self._last_step_s is not None and now_s - self._last_step_s > timeout / 2:
             self._observing_since_s = now_s
         self._last_step_s = now_s
         phase_age = _age(now_s, inputs.phase_received_s)

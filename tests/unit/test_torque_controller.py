@@ -249,10 +249,10 @@ def test_a_frozen_process_reads_the_waiting_phase_before_judging_it_stale():
     assert h.ctl.state == S.STANDBY
 
 
-def test_an_estimate_older_than_three_timeouts_is_stale_even_after_a_freeze():
+def test_an_estimate_older_than_two_timeouts_is_stale_even_after_a_freeze():
     h = Harness(phase_timeout_s=0.030, reply_fault_timeout_s=0.5)
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
-    out = h.tick(phase=12.0, dt=0.100, phase_age=0.100, reply_at=h.now + 0.001)
+    out = h.tick(phase=12.0, dt=0.065, phase_age=0.065, reply_at=h.now + 0.001)
     assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
