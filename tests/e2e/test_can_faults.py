@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from exolink.can_codec import MitError
-from tests.e2e.can_trace import exo_up_with_trace
+from tests.e2e.can_trace import CanTrace, exo_up_with_trace
 from tests.e2e.test_exo_up import host_starved
 
 pytestmark = pytest.mark.e2e
@@ -54,16 +54,23 @@ def test_replies_that_stop_latch_fault_and_no_torque_follows(fault_run):
     assert gap_s > 0.5, f"no reply silence on the bus (longest gap {gap_s * 1e3:.0f} ms)"
     events = _fault_events(report, "right")
     assert events and events[0]["reason"] == "CAN replies stale", report["torque"]
-    # A reply older than 10 ms already zeroes the tick (FAULT latches at 250 ms); the
-    # rest of the 50 ms covers the bus hops and a late tick on a loaded host.
-    late = trace.nonzero_commands_after(RIGHT, silence_start + 0.050)
-    if late and host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): "
-                    f"non-zero torque {(late[0][0] + 0.050) * 1e3:.0f} ms after the last reply")
-    assert not late, f"non-zero torque after the replies stopped: {late[:5]}"
+    # A command unanswered for 30 ms already zeroes the tick (FAULT latches at 250 ms);
+    # the rest of the 50 ms covers the bus hops and a late tick on a loaded host.
+    _assert_no_torque_after(report, trace, RIGHT, silence_start, "the last reply")
     last = max((t for t, tau in trace.commands[RIGHT] if abs(tau) > 0.05), default=0.0)
     print(f"right: last non-zero command {1e3 * (last - silence_start):+.1f} ms after the "
           f"last reply; FAULT at {events[0]['t_s']:.3f} (monotonic)")
+
+
+def _assert_no_torque_after(report: dict, trace: CanTrace, motor_id: int, t_s: float, what: str,
+                            within_s: float = 0.050) -> None:
+    """No non-zero command on ``motor_id`` later than ``within_s`` after ``t_s``; judged
+    only when the host kept real time (else skipped with the measured reason)."""
+    late = trace.nonzero_commands_after(motor_id, t_s + within_s)
+    if late and host_starved(report):
+        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): "
+                    f"non-zero torque {(late[0][0] + within_s) * 1e3:.0f} ms after {what}")
+    assert not late, f"non-zero torque later than {within_s * 1e3:.0f} ms after {what}: {late[:5]}"
 
 
 def test_over_temperature_latches_fault_and_no_torque_follows(fault_run):
@@ -73,10 +80,6 @@ def test_over_temperature_latches_fault_and_no_torque_follows(fault_run):
     first = flagged[0]
     events = _fault_events(report, "left")
     assert events and events[0]["reason"] == "driver error OVER_TEMPERATURE", report["torque"]
-    late = trace.nonzero_commands_after(LEFT, first + 0.050)
-    if late and host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): "
-                    f"non-zero torque {(late[0][0] + 0.050) * 1e3:.0f} ms after the flagged reply")
-    assert not late, f"non-zero torque after the over-temperature reply: {late[:5]}"
+    _assert_no_torque_after(report, trace, LEFT, first, "the flagged reply")
     hottest = max(r.temperature_c or 0 for _, r in trace.replies[LEFT])
     print(f"left: over-temperature reported at {first:.3f} (hottest {hottest} °C)")

@@ -227,7 +227,7 @@ def test_delayed_replies_are_released_when_due() -> None:
     frames = core.poll(0.003)
     assert [arb for arb, _ in frames] == [cc.REPLY_ARBITRATION_ID, 0x101]
     assert core.pending_frames == 0
-    # A modest delay stays inside the torque service's 10 ms reply timeout: no fault.
+    # A modest delay stays inside the torque service's reply timeout: no fault.
     run = _closed_loop(_core(CanFault("delay", start_s=0.0, value=3.0)), 2.0)
     assert AssistState.FAULT not in run.states and run.states[-1] == AssistState.ASSIST
 

@@ -170,7 +170,7 @@ def test_a_late_reply_zeroes_the_tick_and_only_lasting_silence_faults():
         h.tick(phase=12.0)
     silent_from = h.now
     outs = [h.tick(phase=12.0, reply_at=silent_from) for _ in range(20)]
-    assert all(o.command_nm != 0.0 for o in outs[:9])  # within the 10 ms reply timeout
+    assert all(o.command_nm != 0.0 for o in outs[:9])  # within the harness's 10 ms reply timeout
     assert outs[-1].command_nm == 0.0 and h.ctl.state == S.ASSIST
     for _ in range(40):
         h.tick(phase=12.0, reply_at=silent_from)
