@@ -17,7 +17,7 @@ services:
     realtime: 24
   - name: phase
     role: gait-phase estimation from IMU samples
-    realtime: 22
+    realtime: 29
   - name: optimizer
     role: actuator design queryable (exo/optimizer/design)
   - name: imu_bridge
@@ -25,18 +25,22 @@ services:
     realtime: 30
 # exo up --record starts the MCAP recorder (deploy/recording) before every service and
 # stops it after all of them. It subscribes to every topic, so, like the launcher's
-# monitor, it must never stall the chain: the lowest real-time level, below phase, for
-# the threads that drain its sockets. The launcher (its monitor) runs at 19, the
-# monitor's consumer thread at 18 and the recorder's writer at 17: consumers run below
+# monitor, it must never stall the chain: the lowest real-time level, below torque, for
+# the threads that drain its sockets. The launcher (its monitor) runs at 21, the
+# monitor's consumer thread at 20 and the recorder's writer at 19: consumers run below
 # every thread that reads a socket, so a backlog queues instead of blocking publishers.
 recorder:
   role: MCAP recorder of every Zenoh topic and CAN frame
-  realtime: 21
+  realtime: 23
 # realtime: N asks the OS for SCHED_FIFO at priority N, as ros2_control does for
 # its control loop, so the loops are not preempted by bookkeeping. SCHED_FIFO does
 # not time-slice between equal priorities, so each stage gets its own level: the
-# IMU source (the wearer's clock) highest, then the bus, the actuator, the
-# controller and the estimator. Without the privilege the launcher falls back to
-# normal scheduling and says so in the log and in the report.
+# IMU source (the wearer's clock) highest, then the estimator, the bus, the actuator
+# and the controller. The estimator ranks second because it does little work per
+# sample yet sits on the latency path (its delay is the reference torque's lag), and
+# because a crashed process is torn down at its own priority: ranked last, a killed
+# estimator took 8-28 ms to close its sockets on a loaded host, and the controller
+# learns of the death only then (docs/torque.md, "Scheduling"). Without the privilege
+# the launcher falls back to normal scheduling and says so in the log and report.
 # Shutdown goes upstream first so no service ever loses its input while running.
 stop_order: [imu_bridge, phase, torque, motor_emul, optimizer]
