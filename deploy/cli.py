@@ -13,6 +13,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from deploy.rt_throttling import RtThrottlingMode
 from exolink.config import load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
@@ -36,6 +37,11 @@ SERVICES: dict[str, str] = {
     "optimizer": "services.optimizer.node",
 }
 
+RtThrottlingOption = Annotated[RtThrottlingMode, typer.Option(
+    "--rt-throttling",
+    help="'off' lifts the kernel's real-time runtime limit (needs root) for the run and "
+    "restores it after; on a host the stack nearly fills, the limit freezes every "
+    "real-time thread for up to 50 ms (docs/torque.md, 'Host setup').")]
 ConfigOption = Annotated[Path | None, typer.Option("--config", help="YAML config file.")]
 SetOption = Annotated[list[str] | None, typer.Option(
     "--set", help="Override a config value, e.g. --set torque.kp=0.8 (repeatable).")]
@@ -84,6 +90,7 @@ def up(
     rerun: Annotated[bool, typer.Option(
         "--rerun", help="Stream the dashboard live to a rerun viewer on 127.0.0.1 "
         "(start it with `rerun --bind 127.0.0.1`).")] = False,
+    rt_throttling: RtThrottlingOption = RtThrottlingMode.KEEP,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
     from deploy.launcher import UpOptions
@@ -92,7 +99,8 @@ def up(
     configure_logging("launcher")
     options = UpOptions(scenario=scenario, duration_s=duration, report=report,
                         rerun_save=rerun_save, config=config, overrides=set_ or [],
-                        run_dir=run_dir, record=record, rerun=rerun)
+                        run_dir=run_dir, record=record, rerun=rerun,
+                        rt_throttling=rt_throttling.value)
     try:
         result, code = bring_up(options)
     except ExoError as exc:

@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from deploy.rt_throttling import RtThrottlingMode
 from exolink.errors import ExoError
 
 eval_app = typer.Typer(no_args_is_help=True, help="System-level evaluations (figures + JSON).")
@@ -26,6 +27,10 @@ def torque(
     bench: Annotated[bool, typer.Option(help="Also measure bandwidth and backdrive.")] = True,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Config override for every run (repeatable).")] = None,
+    rt_throttling: Annotated[RtThrottlingMode, typer.Option(
+        "--rt-throttling",
+        help="As `exo up --rt-throttling`: 'off' lifts the kernel's real-time limit for "
+        "the runs (needs root).")] = RtThrottlingMode.KEEP,
 ) -> None:
     """Tracking error (Eq. 14) at four speeds in the distributed loop, next to the paper's
     Fig. 9B, plus the closed-loop bandwidth at 16 N m and the backdrive torque."""
@@ -37,7 +42,7 @@ def torque(
         raise typer.BadParameter(f"--speeds must be numbers, got {speeds!r}") from exc
     try:
         table = evaluate(out, speeds=speed_list, estimator=estimator, duration_s=duration,
-                         overrides=set_ or [], bench=bench,
+                         overrides=set_ or [], bench=bench, rt_throttling=rt_throttling.value,
                          progress=lambda m: console.print(f"[bold]eval[/] {m}"))
     except ExoError as exc:
         console.print(f"[bold red]error:[/] {exc}")

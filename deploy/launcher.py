@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ import yaml
 
 from deploy.monitor import Monitor
 from deploy.report import build_report
+from deploy.rt_throttling import RtThrottling
 from exolink import keys
 from exolink.can_bus import remote_server_command
 from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
@@ -122,6 +124,9 @@ class UpOptions:
     # exo up --rerun: stream the dashboard to a rerun viewer on loopback.
     rerun: bool = False
     rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
+    # exo up --rt-throttling off: lift the kernel's real-time runtime limit for the run
+    # (deploy/rt_throttling.py); "keep" leaves the host as it is.
+    rt_throttling: str = "keep"
 
 
 RECORDER = "recorder"
@@ -248,6 +253,8 @@ class Stack:
         self.configs: dict[str, ExoConfig] = {}
         self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
+        self.rt_throttling = RtThrottling()
+        self.rt_throttling_state: dict[str, object] = self.rt_throttling.snapshot()
 
     # --- setup ----------------------------------------------------------------
     def prepare(self) -> None:
@@ -332,6 +339,15 @@ class Stack:
 
     # --- run ------------------------------------------------------------------
     def start(self) -> None:
+        if self.options.rt_throttling == "off" and self.topology.realtime:
+            self.rt_throttling.lift()
+        self.rt_throttling_state = self.rt_throttling.snapshot()
+        if self.topology.realtime and self.rt_throttling_state["enabled"] \
+                and (os.cpu_count() or 1) <= 2:
+            log.warning("the kernel throttles real-time threads (sched_rt_runtime_us %s) and "
+                        "this host has %s CPUs, which the stack nearly fills: expect freezes "
+                        "of up to 50 ms; --rt-throttling off lifts the limit for the run",
+                        self.rt_throttling_state["runtime_us"], os.cpu_count())
         env = self._env()
         if self.can_interface == "remote":
             port = urlparse(self.can_channel).port
@@ -482,11 +498,14 @@ class Stack:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for proc in self.processes.values():
-            if proc.returncode is None:
-                proc.stop(signal.SIGKILL, timeout_s=2.0)
-        if self.can_server is not None and self.can_server.returncode is None:
-            self.can_server.stop(signal.SIGKILL, timeout_s=2.0)
+        try:
+            for proc in self.processes.values():
+                if proc.returncode is None:
+                    proc.stop(signal.SIGKILL, timeout_s=2.0)
+            if self.can_server is not None and self.can_server.returncode is None:
+                self.can_server.stop(signal.SIGKILL, timeout_s=2.0)
+        finally:
+            self.rt_throttling.restore()
 
 
 def _read_stats(stats_dir: Path) -> dict[str, dict[str, Any]]:
@@ -514,8 +533,24 @@ def _save_signals(stack: Stack) -> Path:
     return path
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def up(options: UpOptions) -> tuple[dict[str, Any], int]:
     """Bring the stack up, run the scenario, bring it down; return (report, exit code)."""
+    # SIGTERM (docker stop, a supervisor, kill) takes Ctrl-C's path: every service is
+    # stopped, the report written, and the host's RT limit put back.
+    if threading.current_thread() is not threading.main_thread():
+        return _up(options)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return _up(options)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
     with Stack(options) as stack:
         print(f"run directory: {stack.run_dir}")
         print(f"CAN bus: interface={stack.can_interface} channel={stack.can_channel}")

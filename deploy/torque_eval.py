@@ -54,6 +54,8 @@ class SpeedResult:
             "imu_to_can_p50_ms": latency["imu_to_can_p50"],
             "imu_to_can_p99_ms": latency["imu_to_can_p99"],
             "imu_overruns": self.report.get("timing", {}).get("imu_overruns"),
+            "torque_loop": self.report.get("timing", {}).get("torque_loop"),
+            "rt_throttling": self.report.get("timing", {}).get("rt_throttling"),
             "all_services_exit_0": all(s["exit_code"] == 0
                                        for s in self.report["services"].values()),
             "report": self.report["paths"]["report"],
@@ -69,13 +71,14 @@ def _load_signals(run_dir: Path) -> dict[str, np.ndarray]:
 
 
 def run_speed(speed: float, out_dir: Path, *, estimator: str, duration_s: float,
-              overrides: Sequence[str]) -> SpeedResult:
+              overrides: Sequence[str], rt_throttling: str = "keep") -> SpeedResult:
     name = f"walk-{speed:.1f}"
     run_dir = out_dir / name
     options = UpOptions(scenario=name, duration_s=duration_s, report=out_dir / f"{name}.json",
                         run_dir=run_dir,
                         overrides=[f"phase.estimator={estimator}",
-                                   "can.channel=ws://127.0.0.1:0/", *overrides])
+                                   "can.channel=ws://127.0.0.1:0/", *overrides],
+                        rt_throttling=rt_throttling)
     report, _ = up(options)
     return SpeedResult(speed, report, _load_signals(run_dir))
 
@@ -83,7 +86,8 @@ def run_speed(speed: float, out_dir: Path, *, estimator: str, duration_s: float,
 def evaluate(out_dir: Path, *, speeds: Sequence[float] = (0.5, 1.0, 1.5, 2.0),
              estimator: str = "lstm", duration_s: float = 20.0,
              overrides: Sequence[str] = (), bench: bool = True,
-             progress: Callable[[str], None] = log.info) -> dict[str, Any]:
+             progress: Callable[[str], None] = log.info,
+             rt_throttling: str = "keep") -> dict[str, Any]:
     unknown = [s for s in speeds if s not in PAPER_TRACKING_PCT]
     if unknown:
         raise ConfigError(f"speeds must be among {sorted(PAPER_TRACKING_PCT)}, got {unknown}")
@@ -93,13 +97,14 @@ def evaluate(out_dir: Path, *, speeds: Sequence[float] = (0.5, 1.0, 1.5, 2.0),
     for speed in speeds:
         progress(f"walk-{speed:.1f}: {duration_s:g} s with the {estimator} estimator …")
         result = run_speed(speed, out_dir, estimator=estimator, duration_s=duration_s,
-                           overrides=overrides)
+                           overrides=overrides, rt_throttling=rt_throttling)
         progress(f"walk-{speed:.1f}: tracking {result.tracking_pct} % of peak")
         results.append(result)
     table: dict[str, Any] = {
         "estimator": estimator,
         "duration_s": duration_s,
         "overrides": list(overrides),
+        "rt_throttling": rt_throttling,
         "target_pct": TARGET_PCT,
         "speeds": [r.row() for r in results],
     }

@@ -2,8 +2,11 @@
 
 The thin shell around :class:`~services.motor_emul.core.MotorEmulatorCore`. One loop on
 the main thread: receive a frame (timeout ≤ 1 ms, so physics and watchdog keep running
-with no traffic), advance the core to ``time.monotonic()``, take the newest knee truth
-``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at once.
+with no traffic), advance the core to the time the frame reached the bus (its bus stamp,
+see ``bus_time``; ``time.monotonic()`` when no frame came), take the knee truth for that
+time ``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at
+once. Frames queued while the host froze this process thus act on the physics when
+they arrived, not all at once on resume; only their replies are late.
 
 Faults: ``motor_emul.faults`` are scheduled on the emulator clock (seconds since start)
 by the core itself; a scenario's ``can_fault`` events (``imu_bridge.scenario``) are
@@ -28,6 +31,7 @@ from exolink.messages import GaitTruth
 from exolink.node import NodeRuntime
 from exolink.scenario import load_scenario
 from exolink.zenoh_session import RateLimitedLog
+from services.motor_emul.bus_time import frame_arrival_s
 from services.motor_emul.core import MotorEmulatorCore
 from services.motor_emul.faults import ScenarioFaultSchedule
 from services.motor_emul.knee_playback import KneePlayback
@@ -55,6 +59,7 @@ def main(config: ExoConfig) -> int:
     knee_updates = 0
     faults_released = 0
     max_step_s = 0.0
+    max_backlog_s = 0.0
 
     with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
         knees = {side: KneePlayback(delay_s=emul.knee_playback_delay_s) for side in sides}
@@ -92,6 +97,7 @@ def main(config: ExoConfig) -> int:
                     sent += 1
                     consecutive_send_errors = 0
 
+        advanced_to = time.monotonic()
         try:
             while not rt.stop_event.is_set():
                 try:
@@ -100,7 +106,11 @@ def main(config: ExoConfig) -> int:
                     if rt.stop_event.is_set():
                         break
                     raise CanBusError(f"CAN receive failed: {exc!r}") from exc
-                now = time.monotonic()
+                mono_now = time.monotonic()
+                now = mono_now if msg is None else frame_arrival_s(
+                    msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
+                advanced_to = now
+                max_backlog_s = max(max_backlog_s, mono_now - now)
                 started = time.perf_counter()
                 core.advance_to(now)
                 with knee_lock:
@@ -151,6 +161,7 @@ def main(config: ExoConfig) -> int:
                 knee_updates=knee_updates,
                 knee_underflows={side: k.underflows for side, k in knees.items()},
                 max_frame_processing_ms=max_step_s * 1e3,
+                max_frame_backlog_ms=max_backlog_s * 1e3,
                 watchdog_trips={mid: fw.watchdog_trips for mid, fw in firmware.items()},
                 commands_ignored={mid: fw.commands_ignored for mid, fw in firmware.items()},
                 motors=core.telemetry(),

@@ -2,13 +2,17 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from exolink.can_codec import AK80_9_V1
+from tests.conftest import wait_until
 from tests.e2e.can_trace import exo_up_with_trace
 
 pytestmark = pytest.mark.e2e
@@ -166,3 +170,31 @@ def test_a_service_failing_at_start_up_aborts_the_run_with_its_log(tmp_path):
     assert "motor_emul exited during start-up" in report["aborted"]
     assert "motor_emul.log" in result.stderr + result.stdout
     assert all(s["exit_code"] is not None for s in report["services"].values())
+
+
+def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
+    """`docker stop` or a supervisor sends SIGTERM: the run ends like Ctrl-C, cleanly."""
+    report_path = tmp_path / "report.json"
+    stack = subprocess.Popen(
+        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "60", "--report", str(report_path),
+         "--run-dir", str(tmp_path / "run"), "--set", "can.channel=ws://127.0.0.1:0/"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    launcher = psutil.Process(stack.pid)
+    try:
+        def streaming() -> bool:
+            names = [" ".join(c.cmdline()) for c in launcher.children(recursive=True)]
+            return sum(" run " in n for n in names) == 5 and (tmp_path / "run").exists()
+
+        assert wait_until(streaming, 90, 0.2), "the stack never came up"
+        time.sleep(3.0)
+        services = launcher.children(recursive=True)
+        stack.send_signal(signal.SIGTERM)
+        output, _ = stack.communicate(timeout=60)
+    finally:
+        if stack.poll() is None:
+            stack.kill()
+    assert stack.returncode != 0  # an interrupted run is not a clean one
+    report = json.loads(report_path.read_text())
+    assert report["aborted"] == "interrupted", output
+    gone, alive = psutil.wait_procs(services, timeout=10)
+    assert not alive, f"left running: {[p.pid for p in alive]}"
