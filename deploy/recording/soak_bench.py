@@ -23,7 +23,8 @@ from deploy.recording.trace import trace
 from deploy.recording.validate import validate
 
 
-def run(duration_s: float, out: Path, scenario: str = "walk-1.0") -> dict[str, Any]:
+def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
+        rt_throttling: str = "keep") -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "soak.mcap"
     report_path = out / "report.json"
@@ -31,7 +32,8 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0") -> dict[str, A
     proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--duration",
          str(duration_s), "--record", str(mcap), "--report", str(report_path), "--run-dir",
-         str(out / "run"), "--set", "can.channel=ws://127.0.0.1:0/"],
+         str(out / "run"), "--set", "can.channel=ws://127.0.0.1:0/",
+         "--rt-throttling", rt_throttling],
         capture_output=True, text=True, check=False, timeout=duration_s + 600)
     wall = time.monotonic() - started
     report = json.loads(report_path.read_text())
@@ -58,8 +60,10 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     parser.add_argument("--scenario", default="walk-1.0")
+    parser.add_argument("--rt-throttling", choices=["keep", "off"], default="keep",
+                        help="as exo up --rt-throttling (docs/torque.md, 'Host setup')")
     args = parser.parse_args()
-    result = run(args.duration, args.out, args.scenario)
+    result = run(args.duration, args.out, args.scenario, args.rt_throttling)
     print(json.dumps({k: result[k] for k in ("exo_up_exit_code", "recording", "check",
                                             "messages_dropped")}, indent=2))
 
