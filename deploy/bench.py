@@ -236,23 +236,29 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
             "gaps": core.sequences.total_gaps}
 
 
-def bench_full_chain(duration_s: float, estimator: str = "oscillator") -> dict[str, Any]:
+def bench_full_chain(duration_s: float, estimator: str = "oscillator",
+                     rt_throttling: str = "keep") -> dict[str, Any]:
     from deploy.launcher import UpOptions, up
 
     with tempfile.TemporaryDirectory() as tmp:
         report, code = up(UpOptions(scenario="walk-1.0", duration_s=duration_s,
                                     run_dir=Path(tmp) / "run",
                                     overrides=["can.channel=ws://127.0.0.1:0/",
-                                               f"phase.estimator={estimator}"]))
+                                               f"phase.estimator={estimator}"],
+                                    rt_throttling=rt_throttling))
+    timing = report.get("timing", {})
     return {"exit_code": code, "imu_to_can_ms": report["latency_ms"],
             "can": {k: report["can"].get(k) for k in ("commands_sent", "replies_received",
                                                       "timeouts")},
             "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"],
             "estimator": estimator,
-            "imu_overruns": report.get("timing", {}).get("imu_overruns")}
+            "imu_overruns": timing.get("imu_overruns"),
+            "torque_loop": timing.get("torque_loop"),
+            "rt_throttling": timing.get("rt_throttling")}
 
 
-def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> dict[str, Any]:
+def run_benchmarks(*, quick: bool = False, console: Console | None = None,
+                   rt_throttling: str = "keep") -> dict[str, Any]:
     console = console or Console()
     n = 2_000 if quick else 20_000
     results: dict[str, Any] = {"machine": {"python": platform.python_version(),
@@ -267,7 +273,8 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None) -> di
         ("optimizer", bench_optimizer),
         ("torque_loop", lambda: bench_torque_loop(quick)),
         ("recorder", lambda: bench_recorder(2.0 if quick else 20.0)),
-        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm")),
+        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm",
+                                                rt_throttling)),
     ]
     for name, step in steps:
         console.print(f"[bold]bench[/] {name} …")

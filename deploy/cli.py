@@ -195,11 +195,12 @@ def optimize(
 def bench(
     out: Annotated[Path, typer.Option(help="Write the benchmark JSON here.")] = Path("bench.json"),
     quick: Annotated[bool, typer.Option(help="Fewer iterations (smoke run).")] = False,
+    rt_throttling: RtThrottlingOption = RtThrottlingMode.KEEP,
 ) -> None:
     """The benchmark suite: codec, messages, estimators, emulator, optimizer, full chain."""
     from deploy.bench import run_benchmarks
 
-    results = run_benchmarks(quick=quick, console=console)
+    results = run_benchmarks(quick=quick, console=console, rt_throttling=rt_throttling.value)
     out.write_text(json.dumps(results, indent=2))
     console.print(f"benchmarks written to {out}")
 
