@@ -429,6 +429,13 @@ class Stack:
             self.aborted = "imu_bridge never started streaming"
             return
         stream_start = time.monotonic()
+        if self.monitor.stream_start_wall_s is not None:
+            behind_s = time.time() - self.monitor.stream_start_wall_s
+            if 0.0 <= behind_s < duration:
+                stream_start -= behind_s
+            if behind_s > 0.5:
+                log.warning("the monitor saw the stream %.1f s after it began; scenario "
+                            "events are timed from the stream's own start", behind_s)
         self._event("stream started", "imu_bridge")
         pending = list(self.scenario.launcher_events())
         deadline = stream_start + duration + 30.0

@@ -71,6 +71,7 @@ class Monitor:
         self.legs: dict[str, LegSeries] = {side: LegSeries() for side in keys.LEG_SIDES}
         self.status: dict[str, StatusReport] = {}
         self.stream_started = threading.Event()
+        self.stream_start_wall_s: float | None = None
         self.alive: set[str] = set()
         self.alive_changed = threading.Condition()
         self._last_sim_t = 0.0
@@ -189,6 +190,10 @@ class Monitor:
             self._dashboard.on_message(message)
         if isinstance(message, GaitTruth):
             if not self.stream_started.is_set():
+                # When the stream began on the bridge's clock, not when this (lowest
+                # priority) consumer got to its first sample: a starved monitor can be
+                # seconds behind, and the launcher times scenario events from this.
+                self.stream_start_wall_s = message.stamp_ns * 1e-9 - message.sim_time_s
                 self.stream_started.set()
             self._last_sim_t = message.sim_time_s
             self._on_truth(message)
