@@ -544,6 +544,16 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def _already_stopping(signum: int, frame: object) -> None:
+    log.warning("already stopping; signal %d ignored", signum)
+
+
+def _shield_the_stop() -> None:
+    """Once the stack is stopping, another SIGTERM must not cut the stop or the report short."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _already_stopping)
+
+
 def up(options: UpOptions) -> tuple[dict[str, Any], int]:
     """Bring the stack up, run the scenario, bring it down; return (report, exit code)."""
     # SIGTERM (docker stop, a supervisor, kill) takes Ctrl-C's path: every service is
@@ -567,6 +577,7 @@ def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
             stack.run_scenario()
         except KeyboardInterrupt:
             stack.aborted = "interrupted"
+        _shield_the_stop()
         codes = stack.stop()
         stats = _read_stats(stack.run_dir / "stats")
         assert stack.monitor is not None

@@ -189,6 +189,9 @@ def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
         time.sleep(3.0)
         services = launcher.children(recursive=True)
         stack.send_signal(signal.SIGTERM)
+        time.sleep(0.5)
+        if stack.poll() is None:  # an impatient supervisor repeats itself mid-stop
+            stack.send_signal(signal.SIGTERM)
         output, _ = stack.communicate(timeout=60)
     finally:
         if stack.poll() is None:
