@@ -53,6 +53,8 @@ class Topology:
     stop_order: list[str]
     can_channel: str
     realtime: dict[str, int] = field(default_factory=dict)
+    # The launcher's monitor: None = normal scheduling (topology.yaml says why).
+    monitor_realtime: int | None = None
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -69,7 +71,9 @@ class Topology:
         # scheduled like one; see topology.yaml.
         if (tree.get("recorder") or {}).get("realtime"):
             realtime["recorder"] = int(tree["recorder"]["realtime"])
-        return cls(services, stop_order, tree["can_bus"]["channel"], realtime)
+        monitor = (tree.get("monitor") or {}).get("realtime")
+        return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
+                   int(monitor) if monitor else None)
 
 
 def _threads(pid: int) -> list[int]:
@@ -409,16 +413,15 @@ class Stack:
             # thread of the stack, the monitor's included: a backlog then queues up
             # instead of starving them, and the writer still outranks normal work.
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
-        # The monitor subscribes to the chain's topics, and Zenoh publishers block
-        # (never drop) when a subscriber's socket fills. A monitor starved by the
-        # real-time services would therefore stall them: it gets the lowest
-        # real-time level, below every stage of the chain.
-        if self.topology.realtime:
-            self.launcher_scheduling = request_realtime(os.getpid(), self._chain_floor() - 3)
+        # The monitor (this process) runs at normal priority unless topology.yaml gives
+        # it a real-time level: see the comment there for what was measured.
+        if self.topology.monitor_realtime is not None:
+            self.launcher_scheduling = request_realtime(os.getpid(),
+                                                        self.topology.monitor_realtime)
             if self.launcher_scheduling == "fifo" and self.monitor.drain_tid is not None:
-                # Same reason as the recorder's writer: the Python consumer must not
-                # keep the monitor's own Zenoh threads (same process) from running.
-                lower_priority(self.monitor.drain_tid, self._chain_floor() - 4)
+                # The Python consumer must not keep the monitor's own Zenoh threads
+                # (same process) from running.
+                lower_priority(self.monitor.drain_tid, self.topology.monitor_realtime - 1)
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s

@@ -24,14 +24,21 @@ services:
     role: IMU source and simulation ground truth; drives the scenario
     realtime: 30
 # exo up --record starts the MCAP recorder (deploy/recording) before every service and
-# stops it after all of them. It subscribes to every topic, so, like the launcher's
-# monitor, it must never stall the chain: the lowest real-time level, below torque, for
-# the threads that drain its sockets. The launcher (its monitor) runs at 21, the
-# monitor's consumer thread at 20 and the recorder's writer at 19: consumers run below
-# every thread that reads a socket, so a backlog queues instead of blocking publishers.
+# stops it after all of them. It subscribes to every topic, so it must never stall the
+# chain: the lowest real-time level, below torque, for the threads that drain its
+# sockets, and its writer at 19, below every thread that reads a socket, so a backlog
+# queues instead of blocking publishers.
 recorder:
   role: MCAP recorder of every Zenoh topic and CAN frame
   realtime: 23
+# The launcher's monitor (report and dashboard) subscribes to the chain's topics too.
+# It runs at normal priority: at SCHED_FIFO 21 its 15 % of a CPU took the real-time
+# load of a 2-vCPU host past the kernel's limit (950 ms per second), and every run then
+# froze the whole chain for ~50 ms at a time (worst torque-loop lateness 44-66 ms;
+# tracking up to 9.8 % of peak). At normal priority it still gets what the chain
+# leaves (0 messages dropped, worst lateness 4-37 ms, tracking 0.8-1.9 %; see
+# docs/torque.md, "Host setup"). `monitor: {realtime: N}` puts it back at level N.
+monitor: {}
 # realtime: N asks the OS for SCHED_FIFO at priority N, as ros2_control does for
 # its control loop, so the loops are not preempted by bookkeeping. SCHED_FIFO does
 # not time-slice between equal priorities, so each stage gets its own level: the
