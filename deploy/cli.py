@@ -40,8 +40,8 @@ SERVICES: dict[str, str] = {
 RtThrottlingOption = Annotated[RtThrottlingMode, typer.Option(
     "--rt-throttling",
     help="'off' lifts the kernel's real-time runtime limit (needs root) for the run and "
-    "restores it after; on a host the stack nearly fills, the limit freezes every "
-    "real-time thread for up to 50 ms (docs/torque.md, 'Host setup').")]
+    "restores it after; where the real-time chain reaches the limit, the kernel freezes "
+    "every real-time thread for up to 50 ms (docs/torque.md, 'Host setup').")]
 ConfigOption = Annotated[Path | None, typer.Option("--config", help="YAML config file.")]
 SetOption = Annotated[list[str] | None, typer.Option(
     "--set", help="Override a config value, e.g. --set torque.kp=0.8 (repeatable).")]

@@ -349,8 +349,9 @@ class Stack:
         if self.topology.realtime and self.rt_throttling_state["enabled"] \
                 and (os.cpu_count() or 1) <= 2:
             log.warning("the kernel throttles real-time threads (sched_rt_runtime_us %s) and "
-                        "this host has %s CPUs, which the stack nearly fills: expect freezes "
-                        "of up to 50 ms; --rt-throttling off lifts the limit for the run",
+                        "this host has %s CPUs: if the chain reaches the limit (with --record "
+                        "it can), every real-time thread freezes for up to 50 ms; "
+                        "--rt-throttling off lifts the limit for the run",
                         self.rt_throttling_state["runtime_us"], os.cpu_count())
         env = self._env()
         if self.can_interface == "remote":
