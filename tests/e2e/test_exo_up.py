@@ -32,7 +32,7 @@ def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, 
 
 
 def host_starved(report: dict) -> bool:
-    """True when the host could not give the stack real time (a shared VM's CPU steal).
+    """True when the host could not give the stack real time (other load on a shared VM).
 
     The IMU source runs at the highest real-time priority; when even it misses more
     than 2 % of its deadlines, the machine, not the stack, was the bottleneck: healthy
@@ -126,7 +126,7 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
     """Acceptance: the torque command reaches 0 within 20 ms of the phase process dying,
     observed by python-can's own logger on the bus, decoded with the DBC."""
     # One retry, and only when the run itself reports a starved host: the 20 ms is a
-    # real-time figure, and a hypervisor stealing 40 % of the CPU stalls every process.
+    # real-time figure, and a host that stalls every process stalls this one too.
     for attempt in range(2):
         report, trace, output = exo_up_with_trace(tmp_path / f"run{attempt}",
                                                   "--scenario", "phase-kill")
