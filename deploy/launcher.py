@@ -83,15 +83,29 @@ def _threads(pid: int) -> list[int]:
         return [pid]
 
 
-def request_realtime(pid: int, priority: int) -> str:
+# Zenoh's runtime threads (tokio workers): rx-N, tx-N, acc-N, net-N, app-N.
+ZENOH_IO_THREADS = ("rx-", "tx-", "acc-", "net-", "app-")
+
+
+def _thread_name(pid: int, tid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | None = None
+                     ) -> str:
     """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal").
 
     Linux schedules threads, not processes: every existing thread (Zenoh's, the CAN
-    reader's) is raised too, or the loop would wait on threads it outranks.
+    reader's) is raised too, or the loop would wait on threads it outranks. With
+    ``only_prefixes``, only the threads whose names start so are raised.
     """
     try:
         for tid in _threads(pid):
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            if only_prefixes is None or _thread_name(pid, tid).startswith(only_prefixes):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         return "fifo"
     except (PermissionError, OSError, AttributeError):
         pass
@@ -414,15 +428,14 @@ class Stack:
             # thread of the stack, the monitor's included: a backlog then queues up
             # instead of starving them, and the writer still outranks normal work.
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
-        # The monitor (this process) runs at normal priority unless topology.yaml gives
-        # it a real-time level: see the comment there for what was measured.
+        # The monitor (this process): only its Zenoh I/O threads are real-time, so its
+        # sockets are always drained and the chain's BLOCKing publishers never wait on
+        # it; its Python work (decoding, report, dashboard) runs at normal priority.
+        # See topology.yaml for what was measured.
         if self.topology.monitor_realtime is not None:
-            self.launcher_scheduling = request_realtime(os.getpid(),
-                                                        self.topology.monitor_realtime)
-            if self.launcher_scheduling == "fifo" and self.monitor.drain_tid is not None:
-                # The Python consumer must not keep the monitor's own Zenoh threads
-                # (same process) from running.
-                lower_priority(self.monitor.drain_tid, self.topology.monitor_realtime - 1)
+            got = request_realtime(os.getpid(), self.topology.monitor_realtime,
+                                   only_prefixes=ZENOH_IO_THREADS)
+            self.launcher_scheduling = "fifo-io" if got == "fifo" else got
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
@@ -479,7 +492,7 @@ class Stack:
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
         time.sleep(0.2)  # let the last samples of the stream drain through the chain
-        if self.launcher_scheduling == "fifo":
+        if self.launcher_scheduling in ("fifo", "fifo-io"):
             for tid in _threads(os.getpid()):
                 try:
                     os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
