@@ -53,8 +53,10 @@ class Topology:
     stop_order: list[str]
     can_channel: str
     realtime: dict[str, int] = field(default_factory=dict)
-    # The launcher's monitor: None = normal scheduling (topology.yaml says why).
+    # The launcher's monitor: SCHED_FIFO level of its Zenoh I/O threads, or a nice
+    # value for the whole process (topology.yaml says why).
     monitor_realtime: int | None = None
+    monitor_nice: int | None = None
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -71,9 +73,10 @@ class Topology:
         # scheduled like one; see topology.yaml.
         if (tree.get("recorder") or {}).get("realtime"):
             realtime["recorder"] = int(tree["recorder"]["realtime"])
-        monitor = (tree.get("monitor") or {}).get("realtime")
+        monitor = tree.get("monitor") or {}
         return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
-                   int(monitor) if monitor else None)
+                   int(monitor["realtime"]) if monitor.get("realtime") else None,
+                   int(monitor["nice"]) if monitor.get("nice") is not None else None)
 
 
 def _threads(pid: int) -> list[int]:
@@ -114,6 +117,17 @@ def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | N
         return "nice"
     except (PermissionError, OSError):
         return "normal"
+
+
+def _renice(pid: int, nice: int) -> str:
+    """Every thread of ``pid`` at ``nice`` (Linux keeps a nice value per thread)."""
+    try:
+        for tid in _threads(pid):
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (PermissionError, OSError) as exc:
+        log.warning("could not renice the monitor to %d: %s", nice, exc)
+        return "normal"
+    return f"nice {nice}"
 
 
 def lower_priority(tid: int, priority: int | None) -> None:
@@ -436,6 +450,8 @@ class Stack:
             got = request_realtime(os.getpid(), self.topology.monitor_realtime,
                                    only_prefixes=ZENOH_IO_THREADS)
             self.launcher_scheduling = "fifo-io" if got == "fifo" else got
+        elif self.topology.monitor_nice is not None:
+            self.launcher_scheduling = _renice(os.getpid(), self.topology.monitor_nice)
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s

@@ -32,16 +32,14 @@ recorder:
   role: MCAP recorder of every Zenoh topic and CAN frame
   realtime: 23
 # The launcher's monitor (report and dashboard) subscribes to the chain's topics too.
-# Only its Zenoh I/O threads run real-time (at this level), so its sockets are always
-# drained and the chain's BLOCKing publishers never wait on it; its Python work runs
-# at normal priority. With the whole process at SCHED_FIFO 21, its 15 % of a CPU took
-# the real-time load of a 2-vCPU host past the kernel's limit (950 ms per second), and
-# every run froze the whole chain for ~50 ms at a time (worst torque-loop lateness
-# 44-66 ms; tracking up to 9.8 % of peak). With the whole process at normal priority, a
-# starved run stalled the IMU bridge on its link to the monitor until Zenoh closed it
-# (13 055 messages lost). See docs/torque.md, "Host setup".
+# It runs at normal priority, niced to -10 so other normal work does not starve it.
+# At SCHED_FIFO 21 (the whole process), its 15 % of a CPU took the real-time load of a
+# 2-vCPU host past the kernel's limit (950 ms per second), and every run froze the
+# whole chain for ~50 ms at a time (worst torque-loop lateness 44-66 ms; tracking up to
+# 9.8 % of peak). With only its Zenoh I/O threads real-time (`realtime: 21` here), two
+# of five evaluations still passed 3 % at 1.5 m/s. See docs/torque.md, "Host setup".
 monitor:
-  realtime: 21
+  nice: -10
 # realtime: N asks the OS for SCHED_FIFO at priority N, as ros2_control does for
 # its control loop, so the loops are not preempted by bookkeeping. SCHED_FIFO does
 # not time-slice between equal priorities, so each stage gets its own level: the
