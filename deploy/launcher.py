@@ -438,14 +438,13 @@ class Stack:
         if recorder is not None and recorder.scheduling == "fifo" and recorder.popen:
             # Its Zenoh and CAN threads keep the sockets drained, so the chain's
             # BLOCKing publishers never wait (Zenoh closes a link that stays blocked
-            # for seconds). Its writer, the main thread, runs below every Zenoh
-            # thread of the stack, the monitor's included: a backlog then queues up
-            # instead of starving them, and the writer still outranks normal work.
+            # for seconds). Its writer, the main thread, runs below every real-time
+            # Zenoh thread of the stack: a backlog then queues up instead of starving
+            # them, and the writer still outranks normal work (the monitor's included).
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
-        # The monitor (this process): only its Zenoh I/O threads are real-time, so its
-        # sockets are always drained and the chain's BLOCKing publishers never wait on
-        # it; its Python work (decoding, report, dashboard) runs at normal priority.
-        # See topology.yaml for what was measured.
+        # The monitor (this process) stays off the real-time levels, niced (the default)
+        # or with only its Zenoh I/O threads raised: as a whole real-time process it
+        # took the chain past the kernel's RT limit. topology.yaml has the figures.
         if self.topology.monitor_realtime is not None:
             got = request_realtime(os.getpid(), self.topology.monitor_realtime,
                                    only_prefixes=ZENOH_IO_THREADS)
