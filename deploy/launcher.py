@@ -119,11 +119,15 @@ def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | N
         return "normal"
 
 
-def _renice(pid: int, nice: int) -> str:
-    """Every thread of ``pid`` at ``nice`` (Linux keeps a nice value per thread)."""
+def _renice(pid: int, nice: int, only_prefixes: tuple[str, ...],
+            also: tuple[int | None, ...] = ()) -> str:
+    """Threads of ``pid`` named ``only_prefixes…``, and the ``also`` thread ids, at
+    ``nice`` (Linux keeps a nice value per thread; others in the process, such as an
+    embedding program's worker pools, keep theirs)."""
     try:
         for tid in _threads(pid):
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            if tid in also or _thread_name(pid, tid).startswith(only_prefixes):
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
     except (PermissionError, OSError) as exc:
         log.warning("could not renice the monitor to %d: %s", nice, exc)
         return "normal"
@@ -450,7 +454,10 @@ class Stack:
                                    only_prefixes=ZENOH_IO_THREADS)
             self.launcher_scheduling = "fifo-io" if got == "fifo" else got
         elif self.topology.monitor_nice is not None:
-            self.launcher_scheduling = _renice(os.getpid(), self.topology.monitor_nice)
+            # Its Zenoh I/O threads (which drain the chain's links to it) and its
+            # consumer; the rest of this process (e.g. `exo bench`'s own) is left alone.
+            self.launcher_scheduling = _renice(os.getpid(), self.topology.monitor_nice,
+                                               ZENOH_IO_THREADS, (self.monitor.drain_tid,))
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
