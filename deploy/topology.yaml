@@ -32,7 +32,8 @@ recorder:
   role: MCAP recorder of every Zenoh topic and CAN frame
   realtime: 23
 # The launcher's monitor (report and dashboard) subscribes to the chain's topics too.
-# It runs at normal priority, niced to -10 so other normal work does not starve it.
+# It runs at normal priority, its Zenoh I/O threads and consumer niced to -10 so other
+# normal work does not starve them.
 # At SCHED_FIFO 21 (the whole process), its 15 % of a CPU took the real-time load of a
 # 2-vCPU host past the kernel's limit (950 ms per second), and every run froze the
 # whole chain for ~50 ms at a time (worst torque-loop lateness 44-66 ms; tracking up to
