@@ -134,13 +134,10 @@ def _renice(pid: int, nice: int, only_prefixes: tuple[str, ...],
     return f"nice {nice}"
 
 
-def lower_priority(tid: int, priority: int | None) -> None:
-    """Move one consumer thread below its process's I/O threads (None: SCHED_OTHER)."""
+def lower_priority(tid: int, priority: int) -> None:
+    """Move one consumer thread below its process's I/O threads."""
     try:
-        if priority is None:
-            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        else:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:  # the thread may have ended
         log.debug("could not reset scheduling of %d: %s", tid, exc)
 

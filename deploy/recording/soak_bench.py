@@ -21,6 +21,7 @@ from typing import Any
 
 from deploy.recording.trace import trace
 from deploy.recording.validate import validate
+from deploy.rt_throttling import RtThrottlingMode
 
 
 def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
@@ -60,7 +61,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     parser.add_argument("--scenario", default="walk-1.0")
-    parser.add_argument("--rt-throttling", choices=["keep", "off"], default="keep",
+    parser.add_argument("--rt-throttling", choices=[m.value for m in RtThrottlingMode],
+                        default=RtThrottlingMode.KEEP.value,
                         help="as exo up --rt-throttling (docs/torque.md, 'Host setup')")
     args = parser.parse_args()
     result = run(args.duration, args.out, args.scenario, args.rt_throttling)
