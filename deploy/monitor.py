@@ -34,7 +34,7 @@ from exolink.messages import (
     TorqueMeasured,
     decode_any,
 )
-from exolink.zenoh_session import RateLimitedLog, TopicCounters, open_session
+from exolink.zenoh_session import RateLimitedLog, TopicCounters, answer_flushes, open_session
 
 log = logging.getLogger("exo.monitor")
 
@@ -108,6 +108,7 @@ class Monitor:
 
     def announce(self) -> None:
         """Declare ``exo/alive/monitor`` (after the subscribers, so they are matched)."""
+        self._handles.append(answer_flushes(self._session, "monitor"))
         self._handles.append(self._session.liveliness().declare_token(keys.alive("monitor")))
 
     # --- liveliness -------------------------------------------------------

@@ -91,22 +91,31 @@ def _messages_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[st
     seen = stack.monitor.counters.snapshot()
     published: dict[str, int] = {}
     received: dict[str, int] = {}
-    gaps = sum(seen["gaps"].values())
+    # Where each loss was seen, so a failed run names the link that lost it.
+    gaps_seen_by: dict[str, dict[str, int]] = {}
+    if any(seen["gaps"].values()):
+        gaps_seen_by["monitor"] = {k: n for k, n in seen["gaps"].items() if n}
     malformed = sum(seen["malformed"].values())
-    for service_stats in stats.values():
+    for service, service_stats in stats.items():
         for key, n in service_stats.get("published", {}).items():
             published[key] = published.get(key, 0) + n
         for key, n in service_stats.get("received", {}).items():
             received[key] = received.get(key, 0) + n
-        gaps += sum(service_stats.get("gaps", {}).values())
+        service_gaps = {k: n for k, n in service_stats.get("gaps", {}).items() if n}
+        if service_gaps:
+            gaps_seen_by[service] = service_gaps
         malformed += sum(service_stats.get("malformed", {}).values())
+    gaps = sum(sum(per_key.values()) for per_key in gaps_seen_by.values())
     # The monitor is up before the first publish and after the last: anything it
     # did not receive was lost on the way.
-    lost = sum(max(0, n - seen["received"].get(key, 0)) for key, n in published.items()
-               if stack.monitor.watches(key))
+    unreceived_per_topic = {key: n - seen["received"].get(key, 0)
+                            for key, n in published.items()
+                            if stack.monitor.watches(key) and n > seen["received"].get(key, 0)}
+    lost = sum(unreceived_per_topic.values())
     return {"published": published, "received": received,
             "received_by_monitor": seen["received"], "dropped": gaps + lost,
-            "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed}
+            "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed,
+            "gaps_seen_by": gaps_seen_by, "unreceived_per_topic": unreceived_per_topic}
 
 
 def _recording_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any] | None:

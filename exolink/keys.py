@@ -48,7 +48,15 @@ def alive(service: str) -> str:
     return f"{ROOT}/alive/{service}"
 
 
+def flush(service: str) -> str:
+    return f"{ROOT}/flush/{service}"
+
+
 ALL_ALIVE = f"{ROOT}/alive/*"
+# Every subscribing node answers a query here once it has taken in everything sent
+# to it before the query (a link delivers in order): a publisher asks before closing
+# its session, which would otherwise discard what still waits for a slow reader.
+ALL_FLUSH = f"{ROOT}/flush/*"
 ALL_STATUS = f"{ROOT}/status/*"
 ALL_DATA = f"{ROOT}/**"
 OPTIMIZER_DESIGN = f"{ROOT}/optimizer/design"

@@ -92,3 +92,23 @@ def json_safe(value: object) -> object:
     if isinstance(value, np.generic):
         return json_safe(value.item())
     return value
+
+
+class StandingTracker:
+    """The true standing intervals (simulation time) per leg, from the truth stream.
+
+    The IMU bridge keeps one for the report; ``exo check`` rebuilds the same from a
+    recording's ``exo/sim/truth/*``. An interval still open at the end ends in NaN.
+    """
+
+    def __init__(self) -> None:
+        self.intervals: dict[str, list[list[float]]] = {"left": [], "right": []}
+        self._walking: dict[str, bool] = {}
+
+    def update(self, side: str, t_s: float, walking: bool) -> None:
+        was = self._walking.get(side)
+        if was is True and not walking:
+            self.intervals[side].append([t_s, math.nan])
+        elif was is False and walking and self.intervals[side]:
+            self.intervals[side][-1][1] = t_s
+        self._walking[side] = walking

@@ -30,6 +30,8 @@ from exolink.zenoh_session import (
     RateLimitedLog,
     TopicCounters,
     TypedPublisher,
+    answer_flushes,
+    flush_to_subscribers,
     make_decoding_handler,
     open_session,
 )
@@ -37,6 +39,10 @@ from exolink.zenoh_session import (
 M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
+
+# Below the launcher's stop timeout (8 s), so a node that waits on a starved reader
+# still exits by itself.
+FLUSH_TIMEOUT_S = 3.0
 
 
 def configure_logging(service: str, level: int = logging.INFO) -> None:
@@ -101,6 +107,8 @@ class NodeRuntime:
         if self._status_thread is not None:
             self._status_thread.join(timeout=2.0)
         self._publish_status()
+        if self._session is not None and self.counters.published:
+            self._flush()
         self.write_stats()
         for handle in reversed(self._declared):
             try:
@@ -112,6 +120,18 @@ class NodeRuntime:
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)
 
+    def _flush(self) -> None:
+        try:
+            result = flush_to_subscribers(self.session, FLUSH_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - the stats must be written regardless
+            log.warning("%s could not flush its subscribers: %s", self.service, exc)
+            return
+        self.metrics["flush"] = {"answered": result.answered,
+                                 "waited_ms": round(result.waited_s * 1e3, 1)}
+        if result.waited_s > 0.5:
+            log.warning("%s waited %.2f s for its subscribers to take in its last messages",
+                        self.service, result.waited_s)
+
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         log.info("%s received %s, stopping", self.service, signal.Signals(signum).name)
         self.stop_event.set()
@@ -121,8 +141,11 @@ class NodeRuntime:
 
         Call it after every subscriber is declared: Zenoh delivers declarations in
         order, so a peer that sees the token also sees the subscriptions, and the
-        launcher can start the data flow without losing the first samples.
+        launcher can start the data flow without losing the first samples. The
+        ``exo/flush/{service}`` queryable comes first, so that peer's last samples
+        are not lost either: a publisher flushes to it before closing.
         """
+        self._declared.append(answer_flushes(self.session, self.service))
         self._declared.append(self.session.liveliness().declare_token(keys.alive(self.service)))
         self.state = "ready"
 

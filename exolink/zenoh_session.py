@@ -8,10 +8,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.messages import Message
@@ -36,6 +37,38 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
 
 def open_session(settings: ZenohConfig) -> zenoh.Session:
     return zenoh.open(zenoh_config(settings))
+
+
+def answer_flushes(session: zenoh.Session, name: str) -> Any:
+    """Declare ``exo/flush/{name}``: the reply leaves only after this session's
+    receive path has handed on every sample that arrived before the query."""
+    key = keys.flush(name)
+    return session.declare_queryable(key, lambda query: query.reply(key, b""))
+
+
+@dataclass
+class FlushResult:
+    answered: list[str]
+    waited_s: float
+
+
+def flush_to_subscribers(session: zenoh.Session, timeout_s: float) -> FlushResult:
+    """Wait until every reachable subscriber has taken in what this session sent.
+
+    Closing a session discards the batches still queued for a reader that is behind
+    (a starved observer can be hundreds of milliseconds behind a 500 Hz stream). The
+    query travels behind those batches on each link, so each reply proves its peer
+    got them. Bounded: a peer that does not answer within ``timeout_s`` is given up.
+    """
+    started = time.monotonic()
+    answered = []
+    for reply in session.get(keys.ALL_FLUSH, target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE,
+                             congestion_control=zenoh.CongestionControl.BLOCK,
+                             allowed_destination=zenoh.Locality.REMOTE, timeout=timeout_s):
+        if reply.ok is not None:
+            answered.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return FlushResult(sorted(answered), time.monotonic() - started)
 
 
 @dataclass

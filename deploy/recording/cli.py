@@ -121,7 +121,16 @@ def _check_lines(result: dict) -> list[str]:
     for topic, entry in result["topics"].items():
         lines.append(f"  {topic}: {entry['messages']} msgs seq {entry['first_seq']}.."
                      f"{entry['last_seq']} gaps {entry['gaps']}")
+    truth = result.get("truth")
+    if truth is not None:
+        for side, intervals in truth["standing_intervals_s"].items():
+            shown = ", ".join(_interval(start, end) for start, end in intervals) or "none"
+            lines.append(f"  true standing ({side} leg, simulation time): {shown}")
     return lines
+
+
+def _interval(start: float, end: float | None) -> str:
+    return f"{start:.2f}-{end:.2f} s" if end is not None else f"{start:.2f} s-end"
 
 
 def replay_command(

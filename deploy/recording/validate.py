@@ -2,7 +2,8 @@
 
 Checks what a consumer relies on: magic, every record and chunk CRC, a summary with
 statistics and a chunk index that agree with the data, non-decreasing log times,
-and per-topic sequence numbers without gaps.
+and per-topic sequence numbers without gaps. It also reads back what the recording
+says about the wearer: the true standing intervals on ``exo/sim/truth/*``.
 """
 
 from __future__ import annotations
@@ -15,12 +16,19 @@ from mcap.reader import make_reader
 from deploy.recording.core import SequenceBook
 from deploy.recording.reading import TRUNCATION_ERRORS, ReadState, iter_messages
 from deploy.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
+from exolink.errors import DecodeError
+from exolink.messages import GaitTruth
+from exolink.metrics import StandingTracker, json_safe
+
+TRUTH_PREFIX = "exo/sim/truth/"
 
 
 def validate(path: Path) -> dict[str, Any]:
     problems: list[str] = []
     state = ReadState()
     book = SequenceBook()
+    standing = StandingTracker()
+    truth_messages = 0
     messages = can_frames = backwards = 0
     last_log = 0
     try:
@@ -33,6 +41,13 @@ def validate(path: Path) -> dict[str, Any]:
                 can_frames += 1
             elif msg.schema != RAW_SCHEMA_NAME:
                 book.observe(msg.topic, classify_payload(msg.topic, msg.data)[1])
+                if msg.topic.startswith(TRUTH_PREFIX):
+                    try:
+                        truth = GaitTruth.decode(msg.data)
+                    except DecodeError:
+                        continue  # a malformed truth sample says nothing of standing
+                    truth_messages += 1
+                    standing.update(truth.side, truth.sim_time_s, truth.walking)
     except TRUNCATION_ERRORS as exc:
         problems.append(f"unreadable after {messages} messages: {type(exc).__name__}: {exc}")
     except OSError as exc:
@@ -61,4 +76,7 @@ def validate(path: Path) -> dict[str, Any]:
     return {"path": str(path), "ok": not problems, "problems": problems, "messages": messages,
             "can_frames": can_frames, "sequence_gaps": gaps,
             "chunks": len(summary.chunk_indexes) if summary is not None else None,
-            "topics": book.as_dict()}
+            "topics": book.as_dict(),
+            "truth": {"messages": truth_messages,
+                      "standing_intervals_s": json_safe(standing.intervals)}
+            if truth_messages else None}

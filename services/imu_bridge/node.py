@@ -18,6 +18,7 @@ from exolink import keys
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
 from exolink.messages import GaitTruth, ImuSample
+from exolink.metrics import StandingTracker
 from exolink.node import NodeRuntime
 from exolink.scenario import Scenario, load_scenario
 from services.imu_bridge.sources import ImuSource, open_source
@@ -31,22 +32,6 @@ IMU_CHANNELS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("righ
 def build_source(config: ExoConfig, scenario: Scenario | None) -> ImuSource:
     """The configured source from the registry, with the scenario's sensor faults."""
     return open_source(config, scenario)
-
-
-class StandingTracker:
-    """Collects the true standing intervals (simulation time) per leg for the report."""
-
-    def __init__(self) -> None:
-        self.intervals: dict[str, list[list[float]]] = {"left": [], "right": []}
-        self._walking: dict[str, bool] = {}
-
-    def update(self, side: str, t_s: float, walking: bool) -> None:
-        was = self._walking.get(side)
-        if was is True and not walking:
-            self.intervals[side].append([t_s, math.nan])
-        elif was is False and walking and self.intervals[side]:
-            self.intervals[side][-1][1] = t_s
-        self._walking[side] = walking
 
 
 def _percentiles_us(samples_ns: list[int]) -> dict[str, float] | None:

@@ -68,8 +68,10 @@ def test_all_services_exit_cleanly(walk_run):
 
 def test_no_message_lost_or_malformed(walk_run):
     report, _, _ = walk_run
-    assert report["messages"]["dropped"] == 0
-    assert report["messages"]["malformed"] == 0
+    messages = report["messages"]
+    where = {k: messages.get(k) for k in ("gaps_seen_by", "unreceived_per_topic")}
+    assert messages["dropped"] == 0, (where, report["timing"])
+    assert messages["malformed"] == 0
     assert report["messages"]["published"]["exo/right/imu/thigh"] >= 0.99 * 15 * 500
 
 

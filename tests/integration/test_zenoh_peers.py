@@ -1,6 +1,7 @@
 """Two real Zenoh peers on loopback: typed pub/sub, malformed payloads, liveliness."""
 
 import threading
+import time
 
 import pytest
 
@@ -74,3 +75,32 @@ def test_stop_event_and_stats_file(tmp_path):
         assert rt.stop_event.wait(5)
     stats = (tmp_path / "solo.json").read_text()
     assert '"answer": 42' in stats
+
+
+def test_a_closing_publisher_waits_until_a_slow_subscriber_has_everything(two_peers):
+    """Closing a session discards what is still queued for a reader that is behind;
+    the publisher's close flushes first, so a slow observer misses nothing."""
+    a, b = two_peers
+    got: list[int] = []
+
+    def slow_reader(message: PhaseEstimate) -> None:
+        got.append(message.seq)
+        time.sleep(0.0005)  # a starved reader: its receive path is blocked meanwhile
+
+    b.subscribe(keys.phase("left"), PhaseEstimate, slow_reader)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    sent = 3000
+    for i in range(sent):
+        pub.put(PhaseEstimate(side="left", phase_pct=(i % 200) * 0.5))
+    behind_at_close = sent - len(got)
+    a.close()
+    assert behind_at_close > 100, "the reader was not behind; the test proves nothing"
+    # The flush proves the samples reached the reader's session; its callback thread
+    # may still be working through them.
+    wait_until(lambda: len(got) == sent, 10)
+    missing = sorted(set(range(1, sent + 1)) - set(got))
+    assert not missing, f"{len(missing)} of {behind_at_close} lost: {missing[:3]}..{missing[-3:]}"
+    assert got == list(range(1, sent + 1))
+    assert a.metrics["flush"]["answered"] == ["sub"]

@@ -154,3 +154,25 @@ def test_raw_payload_schema_round_trips() -> None:
     from deploy.recording.schemas import raw_message
 
     assert original_payload(RAW_SCHEMA_NAME, raw_message(b"\x00\xffabc")) == b"\x00\xffabc"
+
+
+def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(
+        tmp_path: Path) -> None:
+    path = tmp_path / "stop.mcap"
+    writer, core, stream = _write(path)
+    # 500 Hz truth per leg: walking, a stand from 8.0 s to 10.0 s, walking again.
+    for n in range(1, 6001):
+        t = n / 500
+        walking = not 8.0 <= t < 10.0
+        for side in ("left", "right"):
+            message = GaitTruth(side=side, sim_time_s=t, walking=walking,
+                                phase_pct=(t * 100) % 100 if walking else math.nan)
+            core.on_payload(keys.truth(side), message.encode_with(n, n, n), n)
+    writer.finish()
+    stream.close()  # type: ignore[attr-defined]
+    result = validate(path)
+    assert result["ok"], result["problems"]
+    assert result["truth"]["messages"] == 12000
+    for side in ("left", "right"):
+        [(start, end)] = result["truth"]["standing_intervals_s"][side]
+        assert start == pytest.approx(8.0) and end == pytest.approx(10.0)
