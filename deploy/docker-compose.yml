@@ -24,11 +24,13 @@ services:
     restart: unless-stopped
 
   can-bus:
-    # python-can-remote serving one virtual CAN channel on loopback. On a machine
-    # with SocketCAN, drop this service and set can.interface=socketcan instead.
+    # One virtual CAN channel on loopback for python-can's remote interface, served
+    # by the stack's relay as topology.yaml says (`python -m can_remote` is the stock
+    # server of the same protocol). On a machine with SocketCAN, drop this service
+    # and set can.interface=socketcan instead.
     image: exo-middleware:latest
     network_mode: host
-    entrypoint: ["python", "-m", "can_remote"]
+    entrypoint: ["python", "-m", "deploy.can_relay"]
     command: ["-i", "virtual", "-c", "exo", "-H", "127.0.0.1", "-p", "54701"]
     restart: unless-stopped
 

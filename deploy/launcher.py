@@ -57,6 +57,8 @@ class Topology:
     # value for the whole process (topology.yaml says why).
     monitor_realtime: int | None = None
     monitor_nice: int | None = None
+    # Which server for python-can's remote interface (exolink.can_bus.CAN_SERVERS).
+    can_server: str = "exo-relay"
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -76,7 +78,8 @@ class Topology:
         monitor = tree.get("monitor") or {}
         return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
                    int(monitor["realtime"]) if monitor.get("realtime") else None,
-                   int(monitor["nice"]) if monitor.get("nice") is not None else None)
+                   int(monitor["nice"]) if monitor.get("nice") is not None else None,
+                   str(tree["can_bus"].get("server", "exo-relay")))
 
 
 def _threads(pid: int) -> list[int]:
@@ -387,7 +390,8 @@ class Stack:
             port = urlparse(self.can_channel).port
             assert port is not None
             self.can_server = ManagedProcess(
-                "can_bus", remote_server_command(port, self.topology.can_channel),
+                "can_bus", remote_server_command(port, self.topology.can_channel,
+                                                 self.topology.can_server),
                 self.run_dir / "logs" / "can_bus.log")
             self.can_server.start(env)
             self._maybe_realtime(self.can_server)

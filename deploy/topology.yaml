@@ -3,9 +3,12 @@
 # (`exo run NAME --config FILE`). Order matters: services start top to bottom,
 # and imu_bridge comes last because its stream starts the run and its exit ends it.
 can_bus:
-  # The cross-process CAN bus when no kernel vcan exists: python-can-remote on
-  # loopback, serving one python-can `virtual` channel to every client.
-  server: python-can-remote
+  # The cross-process CAN bus when no kernel vcan exists: a server for python-can's
+  # `remote` interface on loopback, one virtual channel shared by every client.
+  # exo-relay (deploy/can_relay) speaks python-can-remote's protocol in one thread;
+  # python-can-remote's own server works the same and costs several times the CPU
+  # (docs/can.md, "The bus server").
+  server: exo-relay
   channel: exo
   realtime: 28
 services:

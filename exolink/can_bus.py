@@ -1,8 +1,8 @@
 """Opening the CAN bus: the one place that turns a :class:`CanConfig` into a python-can bus.
 
 Emulator and real actuator differ only in configuration. The default is a
-python-can-remote server on loopback (a cross-process virtual bus, no kernel module
-needed); ``interface: socketcan, channel: vcan0`` (or ``can0`` for hardware) works by
+server for python-can's ``remote`` interface on loopback (a cross-process virtual
+bus, no kernel module needed); ``interface: socketcan, channel: vcan0`` (or ``can0`` for hardware) works by
 config alone. python-can errors are translated into :class:`CanBusError` at this boundary.
 """
 
@@ -59,17 +59,30 @@ def open_bus(can_config: CanConfig) -> can.BusABC:
         ) from exc
 
 
-def remote_server_command(port: int, channel: str = "exo") -> list[str]:
-    """argv that starts a python-can-remote server on loopback serving a virtual bus."""
+# Servers for python-can's ``remote`` interface, by the name topology.yaml uses.
+CAN_SERVERS = {
+    # The stack's own single-threaded relay (deploy/can_relay): the same protocol and
+    # virtual-channel semantics at a fraction of the CPU; see docs/can.md.
+    "exo-relay": "deploy.can_relay",
+    # python-can-remote's stock server.
+    "python-can-remote": "can_remote",
+}
+
+
+def remote_server_command(port: int, channel: str = "exo",
+                          server: str = "exo-relay") -> list[str]:
+    """argv that starts a ``remote``-interface CAN server on loopback serving a virtual bus."""
     if not (isinstance(port, int) and 0 < port < 65536):
-        raise ConfigError(f"python-can-remote port must be 1..65535, got {port!r}")
+        raise ConfigError(f"CAN server port must be 1..65535, got {port!r}")
     if not channel:
-        raise ConfigError("python-can-remote channel must not be empty")
-    # -H 127.0.0.1 is essential: by default the server listens on every interface.
+        raise ConfigError("CAN server channel must not be empty")
+    if server not in CAN_SERVERS:
+        raise ConfigError(f"unknown CAN server {server!r}; known: {', '.join(CAN_SERVERS)}")
+    # -H 127.0.0.1 is essential: by default python-can-remote listens on every interface.
     return [
         sys.executable,
         "-m",
-        "can_remote",
+        CAN_SERVERS[server],
         "-i",
         "virtual",
         "-c",

@@ -11,6 +11,8 @@ import jsonschema
 import pytest
 import yaml
 
+from deploy.launcher import Topology
+from exolink.can_bus import CAN_SERVERS
 from exolink.config import load_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
@@ -56,6 +58,10 @@ def test_compose_stays_on_loopback(compose):
         assert "multicast" not in text
     can_cmd = compose["services"]["can-bus"]["command"]
     assert can_cmd[can_cmd.index("-H") + 1] == "127.0.0.1"
+    # The same CAN server as the native launcher.
+    topology = Topology.load()
+    entry = compose["services"]["can-bus"]["entrypoint"]
+    assert entry == ["python", "-m", CAN_SERVERS[topology.can_server]]
     router = (DEPLOY / "zenoh" / "router.json5").read_text()
     assert "multicast: { enabled: false }" in router and "tcp/127.0.0.1:7447" in router
     config = load_config(DEPLOY / "compose" / "exo-peer.yaml")

@@ -513,12 +513,15 @@ def test_remote_server_command_is_loopback_only() -> None:
 
     from exolink.can_bus import remote_channel_url, remote_server_command
 
-    argv = remote_server_command(54701)
-    assert argv == [
-        sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "exo",
-        "-H", "127.0.0.1", "-p", "54701",
-    ]  # fmt: skip
+    for server, module in (("exo-relay", "deploy.can_relay"), ("python-can-remote", "can_remote")):
+        assert remote_server_command(54701, server=server) == [
+            sys.executable, "-m", module, "-i", "virtual", "-c", "exo",
+            "-H", "127.0.0.1", "-p", "54701",
+        ]  # fmt: skip
+    assert remote_server_command(54701)[2] == "deploy.can_relay"
     assert remote_server_command(1234, channel="other")[6] == "other"
+    with pytest.raises(ConfigError, match="unknown CAN server"):
+        remote_server_command(1234, server="udp_multicast")
     assert remote_channel_url(1234) == "ws://127.0.0.1:1234/"
     with pytest.raises(ConfigError):
         remote_server_command(0)
