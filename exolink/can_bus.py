@@ -3,7 +3,8 @@
 Emulator and real actuator differ only in configuration. The default is a
 server for python-can's ``remote`` interface on loopback (a cross-process virtual
 bus, no kernel module needed); ``interface: socketcan, channel: vcan0`` (or ``can0``
-for hardware) works by config alone. python-can errors are translated into :class:`CanBusError` at this boundary.
+for hardware) works by config alone. python-can errors are translated into
+:class:`CanBusError` at this boundary.
 """
 
 from __future__ import annotations
