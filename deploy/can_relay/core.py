@@ -364,9 +364,3 @@ class RelayCore:
                                            + reason.encode()[:120])
         client.phase = Phase.CLOSED
         client.close_reason = reason
-
-    def stats(self) -> dict[str, object]:
-        return {"frames_relayed": self.frames_relayed,
-                "clients": {cid: {"frames_in": c.frames_in, "frames_out": c.frames_out,
-                                  "dropped": c.dropped, "malformed": c.malformed}
-                            for cid, c in self.clients.items()}}
