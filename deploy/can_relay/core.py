@@ -30,6 +30,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
+from exolink.errors import CanProtocolError, DecodeError
+
 log = logging.getLogger(__name__)
 
 WS_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
@@ -106,7 +108,7 @@ def unmask(payload: bytes | bytearray | memoryview, mask: bytes | bytearray) -> 
     return (int.from_bytes(payload, "big") ^ int.from_bytes(key, "big")).to_bytes(n, "big")
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DecodeError):
     """The peer broke the WebSocket or python-can-remote protocol; the connection closes."""
 
 
@@ -155,11 +157,11 @@ def parse_ws_frames(buffer: bytearray) -> list[tuple[int, bytes]]:
 
 def decode_can_binary(payload: bytes) -> CanFrame:
     if len(payload) < CAN_HEADER_SIZE or payload[0] != BINARY_MESSAGE_TYPE:
-        raise ValueError(f"binary message of {len(payload)} bytes is not a CAN frame")
+        raise CanProtocolError(f"binary message of {len(payload)} bytes is not a CAN frame")
     timestamp, arbitration_id, dlc, flags = CAN_HEADER.unpack_from(payload, 1)
     data = payload[CAN_HEADER_SIZE:]
     if len(data) > MAX_CAN_DATA or arbitration_id > 0x1FFFFFFF:
-        raise ValueError(f"CAN frame id {arbitration_id:#x} with {len(data)} data bytes")
+        raise CanProtocolError(f"CAN frame id {arbitration_id:#x} with {len(data)} data bytes")
     return CanFrame(timestamp, arbitration_id, dlc, flags, bytes(data))
 
 
@@ -180,7 +182,7 @@ def frame_from_json(payload: dict) -> CanFrame:
              | (IS_ESI if payload.get("error_state_indicator") else 0))
     arbitration_id = int(payload["arbitration_id"])
     if len(data) > MAX_CAN_DATA or not 0 <= arbitration_id <= 0x1FFFFFFF:
-        raise ValueError(f"CAN frame id {arbitration_id:#x} with {len(data)} data bytes")
+        raise CanProtocolError(f"CAN frame id {arbitration_id:#x} with {len(data)} data bytes")
     return CanFrame(float(payload.get("timestamp", 0.0)), arbitration_id,
                     int(payload.get("dlc", len(data))), flags, data)
 
@@ -292,7 +294,7 @@ class RelayCore:
                 raise ProtocolError("CAN frame before the bus request")
             try:
                 frame = decode_can_binary(payload)
-            except ValueError as exc:
+            except CanProtocolError as exc:
                 client.malformed += 1
                 log.warning("client %d: dropped malformed frame: %s", client.cid, exc)
                 return
