@@ -296,7 +296,9 @@ class RelayCore:
                 frame = decode_can_binary(payload)
             except CanProtocolError as exc:
                 client.malformed += 1
-                log.warning("client %d: dropped malformed frame: %s", client.cid, exc)
+                if client.malformed <= 5 or client.malformed % 1000 == 0:  # a flood stays quiet
+                    log.warning("client %d: dropped malformed frame (%d so far): %s",
+                                client.cid, client.malformed, exc)
                 return
             self._relay(client, frame)
         elif opcode == OP_TEXT:
