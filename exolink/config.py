@@ -121,8 +121,9 @@ class ImuBridgeConfig(StrictModel):
 
 
 class PhaseConfig(StrictModel):
-    # services/phase/estimators.py REGISTRY; docs/phase.md compares them.
-    estimator: Literal["oscillator", "stride_timer", "lstm", "cnn"] = "oscillator"
+    # services/phase/estimators.py REGISTRY; docs/phase.md compares them. The LSTM, the
+    # paper's method, by default; the oscillator is the paper's baseline, kept to compare.
+    estimator: Literal["oscillator", "stride_timer", "lstm", "cnn"] = "lstm"
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
     # lstm/cnn: a trained bundle (.npz with its .json model card); None = the committed
     # weights in services/phase/weights/. Input set, window and rates come from its card.

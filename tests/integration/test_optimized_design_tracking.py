@@ -37,7 +37,11 @@ def _emit(mass: str, path: Path) -> ActuatorParams:
 
 
 def _track(actuator_file: Path) -> float:
-    config = load_config(overrides=[f"motor_emul.actuator_file={actuator_file}"])
+    # The estimator of docs/optimizer.md's table: its phase errors roughen the reference,
+    # which the damping-limited designs then fail to follow (the LSTM halves the 30 kg
+    # design's error, 27 % → 13 %, and the gap to b_m / 4 stays).
+    config = load_config(overrides=[f"motor_emul.actuator_file={actuator_file}",
+                                    "phase.estimator=oscillator"])
     return simulate(config, "walk-1.0", duration_s=DURATION_S).tracking_error_pct()
 
 

@@ -81,6 +81,12 @@ def mesh(eps: dict[str, str], me: str) -> ZenohConfig:
     return ZenohConfig(listen=[eps[me]], connect=[ep for n, ep in eps.items() if n != me])
 
 
+# Bit-exact replay into a live process holds for an estimator that reads one key per leg:
+# one that fuses thigh and shank depends on how Zenoh interleaves the two topics, which
+# a replay does not reproduce (docs/recording.md). The offline re-run is exact for all.
+SINGLE_KEY_ESTIMATOR = "oscillator"
+
+
 def write_config(tmp: Path, name: str, eps: dict[str, str], **updates: object) -> Path:
     config = ExoConfig(zenoh=mesh(eps, name))
     config.run.stats_dir = str(tmp / "stats")
@@ -116,7 +122,8 @@ def live_recording(tmp_path_factory) -> Iterator[tuple[Path, Path]]:
         p.start("recorder", [*EXO, "record", "--config",
                              str(write_config(tmp, "recorder", eps)), "--out", str(out),
                              "--no-can"])
-        p.start("phase", [*EXO, "run", "phase", "--config", str(write_config(tmp, "phase", eps))])
+        p.start("phase", [*EXO, "run", "phase", "--config", str(write_config(
+            tmp, "phase", eps, phase__estimator=SINGLE_KEY_ESTIMATOR))])
         bridge = p.start("imu_bridge", [*EXO, "run", "imu_bridge", "--config", str(write_config(
             tmp, "imu_bridge", eps, imu_bridge__scenario="walk-1.0", imu_bridge__duration_s=4.0,
             imu_bridge__wait_for=["phase", "recorder"]))])
@@ -147,7 +154,9 @@ def test_recording_holds_every_published_message_without_gaps(live_recording) ->
 def test_offline_rerun_of_the_estimator_reproduces_phase_bit_for_bit(live_recording) -> None:
     _, out = live_recording
     recorded = {(m.side, m.imu_seq): phase_signature(m) for m in _recorded_phase(out)}
-    rerun = offline_phase(out, ExoConfig())
+    config = ExoConfig()
+    config.phase.estimator = SINGLE_KEY_ESTIMATOR
+    rerun = offline_phase(out, config)
     assert len(recorded) == 2 * 4 * 500
     assert rerun == recorded
 
@@ -181,7 +190,8 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
                 session.declare_subscriber("exo/*/phase", on_sample)]
         token = session.liveliness().declare_token(keys.alive("collector"))
         procs.start("phase", [*EXO, "run", "phase", "--config",
-                              str(write_config(tmp_path, "phase", eps))])
+                              str(write_config(tmp_path, "phase", eps,
+                                               phase__estimator=SINGLE_KEY_ESTIMATOR))])
         replay = procs.start("replay", [
             *EXO, "replay", str(out), "--fast", "--topic", "exo/*/imu/*", "--no-can",
             "--config", str(write_config(tmp_path, "replay", eps)),
