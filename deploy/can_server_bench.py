@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -29,26 +28,11 @@ import can
 import numpy as np
 import psutil
 
+from deploy.launcher import free_ports, wait_for_port
 from exolink.can_bus import CAN_SERVERS, remote_channel_url, remote_server_command
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMAND_ID, REPLY_ID, SENSOR_ID = 0x001, 0x000, 0x101
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_for_port(port: int, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
-        time.sleep(0.05)
-    return False
 
 
 def _actuator(channel: str, stop: threading.Event) -> None:
@@ -76,14 +60,14 @@ def _listener(channel: str, stop: threading.Event, counts: list[int]) -> None:
 
 
 def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int) -> dict[str, Any]:
-    port = _free_port()
+    [port] = free_ports(1)
     proc = subprocess.Popen(remote_server_command(port, "bench", server), cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     stop = threading.Event()
     threads: list[threading.Thread] = []
     heard = [0]
     try:
-        if not _wait_for_port(port, 15.0):
+        if not wait_for_port(port, 15.0):
             raise RuntimeError(f"{server} did not open port {port}")
         channel = remote_channel_url(port)
         threads.append(threading.Thread(target=_actuator, args=(channel, stop), daemon=True))
@@ -155,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listeners", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
+    if not (0 < args.duration <= 3600 and 0 < args.rate <= 5000 and 0 <= args.listeners <= 8):
+        parser.error("need 0 < duration <= 3600 s, 0 < rate <= 5000 Hz and 0-8 listeners")
     servers = list(CAN_SERVERS) if args.server == "both" else [args.server]
     results = [bench_server(s, args.duration, args.rate, args.listeners) for s in servers]
     if len(results) == 2 and results[0]["server_cpu_s"]:

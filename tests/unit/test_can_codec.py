@@ -521,7 +521,7 @@ def test_remote_server_command_is_loopback_only() -> None:
     assert remote_server_command(54701)[2] == "deploy.can_relay"
     assert remote_server_command(1234, channel="other")[6] == "other"
     with pytest.raises(ConfigError, match="unknown CAN server"):
-        remote_server_command(1234, server="udp_multicast")
+        remote_server_command(1234, server="socketcand")
     assert remote_channel_url(1234) == "ws://127.0.0.1:1234/"
     with pytest.raises(ConfigError):
         remote_server_command(0)
