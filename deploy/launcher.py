@@ -40,7 +40,7 @@ log = logging.getLogger("exo.launcher")
 
 TOPOLOGY_PATH = Path(__file__).resolve().parent / "topology.yaml"
 STARTUP_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 8.0
+STOP_TIMEOUT_S = 15.0  # above a node's flush to a slow reader (exolink.node)
 
 
 class LaunchError(ExoError):

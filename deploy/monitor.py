@@ -42,7 +42,9 @@ log = logging.getLogger("exo.monitor")
 # sample and every sequence gap): subscribing to 2500 samples/s here would only
 # load the machine the control chain runs on.
 WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/measured", "exo/status/*")
-DASHBOARD_KEYS = ("exo/*/imu/*", "exo/*/torque/ref")
+# The legs' IMUs only: the dashboard draws no pelvis panel, and every key costs the
+# monitor's receive threads CPU the loaded host may not have.
+DASHBOARD_KEYS = ("exo/left/imu/*", "exo/right/imu/*", "exo/*/torque/ref")
 IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0

@@ -40,9 +40,10 @@ M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
 
-# Below the launcher's stop timeout (8 s), so a node that waits on a starved reader
-# still exits by itself.
-FLUSH_TIMEOUT_S = 3.0
+# A starved observer (the launcher's monitor drawing the dashboard on a loaded 2-CPU
+# host) was once 8 s behind the IMU stream at its end. Below the launcher's stop
+# timeout (15 s), so a node that waits on a reader still exits by itself.
+FLUSH_TIMEOUT_S = 10.0
 
 
 def configure_logging(service: str, level: int = logging.INFO) -> None:
