@@ -35,3 +35,17 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, interval_s: floa
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+def connect_remote_bus(url: str, deadline_s: float = 10.0, **kwargs: object):
+    """A python-can ``remote`` client, retried until the server listens (or the deadline)."""
+    import can
+
+    deadline = time.monotonic() + deadline_s
+    while True:
+        try:
+            return can.Bus(interface="remote", channel=url, **kwargs)
+        except (OSError, can.CanError):  # server not listening yet: retried to the deadline
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)

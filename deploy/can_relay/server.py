@@ -20,7 +20,7 @@ import socket
 import time
 from types import FrameType
 
-from deploy.can_relay.core import RelayCore
+from deploy.can_relay.core import DEFAULT_MAX_PENDING, RelayCore
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +30,7 @@ RECV_BYTES = 256 * 1024
 class RelayServer:
     def __init__(self, host: str, port: int, channel: str,
                  max_pending: int | None = None) -> None:
-        self.core = RelayCore(channel, time.time,
-                              **({"max_pending": max_pending} if max_pending else {}))
+        self.core = RelayCore(channel, time.time, max_pending or DEFAULT_MAX_PENDING)
         self._listener = socket.create_server((host, port), backlog=16, reuse_port=False)
         self._listener.setblocking(False)
         self.address = self._listener.getsockname()

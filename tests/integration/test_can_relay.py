@@ -12,35 +12,23 @@ import can
 import pytest
 
 from exolink.can_bus import remote_channel_url, remote_server_command
+from tests.conftest import connect_remote_bus, free_port
 
 pytestmark = pytest.mark.integration
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
-def _connect(url: str, deadline_s: float = 10.0, **kwargs: object) -> can.BusABC:
-    deadline = time.monotonic() + deadline_s
-    while True:
-        try:
-            return can.Bus(interface="remote", channel=url, **kwargs)
-        except Exception:  # noqa: BLE001 - server not up yet; retried until the deadline
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 @pytest.fixture
 def relay() -> Iterator[tuple[str, subprocess.Popen]]:
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen(remote_server_command(port, "test", "exo-relay"),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         url = remote_channel_url(port)
-        _connect(url).shutdown()
+        connect_remote_bus(url).shutdown()
         yield url, server
     finally:
         if server.poll() is None:
@@ -54,7 +42,8 @@ def _message(arbitration_id: int, data: bytes) -> can.Message:
 
 def test_python_can_clients_exchange_frames_in_order_through_the_relay(relay) -> None:
     url, _ = relay
-    a, b, c = _connect(url), _connect(url), _connect(url, receive_own_messages=True)
+    a, b = connect_remote_bus(url), connect_remote_bus(url)
+    c = connect_remote_bus(url, receive_own_messages=True)
     try:
         sent = [_message(0x001, i.to_bytes(2, "big") + bytes(6)) for i in range(300)]
         before = time.time()
@@ -74,13 +63,13 @@ def test_python_can_clients_exchange_frames_in_order_through_the_relay(relay) ->
             bus.shutdown()
 
 
-def test_a_client_that_stops_reading_loses_frames_and_slows_nobody() -> None:
-    port = _free_port()
+def test_a_client_that_stops_reading_slows_nobody() -> None:
+    port = free_port()
     server = subprocess.Popen([*remote_server_command(port, "test", "exo-relay"),
                                "--max-pending", "16384"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     url = remote_channel_url(port)
-    sender, reader, stalled = _connect(url), _connect(url), _connect(url)
+    sender, reader, stalled = (connect_remote_bus(url) for _ in range(3))
     try:
         # The stalled client never reads: its socket fills, then its 16 KiB buffer.
         n = 100_000
@@ -103,7 +92,7 @@ def test_a_client_that_stops_reading_loses_frames_and_slows_nobody() -> None:
 
 def test_sigint_stops_the_relay_cleanly_and_it_says_what_it_relayed(relay) -> None:
     url, server = relay
-    a, b = _connect(url), _connect(url)
+    a, b = connect_remote_bus(url), connect_remote_bus(url)
     a.send(_message(0x002, b"\xff"))
     assert b.recv(2.0) is not None
     a.shutdown()

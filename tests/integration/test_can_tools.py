@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import time
@@ -15,35 +14,23 @@ import pytest
 from exolink import can_codec as cc
 from exolink.can_bus import remote_channel_url, remote_server_command
 from services.motor_emul.core import MotorEmulatorCore
+from tests.conftest import connect_remote_bus, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
-def _connect(url: str, deadline_s: float = 10.0) -> can.BusABC:
-    deadline = time.monotonic() + deadline_s
-    while True:
-        try:
-            return can.Bus(interface="remote", channel=url)
-        except Exception:  # noqa: BLE001 - server not up yet; retried until the deadline
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 @pytest.fixture
 def remote_bus() -> Iterator[str]:
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen(remote_server_command(port), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     try:
         url = remote_channel_url(port)
-        _connect(url).shutdown()
+        connect_remote_bus(url).shutdown()
         yield url
     finally:
         server.terminate()
@@ -67,7 +54,7 @@ def test_monitor_decodes_frames_by_their_dbc_names(remote_bus: str) -> None:
         [sys.executable, "-m", "deploy.can_tools", "monitor", "--interface", "remote",
          "--channel", remote_bus, "--duration", "1.5", "--text"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sender = _connect(remote_bus)
+    sender = connect_remote_bus(remote_bus)
     try:
         # Keep sending until the monitor exits, so its connection time does not matter.
         deadline = time.monotonic() + 20.0

@@ -27,7 +27,7 @@ from exolink.can_bus import remote_channel_url, remote_server_command
 from exolink.config import ExoConfig, ZenohConfig, dump_config
 from exolink.messages import PhaseEstimate
 from exolink.zenoh_session import open_session
-from tests.conftest import free_port, wait_until
+from tests.conftest import connect_remote_bus, free_port, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -243,7 +243,8 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
     port = free_port()
     procs.start("can_bus", remote_server_command(port))
     url = remote_channel_url(port)
-    bus = _connect(url)  # the server is up before the recorder opens its own client
+    # The server is up before the recorder opens its own client.
+    bus = connect_remote_bus(url, deadline_s=30.0)
     eps = endpoints("recorder", "imu_bridge")
     out = tmp_path / "killed.mcap"
     can_cfg = {"can__channel": url}
@@ -304,15 +305,6 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
           f"the kill; {len(frames)} of {len(sent)} test CAN frames")
 
 
-def _connect(url: str, deadline_s: float = 30.0) -> can.BusABC:
-    deadline = time.monotonic() + deadline_s
-    while True:
-        try:
-            return can.Bus(interface="remote", channel=url)
-        except (OSError, can.CanError):  # server not listening yet: retried to the deadline
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
@@ -332,7 +324,7 @@ def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
     port = free_port()
     procs.start("can_bus", remote_server_command(port))
     url = remote_channel_url(port)
-    bus = _connect(url)
+    bus = connect_remote_bus(url, deadline_s=30.0)
     got: list[tuple[int, bytes]] = []
     try:
         eps = endpoints("replay")
