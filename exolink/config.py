@@ -102,6 +102,9 @@ class ImuBridgeConfig(StrictModel):
     # the gait-real format) and whether to start over at the end (time keeps increasing).
     csv_path: str | None = None
     csv_columns: str | dict[str, Any] | None = None
+    # What times the replayed hip motion: the thighs' crossings (from the angles alone),
+    # the heel-contact column, or nothing (csv_replay.py, step 2).
+    csv_hip_clock: Literal["thighs", "contacts", "still"] = "thighs"
     loop: bool = False
     # source "mcap": the recording (IMU and truth topics are replayed; loop applies too).
     mcap_path: str | None = None

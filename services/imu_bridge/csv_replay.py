@@ -12,11 +12,19 @@ docs/frames.md):
    angular acceleration (tangential accelerometer term). Nothing is finite-differenced.
    The gait-real files are already smooth (a 15 Hz zero-phase low-pass would change the
    angles by < 0.1°), so no filter is applied.
-2. The hip is approximated as in the synthetic model (``gait_model.hip_kinematics``): the
-   step clock is a cubic spline through the heel strikes of both legs (one step per heel
-   strike), the speed is the cadence law inverted at the file's mean stride frequency for
-   ``height_m``, and the walking envelope ramps 0 → 1 → 0 (quintic, one mean step) between
-   the first and last heel strike. Without any heel strikes the hip is still.
+2. The hip is approximated as in the synthetic model (``gait_model.hip_kinematics``),
+   driven by a step clock that comes from the angles alone (``hip_clock="thighs"``, the
+   default): the clock is a cubic spline through the instants where the two thighs cross
+   (left and right pitch equal, each less its mean over the file), one step per crossing,
+   placed :data:`THIGH_CROSSING_STEP_FRACTION` of a step after the heel strike, which is
+   where the synthetic walker's thighs cross. The speed is the cadence law inverted at the
+   mean step frequency for ``height_m``, and the walking envelope ramps 0 → 1 → 0
+   (quintic, one mean step) between the first and last clock knot. The hip must not be
+   timed by the heel-contact column: the hip's acceleration reaches every accelerometer,
+   so a clock through the labelled heel strikes would hand a phase estimator the very
+   event it is scored on. ``hip_clock="contacts"`` (a spline through the heel strikes, as
+   the synthetic model itself is timed) remains for replays that are not evaluations;
+   ``"still"`` keeps the hip at rest. With fewer than three knots the hip is still.
 3. Pelvis pitch comes from the mapped column (gait-real: minus lumbar flexion, since our
    pelvis pitch is positive for a posterior tilt) or is 0.
 4. Sensor errors (misalignment, bias, noise) follow ``ImuErrorModel`` (default: the same
@@ -42,7 +50,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import yaml
@@ -78,6 +86,15 @@ from services.imu_bridge.synthetic_source import (
     LegTruth,
     SegmentImu,
 )
+
+HipClock = Literal["thighs", "contacts", "still"]
+
+# The synthetic walker's thighs cross this fraction of a step after each heel strike
+# (0.353–0.354 at 0.5–2.0 m/s; tests/unit/test_csv_replay.py measures it on the model).
+THIGH_CROSSING_STEP_FRACTION = 0.354
+# A thigh crossing counts once the pitch difference has swung this far to the other side,
+# so sensor noise while standing (thighs parallel) makes no steps.
+THIGH_CROSSING_HYSTERESIS_RAD = math.radians(5.0)
 
 # --- column maps --------------------------------------------------------------------------
 
@@ -273,20 +290,45 @@ def speed_from_stride_frequency(stride_hz: float, height_m: float) -> float:
     return min(max(v, 0.1), SPEED_RANGE_MPS[1])
 
 
-def _hip_jets(strikes: np.ndarray, t: np.ndarray, body: BodySegments
+def thigh_crossings(t: np.ndarray, left: np.ndarray, right: np.ndarray,
+                    hysteresis: float = THIGH_CROSSING_HYSTERESIS_RAD) -> np.ndarray:
+    """Times where the thighs cross: ``(left − mean) − (right − mean)`` changes sign.
+
+    A sign change counts only once the difference has gone ``hysteresis`` past zero; its
+    time is the last zero crossing before that (linear between samples).
+    """
+    d = (left - np.mean(left)) - (right - np.mean(right))
+    out: list[float] = []
+    side = 0  # sign of the last confirmed excursion
+    last_zero: float | None = None
+    for i in range(1, len(d)):
+        if (d[i - 1] < 0.0) != (d[i] < 0.0):
+            last_zero = float(t[i - 1] - d[i - 1] * (t[i] - t[i - 1]) / (d[i] - d[i - 1]))
+        if abs(d[i]) >= hysteresis:
+            now = 1 if d[i] > 0 else -1
+            if side != 0 and now != side and last_zero is not None:
+                out.append(last_zero)
+            side = now
+    return np.asarray(out, dtype=np.float64)
+
+
+def _hip_jets(knots: np.ndarray, t: np.ndarray, body: BodySegments, offset: float = 0.0
               ) -> tuple[Jet, Jet, np.ndarray]:
-    """(forward velocity jet, vertical position jet, body speed) of the hip, see step 2."""
+    """(forward velocity jet, vertical position jet, body speed) of the hip, see step 2.
+
+    The step clock is ``k + offset`` at ``knots[k]``.
+    """
     zero = np.zeros(len(t))
-    if len(strikes) < 3:
+    if len(knots) < 3:
         return (zero, zero, zero), (zero, zero, zero), zero
-    steps = CubicSpline(strikes, np.arange(len(strikes), dtype=float))
-    inside = (t >= strikes[0]) & (t <= strikes[-1])
-    tc = np.clip(t, strikes[0], strikes[-1])
+    steps = CubicSpline(knots, np.arange(len(knots), dtype=float) + offset)
+    inside = (t >= knots[0]) & (t <= knots[-1])
+    tc = np.clip(t, knots[0], knots[-1])
     clock = (steps(tc), np.where(inside, steps(tc, 1), 0.0), np.where(inside, steps(tc, 2), 0.0))
-    mean_step = (strikes[-1] - strikes[0]) / (len(strikes) - 1)
+    mean_step = (knots[-1] - knots[0]) / (len(knots) - 1)
     ramps = []
-    for u, du in (((t - strikes[0]) / mean_step, 1.0 / mean_step),
-                  ((strikes[-1] - t) / mean_step, -1.0 / mean_step)):
+    for u, du in (((t - knots[0]) / mean_step, 1.0 / mean_step),
+                  ((knots[-1] - t) / mean_step, -1.0 / mean_step)):
         s, ds, dds = smoothstep5(np.clip(u, 0.0, 1.0))
         ramps.append((s, ds * du, dds * du * du))
     envelope = jet_mul(ramps[0], ramps[1])
@@ -313,8 +355,12 @@ class CsvReplaySource:
         height_m: float = REFERENCE_HEIGHT_M,
         imu_errors: ImuErrorModel | None = None,
         mounting: ImuMounting | None = None,
+        hip_clock: HipClock = "thighs",
     ) -> None:
         lo, hi = RATE_RANGE_HZ
+        if hip_clock not in get_args(HipClock):
+            raise ConfigError(f"hip_clock must be one of {get_args(HipClock)}, got {hip_clock!r}")
+        self.hip_clock = hip_clock
         if not (math.isfinite(rate_hz) and lo <= rate_hz <= hi):
             raise ConfigError(f"rate_hz={rate_hz} outside [{lo}, {hi}]")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -342,7 +388,8 @@ class CsvReplaySource:
         if not bridge.csv_path:
             raise ConfigError("imu_bridge.csv_path is required for the 'csv' IMU source")
         return cls(bridge.csv_path, bridge.csv_columns, bridge.rate_hz,
-                   resolve_seed(config, scenario), loop=bridge.loop, height_m=bridge.height_m)
+                   resolve_seed(config, scenario), loop=bridge.loop, height_m=bridge.height_m,
+                   hip_clock=bridge.csv_hip_clock)
 
     @property
     def duration_s(self) -> float:
@@ -400,8 +447,17 @@ class CsvReplaySource:
             out[f"{side}_thigh_velocity_rad_s"] = thigh[1]
             out[f"{side}_shank_angle_rad"] = shank[0]
 
-        strikes = np.unique(np.concatenate(strikes_both))  # sorted; a shared instant counts once
-        forward, vertical, speed = _hip_jets(strikes - t0, t_s, self.body)
+        if self.hip_clock == "thighs":
+            crossings = thigh_crossings(t_src, table.column(cm.left.thigh_pitch) * to_rad,
+                                        table.column(cm.right.thigh_pitch) * to_rad)
+            forward, vertical, speed = _hip_jets(crossings - t0, t_s, self.body,
+                                                 THIGH_CROSSING_STEP_FRACTION)
+        elif self.hip_clock == "contacts":
+            # sorted; a shared instant counts once
+            strikes = np.unique(np.concatenate(strikes_both))
+            forward, vertical, speed = _hip_jets(strikes - t0, t_s, self.body)
+        else:
+            forward, vertical, speed = _hip_jets(np.empty(0), t_s, self.body)
         if cm.pelvis_pitch is not None:
             pelvis = _jet(_angle_spline(table, cm.pelvis_pitch, t_src, to_rad), t_file)
         else:

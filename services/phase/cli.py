@@ -127,7 +127,8 @@ def train_cmd(
 def calibrate_cmd(
     model: Annotated[str, typer.Option(help="lstm or cnn")] = "lstm",
     weights: Annotated[Path | None, typer.Option(help="bundle (.npz); default: committed")] = None,
-    trials: Annotated[int, typer.Option(help="training trials of the card to fit on")] = 12,
+    trials: Annotated[int, typer.Option(help="first N synthetic training trials of the card "
+                                              "to fit on (60: all)")] = 60,
 ) -> None:
     """Fit a bundle's output lag on its own training data (card) and store it in the card.
 
@@ -185,6 +186,7 @@ def eval_cmd(
     from services.phase.eval_report import plot_stop, summary_rows, write_json
     from services.phase.evaluation import (
         EVAL_SEEDS,
+        REAL_HIP_CLOCK,
         check_never_seen,
         evaluate,
         loso_bundle_path,
@@ -246,7 +248,10 @@ def eval_cmd(
                  "Each gait-real figure of a network comes from the bundle listed in 'models' "
                  "for that case; its model card shows that the file was not in its training "
                  "data (leave-one-subject-out: trained on the synthetic corpus plus the other "
-                 "real files, or synthetic-only)."),
+                 "real files, or synthetic-only). Real files are replayed with IMU signals "
+                 "synthesised from thigh and shank pitch alone; the replayed hip is timed by "
+                 "the thighs' crossings, not by the heel-contact labels."),
+        "real_replay": {"hip_clock": REAL_HIP_CLOCK},
         "real_weights": real_weights,
         "models": models,
         "summary": rows,

@@ -9,7 +9,8 @@ phase is defined counts.
 Cases: steady walking at each built-in speed, ``abrupt-stop`` and ``cp-crouch`` on held-out
 seeds (training uses scenario seeds from 10 000 on), and the real recordings in
 ``gait-real`` (never used in training), replayed through ``csv_replay`` (IMU signals
-derived from the recorded thigh and shank pitch).
+derived from the recorded thigh and shank pitch alone: the replayed hip is timed by the
+thighs' crossings, never by the heel-contact labels the estimate is scored against).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ STEADY = ("walk-0.5", "walk-1.0", "walk-1.5", "walk-2.0")
 SYNTHETIC_CASES = (*STEADY, "abrupt-stop", "cp-crouch")
 EVAL_SEEDS = (101, 102, 103)
 REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "gait-real"
+# The labels must not time any input signal (csv_replay.py, step 2).
+REAL_HIP_CLOCK = "thighs"
 
 EstimatorFactory = Callable[[], LegPhaseEstimator]
 
@@ -109,7 +112,7 @@ def synthetic_arrays(scenario: str, seed: int) -> dict[str, np.ndarray]:
 def real_arrays(path: Path, seed: int = 0) -> dict[str, np.ndarray]:
     from services.imu_bridge.csv_replay import CsvReplaySource
 
-    return CsvReplaySource(path, rate_hz=500.0, seed=seed).arrays()
+    return CsvReplaySource(path, rate_hz=500.0, seed=seed, hip_clock=REAL_HIP_CLOCK).arrays()
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,9 @@ class PipelineConfig:
     real_files: tuple[str, ...] = ()
     real_copies: int = 6
     only_held_out: tuple[str, ...] = ()  # loso: train only these folds (stems)
-    calibrate_trials: int = 12  # training trials used to fit the output lag
+    # Synthetic training trials used to fit the output lag (the first N; 60 = all of the
+    # default corpus): the lag is a property of the network over the whole population.
+    calibrate_trials: int = 60
 
 
 def _select(seqs: list[Sequence], trials: list[int]) -> list[Sequence]:
@@ -135,6 +137,8 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
              on_fold: Callable[[int, int, dict[str, Any]], None] | None = None
              ) -> dict[str, Any]:
     """Leave one real recording out: per file, train on synthetic + the other files."""
+    from services.phase.evaluation import REAL_HIP_CLOCK
+
     paths = [Path(p) for p in pipe.real_files]
     if len(paths) < 2:
         raise ValueError("loso needs at least two real files")
@@ -159,7 +163,8 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
         result = train(_select(pool, tr_trials), _select(pool, va_trials), cfg, spec, progress)
         val_score = fold_score(result, _select(pool, va_trials), cfg, spec)
         data = (_synthetic_data_text(pipe) + f"; plus {pipe.real_copies - 1} augmented replays "
-                f"(time warp, mounting, misalignment, noise; training_data.real_trial_arrays) "
+                f"(time warp, mounting, misalignment, noise; training_data.real_trial_arrays; "
+                f"hip timed by the thighs' crossings) "
                 f"of each of the real recordings {[p.stem for p in others]} "
                 f"(one more replay each for validation); {held.stem} NOT used")
         card = _card(cfg, pipe, spec, result, tr_trials, va_trials, val_score,
@@ -167,7 +172,8 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
                      "train/validation split with early stopping", data)
         card["loso"] = {"held_out_real_file": held.stem,
                         "real_training_files": [p.stem for p in others],
-                        "real_file_ids": {p.stem: k for k, p in enumerate(paths)}}
+                        "real_file_ids": {p.stem: k for k, p in enumerate(paths)},
+                        "real_replay_hip_clock": REAL_HIP_CLOCK}
         target = out_dir / f"{cfg.model}_loso_{held.stem}.npz"
         save_bundle(target, state_arrays(result), card)
         fit = calibrate(target, spec, pipe, tr_trials, others)

@@ -170,9 +170,11 @@ def real_trial_arrays(path: Path, copy: int, spec: FeatureSpec, seed: int,
     import tempfile
 
     from services.imu_bridge.csv_replay import CsvReplaySource
+    from services.phase.evaluation import REAL_HIP_CLOCK
 
     if not augment:
-        return CsvReplaySource(path, rate_hz=spec.rate_hz, seed=seed).arrays()
+        return CsvReplaySource(path, rate_hz=spec.rate_hz, seed=seed,
+                               hip_clock=REAL_HIP_CLOCK).arrays()
     rng = np.random.default_rng([seed, copy, 7])
     warp = float(rng.uniform(1.0 - MAX_TIME_WARP, 1.0 + MAX_TIME_WARP)) if copy > 0 else 1.0
     mounting = ImuMounting(thigh_fraction=float(rng.uniform(0.25, 0.75)),
@@ -183,7 +185,7 @@ def real_trial_arrays(path: Path, copy: int, spec: FeatureSpec, seed: int,
         source_path = _warped_csv(path, warp, Path(tmp)) if warp != 1.0 else path
         arrays = CsvReplaySource(source_path, rate_hz=spec.rate_hz, seed=seed * 1000 + copy,
                                  height_m=height, imu_errors=errors,
-                                 mounting=mounting).arrays()
+                                 mounting=mounting, hip_clock=REAL_HIP_CLOCK).arrays()
     offsets = {(side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
                for side in SIDES for seg in ("thigh", "shank")}
     return pitch_mounting(arrays, offsets)

@@ -203,3 +203,36 @@ def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
     assert report["aborted"] == "interrupted", output
     gone, alive = psutil.wait_procs(services, timeout=10)
     assert not alive, f"left running: {[p.pid for p in alive]}"
+
+
+def test_abrupt_stop_with_the_lstm_fills_the_phase_report_and_fades_torque(tmp_path):
+    """Acceptance (gait phase): the live LSTM fills the report's phase keys, and on the CAN
+    trace the assistance fades to nothing while the wearer stands."""
+    report, trace, output = exo_up_with_trace(
+        tmp_path, "--scenario", "abrupt-stop", "--duration", "14",
+        "--set", "phase.estimator=lstm")
+    assert report["aborted"] is None, output
+    phase = report["phase"]
+    assert phase["estimator"] == "lstm"
+    assert phase["pearson_r"] > 0.95 and phase["rmse_pct"] < 5.0, phase
+    assert phase["stops_missed"] == 0 and phase["stop_detect_latency_ms"] is not None, phase
+    start = next(e["t_wall_s"] for e in report["events"] if e["event"] == "stream started")
+    intervals = [iv for side in ("left", "right")
+                 for iv in report["truth"]["standing_intervals_s"][side]]
+    assert len(intervals) == 2, intervals
+    # Both legs still: from the later leg's stop plus detection (≤ 150 ms), the 0.3 s fade
+    # and 0.15 s for the wall-clock alignment, to one step (the restart's first step moves
+    # the legs before their first heel strike) before the earlier leg's restart.
+    still_from = max(a for a, _ in intervals) + 0.6
+    still_to = min(b for _, b in intervals) - 0.6
+    commands = trace.commands[1]
+    walking = [abs(t) for ts, t in commands if start + 3.0 < ts < start + still_from - 1.0]
+    settled = [abs(t) for ts, t in commands if start + still_from < ts < start + still_to]
+    print(f"phase r {phase['pearson_r']:.3f}, stop latency {phase['stop_detect_latency_ms']:.0f}"
+          f" ms; |τ| walking max {max(walking):.2f} N m, standing max {max(settled):.3f} N m "
+          f"over {len(settled)} commands")
+    assert max(walking) > 1.0, "no assistance before the stop"
+    assert len(settled) > 1000
+    assert max(settled) < 0.05 * max(walking), "assistance did not fade while standing"
+    skip_if_starved(report)
+    assert phase["stop_detect_latency_ms"] <= 150.0, phase

@@ -14,9 +14,11 @@ from services.imu_bridge import sources
 from services.imu_bridge.calibration_plot import compare
 from services.imu_bridge.csv_replay import (
     GAIT_REAL_COLUMNS,
+    THIGH_CROSSING_STEP_FRACTION,
     ColumnMap,
     CsvReplaySource,
     speed_from_stride_frequency,
+    thigh_crossings,
 )
 from services.imu_bridge.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
 from services.imu_bridge.imu_synthesis import SENSORS, ImuErrorModel
@@ -71,7 +73,8 @@ def test_replayed_accelerometer_matches_the_model_away_from_the_ends(synthetic_r
     inner = (replay["t_s"] > 1.5) & (replay["t_s"] < 18.5)  # the hip envelope ramps at ends
     for side, segment in SENSORS:
         err = (replay[f"{side}_{segment}_accel"] - model[f"{side}_{segment}_accel"])[inner]
-        # the only difference is the hip clock: a spline through heel strikes vs the model's
+        # the only difference is the hip clock: a spline through the thighs' crossings vs
+        # the model's
         assert np.sqrt(np.mean(err ** 2)) < 0.15, (side, segment)
         assert np.abs(err).max() < 0.5, (side, segment)
 
@@ -91,6 +94,65 @@ def test_replayed_truth_matches_the_model(synthetic_round_trip) -> None:
         assert np.abs(hs_replay - hs_model).max() <= 3  # samples at 500 Hz
     speed = replay["speed_mps"][(replay["t_s"] > 2) & (replay["t_s"] < 18)]
     assert speed == pytest.approx(1.0, abs=0.05)  # cadence law inverted
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.0, 2.0])
+def test_thighs_cross_where_the_replay_assumes_in_the_synthetic_walker(speed) -> None:
+    data = generate(GaitParams(speed_mps=speed, height_m=1.55), 20.0, 500.0, seed=3,
+                    imu_errors=IDEAL)
+    t = data["t_s"]
+    crossings = thigh_crossings(t, data["left_thigh_angle_rad"], data["right_thigh_angle_rad"])
+    strikes = np.sort(np.concatenate([t[data["left_heel_strike"]],
+                                      t[data["right_heel_strike"]]]))
+    k = np.searchsorted(strikes, crossings) - 1
+    inner = (k >= 0) & (k < len(strikes) - 1)
+    k = k[inner]
+    fraction = (crossings[inner] - strikes[k]) / (strikes[k + 1] - strikes[k])
+    assert len(fraction) > 15  # one crossing per step
+    assert np.mean(fraction) == pytest.approx(THIGH_CROSSING_STEP_FRACTION, abs=0.005)
+    assert np.std(fraction) < 0.01
+
+
+def test_thigh_crossings_ignore_noise_while_the_thighs_are_parallel() -> None:
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 10.0, 0.005)
+    walking = t < 5.0
+    swing = np.where(walking, 0.4 * np.sin(2 * np.pi * t), 0.0)  # one stride per second
+    left = swing + rng.normal(0, 0.01, len(t))
+    right = -swing + rng.normal(0, 0.01, len(t))
+    got = thigh_crossings(t, left, right)
+    # two crossings per stride while walking (the first half-swing sets the side), then none
+    assert got == pytest.approx(np.arange(1, 10) * 0.5, abs=0.01)
+
+
+def test_replayed_imu_signals_do_not_depend_on_the_heel_contact_labels(shared, tmp_path):
+    """The default hip clock comes from the angles, so moving every heel strike by 20 ms
+    changes the truth but not one IMU reading (with the contact clock it would)."""
+    path = real_file(shared)
+    names = path.read_text().splitlines()[0].split(",")
+    table = np.loadtxt(path, delimiter=",", skiprows=1)
+    for col in ("contact_lt", "contact_rt", "phase_lt", "phase_rt", "stride_lt", "stride_rt"):
+        i = names.index(col)
+        table[:, i] = np.roll(table[:, i], 4)  # 4 samples at 200 Hz
+    moved = tmp_path / "moved.csv"
+    np.savetxt(moved, table, delimiter=",", header=",".join(names), comments="", fmt="%.10g")
+    for clock, same in (("thighs", True), ("contacts", False)):
+        a = CsvReplaySource(path, None, 500.0, hip_clock=clock).arrays()
+        b = CsvReplaySource(moved, None, 500.0, hip_clock=clock).arrays()
+        assert not np.allclose(np.nan_to_num(a["left_phase_pct"]),
+                               np.nan_to_num(b["left_phase_pct"]))
+        for side, segment in SENSORS:
+            key = f"{side}_{segment}_accel"
+            assert np.allclose(a[key], b[key], atol=1e-6) is same, (clock, key)
+            np.testing.assert_allclose(a[f"{side}_{segment}_gyro"],
+                                       b[f"{side}_{segment}_gyro"], atol=1e-6)
+
+
+def test_an_unknown_hip_clock_is_rejected(tmp_path) -> None:
+    data = generate(GaitParams(), 1.0, 100.0, seed=0)
+    path = angles_csv(tmp_path / "w.csv", data)
+    with pytest.raises(ConfigError, match="hip_clock"):
+        CsvReplaySource(path, SYNTH_MAP, hip_clock="heel")
 
 
 def test_still_recording_reads_gravity_in_the_documented_frames(tmp_path) -> None:

@@ -70,7 +70,12 @@ def test_committed_network_tracks_phase_and_detects_the_stop(name: str, held_out
     legs = [run_leg(create_estimator(name), held_out_stop, side) for side in ("left", "right")]
     s = score(legs)
     assert s["pearson_r"] is not None and s["pearson_r"] > 0.95, s
-    assert s["rmse_pct"] < 4.0, s
+    # After the first second (the warm-up, reported at half confidence) the phase is close.
+    for leg in legs:
+        est, truth = leg.matched()
+        settled = (leg.est_t_s >= 1.0) & np.isfinite(truth)
+        err = (est[settled] - truth[settled] + 50.0) % 100.0 - 50.0
+        assert np.sqrt(np.mean(err * err)) < 2.0, s
     assert s["stops"] == 2 and s["stops_missed"] == 0, s
     assert s["stop_detect_latency_ms"] < 300.0, s
     for leg in legs:
