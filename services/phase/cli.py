@@ -51,6 +51,9 @@ def train_cmd(
     real_copies: Annotated[int, typer.Option(help="loso: augmented replays per real file")] = 6,
     held_out: Annotated[str | None, typer.Option(
         help="loso: comma list of file stems to train folds for (default: all)")] = None,
+    restarts: Annotated[int, typer.Option(
+        help="single/loso: trainings per model (torch seeds --seed, --seed+1, …; same split), "
+             "the lowest validation loss is kept")] = 1,
 ) -> None:
     """Train a network on seeded synthetic walks (deterministic on CPU).
 
@@ -63,6 +66,8 @@ def train_cmd(
     from services.phase.training import TrainConfig
 
     try:
+        if restarts < 1:
+            raise ConfigError(f"--restarts must be >= 1, got {restarts}")
         spec = FeatureSpec(input_set=input_set)
         window = max(7, round(window_ms * spec.model_rate_hz / 1000.0))
         cfg = TrainConfig(model=model, head=head, max_epochs=max_epochs, seed=seed,
@@ -78,7 +83,7 @@ def train_cmd(
                 raise ConfigError(f"--mode loso needs >= 2 CSV files in {directory}")
         pipe = PipelineConfig(
             n_trials=trials, mode=mode, k=k, max_folds=max_folds, real_files=real_files,
-            real_copies=real_copies,
+            real_copies=real_copies, restarts=restarts,
             only_held_out=tuple(s.strip() for s in held_out.split(",")) if held_out else ())
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc

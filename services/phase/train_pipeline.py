@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import platform
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,9 @@ class PipelineConfig:
     # Synthetic training trials used to fit the output lag (the first N; 60 = all of the
     # default corpus): the lag is a property of the network over the whole population.
     calibrate_trials: int = 60
+    # Trainings per model, torch seeds seed, seed+1, …; the split and the augmentation keep
+    # ``seed``. The one with the lowest validation loss is kept (restarts_best).
+    restarts: int = 1
 
 
 def _select(seqs: list[Sequence], trials: list[int]) -> list[Sequence]:
@@ -99,6 +102,24 @@ def calibrate(path: Path, spec: FeatureSpec, pipe: PipelineConfig, train_trials:
     return fit
 
 
+def restarts_best(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig,
+                  spec: FeatureSpec, restarts: int, progress: Progress | None = None
+                  ) -> tuple[TrainResult, TrainConfig, list[dict[str, Any]]]:
+    """Train ``restarts`` times (torch seeds ``cfg.seed + r``) on the same data; keep the
+    lowest validation loss. Validation data only decides, never the evaluation."""
+    best: tuple[TrainResult, TrainConfig] | None = None
+    tried = []
+    for r in range(max(1, restarts)):
+        run_cfg = replace(cfg, seed=cfg.seed + r)
+        result = train(train_seqs, val_seqs, run_cfg, spec, progress)
+        tried.append({"torch_seed": run_cfg.seed, "epochs": result.epochs,
+                      "best_validation_loss": result.best_val_loss})
+        if best is None or result.best_val_loss < best[0].best_val_loss:
+            best = (result, run_cfg)
+    assert best is not None
+    return best[0], best[1], tried
+
+
 def _card(cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec, result: TrainResult,
           tr_trials: list[int], va_trials: list[int], val_score: dict[str, Any],
           mode: str, data: str) -> dict[str, Any]:
@@ -132,6 +153,14 @@ def _synthetic_data_text(pipe: PipelineConfig) -> str:
             f"scenario seeds {pipe.seed_base}..{pipe.seed_base + pipe.n_trials - 1}")
 
 
+def _record_restarts(card: dict[str, Any], cfg: TrainConfig, tried: list[dict[str, Any]]
+                     ) -> None:
+    """The split/augmentation seed and every restart (``seed`` is the kept torch seed)."""
+    card["training"]["split_seed"] = cfg.seed
+    if len(tried) > 1:
+        card["training"]["restarts"] = tried
+
+
 def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec,
              progress: Progress | None = None,
              on_fold: Callable[[int, int, dict[str, Any]], None] | None = None
@@ -160,16 +189,19 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
                           and (s.trial - REAL_TRIAL_BASE) % 100 == pipe.real_copies - 1})
         pool = seqs + [s for s in real if s.trial in set(tr_real) | set(va_real)]
         tr_trials, va_trials = syn_tr + tr_real, syn_va + va_real
-        result = train(_select(pool, tr_trials), _select(pool, va_trials), cfg, spec, progress)
-        val_score = fold_score(result, _select(pool, va_trials), cfg, spec)
+        result, run_cfg, tried = restarts_best(_select(pool, tr_trials),
+                                               _select(pool, va_trials), cfg, spec,
+                                               pipe.restarts, progress)
+        val_score = fold_score(result, _select(pool, va_trials), run_cfg, spec)
         data = (_synthetic_data_text(pipe) + f"; plus {pipe.real_copies - 1} augmented replays "
                 f"(time warp, mounting, misalignment, noise; training_data.real_trial_arrays; "
                 f"hip timed by the thighs' crossings) "
                 f"of each of the real recordings {[p.stem for p in others]} "
                 f"(one more replay each for validation); {held.stem} NOT used")
-        card = _card(cfg, pipe, spec, result, tr_trials, va_trials, val_score,
+        card = _card(run_cfg, pipe, spec, result, tr_trials, va_trials, val_score,
                      "leave-one-subject-out fold (real recordings), trial-level "
                      "train/validation split with early stopping", data)
+        _record_restarts(card, cfg, tried)
         card["loso"] = {"held_out_real_file": held.stem,
                         "real_training_files": [p.stem for p in others],
                         "real_file_ids": {p.stem: k for k, p in enumerate(paths)},
@@ -215,11 +247,13 @@ def run(out_path: Path | None, cfg: TrainConfig, pipe: PipelineConfig, spec: Fea
                        mean_rmse_pct=float(np.mean([s["rmse_pct"] for s in scores])))
         return summary
     tr_trials, va_trials = split_trials(trials, pipe.val_fraction, cfg.seed)
-    result = train(_select(seqs, tr_trials), _select(seqs, va_trials), cfg, spec, progress)
-    val_score = fold_score(result, _select(seqs, va_trials), cfg, spec)
-    card = _card(cfg, pipe, spec, result, tr_trials, va_trials, val_score,
+    result, run_cfg, tried = restarts_best(_select(seqs, tr_trials), _select(seqs, va_trials),
+                                           cfg, spec, pipe.restarts, progress)
+    val_score = fold_score(result, _select(seqs, va_trials), run_cfg, spec)
+    card = _card(run_cfg, pipe, spec, result, tr_trials, va_trials, val_score,
                  "single train/validation split (trial level) with early stopping",
                  _synthetic_data_text(pipe) + "; no real recordings")
+    _record_restarts(card, cfg, tried)
     summary.update(card=card, result=result)
     if out_path is not None:
         save_bundle(out_path, state_arrays(result), card)

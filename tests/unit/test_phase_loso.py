@@ -89,3 +89,21 @@ def test_synthetic_only_cards_are_valid_for_every_recording() -> None:
     assert check_never_seen(card, "healthy_old")["held_out_real_file"] is None
     with pytest.raises(ConfigError):
         check_never_seen({"training": {"data": "something else"}}, "healthy_old")
+
+
+def test_restarts_keep_the_lowest_validation_loss_on_one_split(tmp_path) -> None:
+    cfg = TrainConfig(model="lstm", **{**TINY, "max_epochs": 2})
+    pipe = PipelineConfig(n_trials=4, trial_duration_s=3.0, calibrate_trials=1, restarts=3)
+    summary = run(tmp_path / "m.npz", cfg, pipe, FeatureSpec())
+    training = summary["card"]["training"]
+    tried = training["restarts"]
+    assert [r["torch_seed"] for r in tried] == [0, 1, 2]
+    losses = [r["best_validation_loss"] for r in tried]
+    assert len(set(losses)) == 3  # the seeds do train differently
+    kept = min(tried, key=lambda r: r["best_validation_loss"])
+    assert training["seed"] == kept["torch_seed"] and training["split_seed"] == 0
+    assert training["best_validation_loss"] == kept["best_validation_loss"]
+    # the split comes from --seed, not from the restart: same trials as a plain run of seed 0
+    plain = run(None, cfg, PipelineConfig(n_trials=4, trial_duration_s=3.0), FeatureSpec())
+    assert training["train_trials"] == plain["card"]["training"]["train_trials"]
+    assert "restarts" not in plain["card"]["training"]
