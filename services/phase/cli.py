@@ -242,7 +242,8 @@ def eval_cmd(
         cases, {n: factory(n) for n in names},
         on_case=lambda case, est, s: console.print(
             f"{case:28s} {est:13s} r={_fmt(s['pearson_r'], 4)} rmse={_fmt(s['rmse_pct'], 2)}% "
-            f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms"),
+            f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms "
+            f"offset={_fmt(s['phase_offset_pct'], 2)}% wrap={_fmt(s['wrap_offset_ms'], 1)} ms"),
         per_case=per_case)
     rows = summary_rows(results, traces, names)
     payload = {

@@ -79,18 +79,50 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
                     np.array(est_stand, dtype=bool), np.array(est_conf))
 
 
+def mean_phase_offset_pct(estimate: np.ndarray, truth: np.ndarray) -> float | None:
+    """Mean signed error wrapped into [−50, 50) % (positive: the estimate runs ahead).
+
+    A constant offset is what costs wrapped-phase r most (≈ 6 × the offset as a fraction
+    of the stride), and, unlike noise, a per-person calibration could remove it.
+    """
+    mask = np.isfinite(truth) & np.isfinite(estimate)
+    if not mask.any():
+        return None
+    return float(np.mean((estimate[mask] - truth[mask] + 50.0) % 100.0 - 50.0))
+
+
+def wrap_offsets_s(t_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray,
+                   max_offset_s: float = 0.05) -> np.ndarray:
+    """For each true heel strike (a wrap of the defined truth) with an estimated wrap
+    within ``max_offset_s``: estimated minus true wrap time (negative: early)."""
+    def wraps(phase: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return np.flatnonzero(np.diff(phase) < -50.0) + 1
+
+    true_w, est_w = wraps(truth), wraps(estimate)
+    if not len(true_w) or not len(est_w):
+        return np.empty(0)
+    nearest = est_w[np.clip(np.searchsorted(est_w, true_w), 0, len(est_w) - 1)]
+    before = est_w[np.clip(np.searchsorted(est_w, true_w) - 1, 0, len(est_w) - 1)]
+    pick = np.where(np.abs(nearest - true_w) <= np.abs(before - true_w), nearest, before)
+    offsets = t_s[pick] - t_s[true_w]
+    return offsets[np.abs(offsets) <= max_offset_s]
+
+
 def score(traces: Iterable[LegTrace]) -> dict[str, Any]:
     """Pooled metrics over legs and runs (as the live report pools both legs)."""
-    est, tru, lats, false_rates = [], [], [], []
+    est, tru, lats, false_rates, wrap_offsets = [], [], [], [], []
     for tr in traces:
         e, t = tr.matched()
         est.append(e)
         tru.append(t)
+        wrap_offsets.append(wrap_offsets_s(tr.est_t_s, e, t))
         lat, false_rate = stop_detection(tr.t_s, tr.true_standing, tr.est_t_s, tr.est_standing)
         lats.extend(lat)
         if false_rate is not None:
             false_rates.append(false_rate)
     e_all, t_all = np.concatenate(est), np.concatenate(tru)
+    offsets = np.concatenate(wrap_offsets)
     detected = [v for v in lats if v is not None]
     return {
         "pearson_r": pearson_r(e_all, t_all),
@@ -101,6 +133,10 @@ def score(traces: Iterable[LegTrace]) -> dict[str, Any]:
         "stops_missed": sum(1 for v in lats if v is None),
         "false_stops_per_min": float(np.mean(false_rates)) if false_rates else None,
         "samples": int(np.isfinite(t_all).sum()),
+        # Diagnostics (not report metrics): a constant offset vs wrap timing.
+        "phase_offset_pct": mean_phase_offset_pct(e_all, t_all),
+        "wrap_offset_ms": float(1e3 * np.mean(offsets)) if len(offsets) else None,
+        "wraps_matched": int(len(offsets)),
     }
 
 
