@@ -102,8 +102,9 @@ def wrap_offsets_s(t_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray,
     true_w, est_w = wraps(truth), wraps(estimate)
     if not len(true_w) or not len(est_w):
         return np.empty(0)
-    nearest = est_w[np.clip(np.searchsorted(est_w, true_w), 0, len(est_w) - 1)]
-    before = est_w[np.clip(np.searchsorted(est_w, true_w) - 1, 0, len(est_w) - 1)]
+    at = np.searchsorted(est_w, true_w)
+    nearest = est_w[np.clip(at, 0, len(est_w) - 1)]
+    before = est_w[np.clip(at - 1, 0, len(est_w) - 1)]
     pick = np.where(np.abs(nearest - true_w) <= np.abs(before - true_w), nearest, before)
     offsets = t_s[pick] - t_s[true_w]
     return offsets[np.abs(offsets) <= max_offset_s]
