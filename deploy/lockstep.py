@@ -87,7 +87,8 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
     source = build_source(config, scenario)
-    estimator = TruthPhase() if oracle_phase else create_estimator(config.phase.estimator)
+    estimator = TruthPhase() if oracle_phase else create_estimator(
+        config.phase.estimator, config.phase.model_path, config.phase.model_members)
     controller = LegController(side, controller_params(config))
     emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
     motor_id = config.torque.motor_ids[side]

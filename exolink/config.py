@@ -131,6 +131,9 @@ class PhaseConfig(StrictModel):
     # lstm/cnn: a trained bundle (.npz with its .json model card); None = the committed
     # weights in services/phase/weights/. Input set, window and rates come from its card.
     model_path: str | None = None
+    # An ensemble bundle (several networks averaged): run only its first N members (best
+    # validation loss first; 1 = the single best network, cheapest). None = all of them.
+    model_members: int | None = Field(default=None, ge=1)
 
 
 class TorqueConfig(StrictModel):

@@ -27,8 +27,9 @@ def _percentiles(ns: list[int]) -> dict[str, float]:
             "max": float(arr.max()), "n": int(arr.size)}
 
 
-def _per_sample(name: str, arrays: dict[str, np.ndarray]) -> dict[str, float]:
-    est = create_estimator(name)
+def _per_sample(name: str, arrays: dict[str, np.ndarray], members: int | None = None
+                ) -> dict[str, float]:
+    est = create_estimator(name, None, members)
     segs = [s for s in ("thigh", "shank") if s in est.required_segments]
     t = arrays["t_s"].tolist()
     feeds = [(s, arrays[f"right_{s}_gyro"].astype(float).tolist(),
@@ -45,11 +46,11 @@ def _per_sample(name: str, arrays: dict[str, np.ndarray]) -> dict[str, float]:
     return _percentiles(times[warm:])
 
 
-def _network_step(name: str, steps: int) -> dict[str, float]:
+def _network_step(name: str, steps: int, members: int | None = None) -> dict[str, float]:
     from services.phase.model_bundle import default_path, load_bundle
 
     bundle = load_bundle(default_path(name))
-    net = bundle.network()
+    net = (bundle if members is None else bundle.first(members)).network()
     x = np.random.default_rng(0).normal(size=(steps, len(bundle.spec.channels)))
     clock = time.perf_counter_ns
     times = []
@@ -92,7 +93,13 @@ def bench_phase_inference(quick: bool = False) -> dict[str, Any]:
     for name in ESTIMATORS:
         entry: dict[str, Any] = _per_sample(name, arrays)
         if name in ("lstm", "cnn"):
+            from services.phase.model_bundle import default_path, load_bundle
+
             entry["network_step_us"] = _network_step(name, steps)
+            entry["networks"] = len(load_bundle(default_path(name)).members)
+            if entry["networks"] > 1:  # what the ensemble costs over its best member alone
+                entry["single_network"] = {**_per_sample(name, arrays, 1),
+                                           "network_step_us": _network_step(name, steps, 1)}
         out[name] = entry
     torch_step = _torch_lstm_step(steps)
     if torch_step is not None:

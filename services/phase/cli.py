@@ -54,6 +54,9 @@ def train_cmd(
     restarts: Annotated[int, typer.Option(
         help="single/loso: trainings per model (torch seeds --seed, --seed+1, …; same split), "
              "the lowest validation loss is kept")] = 1,
+    ensemble: Annotated[bool, typer.Option(
+        help="keep every restart and average their outputs (an ensemble of --restarts "
+             "networks, best validation loss first)")] = False,
 ) -> None:
     """Train a network on seeded synthetic walks (deterministic on CPU).
 
@@ -68,6 +71,8 @@ def train_cmd(
     try:
         if restarts < 1:
             raise ConfigError(f"--restarts must be >= 1, got {restarts}")
+        if ensemble and restarts < 2:
+            raise ConfigError("--ensemble needs --restarts >= 2")
         spec = FeatureSpec(input_set=input_set)
         window = max(7, round(window_ms * spec.model_rate_hz / 1000.0))
         cfg = TrainConfig(model=model, head=head, max_epochs=max_epochs, seed=seed,
@@ -83,7 +88,7 @@ def train_cmd(
                 raise ConfigError(f"--mode loso needs >= 2 CSV files in {directory}")
         pipe = PipelineConfig(
             n_trials=trials, mode=mode, k=k, max_folds=max_folds, real_files=real_files,
-            real_copies=real_copies, restarts=restarts,
+            real_copies=real_copies, restarts=restarts, ensemble=ensemble,
             only_held_out=tuple(s.strip() for s in held_out.split(",")) if held_out else ())
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
@@ -182,6 +187,9 @@ def eval_cmd(
              "saw it) or 'default' (the --lstm/cnn-weights or committed bundles)")] = "loso",
     loso_dir: Annotated[Path | None, typer.Option(
         help="directory of the leave-one-subject-out bundles (default: committed)")] = None,
+    members: Annotated[int | None, typer.Option(
+        help="ensemble bundles: score only their first N networks (1: the single best); "
+             "default all")] = None,
 ) -> None:
     """Score estimators through their live update() path; write JSON (+ plot).
 
@@ -205,7 +213,7 @@ def eval_cmd(
 
     def factory(name: str):  # noqa: ANN202 - a zero-argument estimator factory
         path = paths.get(name)
-        return lambda: create_estimator(name, None if path is None else str(path))
+        return lambda: create_estimator(name, None if path is None else str(path), members)
 
     if real_weights not in ("loso", "default"):
         raise typer.BadParameter("--real-weights must be loso or default")
@@ -222,11 +230,13 @@ def eval_cmd(
         if name not in paths:
             return None
         path = bundle_path(case, name)
-        info: dict[str, object] = {"bundle": str(path)}
+        bundle = load_bundle(path)
+        info: dict[str, object] = {"bundle": str(path),
+                                   "networks": members or len(bundle.members)}
         if case.startswith("gait-real/"):
-            info.update(check_never_seen(load_bundle(path).card, case.removeprefix("gait-real/")))
+            info.update(check_never_seen(bundle.card, case.removeprefix("gait-real/")))
         models.setdefault(case, {})[name] = info
-        return lambda: create_estimator(name, str(path))
+        return lambda: create_estimator(name, str(path), members)
 
     try:
         for name in names:  # fail before minutes of evaluation, not after
@@ -259,6 +269,7 @@ def eval_cmd(
                  "the thighs' crossings, not by the heel-contact labels."),
         "real_replay": {"hip_clock": REAL_HIP_CLOCK},
         "real_weights": real_weights,
+        "members": members,
         "models": models,
         "summary": rows,
         "cases": results,

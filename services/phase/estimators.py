@@ -36,8 +36,10 @@ REGISTRY: dict[str, tuple[str, str]] = {
 LEARNED = ("lstm", "cnn")
 
 
-def create_estimator(name: str, model_path: str | None = None) -> LegPhaseEstimator:
-    """A fresh estimator; ``model_path`` selects other weights for a learned one."""
+def create_estimator(name: str, model_path: str | None = None,
+                     members: int | None = None) -> LegPhaseEstimator:
+    """A fresh estimator; ``model_path`` selects other weights for a learned one, and
+    ``members`` runs only the first N networks of an ensemble bundle."""
     try:
         module_name, class_name = REGISTRY[name]
     except KeyError:
@@ -48,7 +50,7 @@ def create_estimator(name: str, model_path: str | None = None) -> LegPhaseEstima
         raise ConfigError(f"phase estimator {name!r} is not available: {exc}") from exc
     factory = getattr(module, class_name)
     if name in LEARNED:
-        return factory(model_path)
-    if model_path is not None:
-        raise ConfigError(f"phase estimator {name!r} takes no model_path")
+        return factory(model_path, members)
+    if model_path is not None or members is not None:
+        raise ConfigError(f"phase estimator {name!r} takes no model_path or members")
     return factory()

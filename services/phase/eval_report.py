@@ -35,6 +35,9 @@ def summary_rows(results: Mapping[str, Mapping[str, Any]],
         "cp-crouch": [n for n in results if n == "cp-crouch"],
         "gait-real": [n for n in results if n.startswith("gait-real/")],
     }
+    # A dataset given as a path (a CSV, an .npz) has no acceptance row: its own row.
+    grouped = {n for names in groups.values() for n in names}
+    groups.update({n: [n] for n in results if n not in grouped})
     for row, names in groups.items():
         if not names:
             continue

@@ -163,15 +163,20 @@ class LearnedPhaseEstimator:
             self._phase = phase
 
 
+def _load(kind: str, path: str | Path | None, members: int | None) -> ModelBundle:
+    bundle = load_bundle(path if path is not None else default_path(kind))
+    return bundle if members is None else bundle.first(members)
+
+
 class LstmEstimator(LearnedPhaseEstimator):
     """The committed LSTM (services/phase/weights/lstm.npz) unless a path is given."""
 
-    def __init__(self, path: str | Path | None = None) -> None:
-        super().__init__(load_bundle(path if path is not None else default_path("lstm")))
+    def __init__(self, path: str | Path | None = None, members: int | None = None) -> None:
+        super().__init__(_load("lstm", path, members))
 
 
 class CnnEstimator(LearnedPhaseEstimator):
     """The committed CNN (services/phase/weights/cnn.npz) unless a path is given."""
 
-    def __init__(self, path: str | Path | None = None) -> None:
-        super().__init__(load_bundle(path if path is not None else default_path("cnn")))
+    def __init__(self, path: str | Path | None = None, members: int | None = None) -> None:
+        super().__init__(_load("cnn", path, members))

@@ -47,7 +47,8 @@ def main(config: ExoConfig) -> int:
     with NodeRuntime("phase", config) as rt:
         pipelines = []
         for side in config.phase.sides:
-            estimator = create_estimator(config.phase.estimator, config.phase.model_path)
+            estimator = create_estimator(config.phase.estimator, config.phase.model_path,
+                                         config.phase.model_members)
             pipeline = LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
             for segment in estimator.required_segments:
                 rt.subscribe(keys.imu(side, segment), ImuSample, pipeline.on_imu)

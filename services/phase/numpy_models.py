@@ -8,12 +8,19 @@
 
 Weights come from a ``.npz`` holding the torch ``state_dict`` arrays plus the input
 normalisation (``norm_mean``, ``norm_std``, from training data only).
+
+An ensemble of K members (several trainings of one architecture on one normalisation)
+outputs the mean of the members' raw head outputs. It runs as one network, not K: K LSTMs
+are exactly one LSTM of K·H units whose weights are block-diagonal per member
+(:func:`merge_lstm_members`), and the K CNNs share the first convolution's input and run
+their later layers as one batched matmul. Python call overhead, not arithmetic, is what a
+step costs here, so a 3-member ensemble costs far less than three networks.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -37,6 +44,46 @@ def decode_head(head: str, out: np.ndarray) -> tuple[float, float, float]:
     if phase >= 100.0:  # float rounding of a tiny negative angle
         phase = 0.0
     return phase, 1.0 / (1.0 + math.exp(-logit)), magnitude
+
+
+def merge_lstm_members(members: Sequence[Mapping[str, np.ndarray]], layers: int = 2
+                       ) -> dict[str, np.ndarray]:
+    """K LSTMs (hidden H each, same input) → the weights of one LSTM with K·H units whose
+    output is the mean of theirs.
+
+    Rows are gate-major (all members' i, then f, g, o), so the merged network's gate slices
+    are those of an ordinary LSTM; each member's recurrent and deeper-layer weights sit in
+    its own diagonal block, and the head averages the members' heads."""
+    k_members = len(members)
+    hidden = np.asarray(members[0]["lstm.weight_hh_l0"]).shape[1]
+    big = k_members * hidden
+    merged: dict[str, np.ndarray] = {}
+    for layer in range(layers):
+        n_in = np.asarray(members[0][f"lstm.weight_ih_l{layer}"]).shape[1]
+        w_ih = np.zeros((4 * big, n_in if layer == 0 else big))
+        w_hh = np.zeros((4 * big, big))
+        b_ih, b_hh = np.zeros(4 * big), np.zeros(4 * big)
+        for k, m in enumerate(members):
+            cols = slice(k * hidden, (k + 1) * hidden)
+            for gate in range(4):
+                rows = slice(gate * big + k * hidden, gate * big + (k + 1) * hidden)
+                src = slice(gate * hidden, (gate + 1) * hidden)
+                wi = np.asarray(m[f"lstm.weight_ih_l{layer}"], dtype=np.float64)[src]
+                if layer == 0:
+                    w_ih[rows] = wi
+                else:
+                    w_ih[rows, cols] = wi
+                w_hh[rows, cols] = np.asarray(m[f"lstm.weight_hh_l{layer}"],
+                                              dtype=np.float64)[src]
+                b_ih[rows] = np.asarray(m[f"lstm.bias_ih_l{layer}"], dtype=np.float64)[src]
+                b_hh[rows] = np.asarray(m[f"lstm.bias_hh_l{layer}"], dtype=np.float64)[src]
+        merged.update({f"lstm.weight_ih_l{layer}": w_ih, f"lstm.weight_hh_l{layer}": w_hh,
+                       f"lstm.bias_ih_l{layer}": b_ih, f"lstm.bias_hh_l{layer}": b_hh})
+    merged["fc.weight"] = np.concatenate(
+        [np.asarray(m["fc.weight"], dtype=np.float64) for m in members], axis=1) / k_members
+    merged["fc.bias"] = np.mean([np.asarray(m["fc.bias"], dtype=np.float64) for m in members],
+                                axis=0)
+    return merged
 
 
 class StreamingLSTM:
@@ -85,21 +132,39 @@ class StreamingLSTM:
 
 
 class WindowCNN:
-    """The CNN over a ring of the last ``window`` frames (zeros before the first)."""
+    """The CNN over a ring of the last ``window`` frames (zeros before the first).
 
-    def __init__(self, weights: Mapping[str, np.ndarray], window: int) -> None:
+    ``weights`` is one network's arrays or a sequence of several (an ensemble: the mean of
+    their outputs)."""
+
+    def __init__(self, weights: Mapping[str, np.ndarray] | Sequence[Mapping[str, np.ndarray]],
+                 window: int) -> None:
+        members = [weights] if isinstance(weights, Mapping) else list(weights)
         self.window = window
-        self._c1w = np.asarray(weights["conv1.weight"], dtype=np.float64)  # (F, C, 2)
-        self._c1b = np.asarray(weights["conv1.bias"], dtype=np.float64)
-        self._c2w = np.asarray(weights["conv2.weight"], dtype=np.float64)
-        self._c2b = np.asarray(weights["conv2.bias"], dtype=np.float64)
-        self._f1w = np.asarray(weights["fc1.weight"], dtype=np.float64)
-        self._f1b = np.asarray(weights["fc1.bias"], dtype=np.float64)
-        self._f2w = np.asarray(weights["fc2.weight"], dtype=np.float64)
-        self._f2b = np.asarray(weights["fc2.bias"], dtype=np.float64)
-        if self._c1w.shape[2] != 2 or self._c2w.shape[2] != 2:
+
+        def stack(name: str) -> np.ndarray:
+            return np.stack([np.asarray(m[name], dtype=np.float64) for m in members])
+
+        c1w = stack("conv1.weight")  # (K, F, C, 2)
+        self.members = c1w.shape[0]
+        filters = c1w.shape[1]
+        if c1w.shape[3] != 2 or stack("conv2.weight").shape[3] != 2:
             raise ConfigError("WindowCNN supports kernel size 2 only")
-        self.n_inputs = self._c1w.shape[1]
+        # The first layer sees the same window in every member: one matmul over all their
+        # filters, (C, K·F) per kernel tap.
+        self._c1w = [c1w[:, :, :, tap].reshape(self.members * filters, -1).T.copy()
+                     for tap in (0, 1)]
+        self._c1b = stack("conv1.bias").reshape(-1)
+        c2w = stack("conv2.weight")  # (K, F2, F, 2)
+        self._c2w = [np.ascontiguousarray(c2w[:, :, :, tap].transpose(0, 2, 1))
+                     for tap in (0, 1)]  # (K, F, F2)
+        self._c2b = stack("conv2.bias")[:, None, :]
+        self._f1w = np.ascontiguousarray(stack("fc1.weight").transpose(0, 2, 1))
+        self._f1b = stack("fc1.bias")[:, None, :]
+        self._f2w = np.ascontiguousarray(stack("fc2.weight").transpose(0, 2, 1))
+        self._f2b = stack("fc2.bias")[:, None, :]
+        self._filters = filters
+        self.n_inputs = c1w.shape[2]
         self.reset()
 
     def reset(self) -> None:
@@ -107,20 +172,23 @@ class WindowCNN:
         self._filled = 0
 
     @staticmethod
-    def _conv_relu_pool(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """x: (L, C); kernel-2 valid conv, ReLU, max-pool 2 (floor) → (⌊(L−1)/2⌋, F)."""
-        y = x[:-1] @ w[:, :, 0].T + x[1:] @ w[:, :, 1].T + b
+    def _relu_pool(y: np.ndarray) -> np.ndarray:
+        """(K, L, F) → ReLU, max-pool 2 along L (floor) → (K, ⌊L/2⌋, F)."""
         y = np.maximum(y, 0.0)
-        m = (y.shape[0] // 2) * 2
-        return y[:m].reshape(m // 2, 2, -1).max(axis=1)
+        m = (y.shape[1] // 2) * 2
+        return y[:, :m].reshape(y.shape[0], m // 2, 2, -1).max(axis=2)
 
     def forward(self, window: np.ndarray) -> np.ndarray:
         """window: (window, inputs) normalised frames, oldest first → head output."""
-        z = self._conv_relu_pool(window, self._c1w, self._c1b)
-        z = self._conv_relu_pool(z, self._c2w, self._c2b)
-        flat = z.T.reshape(-1)  # torch flattens (channels, length) channel-major
-        hidden = np.maximum(self._f1w @ flat + self._f1b, 0.0)
-        return self._f2w @ hidden + self._f2b
+        k = self.members
+        y = window[:-1] @ self._c1w[0] + window[1:] @ self._c1w[1] + self._c1b  # (L-1, K·F)
+        z = self._relu_pool(y.reshape(y.shape[0], k, self._filters).transpose(1, 0, 2))
+        y = z[:, :-1] @ self._c2w[0] + z[:, 1:] @ self._c2w[1] + self._c2b
+        z = self._relu_pool(y)
+        flat = z.transpose(0, 2, 1).reshape(k, 1, -1)  # torch flattens channel-major
+        hidden = np.maximum(flat @ self._f1w + self._f1b, 0.0)
+        out = hidden @ self._f2w + self._f2b  # (K, 1, outputs)
+        return out[0, 0] if k == 1 else out[:, 0].mean(axis=0)
 
     def step(self, x: np.ndarray) -> np.ndarray:
         self._buf[:-1] = self._buf[1:]

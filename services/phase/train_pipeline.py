@@ -52,8 +52,10 @@ class PipelineConfig:
     # default corpus): the lag is a property of the network over the whole population.
     calibrate_trials: int = 60
     # Trainings per model, torch seeds seed, seed+1, …; the split and the augmentation keep
-    # ``seed``. The one with the lowest validation loss is kept (restarts_best).
+    # ``seed``. The one with the lowest validation loss is kept (restarts_best), or, with
+    # ``ensemble``, all of them, best first, their outputs averaged at inference.
     restarts: int = 1
+    ensemble: bool = False
 
 
 def _select(seqs: list[Sequence], trials: list[int]) -> list[Sequence]:
@@ -61,15 +63,17 @@ def _select(seqs: list[Sequence], trials: list[int]) -> list[Sequence]:
     return [s for s in seqs if s.trial in keep]
 
 
-def fold_score(result: TrainResult, seqs: list[Sequence], cfg: TrainConfig,
-               spec: FeatureSpec) -> dict[str, float | None]:
-    """Pearson r / circular RMSE of the torch model on held-out sequences (frame level)."""
+def fold_score(result: TrainResult | list[TrainResult], seqs: list[Sequence],
+               cfg: TrainConfig, spec: FeatureSpec) -> dict[str, float | None]:
+    """Pearson r / circular RMSE of the torch model (or the ensemble of several: outputs
+    averaged) on held-out sequences (frame level)."""
     from exolink.metrics import circular_rmse_pct, pearson_r
-    from services.phase.torch_reference import predict_sequence
+    from services.phase.torch_reference import predict_ensemble
 
+    members = result if isinstance(result, list) else [result]
     est, tru = [], []
     for s in seqs:
-        phase, _ = predict_sequence(result, s.features, cfg)
+        phase, _ = predict_ensemble(members, s.features, cfg)
         walking = s.walking.copy()
         walking[: cfg.burn_in_frames] = False
         est.append(phase[walking])
@@ -102,22 +106,59 @@ def calibrate(path: Path, spec: FeatureSpec, pipe: PipelineConfig, train_trials:
     return fit
 
 
-def restarts_best(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig,
-                  spec: FeatureSpec, restarts: int, progress: Progress | None = None
-                  ) -> tuple[TrainResult, TrainConfig, list[dict[str, Any]]]:
-    """Train ``restarts`` times (torch seeds ``cfg.seed + r``) on the same data; keep the
-    lowest validation loss. Validation data only decides, never the evaluation."""
-    best: tuple[TrainResult, TrainConfig] | None = None
+def train_restarts(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig,
+                   spec: FeatureSpec, restarts: int, progress: Progress | None = None
+                   ) -> tuple[list[tuple[TrainResult, TrainConfig]], list[dict[str, Any]]]:
+    """Train ``restarts`` times (torch seeds ``cfg.seed + r``) on the same data; every
+    run, lowest validation loss first (the first stays first on ties), and the log."""
+    runs: list[tuple[TrainResult, TrainConfig]] = []
     tried = []
     for r in range(max(1, restarts)):
         run_cfg = replace(cfg, seed=cfg.seed + r)
         result = train(train_seqs, val_seqs, run_cfg, spec, progress)
         tried.append({"torch_seed": run_cfg.seed, "epochs": result.epochs,
                       "best_validation_loss": result.best_val_loss})
-        if best is None or result.best_val_loss < best[0].best_val_loss:
-            best = (result, run_cfg)
-    assert best is not None
-    return best[0], best[1], tried
+        runs.append((result, run_cfg))
+    runs.sort(key=lambda run: run[0].best_val_loss)
+    return runs, tried
+
+
+def restarts_best(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig,
+                  spec: FeatureSpec, restarts: int, progress: Progress | None = None
+                  ) -> tuple[TrainResult, TrainConfig, list[dict[str, Any]]]:
+    """Train ``restarts`` times (torch seeds ``cfg.seed + r``) on the same data; keep the
+    lowest validation loss. Validation data only decides, never the evaluation."""
+    runs, tried = train_restarts(train_seqs, val_seqs, cfg, spec, restarts, progress)
+    return runs[0][0], runs[0][1], tried
+
+
+def _kept(runs: list[tuple[TrainResult, TrainConfig]], pipe: PipelineConfig
+          ) -> list[TrainResult]:
+    return [r for r, _ in runs] if pipe.ensemble else [runs[0][0]]
+
+
+def _bundle_arrays(members: list[TrainResult]) -> dict[str, np.ndarray]:
+    """Member 0's arrays under their torch names, member k's as ``member{k}.{name}``
+    (model_bundle.ModelBundle.members); one input normalisation for all of them."""
+    arrays = state_arrays(members[0])
+    for k, result in enumerate(members[1:], start=1):
+        if not (np.array_equal(result.norm_mean, members[0].norm_mean)
+                and np.array_equal(result.norm_std, members[0].norm_std)):
+            raise ValueError("ensemble members must share one input normalisation")
+        arrays.update({f"member{k}.{name}": v for name, v in state_arrays(result).items()
+                       if not name.startswith("norm_")})
+    return arrays
+
+
+def _record_members(card: dict[str, Any], runs: list[tuple[TrainResult, TrainConfig]],
+                    members: list[TrainResult]) -> None:
+    if len(members) > 1:
+        card["architecture"]["ensemble_members"] = len(members)
+        card["training"]["ensemble"] = {
+            "members_torch_seeds": [c.seed for _, c in runs[: len(members)]],
+            "combination": "mean of the members' raw head outputs (cos, sin, standing "
+                           "logit), then decoded",
+        }
 
 
 def _card(cfg: TrainConfig, pipe: PipelineConfig, spec: FeatureSpec, result: TrainResult,
@@ -189,10 +230,10 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
                           and (s.trial - REAL_TRIAL_BASE) % 100 == pipe.real_copies - 1})
         pool = seqs + [s for s in real if s.trial in set(tr_real) | set(va_real)]
         tr_trials, va_trials = syn_tr + tr_real, syn_va + va_real
-        result, run_cfg, tried = restarts_best(_select(pool, tr_trials),
-                                               _select(pool, va_trials), cfg, spec,
-                                               pipe.restarts, progress)
-        val_score = fold_score(result, _select(pool, va_trials), run_cfg, spec)
+        runs, tried = train_restarts(_select(pool, tr_trials), _select(pool, va_trials), cfg,
+                                     spec, pipe.restarts, progress)
+        (result, run_cfg), members = runs[0], _kept(runs, pipe)
+        val_score = fold_score(members, _select(pool, va_trials), run_cfg, spec)
         data = (_synthetic_data_text(pipe) + f"; plus {pipe.real_copies - 1} augmented replays "
                 f"(time warp, mounting, misalignment, noise; training_data.real_trial_arrays; "
                 f"hip timed by the thighs' crossings) "
@@ -202,12 +243,13 @@ def run_loso(out_dir: Path, cfg: TrainConfig, pipe: PipelineConfig, spec: Featur
                      "leave-one-subject-out fold (real recordings), trial-level "
                      "train/validation split with early stopping", data)
         _record_restarts(card, cfg, tried)
+        _record_members(card, runs, members)
         card["loso"] = {"held_out_real_file": held.stem,
                         "real_training_files": [p.stem for p in others],
                         "real_file_ids": {p.stem: k for k, p in enumerate(paths)},
                         "real_replay_hip_clock": REAL_HIP_CLOCK}
         target = out_dir / f"{cfg.model}_loso_{held.stem}.npz"
-        save_bundle(target, state_arrays(result), card)
+        save_bundle(target, _bundle_arrays(members), card)
         fit = calibrate(target, spec, pipe, tr_trials, others)
         score = {"held_out": held.stem, "path": str(target), "epochs": result.epochs,
                  "train_seconds": round(result.train_seconds, 1), "validation": val_score,
@@ -247,15 +289,17 @@ def run(out_path: Path | None, cfg: TrainConfig, pipe: PipelineConfig, spec: Fea
                        mean_rmse_pct=float(np.mean([s["rmse_pct"] for s in scores])))
         return summary
     tr_trials, va_trials = split_trials(trials, pipe.val_fraction, cfg.seed)
-    result, run_cfg, tried = restarts_best(_select(seqs, tr_trials), _select(seqs, va_trials),
-                                           cfg, spec, pipe.restarts, progress)
-    val_score = fold_score(result, _select(seqs, va_trials), run_cfg, spec)
+    runs, tried = train_restarts(_select(seqs, tr_trials), _select(seqs, va_trials), cfg, spec,
+                                 pipe.restarts, progress)
+    (result, run_cfg), members = runs[0], _kept(runs, pipe)
+    val_score = fold_score(members, _select(seqs, va_trials), run_cfg, spec)
     card = _card(run_cfg, pipe, spec, result, tr_trials, va_trials, val_score,
                  "single train/validation split (trial level) with early stopping",
                  _synthetic_data_text(pipe) + "; no real recordings")
     _record_restarts(card, cfg, tried)
+    _record_members(card, runs, members)
     summary.update(card=card, result=result)
     if out_path is not None:
-        save_bundle(out_path, state_arrays(result), card)
+        save_bundle(out_path, _bundle_arrays(members), card)
         summary["calibration"] = calibrate(out_path, spec, pipe, tr_trials)
     return summary

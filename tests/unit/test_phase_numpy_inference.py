@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 
+from exolink.errors import ConfigError  # noqa: E402
 from exolink.scenario import load_scenario  # noqa: E402
 from services.imu_bridge.datasets import generate_arrays  # noqa: E402
 from services.phase.features import (  # noqa: E402
@@ -18,8 +19,13 @@ from services.phase.features import (  # noqa: E402
     StreamingFeatures,
     leg_features,
 )
+from services.phase.model_bundle import load_bundle, save_bundle  # noqa: E402
 from services.phase.models import PhaseCNN, PhaseLSTM  # noqa: E402
-from services.phase.numpy_models import StreamingLSTM, WindowCNN  # noqa: E402
+from services.phase.numpy_models import (  # noqa: E402
+    StreamingLSTM,
+    WindowCNN,
+    merge_lstm_members,
+)
 from services.phase.torch_reference import raw_outputs  # noqa: E402
 
 
@@ -51,6 +57,64 @@ def test_window_cnn_equals_torch(seed: int, n_inputs: int, window: int, scale: f
     net = WindowCNN(_weights(model), window)
     got = np.stack([net.step(row) for row in x])
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14), members=st.integers(2, 4),
+       head=st.sampled_from(["cossin", "phase"]))
+def test_merged_lstm_ensemble_is_the_mean_of_its_torch_members(
+        seed: int, n_inputs: int, members: int, head: str) -> None:
+    torch.manual_seed(seed)
+    models = [PhaseLSTM(n_inputs, head).eval() for _ in range(members)]
+    x = np.random.default_rng(seed).normal(0.0, 1.5, size=(100, n_inputs))
+    expected = np.mean([raw_outputs(m, x) for m in models], axis=0)
+    net = StreamingLSTM(merge_lstm_members([_weights(m) for m in models]))
+    assert net.hidden == members * models[0].lstm.hidden_size
+    got = np.stack([net.step(row) for row in x])
+    np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+    # A member alone is not the ensemble, so the check above can tell them apart.
+    assert np.abs(raw_outputs(models[0], x) - expected).max() > 1e-3
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14), members=st.integers(2, 4),
+       window=st.sampled_from([7, 20]))
+def test_batched_cnn_ensemble_is_the_mean_of_its_torch_members(
+        seed: int, n_inputs: int, members: int, window: int) -> None:
+    torch.manual_seed(seed)
+    models = [PhaseCNN(n_inputs, window).eval() for _ in range(members)]
+    x = np.random.default_rng(seed).normal(0.0, 1.5, size=(40, n_inputs))
+    expected = np.mean([raw_outputs(m, x) for m in models], axis=0)
+    net = WindowCNN([_weights(m) for m in models], window)
+    got = np.stack([net.step(row) for row in x])
+    np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+
+
+def test_an_ensemble_bundle_round_trips_its_members_best_first(tmp_path) -> None:
+    from services.phase.train_pipeline import _bundle_arrays
+    from services.phase.training import TrainResult
+
+    torch.manual_seed(0)
+    results = [TrainResult(model=PhaseLSTM(8, "cossin"), norm_mean=np.zeros(8),
+                           norm_std=np.ones(8), epochs=1, best_val_loss=0.1 * (k + 1),
+                           stop_reason="test", train_seconds=0.0) for k in range(3)]
+    card = {"architecture": {"model": "lstm", "head": "cossin", "ensemble_members": 3},
+            "features": FeatureSpec().to_dict()}
+    bundle = load_bundle(save_bundle(tmp_path / "e.npz", _bundle_arrays(results), card))
+    assert len(bundle.members) == 3
+    for k, result in enumerate(results):
+        for name, value in result.model.state_dict().items():
+            np.testing.assert_array_equal(bundle.members[k][name], value.numpy())
+    two = bundle.first(2)
+    assert len(two.members) == 2 and np.array_equal(two.norm_std, bundle.norm_std)
+    np.testing.assert_array_equal(two.members[1]["fc.weight"], bundle.members[1]["fc.weight"])
+    with pytest.raises(ConfigError, match="3 member"):
+        bundle.first(4)
+    # Members trained on different normalisations cannot be averaged.
+    results[1] = TrainResult(model=results[1].model, norm_mean=np.ones(8), norm_std=np.ones(8),
+                             epochs=1, best_val_loss=0.2, stop_reason="test", train_seconds=0.0)
+    with pytest.raises(ValueError, match="normalisation"):
+        _bundle_arrays(results)
 
 
 @pytest.mark.parametrize("input_set", sorted(INPUT_SETS))

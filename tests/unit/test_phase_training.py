@@ -83,3 +83,27 @@ def test_config_rejects_the_impossible() -> None:
         TrainConfig(max_epochs=1001)
     with pytest.raises(ConfigError):
         TrainConfig(model="transformer")
+
+
+def test_an_ensemble_keeps_every_restart_best_first_and_its_card_says_so(tmp_path) -> None:
+    from services.phase.train_pipeline import PipelineConfig, run
+
+    cfg = TrainConfig(model="cnn", **TINY)  # type: ignore[arg-type]
+    pipe = PipelineConfig(n_trials=3, trial_duration_s=3.0, restarts=3, ensemble=True,
+                          val_fraction=0.34, calibrate_trials=1)
+    summary = run(tmp_path / "e.npz", cfg, pipe, FeatureSpec())
+    bundle = load_bundle(tmp_path / "e.npz")
+    card = bundle.card
+    tried = card["training"]["restarts"]
+    assert len(bundle.members) == card["architecture"]["ensemble_members"] == 3
+    by_loss = sorted(tried, key=lambda r: r["best_validation_loss"])
+    assert card["training"]["ensemble"]["members_torch_seeds"] == [r["torch_seed"]
+                                                                  for r in by_loss]
+    assert card["training"]["seed"] == by_loss[0]["torch_seed"]
+    # Member 0 is the single best network, the one a plain --restarts run keeps.
+    best = summary["result"].model.state_dict()
+    for name, value in best.items():
+        np.testing.assert_array_equal(bundle.members[0][name], value.numpy())
+    assert any(not np.array_equal(bundle.members[0][n], bundle.members[1][n])
+               for n in bundle.members[0])
+    assert "output_lag_s" in card["calibration"]
