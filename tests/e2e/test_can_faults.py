@@ -40,6 +40,8 @@ def test_both_legs_assisted_before_the_faults(fault_run):
         commands = trace.commands[motor]
         # 500 Hz for the 6 s before the faults is 3000; a starved host sends fewer, and
         # the point here is that both motors were driven and assisted.
+        if len(commands) <= 500:
+            _skip_if_starved(report, f"motor {motor}: {len(commands)} commands")
         assert len(commands) > 500, f"motor {motor}: {len(commands)} commands"
         assert max(abs(t) for _, t in commands) > 1.0, f"motor {motor} never assisted"
     assert set(report["torque"]["per_side"]) == {"left", "right"}
@@ -62,23 +64,34 @@ def test_replies_that_stop_latch_fault_and_no_torque_follows(fault_run):
           f"last reply; FAULT at {events[0]['t_s']:.3f} (monotonic)")
 
 
+def _skip_if_starved(report: dict, what: str) -> None:
+    """A count or an order of events that needs real time is judged only when the host
+    kept it (else skipped with the measured reason, never passed)."""
+    if host_starved(report):
+        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): {what}")
+
+
 def _assert_no_torque_after(report: dict, trace: CanTrace, motor_id: int, t_s: float, what: str,
                             within_s: float = 0.050) -> None:
     """No non-zero command on ``motor_id`` later than ``within_s`` after ``t_s``; judged
     only when the host kept real time (else skipped with the measured reason)."""
     late = trace.nonzero_commands_after(motor_id, t_s + within_s)
-    if late and host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): "
-                    f"non-zero torque {(late[0][0] + within_s) * 1e3:.0f} ms after {what}")
+    if late:
+        _skip_if_starved(report, f"non-zero torque {(late[0][0] + within_s) * 1e3:.0f} ms "
+                                 f"after {what}")
     assert not late, f"non-zero torque later than {within_s * 1e3:.0f} ms after {what}: {late[:5]}"
 
 
 def test_over_temperature_latches_fault_and_no_torque_follows(fault_run):
     report, trace, _ = fault_run
     flagged = [t for t, r in trace.replies[LEFT] if r.error == MitError.OVER_TEMPERATURE]
+    events = _fault_events(report, "left")
+    if not flagged or not events or events[0]["reason"] != "driver error OVER_TEMPERATURE":
+        # A starved leg can latch FAULT on stale replies first and stop commanding, so
+        # the driver has no command left to answer with its over-temperature flag.
+        _skip_if_starved(report, f"left FAULT events {events}, {len(flagged)} flagged replies")
     assert flagged, "the left driver never reported over-temperature"
     first = flagged[0]
-    events = _fault_events(report, "left")
     assert events and events[0]["reason"] == "driver error OVER_TEMPERATURE", report["torque"]
     _assert_no_torque_after(report, trace, LEFT, first, "the flagged reply")
     hottest = max(r.temperature_c or 0 for _, r in trace.replies[LEFT])

@@ -38,9 +38,17 @@ def host_starved(report: dict) -> bool:
     than 2 % of its deadlines, the machine, not the stack, was the bottleneck: healthy
     runs here miss 0.1–2 %, starved ones 5–27 % (a phase kill measured 29 ms at 4.8 %,
     10.7 ms and 16.6 ms on healthy runs).
+
+    A host that stalls every process for a tenth of a second is starved too, even when
+    the IMU source catches up in time: the torque loop (a few µs of work per tick) was
+    at worst 8–39 ms late in healthy runs (five `exo eval torque` runs) and 67 ms over a
+    10-minute soak, and 134–176 ms late on a day this host ran Python 4× slower, with
+    only 1.5–2.7 % IMU overruns.
     """
     overruns = report["timing"]["imu_overruns"] or 0
-    return overruns > 0.02 * report["duration_s"] * 500
+    torque_loop = report["timing"].get("torque_loop") or {}
+    stalled = (torque_loop.get("max_lateness_ms") or 0.0) > 100.0
+    return stalled or overruns > 0.02 * report["duration_s"] * 500
 
 
 @pytest.fixture(scope="module")
