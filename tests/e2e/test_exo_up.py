@@ -156,7 +156,9 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
         before = [t for ts, t in commands if kill_t - 1.0 < ts < kill_t]
         assert max(abs(t) for t in before) > 1.0, "torque was not assisting before the kill"
         late_nonzero = trace.nonzero_commands_after(1, kill_t + KILL_TO_ZERO_S)
-        zero_at = min(ts for ts, t in commands if ts > kill_t and abs(t) <= lsb)
+        # No zero command on the trace at all (a stream that stopped) counts as never.
+        zero_at = min((ts for ts, t in commands if ts > kill_t and abs(t) <= lsb),
+                      default=float("inf"))
         print(f"attempt {attempt}: torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms "
               f"after the phase kill; {len(commands)} commands, {replies} replies, "
               f"{trace.sensor_frames} sensor frames, "
