@@ -31,6 +31,9 @@ SIDES = ("left", "right")
 STEADY = ("walk-0.5", "walk-1.0", "walk-1.5", "walk-2.0")
 SYNTHETIC_CASES = (*STEADY, "abrupt-stop", "cp-crouch")
 EVAL_SEEDS = (101, 102, 103)
+# Diagnostic only: how much of a run's error is its start-up (the estimator has not yet
+# seen a window of the stride it starts in). The metrics themselves count every sample.
+START_UP_S = 1.0
 REAL_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "gait-real"
 # The labels must not time any input signal (csv_replay.py, step 2).
 REAL_HIP_CLOCK = "thighs"
@@ -112,17 +115,20 @@ def wrap_offsets_s(t_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray,
 
 def score(traces: Iterable[LegTrace]) -> dict[str, Any]:
     """Pooled metrics over legs and runs (as the live report pools both legs)."""
-    est, tru, lats, false_rates, wrap_offsets = [], [], [], [], []
+    est, tru, tru_settled, lats, false_rates, wrap_offsets = [], [], [], [], [], []
     for tr in traces:
         e, t = tr.matched()
         est.append(e)
         tru.append(t)
+        start = tr.t_s[0] if len(tr.t_s) else 0.0
+        tru_settled.append(np.where(tr.est_t_s >= start + START_UP_S, t, np.nan))
         wrap_offsets.append(wrap_offsets_s(tr.est_t_s, e, t))
         lat, false_rate = stop_detection(tr.t_s, tr.true_standing, tr.est_t_s, tr.est_standing)
         lats.extend(lat)
         if false_rate is not None:
             false_rates.append(false_rate)
     e_all, t_all = np.concatenate(est), np.concatenate(tru)
+    t_settled = np.concatenate(tru_settled)
     offsets = np.concatenate(wrap_offsets)
     detected = [v for v in lats if v is not None]
     return {
@@ -138,6 +144,10 @@ def score(traces: Iterable[LegTrace]) -> dict[str, Any]:
         "phase_offset_pct": mean_phase_offset_pct(e_all, t_all),
         "wrap_offset_ms": float(1e3 * np.mean(offsets)) if len(offsets) else None,
         "wraps_matched": int(len(offsets)),
+        # Not the metric (that counts every sample): the same figures without each run's
+        # first START_UP_S, to tell start-up from steady-state error.
+        "pearson_r_after_start_up": pearson_r(e_all, t_settled),
+        "rmse_pct_after_start_up": circular_rmse_pct(e_all, t_settled),
     }
 
 
