@@ -132,7 +132,13 @@ class StreamingLSTM:
 
 
 class WindowCNN:
-    """The CNN over a ring of the last ``window`` frames (zeros before the first).
+    """The CNN over a ring of the last ``window`` frames.
+
+    Before the window is full, the first frame fills the slots before it, as if the leg
+    had held that pose: a still-then-moving window is what the network has seen at every
+    gait initiation in training, while zeros (the normalised mean, a pose of no leg)
+    were never in its input. On the default CNN's own training trials this raised the
+    live path's pooled r from 0.9856 to 0.9874 (docs/phase.md, "Start-up").
 
     ``weights`` is one network's arrays or a sequence of several (an ensemble: the mean of
     their outputs)."""
@@ -191,6 +197,10 @@ class WindowCNN:
         return out[0, 0] if k == 1 else out[:, 0].mean(axis=0)
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        self._buf[:-1] = self._buf[1:]
-        self._buf[-1] = x
+        if self._filled == 0:
+            self._buf[:] = x
+        else:
+            self._buf[:-1] = self._buf[1:]
+            self._buf[-1] = x
+        self._filled = min(self._filled + 1, self.window)
         return self.forward(self._buf)

@@ -15,8 +15,8 @@ from services.phase.training import TrainConfig, TrainResult
 def raw_outputs(model: torch.nn.Module, x: np.ndarray) -> np.ndarray:
     """Normalised frames (frames, channels) → head outputs (frames, outputs).
 
-    The LSTM runs over the sequence from zero state; the CNN over zero-padded windows
-    ending at every frame (as ``WindowCNN`` does at start-up).
+    The LSTM runs over the sequence from zero state; the CNN over windows ending at every
+    frame, the first frame repeated before it (as ``WindowCNN`` does at start-up).
     """
     model.eval()
     with torch.no_grad():
@@ -25,7 +25,7 @@ def raw_outputs(model: torch.nn.Module, x: np.ndarray) -> np.ndarray:
             return model(xt[None])[0].numpy().astype(np.float64)
         assert isinstance(model, PhaseCNN)
         w = model.window
-        padded = torch.cat([torch.zeros(w - 1, xt.shape[1]), xt])
+        padded = torch.cat([xt[:1].expand(w - 1, -1), xt])
         windows = padded.unfold(0, w, 1).transpose(1, 2)  # (frames, w, channels)
         return model(windows).numpy().astype(np.float64)
 

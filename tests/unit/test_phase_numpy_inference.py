@@ -53,10 +53,29 @@ def test_window_cnn_equals_torch(seed: int, n_inputs: int, window: int, scale: f
     torch.manual_seed(seed)
     model = PhaseCNN(n_inputs, window).eval()
     x = np.random.default_rng(seed).normal(0.0, scale, size=(40, n_inputs))
-    expected = raw_outputs(model, x)  # zero-padded windows ending at every frame
+    expected = raw_outputs(model, x)  # windows ending at every frame, first frame repeated
     net = WindowCNN(_weights(model), window)
     got = np.stack([net.step(row) for row in x])
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.sampled_from([7, 20]))
+def test_window_cnn_starts_as_if_the_first_pose_had_been_held(seed: int, window: int) -> None:
+    torch.manual_seed(seed)
+    model = PhaseCNN(8, window).eval()
+    pose, moving = np.random.default_rng(seed).normal(size=(2, 8))
+    net = WindowCNN(_weights(model), window)
+    first = net.step(pose)
+    held = WindowCNN(_weights(model), window)
+    for _ in range(window):
+        full = held.step(pose)
+    np.testing.assert_allclose(first, full, atol=1e-12, rtol=0)
+    # The next frame enters as in any full window; after reset() the ring refills.
+    np.testing.assert_allclose(net.step(moving), held.step(moving), atol=1e-12, rtol=0)
+    net.reset()
+    np.testing.assert_allclose(net.step(moving), WindowCNN(_weights(model), window).step(
+        moving), atol=1e-12, rtol=0)
 
 
 @settings(max_examples=5, deadline=None)
