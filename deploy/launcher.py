@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,31 @@ STOP_TIMEOUT_S = 15.0  # above a node's flush to a slow reader (exolink.node)
 
 class LaunchError(ExoError):
     """The stack could not be brought up or did not shut down cleanly."""
+
+
+def wait_for_stream(seen: threading.Event, bridge_exit_code: Callable[[], int | None],
+                    timeout_s: float, poll_s: float = 0.2) -> str | None:
+    """Wait until the monitor has seen the stream's first sample; the abort reason if not.
+
+    The monitor is the stack's lowest-priority consumer, and on a starved host it can
+    reach its first sample long after the bridge began streaming. So the wait lasts as
+    long as the bridge runs (up to ``timeout_s``), rather than a fixed start-up time;
+    a bridge whose peers never come up gives up and exits by itself
+    (``imu_bridge.wait_timeout_s``).
+    """
+    deadline = time.monotonic() + timeout_s
+    while not seen.wait(poll_s):
+        code = bridge_exit_code()
+        if code is not None:
+            if seen.is_set():
+                return None
+            if code == 0:
+                return ("imu_bridge streamed and exited before the monitor saw a sample "
+                        "(a starved host)")
+            return f"imu_bridge exited with {code} before streaming"
+        if time.monotonic() > deadline:
+            return "imu_bridge never started streaming"
+    return None
 
 
 @dataclass
@@ -465,8 +491,11 @@ class Stack:
         if "imu_bridge" not in self.processes:
             time.sleep(duration)
             return
-        if not self.monitor.stream_started.wait(STARTUP_TIMEOUT_S):
-            self.aborted = "imu_bridge never started streaming"
+        bridge = self.processes["imu_bridge"]
+        reason = wait_for_stream(self.monitor.stream_started, lambda: bridge.returncode,
+                                 STARTUP_TIMEOUT_S + duration)
+        if reason is not None:
+            self.aborted = reason
             return
         stream_start = time.monotonic()
         if self.monitor.stream_start_wall_s is not None:
@@ -479,7 +508,6 @@ class Stack:
         self._event("stream started", "imu_bridge")
         pending = list(self.scenario.launcher_events())
         deadline = stream_start + duration + 30.0
-        bridge = self.processes["imu_bridge"]
         while bridge.returncode is None:
             now = time.monotonic()
             while pending and now - stream_start >= pending[0].t:

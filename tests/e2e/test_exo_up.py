@@ -68,9 +68,9 @@ def walk_run(tmp_path_factory):
 
 def test_all_services_exit_cleanly(walk_run):
     report, output, _ = walk_run
-    if report["aborted"] is not None:
-        # On a starved host the launcher's 60 s wait for the monitor's first sample can
-        # run out although the bridge streams (seen once: all 7 500 samples published).
+    if report["aborted"] is not None and "starved" in report["aborted"]:
+        # The bridge streamed, but the monitor (the lowest-priority consumer) saw none
+        # of it before the bridge was done (launcher.wait_for_stream).
         skip_if_starved(report)
     assert report["aborted"] is None, output
     for name, service in report["services"].items():
