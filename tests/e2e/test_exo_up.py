@@ -44,11 +44,21 @@ def host_starved(report: dict) -> bool:
     at worst 8–39 ms late in healthy runs (five `exo eval torque` runs) and 67 ms over a
     10-minute soak, and 134–176 ms late on a day this host ran Python 4× slower, with
     only 1.5–2.7 % IMU overruns.
+
+    The same holds for the emulator, the other real-time end of the bus: a command
+    frame that waited over 100 ms before it was handled (``max_frame_backlog_ms``)
+    means the host froze that process (its replies came at most 29 ms late over a 60-s
+    bench on the loaded VM, docs/can.md), and a leg whose replies stop for 250 ms latches
+    FAULT whatever the stack does (seen once, 1.3 s into a run: a 189 ms backlog, both
+    legs in FAULT on stale replies, with 0.9 % IMU overruns and the torque loop 62 ms
+    late at worst).
     """
     overruns = report["timing"]["imu_overruns"] or 0
     torque_loop = report["timing"].get("torque_loop") or {}
     stalled = (torque_loop.get("max_lateness_ms") or 0.0) > 100.0
-    return stalled or overruns > 0.02 * report["duration_s"] * 500
+    emulator = (report.get("can") or {}).get("emulator") or {}
+    frozen = (emulator.get("max_frame_backlog_ms") or 0.0) > 100.0
+    return stalled or frozen or overruns > 0.02 * report["duration_s"] * 500
 
 
 @pytest.fixture(scope="module")
@@ -151,11 +161,18 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
         assert trace.undecoded == 0  # every frame on the bus is described by the DBC
         commands = trace.commands[1]
         replies = len(trace.replies.get(1, []))
-        assert len(commands) > 1000 and replies > 1000 and trace.sensor_frames > 1000
+        traffic = len(commands) > 1000 and replies > 1000 and trace.sensor_frames > 1000
         lsb = AK80_9_V1.lsb("t")
         before = [t for ts, t in commands if kill_t - 1.0 < ts < kill_t]
-        assert max(abs(t) for t in before) > 1.0, "torque was not assisting before the kill"
+        assisting = max((abs(t) for t in before), default=0.0) > 1.0
         late_nonzero = trace.nonzero_commands_after(1, kill_t + KILL_TO_ZERO_S)
+        if not (traffic and assisting) and host_starved(report):
+            # A starved leg can latch FAULT (stale replies) before the kill and stop
+            # commanding: nothing left to measure in this run.
+            on_time, zero_at = False, float("inf")
+            continue
+        assert traffic, f"{len(commands)} commands, {replies} replies"
+        assert assisting, "torque was not assisting before the kill"
         # No zero command on the trace at all (a stream that stopped) counts as never.
         zero_at = min((ts for ts, t in commands if ts > kill_t and abs(t) <= lsb),
                       default=float("inf"))
