@@ -175,7 +175,7 @@ class WindowCNN:
 
     def reset(self) -> None:
         self._buf = np.zeros((self.window, self.n_inputs))
-        self._filled = 0
+        self._empty = True
 
     @staticmethod
     def _relu_pool(y: np.ndarray) -> np.ndarray:
@@ -197,10 +197,10 @@ class WindowCNN:
         return out[0, 0] if k == 1 else out[:, 0].mean(axis=0)
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        if self._filled == 0:
+        if self._empty:
             self._buf[:] = x
+            self._empty = False
         else:
             self._buf[:-1] = self._buf[1:]
             self._buf[-1] = x
-        self._filled = min(self._filled + 1, self.window)
         return self.forward(self._buf)
