@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import resource
 import signal
 import socket
 import subprocess
@@ -33,6 +34,8 @@ from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
 from exolink import keys
 from exolink.can_bus import remote_server_command
+from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
+from exolink.can_loopback import live_clients
 from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.scenario import Scenario, load_scenario
@@ -171,6 +174,26 @@ def lower_priority(tid: int, priority: int) -> None:
         log.debug("could not reset scheduling of %d: %s", tid, exc)
 
 
+def _check_channel_is_ours(channel: str) -> None:
+    """Two stacks on one bus would answer each other's motors: refuse. Watchers that
+    joined first (``python -m can.logger``, ``exo can monitor``) are welcome."""
+    stacks, watchers = [], []
+    for pid in live_clients(channel):
+        try:
+            cmdline = " ".join(psutil.Process(pid).cmdline())
+        except psutil.Error:
+            continue
+        (stacks if "deploy.cli" in cmdline and " run " in cmdline else watchers).append(pid)
+    if stacks:
+        raise LaunchError(
+            f"CAN channel {channel!r} ({LOOPBACK_INTERFACE}) is in use by the services of "
+            f"another stack (pid {', '.join(map(str, stacks))}); pick another with "
+            "--set can.channel=NAME")
+    if watchers:
+        log.info("CAN channel %r: %d client(s) already listening (pid %s)", channel,
+                 len(watchers), ", ".join(map(str, watchers)))
+
+
 @dataclass
 class UpOptions:
     scenario: str = "walk-1.0"
@@ -218,26 +241,53 @@ class ManagedProcess:
 
     @property
     def returncode(self) -> int | None:
-        return None if self.popen is None else self.popen.poll()
+        if self.popen is None:
+            return None
+        self._reap()
+        return self.popen.poll()
+
+    def _reap(self) -> None:
+        """Collect an exited child with its resource usage, so a service that ends by
+        itself (imu_bridge at the end of the scenario) still reports its CPU time."""
+        popen = self.popen
+        if popen is None or popen.returncode is not None:
+            return
+        try:
+            pid, status, usage = os.wait4(popen.pid, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            return
+        popen.returncode = os.waitstatus_to_exitcode(status)
+        self.cpu_s = usage.ru_utime + usage.ru_stime
+        self.wall_s = time.monotonic() - self.started_s
+
+    def _wait(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while self.returncode is None:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
 
     def send_signal(self, signum: int) -> None:
-        if self.popen is not None and self.popen.poll() is None:
+        if self.popen is not None and self.returncode is None:
             self.popen.send_signal(signum)
 
     def stop(self, signum: int = signal.SIGTERM, timeout_s: float = STOP_TIMEOUT_S) -> int:
         if self.popen is None:
             return -1
-        if self.popen.poll() is None:
+        if self.returncode is None:
             self._sample_usage()
             self.popen.send_signal(signum)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
+            if not self._wait(timeout_s):
                 log.error("%s ignored %s for %.0f s; killing it", self.name,
                           signal.Signals(signum).name, timeout_s)
                 self.forced = True
                 self.popen.kill()
-                self.popen.wait()
+                self._wait(10.0)
+                if self.popen.returncode is None:
+                    self.popen.wait()
         return self.popen.returncode
 
 
@@ -249,6 +299,11 @@ class ManagedProcess:
             return
         self.cpu_s = times.user + times.system
         self.wall_s = time.monotonic() - self.started_s
+
+
+def process_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def free_ports(count: int) -> list[int]:
@@ -317,6 +372,12 @@ class Stack:
         self.launcher_scheduling = "normal"
         self.rt_throttling = RtThrottling()
         self.rt_throttling_state: dict[str, object] = self.rt_throttling.snapshot()
+        # The launcher's own CPU (its monitor thread included) counts toward the stack's.
+        self.launcher_cpu_at_start_s = process_cpu_s()
+        self.started_monotonic_s = time.monotonic()
+
+    def launcher_cpu_s(self) -> float:
+        return process_cpu_s() - self.launcher_cpu_at_start_s
 
     # --- setup ----------------------------------------------------------------
     def prepare(self) -> None:
@@ -330,6 +391,8 @@ class Stack:
         endpoints = {name: f"tcp/127.0.0.1:{port}"
                      for name, port in zip(names, ports, strict=False)}
         can = self.base.can.model_copy()
+        if can.interface == LOOPBACK_INTERFACE:
+            _check_channel_is_ours(can.channel)
         if self._starts_can_server(can.interface, can.channel):
             port = urlparse(can.channel).port
             if not port:

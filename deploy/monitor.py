@@ -61,9 +61,23 @@ class LegSeries:
     torque_ref: list[float] = field(default_factory=list)
     torque_measured: list[float] = field(default_factory=list)
     torque_command: list[float] = field(default_factory=list)
-    torque_walking: list[bool] = field(default_factory=list)
     torque_assisting: list[bool] = field(default_factory=list)
-    walking_now: bool = False
+    # Publish stamps (wall clock, s): a torque sample is matched to the truth of its
+    # moment by time, not by which of them the monitor happened to take in first (it
+    # drains one queue per key, and the torque service sends its telemetry in batches).
+    truth_stamp_s: list[float] = field(default_factory=list)
+    torque_stamp_s: list[float] = field(default_factory=list)
+
+    def torque_walking(self) -> np.ndarray:
+        """Whether the wearer walked (truth) at each torque sample's CAN send time."""
+        torque_t = np.asarray(self.torque_stamp_s)
+        truth_t = np.asarray(self.truth_stamp_s)
+        if truth_t.size == 0:
+            return np.zeros(torque_t.size, dtype=bool)
+        order = np.argsort(truth_t, kind="stable")
+        index = np.searchsorted(truth_t[order], torque_t, side="right") - 1
+        walking = np.asarray(self.truth_walking, dtype=bool)[order]
+        return np.where(index >= 0, walking[np.clip(index, 0, None)], False)
 
 
 class Monitor:
@@ -211,7 +225,7 @@ class Monitor:
             leg.truth_t.append(m.sim_time_s)
             leg.truth_phase.append(m.phase_pct if m.walking else np.nan)
             leg.truth_walking.append(m.walking)
-            leg.walking_now = m.walking
+            leg.truth_stamp_s.append(m.stamp_ns * 1e-9)
 
     def _on_phase(self, m: PhaseEstimate) -> None:
         leg = self.legs[m.side]
@@ -226,7 +240,7 @@ class Monitor:
             leg.torque_ref.append(m.ref_nm)
             leg.torque_measured.append(m.measured_nm)
             leg.torque_command.append(m.command_nm)
-            leg.torque_walking.append(leg.walking_now)
+            leg.torque_stamp_s.append(m.stamp_ns * 1e-9)
             leg.torque_assisting.append(m.assist_state == AssistState.ASSIST)
 
     def log_event(self, text: str) -> None:
@@ -258,7 +272,9 @@ class Monitor:
     def arrays(self, side: str) -> dict[str, np.ndarray]:
         leg = self.legs[side]
         with self._lock:
-            return {name: np.asarray(getattr(leg, name)) for name in (
+            arrays = {name: np.asarray(getattr(leg, name)) for name in (
                 "truth_t", "truth_phase", "truth_walking", "est_t", "est_phase",
                 "est_standing", "torque_ref", "torque_measured", "torque_command",
-                "torque_walking", "torque_assisting")}
+                "torque_assisting")}
+            arrays["torque_walking"] = leg.torque_walking()
+            return arrays

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -133,6 +134,21 @@ def _recording_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[s
     return recording
 
 
+def _cpu_section(stack: Stack) -> dict[str, Any]:
+    """CPU of the whole process tree: every service, the recorder, the CAN server and the
+    launcher with its monitor, over the run's wall time (start-up included)."""
+    per_process: dict[str, float | None] = {
+        name: proc.cpu_s for name, proc in stack.processes.items()}
+    if stack.can_server is not None:
+        per_process["can_bus"] = stack.can_server.cpu_s
+    per_process["launcher"] = stack.launcher_cpu_s()
+    wall_s = time.monotonic() - stack.started_monotonic_s
+    known = [v for v in per_process.values() if v is not None]
+    total = sum(known) if len(known) == len(per_process) else None
+    return {"cpu_s": per_process, "stack_cpu_s": total, "wall_s": wall_s,
+            "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None}
+
+
 def build_report(stack: Stack, codes: dict[str, int | None],
                  stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
     torque_stats = stats.get("torque", {})
@@ -167,7 +183,8 @@ def build_report(stack: Stack, codes: dict[str, int | None],
         "messages": _messages_section(stack, stats),
         "can": can,
         "truth": {"standing_intervals_s": bridge.get("standing_intervals_s", {})},
-        "timing": {"imu_overruns": bridge.get("overruns"),
+        "timing": {**_cpu_section(stack),
+                   "imu_overruns": bridge.get("overruns"),
                    "can_bus_cpu_s": stack.can_server.cpu_s if stack.can_server else None,
                    "launcher_scheduling": stack.launcher_scheduling,
                    "rt_throttling": stack.rt_throttling_state,

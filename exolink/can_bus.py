@@ -60,6 +60,14 @@ def open_bus(can_config: CanConfig) -> can.BusABC:
         ) from exc
 
 
+def bus_loss_stats(bus: can.BusABC) -> dict[str, int]:
+    """What a bus client lost or dropped, where its interface counts it (exo-loopback)."""
+    stats = getattr(bus, "stats", None)
+    if not callable(stats):
+        return {}
+    return {f"bus_{key}": int(value) for key, value in stats().items()}
+
+
 # Servers for python-can's ``remote`` interface, by the name topology.yaml uses.
 CAN_SERVERS = {
     # The stack's own single-threaded relay (deploy/can_relay): the same protocol and

@@ -60,8 +60,12 @@ def leaves_loopback(interface: str) -> bool:
 class CanConfig(StrictModel):
     """Which python-can bus to open. Only this differs between emulator and real actuator."""
 
-    interface: str = "remote"
-    channel: str = "ws://127.0.0.1:54701/"
+    # exo-loopback (exolink/can_loopback.py): the stack's serverless bus between the
+    # processes of this machine, no kernel vcan needed. "remote" with channel
+    # ws://127.0.0.1:PORT/ uses a server for python-can's remote interface instead
+    # (the launcher starts it); socketcan with vcan0 or can0 is a kernel or real bus.
+    interface: str = "exo-loopback"
+    channel: str = "exo"
     bitrate: int | None = None
     receive_own_messages: bool = False
     # MIT-mode float ranges differ between driver firmware versions (PAPER-NOTES).
@@ -137,9 +141,14 @@ class PhaseConfig(StrictModel):
 
 
 class TorqueConfig(StrictModel):
-    sides: list[Side] = Field(default_factory=lambda: ["right"])
+    # The exo is bilateral: both legs unless a config says otherwise.
+    sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
     motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
     rate_hz: float = Field(default=1000.0, gt=0, le=5000)
+    # TorqueRef/TorqueMeasured of this many ticks leave together (every tick is kept,
+    # each stamped at its own CAN send): one Zenoh wake-up per batch, not per tick.
+    # Nothing in the control chain reads them; 1 publishes every tick at once.
+    telemetry_batch_ticks: int = Field(default=10, ge=1, le=100)
     peak_assist_nm: float = Field(default=7.5, ge=0, le=30)
     max_torque_nm: float = Field(default=12.0, gt=0, le=30)
     max_rate_nm_per_s: float = Field(default=2500.0, gt=0)

@@ -143,6 +143,41 @@ class TypedPublisher(Generic[M]):
         self._publisher.undeclare()
 
 
+class TelemetryBatch:
+    """Holds a control loop's observer-only messages and publishes them every N ticks.
+
+    Each put that leaves alone wakes Zenoh's writer and every subscriber's reader
+    threads; that wake-up, not the message, is most of its CPU cost (measured in
+    docs/performance.md). Messages put back to back share one. Every message keeps the
+    stamp of the moment it describes, so nothing downstream sees the batching but
+    the delay. For topics no control decision waits on; ``ticks=1`` publishes at once.
+    """
+
+    def __init__(self, ticks: int) -> None:
+        if ticks < 1:
+            raise ValueError(f"a telemetry batch spans at least 1 tick, got {ticks}")
+        self._ticks = ticks
+        self._count = 0
+        self._pending: list[tuple[TypedPublisher[Any], Message, int | None, int | None]] = []
+
+    def add(self, publisher: TypedPublisher[Any], message: Message,
+            origin_ns: int | None = None, stamp_ns: int | None = None) -> None:
+        if stamp_ns is None:
+            stamp_ns = time.time_ns()
+        self._pending.append((publisher, message, origin_ns, stamp_ns))
+
+    def tick(self) -> None:
+        self._count += 1
+        if self._count >= self._ticks:
+            self.flush()
+
+    def flush(self) -> None:
+        self._count = 0
+        pending, self._pending = self._pending, []
+        for publisher, message, origin_ns, stamp_ns in pending:
+            publisher.put(message, origin_ns=origin_ns, stamp_ns=stamp_ns)
+
+
 class LatestValue(Generic[M]):
     """The newest message on a key and when it arrived (a one-slot ring buffer)."""
 

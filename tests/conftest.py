@@ -27,6 +27,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def unique_can_channel(prefix: str = "test") -> str:
+    """An exo-loopback channel no other run on this machine uses (a user's `exo up`
+    on the default channel ``exo`` keeps running undisturbed)."""
+    return f"{prefix}-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+
+
 def wait_until(predicate: Callable[[], bool], timeout_s: float, interval_s: float = 0.01) -> bool:
     """Wait on a condition with a deadline (never a fixed sleep)."""
     deadline = time.monotonic() + timeout_s

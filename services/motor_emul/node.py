@@ -24,7 +24,7 @@ import time
 import can
 
 from exolink import keys
-from exolink.can_bus import BUS_IO_ERRORS, CanBusError, open_bus
+from exolink.can_bus import BUS_IO_ERRORS, CanBusError, bus_loss_stats, open_bus
 from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import GaitTruth
@@ -167,5 +167,6 @@ def main(config: ExoConfig) -> int:
                 motors=core.telemetry(),
                 k_c_nm_per_rad=core.motor(sides[0]).params.k_c,
                 physics_dt_s=core.dt_s,
+                **bus_loss_stats(bus),
             )
     return 0

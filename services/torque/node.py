@@ -1,14 +1,16 @@
 """Torque service node: Zenoh phase in, MIT-mode CAN commands out at 1 kHz.
 
 The core (:mod:`services.torque.controller`) decides; this shell only moves
-bytes and reads clocks. A reader thread drains the CAN bus into one-slot
-"latest" holders so the paced loop never blocks on I/O.
+bytes and reads clocks. At the start of every tick the loop drains the CAN bus
+without blocking into one-slot "latest" holders, then steps each leg. Its
+telemetry (TorqueRef, TorqueMeasured) leaves in batches of a few ticks
+(``torque.telemetry_batch_ticks``): the observers need every tick, not within
+the millisecond, and one burst per batch costs a fraction of a wake-up per tick.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -17,7 +19,7 @@ import numpy as np
 import zenoh
 
 from exolink import keys
-from exolink.can_bus import open_bus
+from exolink.can_bus import BUS_IO_ERRORS, bus_loss_stats, open_bus
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -35,7 +37,7 @@ from exolink.errors import CanProtocolError
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import AssistState, PhaseEstimate, TorqueMeasured, TorqueRef
 from exolink.node import NodeRuntime
-from exolink.zenoh_session import RateLimitedLog
+from exolink.zenoh_session import RateLimitedLog, TelemetryBatch
 from services.torque import user_control
 from services.torque.controller import (
     BusAction,
@@ -67,55 +69,66 @@ class MotorLink:
     phase_superseded: int = 0
 
 
-class BusReader(threading.Thread):
-    def __init__(
-        self, bus: can.BusABC, ranges: MitRanges, links: dict[int, MotorLink], stop: threading.Event
-    ) -> None:
-        super().__init__(name="can-reader", daemon=True)
+class BusDrain:
+    """Takes in every frame that reached the bus since the last tick, on the loop itself.
+
+    A reader thread would wake for each of the 4 frames the motors send per tick and
+    hand the GIL back and forth with the loop; the loop reads them once per tick
+    instead, without blocking (``recv(timeout=0)``), before it decides. A reply that
+    came during the sleep is thus as fresh as a reader thread would have made it.
+    """
+
+    # Far above the 4 frames per tick of two motors: a flood cannot hold the loop.
+    MAX_FRAMES_PER_TICK = 64
+
+    def __init__(self, bus: can.BusABC, ranges: MitRanges, links: dict[int, MotorLink]) -> None:
         self._bus = bus
         self._ranges = ranges
         self._links = links
-        self._stop_requested = stop
         self.malformed = 0
         self.foreign = 0
+        self.receive_errors = 0
         self._malformed_log = RateLimitedLog(log)
+        self._error_log = RateLimitedLog(log)
 
-    def run(self) -> None:
-        while not self._stop_requested.is_set():
+    def drain(self, now: float) -> None:
+        for _ in range(self.MAX_FRAMES_PER_TICK):
             try:
-                frame = self._bus.recv(timeout=0.05)
-            except can.CanError as exc:
-                log.error("CAN receive failed: %s", exc)
-                time.sleep(0.01)
-                continue
+                frame = self._bus.recv(timeout=0.0)
+            except BUS_IO_ERRORS as exc:
+                self.receive_errors += 1
+                self._error_log.warning("CAN receive failed: %s", exc)
+                return
             if frame is None:
-                continue
-            now = time.monotonic()
-            if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
-                self.malformed += 1
-                self._malformed_log.warning("dropped unexpected CAN frame %s", frame)
-                continue
-            if frame.arbitration_id in self._links:
-                # Another host commanding our motor would be a wiring error; never act on it.
-                self.foreign += 1
-                continue
-            try:
-                decoded = classify_frame(frame.arbitration_id, bytes(frame.data), self._ranges)
-            except CanProtocolError as exc:
-                self.malformed += 1
-                self._malformed_log.warning("dropped malformed CAN frame: %s", exc)
-                continue
-            if isinstance(decoded, MitReply):
-                link = self._links.get(decoded.motor_id)
-                if link is not None:
-                    link.reply = (decoded, now)
-                    link.replies_received += 1
-                    link.awaiting_reply = False
-            elif isinstance(decoded, TorqueSensorReading):
-                link = self._links.get(decoded.sensor_id)
-                if link is not None:
-                    link.sensor = (decoded, now)
-                    link.sensor_frames += 1
+                return
+            self._take(frame, now)
+
+    def _take(self, frame: can.Message, now: float) -> None:
+        if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
+            self.malformed += 1
+            self._malformed_log.warning("dropped unexpected CAN frame %s", frame)
+            return
+        if frame.arbitration_id in self._links:
+            # Another host commanding our motor would be a wiring error; never act on it.
+            self.foreign += 1
+            return
+        try:
+            decoded = classify_frame(frame.arbitration_id, bytes(frame.data), self._ranges)
+        except CanProtocolError as exc:
+            self.malformed += 1
+            self._malformed_log.warning("dropped malformed CAN frame: %s", exc)
+            return
+        if isinstance(decoded, MitReply):
+            link = self._links.get(decoded.motor_id)
+            if link is not None:
+                link.reply = (decoded, now)
+                link.replies_received += 1
+                link.awaiting_reply = False
+        elif isinstance(decoded, TorqueSensorReading):
+            link = self._links.get(decoded.sensor_id)
+            if link is not None:
+                link.sensor = (decoded, now)
+                link.sensor_frames += 1
 
 
 class PeerLiveliness:
@@ -179,9 +192,8 @@ def main(config: ExoConfig) -> int:
         # Polled by the loop (no callback): user commands run on the control thread.
         control_queries = rt.declare(rt.session.declare_queryable(keys.TORQUE_CONTROL))
         control_answered = 0
-        reader_stop = threading.Event()
-        reader = BusReader(bus, ranges, links, reader_stop)
-        reader.start()
+        reader = BusDrain(bus, ranges, links)
+        telemetry = TelemetryBatch(config.torque.telemetry_batch_ticks)
 
         loop = PacedLoop(1.0 / config.torque.rate_hz)
         now = time.monotonic()
@@ -220,6 +232,7 @@ def main(config: ExoConfig) -> int:
                 for controller in controllers.values():
                     controller.request_disable()
                 shutdown_deadline = now + params.fade_time_s + 0.2
+            reader.drain(now)
             for side in sides:
                 controller = controllers[side]
                 link = links[config.torque.motor_ids[side]]
@@ -273,7 +286,8 @@ def main(config: ExoConfig) -> int:
                     link.last_phase_seq = phase_msg.seq
                     link.latencies_ns.append(send_ns - phase_msg.origin_ns)
                 sim_time = phase_msg.sim_time_s if phase_msg is not None else 0.0
-                ref_pubs[side].put(
+                telemetry.add(
+                    ref_pubs[side],
                     TorqueRef(
                         side=side,
                         assist_state=out.state,
@@ -287,7 +301,8 @@ def main(config: ExoConfig) -> int:
                     # (exo trace) is exactly the one this node measures.
                     stamp_ns=send_ns,
                 )
-                meas_pubs[side].put(
+                telemetry.add(
+                    meas_pubs[side],
                     TorqueMeasured(
                         side=side,
                         motor_id=link.motor_id,
@@ -300,8 +315,10 @@ def main(config: ExoConfig) -> int:
                         motor_velocity_rad_s=reply[0].velocity if reply else 0.0,
                         motor_torque_nm=reply[0].torque if reply else 0.0,
                         temperature_c=float(reply[0].temperature_c) if reply else 0.0,
-                    )
+                    ),
+                    stamp_ns=send_ns,
                 )
+            telemetry.tick()
             rt.state = "/".join(c.state.name for c in controllers.values())
             if not announced and all(c.state != AssistState.CALIBRATING
                                      for c in controllers.values()):
@@ -314,9 +331,8 @@ def main(config: ExoConfig) -> int:
             ):
                 break
 
-        reader_stop.set()
-        reader.join(timeout=1.0)
-        _record_metrics(rt, links, reader, loop, safety_events, config)
+        telemetry.flush()
+        _record_metrics(rt, links, reader, bus, loop, safety_events, config)
         rt.metrics["phase_service_lost"] = phase_alive.lost
         rt.metrics["control_queries"] = control_answered
     return 0
@@ -337,7 +353,8 @@ def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes |
 def _record_metrics(
     rt: NodeRuntime,
     links: dict[int, MotorLink],
-    reader: BusReader,
+    reader: BusDrain,
+    bus: can.BusABC,
     loop: PacedLoop,
     safety_events: list[dict[str, object]],
     config: ExoConfig,
@@ -358,6 +375,8 @@ def _record_metrics(
                                               for link in links.values()),
                 "malformed": reader.malformed,
                 "foreign_commands": reader.foreign,
+                "receive_errors": reader.receive_errors,
+                **bus_loss_stats(bus),
             },
             "imu_to_can_ms": {
                 "count": int(latencies.size),

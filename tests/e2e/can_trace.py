@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,8 +14,10 @@ from pathlib import Path
 import can
 
 from exolink.can_codec import AK80_9_V1, MitReply, classify_frame, decode_command
+from exolink.can_loopback import INTERFACE_NAME as LOOPBACK
+from exolink.can_loopback import live_clients
 from exolink.dbc import load_dbc
-from tests.conftest import free_port, wait_until
+from tests.conftest import unique_can_channel, wait_until
 
 EXO = [sys.executable, "-m", "deploy.cli"]
 ENV = dict(os.environ)
@@ -61,33 +62,31 @@ def read_trace(path: Path) -> CanTrace:
 
 def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tuple[dict, CanTrace,
                                                                                  str]:
-    """``exo up ARGS`` on a free CAN port, the bus recorded by ``python -m can.logger``."""
+    """``exo up ARGS`` on a CAN channel of its own, the bus recorded by ``python -m can.logger``."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    channel = f"ws://127.0.0.1:{port}/"
+    channel = unique_can_channel("trace")
     trace_path = tmp_path / "trace.log"
     report_path = tmp_path / "report.json"
-    stack = subprocess.Popen(
-        [*EXO, "up", "--report", str(report_path), "--run-dir", str(tmp_path / "run"),
-         "--set", f"can.channel={channel}", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    stack = None
     logger = None
     try:
-        def port_open() -> bool:
-            with socket.socket() as s:
-                return s.connect_ex(("127.0.0.1", port)) == 0
-
-        assert wait_until(port_open, 60, 0.05), "CAN server never came up"
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "remote",
+        # python-can's own logger joins the bus before the stack does: the trace holds
+        # every frame from the first.
+        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", LOOPBACK,
                                    "-c", channel, "-f", str(trace_path)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+        assert wait_until(lambda: live_clients(channel), 60, 0.02), "CAN logger never joined"
+        stack = subprocess.Popen(
+            [*EXO, "up", "--report", str(report_path), "--run-dir", str(tmp_path / "run"),
+             "--set", f"can.channel={channel}", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
         output, _ = stack.communicate(timeout=timeout_s)
         stopped_s = time.time()
     finally:
         if logger is not None:
             logger.send_signal(signal.SIGINT)
             logger.wait(timeout=20)
-        if stack.poll() is None:
+        if stack is not None and stack.poll() is None:
             stack.kill()
     assert report_path.exists(), output
     trace = read_trace(trace_path)

@@ -12,7 +12,7 @@ import psutil
 import pytest
 
 from exolink.can_codec import AK80_9_V1
-from tests.conftest import wait_until
+from tests.conftest import unique_can_channel, wait_until
 from tests.e2e.can_trace import exo_up_with_trace
 
 pytestmark = pytest.mark.e2e
@@ -70,7 +70,7 @@ def walk_run(tmp_path_factory):
         rrd = tmp / "walk.rrd"
         report, output = run_exo_up(tmp, "--scenario", "walk-1.0", "--duration", "15",
                                     "--rerun-save", str(rrd),
-                                    "--set", "can.channel=ws://127.0.0.1:0/")
+                                    "--set", f"can.channel={unique_can_channel()}")
         if not host_starved(report):
             break
     return report, output, rrd
@@ -195,7 +195,7 @@ def test_a_service_failing_at_start_up_aborts_the_run_with_its_log(tmp_path):
     result = subprocess.run(
         [*EXO, "up", "--scenario", "walk-1.0", "--duration", "3", "--run-dir",
          str(tmp_path / "run"), "--report", str(tmp_path / "r.json"),
-         "--set", "can.channel=ws://127.0.0.1:0/",
+         "--set", f"can.channel={unique_can_channel()}",
          "--set", f"motor_emul.actuator_file={tmp_path / 'missing.json'}"],
         capture_output=True, text=True, timeout=120, env=ENV, check=False)
     assert result.returncode == 1
@@ -210,7 +210,7 @@ def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
     report_path = tmp_path / "report.json"
     stack = subprocess.Popen(
         [*EXO, "up", "--scenario", "walk-1.0", "--duration", "60", "--report", str(report_path),
-         "--run-dir", str(tmp_path / "run"), "--set", "can.channel=ws://127.0.0.1:0/"],
+         "--run-dir", str(tmp_path / "run"), "--set", f"can.channel={unique_can_channel()}"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     launcher = psutil.Process(stack.pid)
     try:

@@ -247,7 +247,7 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
     bus = connect_remote_bus(url, deadline_s=30.0)
     eps = endpoints("recorder", "imu_bridge")
     out = tmp_path / "killed.mcap"
-    can_cfg = {"can__channel": url}
+    can_cfg = {"can__interface": "remote", "can__channel": url}
     recorder = procs.start("recorder", [
         *EXO, "record", "--config", str(write_config(tmp_path, "recorder", eps, **can_cfg)),
         "--out", str(out)])
@@ -330,6 +330,7 @@ def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
         eps = endpoints("replay")
         replay = procs.start("replay", [*EXO, "replay", str(path), "--fast", "--config",
                                         str(write_config(tmp_path, "replay", eps,
+                                                         can__interface="remote",
                                                          can__channel=url))])
         deadline = time.monotonic() + 60
         while len(got) < len(frames) and time.monotonic() < deadline:

@@ -81,7 +81,8 @@ def torque_stack(tmp_path: Path):
 
         assert wait_until(can_up, 30, 0.05), "CAN server never came up"
         for name in ("motor_emul", "torque"):
-            config = load_config(overrides=[f"can.channel={channel}", "torque.sides=[right]"])
+            config = load_config(overrides=["can.interface=remote", f"can.channel={channel}",
+                                           "torque.sides=[right]"])
             config.zenoh = mesh(endpoints, name)
             config.run.stats_dir = str(stats)
             path = tmp_path / f"{name}.json"

@@ -569,7 +569,7 @@ def test_open_bus_round_trip_through_a_loopback_remote_server() -> None:
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
-        config = CanConfig(channel=remote_channel_url(server.server_port))
+        config = CanConfig(interface="remote", channel=remote_channel_url(server.server_port))
         with open_bus(config) as host, open_bus(config) as motor:
             data = cc.encode_command(cc.MitCommand(0.1, 0.0, 5.0, 0.1, 1.0), R)
             host.send(can.Message(arbitration_id=1, data=data, is_extended_id=False))

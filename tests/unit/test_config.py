@@ -7,8 +7,14 @@ from exolink.errors import ConfigError
 def test_defaults_are_loopback_without_multicast():
     config = load_config()
     assert config.zenoh.multicast_scouting is False
-    assert config.can.interface == "remote"
-    assert "127.0.0.1" in config.can.channel
+    assert config.can.interface == "exo-loopback"  # UDP on 127.0.0.1, no server
+    assert config.can.channel == "exo"
+
+
+def test_the_exo_is_bilateral_by_default():
+    config = load_config()
+    assert config.torque.sides == ["left", "right"]
+    assert config.phase.sides == ["left", "right"]
 
 
 def test_file_and_overrides(tmp_path):

@@ -1,0 +1,420 @@
+"""``exo-loopback``: a serverless CAN bus between the processes of one machine.
+
+A python-can interface plug-in (entry point ``can.interface``), so every python-can
+tool works with it unchanged: ``python -m can.logger -i exo-loopback -c exo``.
+
+Every client is one UDP socket bound to 127.0.0.1 on a port of its own. The clients of
+a channel find each other through a directory holding one file per client, named by
+its port (``{EXO_CAN_DIR or /tmp/exo-can-UID}/{network namespace}/{channel}/{port}``).
+A frame is sent as one datagram to every other client; there is no server process and
+no hop in between. A new client announces itself with a HELLO datagram to the clients
+it finds, so no one misses it however the start-ups interleave, and a leaving one
+says BYE; a client that died is pruned by its pid on the next periodic rescan.
+
+Like a real CAN bus, a sender never waits for a slow receiver: a receiver that does not
+read loses frames in its own queue, and the loss is counted rather than silent. Every
+datagram carries its sender's sequence number, so each receiver counts the frames it
+missed from each sender (``frames_lost``), plus what its kernel queue dropped
+(``rx_queue_drops``, from ``SO_RXQ_OVFL``). Frames are stamped with their send time,
+which on loopback is when they were on the bus.
+
+Datagram layout (little-endian): ``magic:4s seq:u32 timestamp:f64 id:u32 flags:u8
+dlc:u8`` then ``dlc`` data bytes. Anything else is counted as malformed and dropped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import logging
+import os
+import re
+import select
+import socket
+import struct
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+from can import BusABC, Message
+
+log = logging.getLogger(__name__)
+
+INTERFACE_NAME = "exo-loopback"
+MAGIC = b"EXC1"
+HEADER = struct.Struct("<4sIdIBB")
+_CLASSIC8 = struct.Struct("<4sIdIBB8s")
+# Flag bits of the header.
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
+CONTROL = 0x80  # not a frame: HELLO (dlc 0) or BYE (dlc 1)
+_FRAME_FLAGS = EXTENDED | REMOTE | ERROR | FD | BRS | ESI
+_FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+_HELLO, _BYE = 0, 1
+# Linux's SO_RXQ_OVFL: the kernel reports the socket's cumulative queue drops.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+# Big enough for ~4 s of the stack's bilateral traffic; the kernel clamps it to its
+# limit (net.core.rmem_max) unless the process may force it.
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+RESCAN_PERIOD_S = 1.0
+RECENT_CHANGE_NS = 50_000_000
+_CHANNEL_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_MAX_DATAGRAM = HEADER.size + 64
+
+
+def channel_directory(channel: str, base: str | os.PathLike[str] | None = None) -> Path:
+    """Where the clients of ``channel`` register; per network namespace, because
+    127.0.0.1 in one namespace is not 127.0.0.1 in another."""
+    if not isinstance(channel, str) or not _CHANNEL_NAME.fullmatch(channel):
+        raise ValueError(f"exo-loopback channel must be 1-64 characters of A-Z a-z 0-9 _ . -, "
+                         f"got {channel!r}")
+    root = Path(base or os.environ.get("EXO_CAN_DIR")
+                or Path(tempfile.gettempdir()) / f"exo-can-{os.getuid()}")
+    try:
+        namespace = str(os.stat("/proc/self/ns/net").st_ino)
+    except OSError:
+        namespace = "host"
+    return root / namespace / channel
+
+
+def live_clients(channel: str, base: str | os.PathLike[str] | None = None) -> list[int]:
+    """The pids of the processes that are clients of ``channel`` now."""
+    directory = channel_directory(channel, base)
+    pids = []
+    try:
+        entries = sorted(os.listdir(directory))
+    except OSError:
+        return []
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            pid = int((directory / name).read_text() or "0")
+        except (OSError, ValueError):
+            continue
+        if pid > 0 and _pid_alive(pid):
+            pids.append(pid)
+    return pids
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def encode_frame(msg: Message, seq: int, timestamp: float) -> bytes:
+    flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
+             | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
+             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    data = bytes(msg.data or b"")
+    dlc = msg.dlc if msg.is_remote_frame else len(data)
+    if not (msg.is_fd and dlc in _FD_LENGTHS or dlc <= 8):
+        raise ValueError(f"CAN frame of {dlc} bytes does not fit{' CAN FD' if msg.is_fd else ''}")
+    limit = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
+    if not 0 <= msg.arbitration_id <= limit:
+        raise ValueError(f"arbitration id {msg.arbitration_id:#x} out of range")
+    payload = b"" if msg.is_remote_frame else data
+    return HEADER.pack(MAGIC, seq & 0xFFFFFFFF, timestamp, msg.arbitration_id, flags,
+                       dlc) + payload
+
+
+class MalformedDatagram(ValueError):
+    """A datagram on the channel that is not a frame of this bus."""
+
+
+def decode_frame(datagram: bytes, channel: str) -> tuple[int, Message | None, int]:
+    """(sequence, message or None for a control datagram, control code)."""
+    if len(datagram) < HEADER.size:
+        raise MalformedDatagram(f"{len(datagram)}-byte datagram is shorter than the header")
+    magic, seq, timestamp, arbitration_id, flags, dlc = HEADER.unpack_from(datagram)
+    if magic != MAGIC:
+        raise MalformedDatagram(f"bad magic {magic!r}")
+    body = datagram[HEADER.size:]
+    if flags & CONTROL:
+        if body or dlc not in (_HELLO, _BYE) or flags != CONTROL:
+            raise MalformedDatagram("bad control datagram")
+        return seq, None, dlc
+    if flags & ~_FRAME_FLAGS:
+        raise MalformedDatagram(f"unknown flags {flags:#x}")
+    is_fd = bool(flags & FD)
+    remote = bool(flags & REMOTE)
+    if (dlc not in _FD_LENGTHS) if is_fd else dlc > 8:
+        raise MalformedDatagram(f"dlc {dlc} is not a CAN{' FD' if is_fd else ''} length")
+    if len(body) != (0 if remote else dlc):
+        raise MalformedDatagram(f"dlc {dlc} but {len(body)} data bytes")
+    extended = bool(flags & EXTENDED)
+    if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
+        raise MalformedDatagram(f"arbitration id {arbitration_id:#x} out of range")
+    if not timestamp == timestamp or timestamp in (float("inf"), float("-inf")):
+        raise MalformedDatagram("timestamp is not finite")
+    return seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
+                        is_extended_id=extended, is_remote_frame=remote,
+                        is_error_frame=bool(flags & ERROR), is_fd=is_fd,
+                        bitrate_switch=bool(flags & BRS),
+                        error_state_indicator=bool(flags & ESI), dlc=dlc,
+                        data=body, channel=channel, is_rx=True, check=False), 0
+
+
+class LoopbackBus(BusABC):
+    """One client of an ``exo-loopback`` channel (see the module docstring)."""
+
+    def __init__(self, channel: Any = "exo", receive_own_messages: bool = False,
+                 directory: str | None = None, **kwargs: Any) -> None:
+        channel = str(channel)
+        self._directory = channel_directory(channel, directory)
+        self._directory_str = str(self._directory)
+        self.channel_info = f"exo-loopback channel {channel}"
+        self._channel = channel
+        self._receive_own = bool(receive_own_messages)
+        self._sock: socket.socket | None = None
+        self._registration: Path | None = None
+        self._peers: tuple[tuple[str, int], ...] = ()
+        self._peer_ports: frozenset[int] = frozenset()
+        self._seq = 0
+        self._last_seq: dict[int, int] = {}
+        self._dirty = True
+        self._dir_mtime = -1
+        self._next_rescan = 0.0
+        self.frames_lost = 0
+        self.rx_queue_drops = 0
+        self.send_drops = 0
+        self.malformed = 0
+        self.foreign = 0
+        try:
+            self._directory.mkdir(parents=True, exist_ok=True)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._sock = sock
+            sock.bind(("127.0.0.1", 0))
+            sock.setblocking(False)
+            self.receive_buffer_bytes = self._grow_receive_buffer(sock)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            self._port = sock.getsockname()[1]
+            self._address = ("127.0.0.1", self._port)
+            self._register()
+        except OSError as exc:
+            self._close_socket()
+            raise can.CanInitializationError(
+                f"cannot join exo-loopback channel {channel!r} in {self._directory}: {exc}"
+            ) from exc
+        super().__init__(channel=channel, **kwargs)
+        self._control(_HELLO)
+
+    # ------------------------------------------------------------------ set-up
+    @staticmethod
+    def _grow_receive_buffer(sock: socket.socket) -> int:
+        force = getattr(socket, "SO_RCVBUFFORCE", None)
+        try:
+            if force is None:
+                raise PermissionError
+            sock.setsockopt(socket.SOL_SOCKET, force, RECEIVE_BUFFER_BYTES)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+    def _register(self) -> None:
+        final = self._directory / str(self._port)
+        tmp = self._directory / f".{self._port}.tmp"
+        tmp.write_text(str(os.getpid()))
+        tmp.replace(final)
+        self._registration = final
+
+    def _rescan(self) -> None:
+        peers = []
+        try:
+            entries = os.listdir(self._directory)
+        except OSError:
+            entries = []
+        for name in entries:
+            if not name.isdigit():
+                continue
+            port = int(name)
+            if port == self._port:
+                continue
+            if not self._alive(self._directory / name):
+                continue
+            peers.append(("127.0.0.1", port))
+        self._peers = tuple(peers)
+        self._peer_ports = frozenset(port for _, port in peers)
+        self._dirty = False
+
+    @staticmethod
+    def _alive(path: Path) -> bool:
+        try:
+            pid = int(path.read_text() or "0")
+        except (OSError, ValueError):
+            return False
+        if pid > 0 and _pid_alive(pid):
+            return True
+        with contextlib.suppress(OSError):
+            path.unlink()  # a client that died without saying BYE
+        return False
+
+    def _refresh_peers(self) -> None:
+        # A client that only sends never reads a newcomer's HELLO, but sees the
+        # directory change: one stat per send (about a microsecond). File systems stamp
+        # with a coarse clock, so a second change within one tick keeps the same mtime:
+        # while the last change is that recent, every send rescans.
+        try:
+            mtime = os.stat(self._directory_str).st_mtime_ns
+        except OSError:
+            mtime = -2
+        if mtime != self._dir_mtime or time.time_ns() - mtime < RECENT_CHANGE_NS:
+            self._dir_mtime = mtime
+            self._dirty = True
+        now = time.monotonic()
+        if now >= self._next_rescan:
+            self._next_rescan = now + RESCAN_PERIOD_S
+            self._dirty = True
+        if self._dirty:
+            self._rescan()
+
+    # ------------------------------------------------------------------ I/O
+    def _control(self, code: int) -> None:
+        self._refresh_peers()
+        datagram = HEADER.pack(MAGIC, 0, time.time(), 0, CONTROL, code)
+        for peer in self._peers:
+            with contextlib.suppress(OSError):
+                self._sock.sendto(datagram, peer)  # type: ignore[union-attr]
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        sock = self._sock
+        if sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        self._refresh_peers()
+        self._seq += 1
+        data = msg.data
+        if (len(data) == 8 and not msg.is_extended_id and not msg.is_fd
+                and not msg.is_remote_frame and not msg.is_error_frame
+                and 0 <= msg.arbitration_id <= 0x7FF):
+            # The stack's own traffic: classic 8-byte frames, packed in one call.
+            datagram = _CLASSIC8.pack(MAGIC, self._seq & 0xFFFFFFFF, time.time(),
+                                      msg.arbitration_id, 0, 8, bytes(data))
+        else:
+            try:
+                datagram = encode_frame(msg, self._seq, time.time())
+            except ValueError as exc:
+                self._seq -= 1
+                raise can.CanOperationError(str(exc)) from exc
+        for peer in self._peers:
+            try:
+                sock.sendto(datagram, peer)
+            except BlockingIOError:
+                self.send_drops += 1
+            except ConnectionRefusedError:
+                self._dirty = True
+            except OSError as exc:
+                if exc.errno in (errno.ENOBUFS, errno.EAGAIN):
+                    self.send_drops += 1
+                else:
+                    raise can.CanOperationError(f"exo-loopback send failed: {exc}") from exc
+        if self._receive_own:
+            with contextlib.suppress(BlockingIOError):
+                sock.sendto(datagram, self._address)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        sock = self._sock
+        if sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                datagram, ancillary, _flags, sender = sock.recvmsg(
+                    _MAX_DATAGRAM + 1, socket.CMSG_SPACE(4))
+            except BlockingIOError:
+                if deadline is None:
+                    select.select((sock,), (), ())
+                    continue
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None, False
+                if not select.select((sock,), (), (), remaining)[0]:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"exo-loopback receive failed: {exc}") from exc
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                    self.rx_queue_drops = struct.unpack_from("=I", value)[0]
+            message = self._accept(datagram, sender)
+            if message is not None:
+                return message, False
+            if deadline is not None and time.monotonic() >= deadline:
+                return None, False
+
+    def _accept(self, datagram: bytes, sender: tuple[str, int]) -> Message | None:
+        host, port = sender[0], sender[1]
+        if host != "127.0.0.1":
+            self.foreign += 1
+            return None
+        try:
+            seq, message, code = decode_frame(datagram, self._channel)
+        except MalformedDatagram as exc:
+            self.malformed += 1
+            if self.malformed <= 5 or self.malformed % 1000 == 0:
+                log.warning("exo-loopback %s: dropped malformed datagram from port %d: %s "
+                            "(%d so far)", self._channel, port, exc, self.malformed)
+            return None
+        if message is None:
+            self._dirty = True  # HELLO or BYE: the set of clients changed
+            if code == _BYE:
+                self._last_seq.pop(port, None)
+            return None
+        if port != self._port and port not in self._peer_ports:
+            # Only registered clients are on the bus; a HELLO has marked a newcomer.
+            self._refresh_peers()
+            if port not in self._peer_ports:
+                self.foreign += 1
+                return None
+        last = self._last_seq.get(port)
+        if last is not None:
+            missing = (seq - last - 1) & 0xFFFFFFFF
+            # A restarted sender starts again from 1; that is not loss.
+            if 0 < missing < 0x7FFFFFFF and seq != 1:
+                self.frames_lost += missing
+        self._last_seq[port] = seq
+        return message
+
+    def fileno(self) -> int:
+        if self._sock is None:
+            return -1
+        return self._sock.fileno()
+
+    def stats(self) -> dict[str, int]:
+        """What this client lost or dropped, for reports."""
+        return {"peers": len(self._peers), "frames_lost": self.frames_lost,
+                "rx_queue_drops": self.rx_queue_drops, "send_drops": self.send_drops,
+                "malformed": self.malformed, "foreign": self.foreign,
+                "receive_buffer_bytes": self.receive_buffer_bytes}
+
+    # ------------------------------------------------------------------ lifecycle
+    def _close_socket(self) -> None:
+        if self._registration is not None:
+            with contextlib.suppress(OSError):
+                self._registration.unlink()
+            self._registration = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def shutdown(self) -> None:
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._control(_BYE)
+        self._close_socket()
+        super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        try:
+            root = channel_directory("exo").parent
+            names = sorted(p.name for p in root.iterdir() if p.is_dir())
+        except (OSError, ValueError):
+            return []
+        return [{"interface": INTERFACE_NAME, "channel": name} for name in names]
