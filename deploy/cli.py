@@ -205,7 +205,12 @@ def bench(
     console.print(f"benchmarks written to {out}")
 
 
-def _register_subcommands() -> None:
+def _register_subcommands(argv: list[str]) -> None:
+    # A service process (`exo run NAME`, what the launcher starts) uses none of the tool
+    # groups; importing them (cantools, the recording stack, plotting) cost every service
+    # a few tenths of a second of CPU at each start (docs/performance.md).
+    if len(argv) > 1 and argv[1] == "run":
+        return
     from deploy.can_tools import can_app
     from deploy.eval_cli import eval_app
     from deploy.torque_cli import torque_app
@@ -222,7 +227,7 @@ def _register_subcommands() -> None:
     register_recording(app)
 
 
-_register_subcommands()
+_register_subcommands(sys.argv)
 
 
 def main() -> None:

@@ -60,6 +60,17 @@ def open_bus(can_config: CanConfig) -> can.BusABC:
         ) from exc
 
 
+def send_together(bus: can.BusABC, messages: list[can.Message]) -> None:
+    """Send frames that leave at the same moment; one datagram where the bus can
+    (exo-loopback's ``send_frames``), one ``send`` each elsewhere."""
+    send_frames = getattr(bus, "send_frames", None)
+    if send_frames is not None:
+        send_frames(messages)
+        return
+    for message in messages:
+        bus.send(message)
+
+
 def bus_loss_stats(bus: can.BusABC) -> dict[str, int]:
     """What a bus client lost or dropped, where its interface counts it (exo-loopback)."""
     stats = getattr(bus, "stats", None)

@@ -15,15 +15,17 @@ Like a real CAN bus, a sender never waits for a slow receiver: a receiver that d
 read loses frames in its own queue, and the loss is counted rather than silent. Every
 datagram carries its sender's sequence number, so each receiver counts the frames it
 missed from each sender (``frames_lost``), plus what its kernel queue dropped
-(``rx_queue_drops``, from ``SO_RXQ_OVFL``). Frames are stamped with their send time,
-which on loopback is when they were on the bus.
+(``rx_queue_drops``, the socket's drop count in ``/proc/net/udp``). Frames are stamped
+with their send time, which on loopback is when they were on the bus.
 
-Datagram layout (little-endian): ``magic:4s seq:u32 timestamp:f64 id:u32 flags:u8
-dlc:u8`` then ``dlc`` data bytes. Anything else is counted as malformed and dropped.
+Datagram layout (little-endian): one or more records ``magic:4s seq:u32 timestamp:f64
+id:u32 flags:u8 dlc:u8`` each followed by its ``dlc`` data bytes (frames sent together
+with ``send_frames`` share a datagram). Anything else is counted as malformed and dropped.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import logging
@@ -34,6 +36,7 @@ import socket
 import struct
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,15 +55,17 @@ CONTROL = 0x80  # not a frame: HELLO (dlc 0) or BYE (dlc 1)
 _FRAME_FLAGS = EXTENDED | REMOTE | ERROR | FD | BRS | ESI
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _HELLO, _BYE = 0, 1
-# Linux's SO_RXQ_OVFL: the kernel reports the socket's cumulative queue drops.
-SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 # Big enough for ~4 s of the stack's bilateral traffic; the kernel clamps it to its
 # limit (net.core.rmem_max) unless the process may force it.
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 RESCAN_PERIOD_S = 1.0
 RECENT_CHANGE_NS = 50_000_000
+DIRECTORY_CHECK_PERIOD_S = 0.001
 _CHANNEL_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
-_MAX_DATAGRAM = HEADER.size + 64
+# Frames sent together (``send_frames``: a command per leg, a reply with its sensor
+# frame) share one datagram: one system call and one wake-up of each receiver.
+MAX_FRAMES_PER_DATAGRAM = 16
+_MAX_DATAGRAM = MAX_FRAMES_PER_DATAGRAM * (HEADER.size + 64)
 
 
 def channel_directory(channel: str, base: str | os.PathLike[str] | None = None) -> Path:
@@ -129,36 +134,59 @@ class MalformedDatagram(ValueError):
 
 
 def decode_frame(datagram: bytes, channel: str) -> tuple[int, Message | None, int]:
-    """(sequence, message or None for a control datagram, control code)."""
-    if len(datagram) < HEADER.size:
-        raise MalformedDatagram(f"{len(datagram)}-byte datagram is shorter than the header")
-    magic, seq, timestamp, arbitration_id, flags, dlc = HEADER.unpack_from(datagram)
-    if magic != MAGIC:
-        raise MalformedDatagram(f"bad magic {magic!r}")
-    body = datagram[HEADER.size:]
-    if flags & CONTROL:
-        if body or dlc not in (_HELLO, _BYE) or flags != CONTROL:
-            raise MalformedDatagram("bad control datagram")
-        return seq, None, dlc
-    if flags & ~_FRAME_FLAGS:
-        raise MalformedDatagram(f"unknown flags {flags:#x}")
-    is_fd = bool(flags & FD)
-    remote = bool(flags & REMOTE)
-    if (dlc not in _FD_LENGTHS) if is_fd else dlc > 8:
-        raise MalformedDatagram(f"dlc {dlc} is not a CAN{' FD' if is_fd else ''} length")
-    if len(body) != (0 if remote else dlc):
-        raise MalformedDatagram(f"dlc {dlc} but {len(body)} data bytes")
-    extended = bool(flags & EXTENDED)
-    if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
-        raise MalformedDatagram(f"arbitration id {arbitration_id:#x} out of range")
-    if not timestamp == timestamp or timestamp in (float("inf"), float("-inf")):
-        raise MalformedDatagram("timestamp is not finite")
-    return seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
-                        is_extended_id=extended, is_remote_frame=remote,
-                        is_error_frame=bool(flags & ERROR), is_fd=is_fd,
-                        bitrate_switch=bool(flags & BRS),
-                        error_state_indicator=bool(flags & ESI), dlc=dlc,
-                        data=body, channel=channel, is_rx=True, check=False), 0
+    """One record alone: (sequence, message or None for a control record, control code)."""
+    records = decode_datagram(datagram, channel)
+    if len(records) != 1:
+        raise MalformedDatagram(f"{len(records)} records, expected one")
+    return records[0]
+
+
+def decode_datagram(datagram: bytes, channel: str) -> list[tuple[int, Message | None, int]]:
+    """Every record of a datagram, in order; any bad record makes all of it malformed."""
+    records = []
+    offset = 0
+    size = len(datagram)
+    if size == 0:
+        raise MalformedDatagram("empty datagram")
+    while offset < size:
+        if len(records) >= MAX_FRAMES_PER_DATAGRAM:
+            raise MalformedDatagram(f"more than {MAX_FRAMES_PER_DATAGRAM} records")
+        if size - offset < HEADER.size:
+            raise MalformedDatagram(f"{size - offset} bytes left, shorter than a header")
+        magic, seq, timestamp, arbitration_id, flags, dlc = HEADER.unpack_from(datagram, offset)
+        offset += HEADER.size
+        if magic != MAGIC:
+            raise MalformedDatagram(f"bad magic {magic!r}")
+        if flags & CONTROL:
+            if dlc not in (_HELLO, _BYE) or flags != CONTROL or size != offset:
+                raise MalformedDatagram("bad control datagram")
+            records.append((seq, None, dlc))
+            continue
+        if flags & ~_FRAME_FLAGS:
+            raise MalformedDatagram(f"unknown flags {flags:#x}")
+        is_fd = bool(flags & FD)
+        remote = bool(flags & REMOTE)
+        if (dlc not in _FD_LENGTHS) if is_fd else dlc > 8:
+            raise MalformedDatagram(f"dlc {dlc} is not a CAN{' FD' if is_fd else ''} length")
+        length = 0 if remote else dlc
+        if size - offset < length:
+            raise MalformedDatagram(f"dlc {dlc} but {size - offset} data bytes")
+        body = datagram[offset:offset + length]
+        offset += length
+        extended = bool(flags & EXTENDED)
+        if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
+            raise MalformedDatagram(f"arbitration id {arbitration_id:#x} out of range")
+        if not timestamp == timestamp or timestamp in (float("inf"), float("-inf")):
+            raise MalformedDatagram("timestamp is not finite")
+        records.append((seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
+                                     is_extended_id=extended, is_remote_frame=remote,
+                                     is_error_frame=bool(flags & ERROR), is_fd=is_fd,
+                                     bitrate_switch=bool(flags & BRS),
+                                     error_state_indicator=bool(flags & ESI), dlc=dlc,
+                                     data=body, channel=channel, is_rx=True, check=False), 0))
+    if len(records) > 1 and any(message is None for _, message, _ in records):
+        raise MalformedDatagram("a control record shares a datagram with frames")
+    return records
 
 
 class LoopbackBus(BusABC):
@@ -181,6 +209,8 @@ class LoopbackBus(BusABC):
         self._dirty = True
         self._dir_mtime = -1
         self._next_rescan = 0.0
+        self._next_dir_check = 0.0
+        self._pending: collections.deque[Message] = collections.deque()
         self.frames_lost = 0
         self.rx_queue_drops = 0
         self.send_drops = 0
@@ -193,8 +223,6 @@ class LoopbackBus(BusABC):
             sock.bind(("127.0.0.1", 0))
             sock.setblocking(False)
             self.receive_buffer_bytes = self._grow_receive_buffer(sock)
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             self._port = sock.getsockname()[1]
             self._address = ("127.0.0.1", self._port)
             self._register()
@@ -258,17 +286,20 @@ class LoopbackBus(BusABC):
 
     def _refresh_peers(self) -> None:
         # A client that only sends never reads a newcomer's HELLO, but sees the
-        # directory change: one stat per send (about a microsecond). File systems stamp
-        # with a coarse clock, so a second change within one tick keeps the same mtime:
-        # while the last change is that recent, every send rescans.
-        try:
-            mtime = os.stat(self._directory_str).st_mtime_ns
-        except OSError:
-            mtime = -2
-        if mtime != self._dir_mtime or time.time_ns() - mtime < RECENT_CHANGE_NS:
-            self._dir_mtime = mtime
-            self._dirty = True
+        # directory change: a stat at most every DIRECTORY_CHECK_PERIOD_S. File systems
+        # stamp with a coarse clock, so a second change within one tick keeps the same
+        # mtime: while the last change is that recent, every send checks and rescans.
         now = time.monotonic()
+        if now >= self._next_dir_check:
+            try:
+                mtime = os.stat(self._directory_str).st_mtime_ns
+            except OSError:
+                mtime = -2
+            recent = time.time_ns() - mtime < RECENT_CHANGE_NS
+            if mtime != self._dir_mtime or recent:
+                self._dir_mtime = mtime
+                self._dirty = True
+            self._next_dir_check = now if recent else now + DIRECTORY_CHECK_PERIOD_S
         if now >= self._next_rescan:
             self._next_rescan = now + RESCAN_PERIOD_S
             self._dirty = True
@@ -284,34 +315,46 @@ class LoopbackBus(BusABC):
                 self._sock.sendto(datagram, peer)  # type: ignore[union-attr]
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
+        self.send_frames((msg,))
+
+    def send_frames(self, messages: Sequence[Message]) -> None:
+        """Send frames that leave together (in order) as one datagram."""
         sock = self._sock
         if sock is None:
             raise can.CanOperationError("exo-loopback bus is shut down")
+        if not 0 < len(messages) <= MAX_FRAMES_PER_DATAGRAM:
+            raise can.CanOperationError(
+                f"send_frames takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {len(messages)}")
         self._refresh_peers()
-        self._seq += 1
-        data = msg.data
-        if (len(data) == 8 and not msg.is_extended_id and not msg.is_fd
-                and not msg.is_remote_frame and not msg.is_error_frame
-                and 0 <= msg.arbitration_id <= 0x7FF):
-            # The stack's own traffic: classic 8-byte frames, packed in one call.
-            datagram = _CLASSIC8.pack(MAGIC, self._seq & 0xFFFFFFFF, time.time(),
-                                      msg.arbitration_id, 0, 8, bytes(data))
-        else:
-            try:
-                datagram = encode_frame(msg, self._seq, time.time())
-            except ValueError as exc:
-                self._seq -= 1
-                raise can.CanOperationError(str(exc)) from exc
+        stamp = time.time()
+        parts = []
+        seq = self._seq
+        for msg in messages:
+            seq += 1
+            data = msg.data
+            if (len(data) == 8 and not msg.is_extended_id and not msg.is_fd
+                    and not msg.is_remote_frame and not msg.is_error_frame
+                    and 0 <= msg.arbitration_id <= 0x7FF):
+                # The stack's own traffic: classic 8-byte frames, packed in one call.
+                parts.append(_CLASSIC8.pack(MAGIC, seq & 0xFFFFFFFF, stamp,
+                                            msg.arbitration_id, 0, 8, bytes(data)))
+            else:
+                try:
+                    parts.append(encode_frame(msg, seq, stamp))
+                except ValueError as exc:
+                    raise can.CanOperationError(str(exc)) from exc
+        self._seq = seq
+        datagram = parts[0] if len(parts) == 1 else b"".join(parts)
         for peer in self._peers:
             try:
                 sock.sendto(datagram, peer)
             except BlockingIOError:
-                self.send_drops += 1
+                self.send_drops += len(messages)
             except ConnectionRefusedError:
                 self._dirty = True
             except OSError as exc:
                 if exc.errno in (errno.ENOBUFS, errno.EAGAIN):
-                    self.send_drops += 1
+                    self.send_drops += len(messages)
                 else:
                     raise can.CanOperationError(f"exo-loopback send failed: {exc}") from exc
         if self._receive_own:
@@ -319,14 +362,15 @@ class LoopbackBus(BusABC):
                 sock.sendto(datagram, self._address)
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        if self._pending:
+            return self._pending.popleft(), False
         sock = self._sock
         if sock is None:
             raise can.CanOperationError("exo-loopback bus is shut down")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
-                datagram, ancillary, _flags, sender = sock.recvmsg(
-                    _MAX_DATAGRAM + 1, socket.CMSG_SPACE(4))
+                datagram, sender = sock.recvfrom(_MAX_DATAGRAM + 1)
             except BlockingIOError:
                 if deadline is None:
                     select.select((sock,), (), ())
@@ -339,55 +383,69 @@ class LoopbackBus(BusABC):
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"exo-loopback receive failed: {exc}") from exc
-            for level, kind, value in ancillary:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
-                    self.rx_queue_drops = struct.unpack_from("=I", value)[0]
-            message = self._accept(datagram, sender)
-            if message is not None:
-                return message, False
+            self._accept(datagram, sender)
+            if self._pending:
+                return self._pending.popleft(), False
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
 
-    def _accept(self, datagram: bytes, sender: tuple[str, int]) -> Message | None:
+    def _accept(self, datagram: bytes, sender: tuple[str, int]) -> None:
         host, port = sender[0], sender[1]
         if host != "127.0.0.1":
             self.foreign += 1
-            return None
+            return
         try:
-            seq, message, code = decode_frame(datagram, self._channel)
+            records = decode_datagram(datagram, self._channel)
         except MalformedDatagram as exc:
             self.malformed += 1
             if self.malformed <= 5 or self.malformed % 1000 == 0:
                 log.warning("exo-loopback %s: dropped malformed datagram from port %d: %s "
                             "(%d so far)", self._channel, port, exc, self.malformed)
-            return None
-        if message is None:
+            return
+        if records[0][1] is None:
             self._dirty = True  # HELLO or BYE: the set of clients changed
-            if code == _BYE:
+            if records[0][2] == _BYE:
                 self._last_seq.pop(port, None)
-            return None
+            return
         if port != self._port and port not in self._peer_ports:
             # Only registered clients are on the bus; a HELLO has marked a newcomer.
             self._refresh_peers()
             if port not in self._peer_ports:
                 self.foreign += 1
-                return None
+                return
         last = self._last_seq.get(port)
-        if last is not None:
-            missing = (seq - last - 1) & 0xFFFFFFFF
-            # A restarted sender starts again from 1; that is not loss.
-            if 0 < missing < 0x7FFFFFFF and seq != 1:
-                self.frames_lost += missing
-        self._last_seq[port] = seq
-        return message
+        for seq, message, _code in records:
+            if last is not None:
+                missing = (seq - last - 1) & 0xFFFFFFFF
+                # A restarted sender starts again from 1; that is not loss.
+                if 0 < missing < 0x7FFFFFFF and seq != 1:
+                    self.frames_lost += missing
+            last = seq
+            self._pending.append(message)  # type: ignore[arg-type]
+        self._last_seq[port] = last  # type: ignore[assignment]
 
     def fileno(self) -> int:
         if self._sock is None:
             return -1
         return self._sock.fileno()
 
+    def _kernel_drops(self) -> int:
+        """Datagrams the kernel dropped because this socket's queue was full."""
+        try:
+            lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+        except OSError:
+            return self.rx_queue_drops
+        local = f"0100007F:{self._port:04X}"
+        for line in lines:
+            fields = line.split()
+            if len(fields) > 12 and fields[1] == local:
+                return int(fields[-1])
+        return self.rx_queue_drops
+
     def stats(self) -> dict[str, int]:
         """What this client lost or dropped, for reports."""
+        if self._sock is not None:
+            self.rx_queue_drops = self._kernel_drops()
         return {"peers": len(self._peers), "frames_lost": self.frames_lost,
                 "rx_queue_drops": self.rx_queue_drops, "send_drops": self.send_drops,
                 "malformed": self.malformed, "foreign": self.foreign,

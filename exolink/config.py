@@ -247,8 +247,12 @@ class MotorEmulConfig(StrictModel):
     current_loop_bandwidth_hz: float = Field(default=1000.0, gt=0)
     over_temperature_c: float = Field(default=100.0, gt=25)
     torque_noise_std_nm: float = Field(default=0.02, ge=0)
-    # The CAN receive timeout bounds how late the watchdog and physics can run.
-    recv_timeout_s: float = Field(default=0.001, gt=0, le=0.001)
+    # How long the emulator waits for a frame before it advances on its own. The physics
+    # is integrated up to each frame's bus time whatever this is, and a delayed reply
+    # shortens the wait to its due time; so this only bounds how late the knee truth and
+    # a scenario's fault release are looked at while the bus is silent. With traffic at
+    # 1 kHz, 1 ms here woke the emulator twice per command (docs/performance.md).
+    recv_timeout_s: float = Field(default=0.005, gt=0, le=0.02)
     # Jitter buffer between the truth stream and the emulated wearer's knee.
     knee_playback_delay_s: float = Field(default=0.040, ge=0, le=0.5)
     # Injected faults (services/motor_emul/faults.py); scenario files add can_fault events.

@@ -266,6 +266,11 @@ class MotorEmulatorCore:
         return due
 
     @property
+    def next_delayed_due_s(self) -> float | None:
+        """When the earliest delayed frame is due (None: none is held)."""
+        return self._delayed[0][0] if self._delayed else None
+
+    @property
     def pending_frames(self) -> int:
         return len(self._delayed)
 

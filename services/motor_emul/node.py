@@ -1,10 +1,10 @@
 """Motor emulator node: CAN frames in, replies + torque-sensor frames out, knee truth from Zenoh.
 
 The thin shell around :class:`~services.motor_emul.core.MotorEmulatorCore`. One loop on
-the main thread: receive a frame (timeout ≤ 1 ms, so physics and watchdog keep running
-with no traffic), advance the core to the time the frame reached the bus (its bus stamp,
-see ``bus_time``; ``time.monotonic()`` when no frame came), take the knee truth for that
-time ``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at
+the main thread: receive a frame (or time out, ``motor_emul.recv_timeout_s``), advance
+the core to the time the frame reached the bus (its bus stamp, see ``bus_time``;
+``time.monotonic()`` when no frame came), take the knee truth for that time
+``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at
 once. Frames queued while the host froze this process thus act on the physics when
 they arrived, not all at once on resume; only their replies are late.
 
@@ -12,7 +12,7 @@ Faults: ``motor_emul.faults`` are scheduled on the emulator clock (seconds since
 by the core itself; a scenario's ``can_fault`` events (``imu_bridge.scenario``) are
 released here once the knee playback's simulation time reaches them (the playback offset
 maps this clock onto the truth stream's simulation clock). Delayed replies are sent by
-``core.poll`` on every loop turn, so their timing is good to the ≤ 1 ms receive timeout.
+``core.poll`` on every loop turn, and the receive wait ends when the next one is due.
 """
 
 from __future__ import annotations
@@ -24,7 +24,13 @@ import time
 import can
 
 from exolink import keys
-from exolink.can_bus import BUS_IO_ERRORS, CanBusError, bus_loss_stats, open_bus
+from exolink.can_bus import (
+    BUS_IO_ERRORS,
+    CanBusError,
+    bus_loss_stats,
+    open_bus,
+    send_together,
+)
 from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import GaitTruth
@@ -80,28 +86,34 @@ def main(config: ExoConfig) -> int:
         )  # fmt: skip
 
         def send_all(frames: list[tuple[int, bytes]]) -> None:
+            # A reply and its torque-sensor frame leave together (one datagram on
+            # exo-loopback, so the controller wakes once for both).
             nonlocal sent, send_errors, consecutive_send_errors
-            for arbitration_id, data in frames:
-                try:
-                    bus.send(
-                        can.Message(arbitration_id=arbitration_id, data=data,
-                                    is_extended_id=False)
-                    )  # fmt: skip
-                except BUS_IO_ERRORS as exc:
-                    send_errors += 1
-                    consecutive_send_errors += 1
-                    send_log.warning("CAN send failed: %s", exc)
-                    if consecutive_send_errors >= MAX_CONSECUTIVE_SEND_ERRORS:
-                        raise CanBusError(f"CAN send keeps failing: {exc}") from exc
-                else:
-                    sent += 1
-                    consecutive_send_errors = 0
+            if not frames:
+                return
+            try:
+                send_together(bus, [can.Message(arbitration_id=arbitration_id, data=data,
+                                                 is_extended_id=False)
+                                     for arbitration_id, data in frames])
+            except BUS_IO_ERRORS as exc:
+                send_errors += len(frames)
+                consecutive_send_errors += 1
+                send_log.warning("CAN send failed: %s", exc)
+                if consecutive_send_errors >= MAX_CONSECUTIVE_SEND_ERRORS:
+                    raise CanBusError(f"CAN send keeps failing: {exc}") from exc
+            else:
+                sent += len(frames)
+                consecutive_send_errors = 0
 
         advanced_to = time.monotonic()
         try:
             while not rt.stop_event.is_set():
                 try:
-                    msg = bus.recv(timeout=emul.recv_timeout_s)
+                    timeout_s = emul.recv_timeout_s
+                    due_s = core.next_delayed_due_s
+                    if due_s is not None:
+                        timeout_s = min(timeout_s, max(due_s - time.monotonic(), 0.0))
+                    msg = bus.recv(timeout=timeout_s)
                 except BUS_IO_ERRORS as exc:
                     if rt.stop_event.is_set():
                         break

@@ -7,8 +7,10 @@ States x = (I, ω_m, θ_m); inputs u = (V, θ_h, θ̇_h); θ_2 = θ_m/n is the o
     θ̇_m      = ω_m
     τ_2      = k_c(θ_2 − θ_h) + b_c(θ̇_2 − θ̇_h)      (τ_a = τ_2, what the torque sensor reads)
 
-The model is discretised once with an exact zero-order hold (inputs constant over a step,
-via ``scipy.signal.cont2discrete``), so a 50 µs step is exact for piecewise-constant
+The model is discretised once with an exact zero-order hold (inputs constant over a step:
+the matrix exponential of the augmented system, as ``scipy.signal.cont2discrete`` computes
+it, done here in NumPy because importing scipy.signal costs the emulator a second of CPU
+at every start), so a 50 µs step is exact for piecewise-constant
 inputs however stiff k_c is. Stepping is plain float arithmetic: the 3×3 and 3×3 matrices
 are unrolled into attributes, which is several times faster than numpy for a 3-vector.
 
@@ -21,7 +23,6 @@ need ω_m > V_max/k_b = 1200 rad/s, far beyond gait speeds, so it is not modelle
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 from exolink.errors import ConfigError
 from services.motor_emul.actuator import ActuatorParams
@@ -50,11 +51,33 @@ def continuous_matrices(params: ActuatorParams) -> tuple[np.ndarray, np.ndarray]
     return a, b
 
 
+def expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series.
+
+    For the small, well-scaled systems here (norm ≤ 0.5 after scaling) 20 terms are
+    exact to double precision; tests compare it with scipy's ``expm``.
+    """
+    norm = float(np.max(np.sum(np.abs(m), axis=1)))
+    squarings = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
+    scaled = m / (2.0 ** squarings)
+    result = np.eye(m.shape[0])
+    term = np.eye(m.shape[0])
+    for k in range(1, 21):
+        term = term @ scaled / k
+        result = result + term
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
 def _zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    c = np.zeros((1, a.shape[0]))
-    d = np.zeros((1, b.shape[1]))
-    ad, bd, _, _, _ = cont2discrete((a, b, c, d), dt_s, method="zoh")
-    return np.asarray(ad), np.asarray(bd)
+    """Exact zero-order-hold discretisation: exp([[A, B], [0, 0]]·dt) = [[Ad, Bd], [0, I]]."""
+    n, m = a.shape[0], b.shape[1]
+    augmented = np.zeros((n + m, n + m))
+    augmented[:n, :n] = a
+    augmented[:n, n:] = b
+    discrete = expm(augmented * dt_s)
+    return discrete[:n, :n].copy(), discrete[:n, n:].copy()
 
 
 class ActuatorPhysics:

@@ -24,7 +24,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from exolink.errors import ConfigError
 
@@ -128,6 +127,8 @@ def complementary_pitch(rate: np.ndarray, ae: np.ndarray, an: np.ndarray,
     x = np.empty_like(tilt)
     x[0] = 0.0
     x[1:] = (1.0 - weight) * 0.5 * dt_s * (rate[:-1] + rate[1:]) + weight * tilt[1:]
+    from scipy.signal import lfilter  # offline only: the live path never imports scipy
+
     y, _ = lfilter([1.0], [1.0, -(1.0 - weight)], x[1:], zi=[(1.0 - weight) * tilt[0]])
     return np.concatenate([tilt[:1], y])
 

@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from exolink import keys
-from exolink.can_bus import BUS_IO_ERRORS, bus_loss_stats, open_bus
+from exolink.can_bus import BUS_IO_ERRORS, bus_loss_stats, open_bus, send_together
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -194,6 +194,7 @@ def main(config: ExoConfig) -> int:
         control_answered = 0
         reader = BusDrain(bus, ranges, links)
         telemetry = TelemetryBatch(config.torque.telemetry_batch_ticks)
+        send_log = RateLimitedLog(log)
 
         loop = PacedLoop(1.0 / config.torque.rate_hz)
         now = time.monotonic()
@@ -233,6 +234,7 @@ def main(config: ExoConfig) -> int:
                     controller.request_disable()
                 shutdown_deadline = now + params.fade_time_s + 0.2
             reader.drain(now)
+            decided = []
             for side in sides:
                 controller = controllers[side]
                 link = links[config.torque.motor_ids[side]]
@@ -257,19 +259,21 @@ def main(config: ExoConfig) -> int:
                 )
                 out = controller.step(now, dt, inputs)
                 data = frame_for(out.action, sign * out.command_nm, ranges)
-                if data is None:
-                    continue
+                if data is not None:
+                    decided.append((side, link, out, inputs, measured_nm, reply, data))
+            if decided:
+                try:
+                    # Both legs' frames leave together: one datagram on exo-loopback.
+                    send_together(bus, [can.Message(arbitration_id=d[1].motor_id, data=d[6],
+                                                    is_extended_id=False) for d in decided])
+                except BUS_IO_ERRORS as exc:
+                    send_log.warning("CAN send failed: %s", exc)
+                    decided.clear()
+            send_ns = time.time_ns()
+            for side, link, out, inputs, measured_nm, reply, _data in decided:
                 if link.awaiting_reply:
                     # The previous reply has not arrived yet (it may still come).
                     link.replies_after_next_command += 1
-                try:
-                    bus.send(
-                        can.Message(arbitration_id=link.motor_id, data=data, is_extended_id=False)
-                    )
-                except can.CanError as exc:
-                    log.error("CAN send failed: %s", exc)
-                    continue
-                send_ns = time.time_ns()
                 link.awaiting_reply = True
                 link.sent_at_s = now
                 link.commands_sent += 1

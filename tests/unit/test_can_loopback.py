@@ -15,9 +15,11 @@ from hypothesis import strategies as st
 from exolink.can_loopback import (
     HEADER,
     MAGIC,
+    MAX_FRAMES_PER_DATAGRAM,
     LoopbackBus,
     MalformedDatagram,
     channel_directory,
+    decode_datagram,
     decode_frame,
     encode_frame,
     live_clients,
@@ -60,6 +62,20 @@ def test_a_frame_reaches_every_other_client_with_its_fields(bus_dir):
         b.send(fd)
         got = a.recv(timeout=1.0)
         assert got.is_fd and got.bitrate_switch and bytes(got.data) == bytes(range(64))
+
+
+def test_frames_sent_together_arrive_in_order_in_one_datagram(bus_dir):
+    with open_client(bus_dir) as a, open_client(bus_dir) as b:
+        frames = [can.Message(arbitration_id=i, data=bytes([i] * 8), is_extended_id=False)
+                  for i in (1, 2, 3)]
+        a.send_frames(frames)
+        got = [b.recv(timeout=1.0) for _ in frames]
+        assert [m.arbitration_id for m in got] == [1, 2, 3]
+        assert b.frames_lost == 0
+        a.send(frames[0])
+        assert b.recv(timeout=1.0).arbitration_id == 1 and b.frames_lost == 0
+        with pytest.raises(can.CanOperationError):
+            a.send_frames([])
 
 
 def test_receive_own_messages(bus_dir):
@@ -120,10 +136,11 @@ def test_strangers_and_garbage_are_counted_and_dropped(bus_dir):
             for garbage in (b"", b"EXC1", b"XXXX" + bytes(30),
                             HEADER.pack(MAGIC, 2, 1.0, 1, 0, 9) + bytes(9),   # dlc 9
                             HEADER.pack(MAGIC, 3, 1.0, 0x800, 0, 0),          # 12-bit id
-                            HEADER.pack(MAGIC, 4, 1.0, 1, 0, 2) + b"\x00"):   # short data
+                            HEADER.pack(MAGIC, 4, 1.0, 1, 0, 2) + b"\x00",   # short data
+                            HEADER.pack(MAGIC, 5, 1.0, 1, 0, 0) + b"\x01"):  # a stray byte
                 stranger.sendto(garbage, target)
             assert receiver.recv(timeout=0.1) is None
-            assert receiver.malformed == 6
+            assert receiver.malformed == 7
         finally:
             stranger.close()
 
@@ -160,6 +177,15 @@ def test_decode_takes_any_bytes_without_crashing(datagram):
     assert 0 <= seq <= 0xFFFFFFFF
     if message is not None:
         assert message.dlc <= 64
+
+
+@given(st.binary(max_size=400))
+def test_a_datagram_of_any_bytes_decodes_or_is_malformed(datagram):
+    try:
+        records = decode_datagram(datagram, "t")
+    except MalformedDatagram:
+        return
+    assert 1 <= len(records) <= MAX_FRAMES_PER_DATAGRAM
 
 
 @given(st.integers(0, 0x7FF), st.binary(max_size=8), st.integers(0, 0xFFFFFFFF))

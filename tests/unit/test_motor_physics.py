@@ -276,3 +276,16 @@ def test_driven_coefficients_match_matrices() -> None:
     plant = ActuatorPhysics(NOMINAL, 50e-6)
     ad, bd = plant.driven_matrices
     assert plant.driven_coefficients() == tuple(ad.ravel()) + tuple(bd.ravel())
+
+
+def test_the_numpy_zero_order_hold_matches_scipy() -> None:
+    from scipy.signal import cont2discrete
+
+    from services.motor_emul.physics import _zoh, continuous_matrices
+
+    a, b = continuous_matrices(NOMINAL)
+    for dt in (5e-5, 1e-3, 5e-4 * 10):
+        ours = _zoh(a, b, dt)
+        ref = cont2discrete((a, b, np.zeros((1, 3)), np.zeros((1, 3))), dt, method="zoh")
+        np.testing.assert_allclose(ours[0], ref[0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(ours[1], ref[1], rtol=1e-9, atol=1e-12)
