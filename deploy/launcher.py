@@ -244,7 +244,8 @@ class ManagedProcess:
         if self.popen is None:
             return None
         self._reap()
-        return self.popen.poll()
+        # Not popen.poll(): it would reap a child that exits just now without its usage.
+        return self.popen.returncode
 
     def _reap(self) -> None:
         """Collect an exited child with its resource usage, so a service that ends by
@@ -255,6 +256,7 @@ class ManagedProcess:
         try:
             pid, status, usage = os.wait4(popen.pid, os.WNOHANG)
         except ChildProcessError:
+            popen.poll()  # reaped elsewhere: let Popen settle its return code
             return
         if pid == 0:
             return
@@ -531,10 +533,10 @@ class Stack:
         recorder = self.processes.get(RECORDER)
         if recorder is not None and recorder.scheduling == "fifo" and recorder.popen:
             # Its Zenoh and CAN threads keep the sockets drained, so the chain's
-            # BLOCKing publishers never wait (Zenoh closes a link that stays blocked
-            # for seconds). Its writer, the main thread, runs below every real-time
-            # Zenoh thread of the stack: a backlog then queues up instead of starving
-            # them, and the writer still outranks normal work (the monitor's included).
+            # publishers do not drop what it should record. Its writer, the main thread,
+            # runs below every real-time Zenoh thread of the stack: a backlog then queues
+            # up instead of starving them, and the writer still outranks normal work
+            # (the monitor's included).
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
         # The monitor (this process) stays off the real-time levels, niced (the default)
         # or with only its Zenoh I/O threads raised: as a whole real-time process it

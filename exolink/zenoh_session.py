@@ -21,6 +21,9 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
 
+DROP_WAIT_US = 50
+DATA_QUEUE_BATCHES = 16
+
 
 def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     """Translate our config into a zenoh.Config with multicast scouting always off."""
@@ -32,6 +35,14 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     # Services start in any order; retry quickly so a late peer is found within ~100 ms.
     conf.insert_json5("connect/retry", json.dumps(
         {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
+    # Data is published with CongestionControl.DROP (TypedPublisher): a full link queue
+    # drops for that link alone. Zenoh waits this long (µs) for room once before it
+    # drops; its default, 1 ms, would hold every put of a publisher to a stalled reader.
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                      str(DROP_WAIT_US))
+    # Room for a reader's hiccup before anything is dropped: batches of up to 64 KiB,
+    # several seconds of the stack's whole data stream.
+    conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
     return conf
 
 
@@ -115,12 +126,14 @@ class TypedPublisher(Generic[M]):
         self.msg_type = msg_type
         self._counters = counters
         self._seq = 0
-        # BLOCK, not DROP: a control stack must never lose a sample silently, so a
-        # full queue waits instead (subscribers must therefore never stall; see the
-        # launcher's monitor). Not express: batching on the link costs far less CPU
-        # per sample at 500-1000 Hz than one socket write each.
+        # DROP, not BLOCK: a publisher's put waits for every subscriber's link, so with
+        # BLOCK one stalled observer (a recorder or dashboard stopped for 5 s) froze the
+        # IMU source and the torque loop with it (docs/performance.md). With DROP only
+        # the stalled link loses samples, and every loss shows as a sequence gap in
+        # that reader's counters, `exo check` and the report. Not express: batching on
+        # the link costs far less CPU per sample at 500-1000 Hz than one socket write.
         self._publisher = session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
+            key, congestion_control=zenoh.CongestionControl.DROP, express=False)
 
     def put(self, message: M, origin_ns: int | None = None,
             stamp_ns: int | None = None) -> int:

@@ -4,7 +4,8 @@ It is its own OS process, so it can be started, SIGKILLed and restarted like any
 service. Threads and why:
 
 - Zenoh samples queue in Zenoh's own ring channel (Rust side, no GIL): a busy
-  recorder never back-pressures the control chain's BLOCKing publishers. The ring
+  recorder drains its sockets, so the chain's publishers (congestion control DROP:
+  they never wait on a reader) do not drop what it should record. The ring
   is bounded (``queue_capacity``): a writer that falls that far behind loses the
   oldest samples, which then show as sequence gaps, instead of growing without bound
   (a 4-million-sample FIFO took 12.6 GB and was OOM-killed on a CPU-starved host).

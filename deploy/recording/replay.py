@@ -2,8 +2,9 @@
 
 Payloads go out unchanged on their original keys (the recording stores them
 bit-exactly, see :mod:`deploy.recording.schemas`), at 1x (or ``speed``x) the
-recorded receive timing, or as fast as the subscribers take them. Publishers
-BLOCK rather than drop, like the services' own, so a fast replay is lossless.
+recorded receive timing, or as fast as the subscribers take them. Its publishers
+BLOCK rather than drop (unlike the services', which must never wait on a reader),
+so a fast replay is lossless.
 
 Status topics (``exo/status/*``) are not replayed unless asked for with
 ``--topic``: they describe services that are not running now.
