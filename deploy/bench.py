@@ -7,6 +7,7 @@ Each micro-benchmark times single calls with ``perf_counter_ns`` and reports p50
 
 from __future__ import annotations
 
+import os
 import platform
 import tempfile
 import time
@@ -243,7 +244,7 @@ def bench_full_chain(duration_s: float, estimator: str = "oscillator",
     with tempfile.TemporaryDirectory() as tmp:
         report, code = up(UpOptions(scenario="walk-1.0", duration_s=duration_s,
                                     run_dir=Path(tmp) / "run",
-                                    overrides=["can.channel=ws://127.0.0.1:0/",
+                                    overrides=[f"can.channel=bench-{os.getpid()}",
                                                f"phase.estimator={estimator}"],
                                     rt_throttling=rt_throttling))
     timing = report.get("timing", {})
@@ -254,7 +255,46 @@ def bench_full_chain(duration_s: float, estimator: str = "oscillator",
             "estimator": estimator,
             "imu_overruns": timing.get("imu_overruns"),
             "torque_loop": timing.get("torque_loop"),
-            "rt_throttling": timing.get("rt_throttling")}
+            "rt_throttling": timing.get("rt_throttling"),
+            "cpu_s": timing.get("cpu_s"),
+            "stack_cpu_cores": timing.get("stack_cpu_cores"),
+            "cpu_per_unit": cpu_per_unit(report)}
+
+
+def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
+    """µs of CPU per unit of work, from a run's report (start-up included, so an upper
+    bound): per 1-ms tick per leg (torque, emulator), per IMU frame (imu_bridge, phase),
+    per CAN frame (the bus server; exo-loopback has none)."""
+    cpu = report.get("timing", {}).get("cpu_s") or {}
+    loop = report.get("timing", {}).get("torque_loop") or {}
+    legs = len(report.get("torque", {}).get("per_side") or {}) or None
+    ticks = loop.get("ticks")
+    frames = report.get("duration_s", 0) * 500 or None  # IMU frames of the run
+    can = report.get("can", {})
+    can_frames = (can.get("commands_sent") or 0) + 2 * (can.get("replies_received") or 0)
+
+    def per(name: str, units: float | None) -> float | None:
+        seconds = cpu.get(name)
+        return None if seconds is None or not units else seconds / units * 1e6
+
+    return {
+        "torque_us_per_tick_per_leg": per("torque", ticks * legs if ticks and legs else None),
+        "emulator_us_per_tick_per_leg": per("motor_emul",
+                                            ticks * legs if ticks and legs else None),
+        "imu_bridge_us_per_imu_frame": per("imu_bridge", frames),
+        "phase_us_per_imu_frame": per("phase", frames),
+        "bus_server_us_per_can_frame": per("can_bus", can_frames) if "can_bus" in cpu else 0.0,
+        "launcher_us_per_imu_frame": per("launcher", frames),
+    }
+
+
+def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
+    from deploy.zenoh_baseline import measure
+    from exolink.messages import ImuSample
+
+    size = len(ImuSample(side="left", segment="thigh", sim_time_s=0.0, gyro=(0.0, 0.0, 0.0),
+                         accel=(0.0, 0.0, 0.0)).encode())
+    return {"zenoh_3hop": measure(seconds, 500.0, size)}
 
 
 def run_benchmarks(*, quick: bool = False, console: Console | None = None,
@@ -273,6 +313,9 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None,
         ("optimizer", bench_optimizer),
         ("torque_loop", lambda: bench_torque_loop(quick)),
         ("recorder", lambda: bench_recorder(2.0 if quick else 20.0)),
+        # The bare relay right before the chain, in the same invocation, so their ratio
+        # compares two measurements of the same hour on the same machine.
+        ("baseline", lambda: bench_zenoh_baseline(5.0 if quick else 15.0)),
         ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm",
                                                 rt_throttling)),
     ]
@@ -306,5 +349,19 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None,
     if latency.get("imu_to_can_p50") is not None:
         table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",
                       f"{latency['imu_to_can_p99'] * 1e3:.0f}")
+    base = results["baseline"]["zenoh_3hop"]
+    # The baseline's own row comes from the loop above.
+    if base.get("p50_us") is not None and latency.get("imu_to_can_p50") is not None:
+        ratios = {"p50": latency["imu_to_can_p50"] * 1e3 / base["p50_us"],
+                  "p99": latency["imu_to_can_p99"] * 1e3 / base["p99_us"]}
+        results["full_chain"]["ratio_to_baseline"] = ratios
+        table.add_row("full_chain / baseline [×]", f"{ratios['p50']:.2f}",
+                      f"{ratios['p99']:.2f}")
+    for label, value in results["full_chain"].get("cpu_per_unit", {}).items():
+        if value is not None:
+            table.add_row(f"cpu.{label} [µs]", f"{value:.1f}", "")
+    cores = results["full_chain"].get("stack_cpu_cores")
+    if cores is not None:
+        table.add_row("full_chain.stack_cpu_cores", f"{cores:.2f}", "")
     console.print(table)
     return results

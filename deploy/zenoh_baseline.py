@@ -1,0 +1,179 @@
+"""A bare 3-hop Zenoh relay in Python: the floor the full chain's latency is judged by.
+
+    python -m deploy.zenoh_baseline [--seconds 10] [--rate 500] [--payload 80]
+
+Four processes on 127.0.0.1 (multicast scouting off, explicit endpoints): a source
+publishes ``--payload``-byte samples at ``--rate`` Hz, two relays each take a sample
+and republish it at once, and a sink takes it in. Three hops, as IMU sample → phase
+estimate → torque command (the last hop there is a CAN frame). Each sample carries its
+source send time; the sink reports the source-to-sink latency percentiles. The same
+session settings, publisher options and callback handling as the stack's nodes, and
+none of their work: what is left over in ``exo bench``'s ratio is the stack's own.
+
+Bounded: the source stops after ``--seconds``, every process is stopped by its handle
+in ``finally``, and the whole run has a deadline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STAMP = struct.Struct("<q")
+KEYS = ("exo/baseline/hop0", "exo/baseline/hop1", "exo/baseline/hop2")
+
+
+def _session(listen: list[str], connect: list[str]) -> Any:
+    from exolink.config import ZenohConfig
+    from exolink.zenoh_session import open_session
+
+    return open_session(ZenohConfig(listen=listen, connect=connect))
+
+
+def _publisher(session: Any, key: str) -> Any:
+    import zenoh
+
+    # As TypedPublisher declares the stack's publishers.
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                     express=False)
+
+
+def run_relay(listen: str, connect: str, source_key: str, out_key: str,
+              ready_file: str) -> None:
+    """Take every sample on ``source_key`` and republish it unchanged on ``out_key``."""
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    with _session([listen], [connect]) as session:
+        publisher = _publisher(session, out_key)
+        subscriber = session.declare_subscriber(
+            source_key, lambda sample: publisher.put(sample.payload.to_bytes()))
+        Path(ready_file).write_text("ready")
+        done.wait(300.0)
+        subscriber.undeclare()
+
+
+def run_sink(listen: str, source_key: str, ready_file: str, out_file: str) -> None:
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    latencies: list[int] = []
+
+    def take(sample: Any) -> None:
+        latencies.append(time.time_ns() - STAMP.unpack_from(sample.payload.to_bytes())[0])
+
+    with _session([listen], []) as session:
+        subscriber = session.declare_subscriber(source_key, take)
+        Path(ready_file).write_text("ready")
+        done.wait(300.0)
+        subscriber.undeclare()
+    Path(out_file).write_text(json.dumps(latencies))
+
+
+def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 58,
+            warmup_s: float = 1.0) -> dict[str, Any]:
+    """Run the four processes and return the latency percentiles (µs) and counts."""
+    from deploy.launcher import free_ports
+
+    if not (0 < seconds <= 600 and 0 < rate_hz <= 10_000 and STAMP.size <= payload_bytes
+            <= 65_000):
+        raise ValueError("seconds in (0, 600], rate in (0, 10 kHz], payload 8 B-65 kB")
+    ports = free_ports(3)
+    endpoint = [f"tcp/127.0.0.1:{port}" for port in ports]
+    python = [sys.executable, "-m", "deploy.zenoh_baseline"]
+    procs: list[subprocess.Popen[bytes]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        ready = [Path(tmp) / f"ready{i}" for i in range(3)]
+        out = Path(tmp) / "latencies.json"
+        try:
+            # Sink first (it listens), then the relays, each connecting downstream.
+            procs.append(subprocess.Popen([*python, "--sink", endpoint[2], KEYS[2],
+                                           str(ready[2]), str(out)]))
+            procs.append(subprocess.Popen([*python, "--relay", endpoint[1], endpoint[2],
+                                           KEYS[1], KEYS[2], str(ready[1])]))
+            procs.append(subprocess.Popen([*python, "--relay", endpoint[0], endpoint[1],
+                                           KEYS[0], KEYS[1], str(ready[0])]))
+            deadline = time.monotonic() + 60.0
+            while not all(r.exists() for r in ready):
+                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                    raise RuntimeError("the baseline relays did not come up")
+                time.sleep(0.05)
+            sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes)
+            time.sleep(0.5)
+        finally:
+            for proc in procs:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+            for proc in procs:
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        latencies = np.asarray(json.loads(out.read_text()) if out.exists() else [], float)
+    skip = int(warmup_s * rate_hz)  # connection set-up and first batches
+    steady = latencies[skip:] / 1e3
+    result: dict[str, Any] = {"hops": 3, "rate_hz": rate_hz, "payload_bytes": payload_bytes,
+                              "seconds": seconds, "sent": sent,
+                              "received": int(latencies.size)}
+    if steady.size:
+        result.update(p50_us=float(np.percentile(steady, 50)),
+                      p99_us=float(np.percentile(steady, 99)),
+                      max_us=float(steady.max()))
+    return result
+
+
+def _source(connect: str, seconds: float, rate_hz: float, payload_bytes: int) -> int:
+    padding = bytes(payload_bytes - STAMP.size)
+    with _session([], [connect]) as session:
+        publisher = _publisher(session, KEYS[0])
+        time.sleep(1.0)  # the first relay's subscription reaches this session
+        period = 1.0 / rate_hz
+        started = time.perf_counter()
+        n = 0
+        while True:
+            target = started + n * period
+            if target - started >= seconds:
+                break
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            publisher.put(STAMP.pack(time.time_ns()) + padding)
+            n += 1
+        return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--relay":
+        run_relay(*argv[1:6])
+        return 0
+    if argv and argv[0] == "--sink":
+        run_sink(*argv[1:5])
+        return 0
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rate", type=float, default=500.0)
+    parser.add_argument("--payload", type=int, default=58, help="bytes (an ImuSample is 58)")
+    args = parser.parse_args(argv)
+    try:
+        result = measure(args.seconds, args.rate, args.payload)
+    except ValueError as exc:
+        parser.error(str(exc))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    raise SystemExit(main())

@@ -1,0 +1,23 @@
+"""The bare 3-hop Zenoh relay that `exo bench` judges the full chain by: real processes."""
+
+import pytest
+
+from deploy.zenoh_baseline import measure
+
+pytestmark = pytest.mark.integration
+
+
+def test_every_sample_crosses_three_hops_and_its_latency_is_measured():
+    result = measure(seconds=2.0, rate_hz=500.0, payload_bytes=58, warmup_s=0.5)
+    assert result["sent"] == 1250
+    assert result["received"] == result["sent"]
+    assert 0 < result["p50_us"] <= result["p99_us"] <= result["max_us"]
+    # Three loopback hops within the same machine: well under a second.
+    assert result["p50_us"] < 100_000
+
+
+def test_impossible_settings_are_refused():
+    with pytest.raises(ValueError):
+        measure(seconds=0.0)
+    with pytest.raises(ValueError):
+        measure(payload_bytes=4)
