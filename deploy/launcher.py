@@ -29,6 +29,7 @@ import numpy as np
 import psutil
 import yaml
 
+from deploy.host_load import read_cpu_times
 from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
@@ -377,6 +378,7 @@ class Stack:
         # The launcher's own CPU (its monitor thread included) counts toward the stack's.
         self.launcher_cpu_at_start_s = process_cpu_s()
         self.started_monotonic_s = time.monotonic()
+        self.host_cpu_at_start = read_cpu_times()
 
     def launcher_cpu_s(self) -> float:
         return process_cpu_s() - self.launcher_cpu_at_start_s

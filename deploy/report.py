@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deploy.host_load import foreign_load, read_cpu_times
 from exolink import keys
 from exolink.metrics import (
     circular_rmse_pct,
@@ -146,7 +147,9 @@ def _cpu_section(stack: Stack) -> dict[str, Any]:
     known = [v for v in per_process.values() if v is not None]
     total = sum(known) if len(known) == len(per_process) else None
     return {"cpu_s": per_process, "stack_cpu_s": total, "wall_s": wall_s,
-            "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None}
+            "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None,
+            # Load from outside the stack over the same span (deploy/host_load.py).
+            "host": foreign_load(stack.host_cpu_at_start, read_cpu_times(), total, wall_s)}
 
 
 def build_report(stack: Stack, codes: dict[str, int | None],

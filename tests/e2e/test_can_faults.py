@@ -14,7 +14,7 @@ import pytest
 
 from exolink.can_codec import MitError
 from tests.e2e.can_trace import CanTrace, exo_up_with_trace
-from tests.e2e.test_exo_up import host_starved
+from tests.e2e.test_exo_up import host_starved, outside_load
 
 pytestmark = pytest.mark.e2e
 RIGHT, LEFT = 1, 2
@@ -68,7 +68,8 @@ def _skip_if_starved(report: dict, what: str) -> None:
     """A count or an order of events that needs real time is judged only when the host
     kept it (else skipped with the measured reason, never passed)."""
     if host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns): {what}")
+        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns; "
+                    f"{outside_load(report)}): {what}")
 
 
 def _assert_no_torque_after(report: dict, trace: CanTrace, motor_id: int, t_s: float, what: str,

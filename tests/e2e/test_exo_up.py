@@ -97,6 +97,14 @@ def test_no_message_lost_or_malformed(walk_run):
     assert report["messages"]["published"]["exo/right/imu/thigh"] >= 0.99 * 15 * 500
 
 
+def outside_load(report: dict) -> str:
+    """The load from outside the stack over the run, as the report measured it."""
+    host = report["timing"].get("host") or {}
+    foreign, steal = host.get("foreign_cpu_cores"), host.get("steal_pct")
+    return (f"load from other processes {foreign:.2f} cores, steal {steal:.1f} %"
+            if foreign is not None and steal is not None else "outside load not measured")
+
+
 def skip_if_starved(report: dict) -> None:
     """Real-time figures are judged only when the host gave the stack real time.
 
@@ -106,7 +114,8 @@ def skip_if_starved(report: dict) -> None:
     if host_starved(report):
         overruns = report["timing"]["imu_overruns"]
         pytest.skip(f"host could not keep real time in two runs: {overruns} IMU deadline "
-                    f"overruns in {report['duration_s'] * 500:.0f} samples")
+                    f"overruns in {report['duration_s'] * 500:.0f} samples; "
+                    f"{outside_load(report)}")
 
 
 def test_can_commands_and_replies(walk_run):
@@ -185,7 +194,8 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
             break
     if not on_time and host_starved(report):
         pytest.skip(f"host starved in two runs ({report['timing']['imu_overruns']} IMU "
-                    f"overruns): zero reached {1e3 * (zero_at - kill_t):.1f} ms after the kill")
+                    f"overruns; {outside_load(report)}): zero reached "
+                    f"{1e3 * (zero_at - kill_t):.1f} ms after the kill")
     assert not late_nonzero, f"non-zero torque after the kill: {late_nonzero[:5]}"
     # Zero is reached and no non-zero follows, yet late: the command stream itself paused.
     assert zero_at - kill_t <= KILL_TO_ZERO_S
