@@ -55,9 +55,12 @@ CONTROL = 0x80  # not a frame: HELLO (dlc 0) or BYE (dlc 1)
 _FRAME_FLAGS = EXTENDED | REMOTE | ERROR | FD | BRS | ESI
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _HELLO, _BYE = 0, 1
-# Big enough for ~4 s of the stack's bilateral traffic; the kernel clamps it to its
-# limit (net.core.rmem_max) unless the process may force it.
-RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+# What a receiver that falls behind can hold before it loses frames: about 10 s of the
+# stack's bilateral traffic (3 000 datagrams/s of ~1 kB of kernel memory each), so a
+# logger or recorder starved for seconds on a full machine catches up instead. Memory
+# is taken only while it is behind. The kernel clamps it to net.core.rmem_max unless
+# the process may force it (CAP_NET_ADMIN).
+RECEIVE_BUFFER_BYTES = 32 * 1024 * 1024
 RESCAN_PERIOD_S = 1.0
 RECENT_CHANGE_NS = 50_000_000
 DIRECTORY_CHECK_PERIOD_S = 0.001

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -23,6 +24,7 @@ EXO = [sys.executable, "-m", "deploy.cli"]
 ENV = dict(os.environ)
 REPLY_ID = 0
 SPECIAL_PREFIX = b"\xff" * 7  # enter/exit motor mode, set zero
+LOGGER_NICE = -15
 
 
 @dataclass
@@ -76,6 +78,11 @@ def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tup
                                    "-c", channel, "-f", str(trace_path)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
         assert wait_until(lambda: live_clients(channel), 60, 0.02), "CAN logger never joined"
+        # The logger is the test's instrument, at normal priority below a real-time stack
+        # that fills this 2-core host: ahead of the launcher's monitor (nice -10) it gets
+        # the CPU left over instead of losing seconds of frames (seen: a 2.3-s hole).
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, logger.pid, LOGGER_NICE)
         stack = subprocess.Popen(
             [*EXO, "up", "--report", str(report_path), "--run-dir", str(tmp_path / "run"),
              "--set", f"can.channel={channel}", *args],

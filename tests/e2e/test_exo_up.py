@@ -181,7 +181,8 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
             on_time, zero_at = False, float("inf")
             continue
         assert traffic, f"{len(commands)} commands, {replies} replies"
-        assert assisting, "torque was not assisting before the kill"
+        assert assisting, ("torque was not assisting before the kill "
+                           f"({len(before)} commands on the trace in the second before it)")
         # No zero command on the trace at all (a stream that stopped) counts as never.
         zero_at = min((ts for ts, t in commands if ts > kill_t and abs(t) <= lsb),
                       default=float("inf"))
