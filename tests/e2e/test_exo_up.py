@@ -31,27 +31,21 @@ def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, 
     return json.loads(report.read_text()), result.stdout + result.stderr
 
 
-def host_starved(report: dict) -> bool:
-    """True when the host could not give the stack real time (other load on a shared VM).
+# Load from outside the stack that excuses a stalled run: a quarter of this 2-core host
+# taken by other processes (the tests' own CAN logger and pytest measured 0.01-0.43
+# cores), or the hypervisor taking 5 % of the CPU time.
+OUTSIDE_LOAD_CORES = 0.5
+OUTSIDE_STEAL_PCT = 5.0
 
-    The IMU source runs at the highest real-time priority; when even it misses more
-    than 2 % of its deadlines, the machine, not the stack, was the bottleneck: healthy
-    runs here miss 0.1–2 %, starved ones 5–27 % (a phase kill measured 29 ms at 4.8 %,
-    10.7 ms and 16.6 ms on healthy runs).
 
-    A host that stalls every process for a tenth of a second is starved too, even when
-    the IMU source catches up in time: the torque loop (a few µs of work per tick) was
-    at worst 8–39 ms late in healthy runs (five `exo eval torque` runs) and 67 ms over a
-    10-minute soak, and 134–176 ms late on a day this host ran Python 4× slower, with
-    only 1.5–2.7 % IMU overruns.
+def stalled_run(report: dict) -> bool:
+    """True when the run did not keep real time.
 
-    The same holds for the emulator, the other real-time end of the bus: a command
-    frame that waited over 100 ms before it was handled (``max_frame_backlog_ms``)
-    means the host froze that process (its replies came at most 29 ms late over a 60-s
-    bench on the loaded VM, docs/can.md), and a leg whose replies stop for 250 ms latches
-    FAULT whatever the stack does (seen once, 1.3 s into a run: a 189 ms backlog, both
-    legs in FAULT on stale replies, with 0.9 % IMU overruns and the torque loop 62 ms
-    late at worst).
+    The IMU source runs at the highest real-time priority and missed 0-0.04 % of its
+    deadlines in healthy runs; more than 2 % means it could not keep its clock. A
+    torque loop over 100 ms late (healthy: 2-87 ms) or a command frame that waited over
+    100 ms in the emulator (healthy: 1-25 ms; at 250 ms a leg latches FAULT on stale
+    replies whatever the stack does) is a stall too.
     """
     overruns = report["timing"]["imu_overruns"] or 0
     torque_loop = report["timing"].get("torque_loop") or {}
@@ -59,6 +53,23 @@ def host_starved(report: dict) -> bool:
     emulator = (report.get("can") or {}).get("emulator") or {}
     frozen = (emulator.get("max_frame_backlog_ms") or 0.0) > 100.0
     return stalled or frozen or overruns > 0.02 * report["duration_s"] * 500
+
+
+def outside_load_is_high(report: dict) -> bool:
+    host = report["timing"].get("host") or {}
+    foreign, steal = host.get("foreign_cpu_cores"), host.get("steal_pct")
+    return (foreign is not None and foreign > OUTSIDE_LOAD_CORES) or (
+        steal is not None and steal > OUTSIDE_STEAL_PCT)
+
+
+def host_starved(report: dict) -> bool:
+    """True only when the run stalled and load from outside the stack explains it.
+
+    A stall the stack causes itself (its own CPU filling the machine) is not a starved
+    host: the real-time checks then judge the run and fail, as they must. The report
+    measures the outside load itself (``timing.host``: other processes' CPU, steal).
+    """
+    return stalled_run(report) and outside_load_is_high(report)
 
 
 @pytest.fixture(scope="module")
