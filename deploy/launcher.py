@@ -565,14 +565,18 @@ class Stack:
             self.aborted = reason
             return
         stream_start = time.monotonic()
+        started_wall_s = None
         if self.monitor.stream_start_wall_s is not None:
             behind_s = time.time() - self.monitor.stream_start_wall_s
             if 0.0 <= behind_s < duration:
                 stream_start -= behind_s
+                started_wall_s = self.monitor.stream_start_wall_s
             if behind_s > 0.5:
                 log.warning("the monitor saw the stream %.1f s after it began; scenario "
                             "events are timed from the stream's own start", behind_s)
-        self._event("stream started", "imu_bridge")
+        # Stamped with the stream's own start (the bridge's clock), not the moment this
+        # consumer got to it, so the report's windows line up with the bus.
+        self._event("stream started", "imu_bridge", started_wall_s)
         pending = list(self.scenario.launcher_events())
         deadline = stream_start + duration + 30.0
         while bridge.returncode is None:
@@ -600,8 +604,9 @@ class Stack:
         proc.send_signal(signal.SIGKILL)
         self._event("killed by scenario", service)
 
-    def _event(self, what: str, service: str) -> None:
-        entry = {"t_wall_s": time.time(), "event": what, "service": service}
+    def _event(self, what: str, service: str, t_wall_s: float | None = None) -> None:
+        entry = {"t_wall_s": time.time() if t_wall_s is None else t_wall_s, "event": what,
+                 "service": service}
         self.events.append(entry)
         if self.monitor is not None:
             self.monitor.log_event(f"{service}: {what}")

@@ -48,6 +48,7 @@ DASHBOARD_KEYS = ("exo/left/imu/*", "exo/right/imu/*", "exo/*/torque/ref")
 IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
+DRAIN_BATCH = 256  # samples per key per round of the monitor's consumer
 
 
 @dataclass
@@ -155,11 +156,16 @@ class Monitor:
         while True:
             handled = 0
             for subscriber in self._data:
-                sample = subscriber.try_recv()
-                while sample is not None:
+                # At most a batch per key per round: a key that arrives faster than this
+                # consumer takes it (both legs' torque at 2 kHz, with the dashboard on)
+                # would otherwise hold the loop and starve every other key, the truth
+                # that marks the stream's start included.
+                for _ in range(DRAIN_BATCH):
+                    sample = subscriber.try_recv()
+                    if sample is None:
+                        break
                     self._on_sample(sample)
                     handled += 1
-                    sample = subscriber.try_recv()
             if handled:
                 quiet_since = None
                 continue
