@@ -59,7 +59,8 @@ _HELLO, _BYE = 0, 1
 # stack's bilateral traffic (3 000 datagrams/s of ~1 kB of kernel memory each), so a
 # logger or recorder starved for seconds on a full machine catches up instead. Memory
 # is taken only while it is behind. The kernel clamps it to net.core.rmem_max unless
-# the process may force it (CAP_NET_ADMIN).
+# the process may force it (CAP_NET_ADMIN); on this project's machines that clamp gives
+# 8 MB, under 3 s.
 RECEIVE_BUFFER_BYTES = 32 * 1024 * 1024
 RESCAN_PERIOD_S = 1.0
 RECENT_CHANGE_NS = 50_000_000

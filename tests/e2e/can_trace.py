@@ -78,9 +78,10 @@ def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tup
                                    "-c", channel, "-f", str(trace_path)],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
         assert wait_until(lambda: live_clients(channel), 60, 0.02), "CAN logger never joined"
-        # The logger is the test's instrument, at normal priority below a real-time stack
-        # that fills this 2-core host: ahead of the launcher's monitor (nice -10) it gets
-        # the CPU left over instead of losing seconds of frames (seen: a 2.3-s hole).
+        # The logger is the test's instrument, at normal priority below a real-time stack:
+        # ahead of the launcher's monitor (nice -10) it gets the CPU left over. (At the
+        # lowest real-time level it pushed the chain into the kernel's real-time limit:
+        # torque loop 108 ms late.)
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, logger.pid, LOGGER_NICE)
         stack = subprocess.Popen(
