@@ -98,13 +98,19 @@ def live_clients(channel: str, base: str | os.PathLike[str] | None = None) -> li
     for name in entries:
         if not name.isdigit():
             continue
-        try:
-            pid = int((directory / name).read_text() or "0")
-        except (OSError, ValueError):
-            continue
-        if pid > 0 and _pid_alive(pid):
+        pid = _live_pid(directory / name)
+        if pid is not None:
             pids.append(pid)
     return pids
+
+
+def _live_pid(registration: Path) -> int | None:
+    """The pid a registration file names, if that process is alive."""
+    try:
+        pid = int(registration.read_text() or "0")
+    except (OSError, ValueError):
+        return None
+    return pid if pid > 0 and _pid_alive(pid) else None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -278,11 +284,7 @@ class LoopbackBus(BusABC):
 
     @staticmethod
     def _alive(path: Path) -> bool:
-        try:
-            pid = int(path.read_text() or "0")
-        except (OSError, ValueError):
-            return False
-        if pid > 0 and _pid_alive(pid):
+        if _live_pid(path) is not None:
             return True
         with contextlib.suppress(OSError):
             path.unlink()  # a client that died without saying BYE
