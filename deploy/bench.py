@@ -34,15 +34,15 @@ def time_calls(fn: Callable[[], object], iterations: int, warmup: int = 200) -> 
 
 
 def bench_messages(n: int) -> dict[str, Any]:
-    from exolink.messages import ImuSample, PhaseEstimate
+    from exolink.messages import IMU_SENSORS, ImuFrame, PhaseEstimate
 
-    imu = ImuSample(side="left", segment="thigh", sim_time_s=1.0, gyro=(0.1, 0.2, 0.3),
-                    accel=(0.0, 9.8, 0.1), seq=1, stamp_ns=1)
+    imu = ImuFrame.from_sensors(1.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1))
+                                      for ch in IMU_SENSORS}).with_header(seq=1, stamp_ns=1)
     phase = PhaseEstimate(side="left", phase_pct=42.0, seq=1, stamp_ns=1)
     imu_bytes, phase_bytes = imu.encode(), phase.encode()
     return {
-        "imu_encode": time_calls(imu.encode, n),
-        "imu_decode": time_calls(lambda: ImuSample.decode(imu_bytes), n),
+        "imu_frame_encode": time_calls(imu.encode, n),
+        "imu_frame_decode": time_calls(lambda: ImuFrame.decode(imu_bytes), n),
         "phase_decode": time_calls(lambda: PhaseEstimate.decode(phase_bytes), n),
     }
 
@@ -161,11 +161,12 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
     }
 
 
-# The full stack's traffic per second at the default rates (walk-1.0, torque 1 kHz):
-# 5 IMUs, 2 truth and 2 phase topics at 500 Hz, TorqueRef + TorqueMeasured at 1 kHz,
-# and per command a command, a reply and a torque-sensor CAN frame.
-STACK_ZENOH_MSGS_PER_S = 9 * 500 + 2 * 1000
-STACK_CAN_FRAMES_PER_S = 3 * 1000
+# The full stack's traffic per second at the default rates (walk-1.0, both legs, torque
+# 1 kHz): one IMU frame, 2 truth and 2 phase topics at 500 Hz, TorqueRef +
+# TorqueMeasured per leg at 1 kHz, and per command a command, a reply and a
+# torque-sensor CAN frame.
+STACK_ZENOH_MSGS_PER_S = 5 * 500 + 4 * 1000
+STACK_CAN_FRAMES_PER_S = 2 * 3 * 1000
 
 
 def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
@@ -176,19 +177,25 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
 
     from deploy.recording.core import CanFrameIn, RecordingCore
     from deploy.recording.mcap_writer import FastMcapWriter
+    from exolink import keys
     from exolink.can_codec import AK80_9_V1, MitCommand, MitReply, encode_command, encode_reply
-    from exolink.messages import GaitTruth, ImuSample, PhaseEstimate, TorqueMeasured, TorqueRef
+    from exolink.messages import (
+        IMU_SENSORS,
+        GaitTruth,
+        ImuFrame,
+        PhaseEstimate,
+        TorqueMeasured,
+        TorqueRef,
+    )
 
-    imu = [(f"exo/{side}/imu/{seg}", ImuSample(side=side, segment=seg, gyro=(0.1, 0.2, 0.3),
-                                               accel=(0.0, 9.8, 0.1)))
-           for side, seg in (("left", "thigh"), ("left", "shank"), ("right", "thigh"),
-                             ("right", "shank"), ("center", "pelvis"))]
-    per_imu_tick = [*imu,
+    frame = ImuFrame.from_sensors(0.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1))
+                                        for ch in IMU_SENSORS})
+    per_imu_tick = [(keys.IMU_FRAME, frame),
                     *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
                     *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0))
                       for s in ("left", "right"))]
-    per_torque_tick = [("exo/right/torque/ref", TorqueRef(side="right")),
-                       ("exo/right/torque/measured", TorqueMeasured(side="right"))]
+    per_torque_tick = [item for s in ("left", "right") for item in (
+        (keys.torque_ref(s), TorqueRef(side=s)), (keys.torque_measured(s), TorqueMeasured(side=s)))]
     command = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
     reply = encode_reply(MitReply(1, 0.3, 1.2, 3.0, 30, 0), AK80_9_V1)
     sensor = bytes(8)
@@ -206,8 +213,9 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
         if tick % 2 == 0:
             traffic += [(k, payload(k, m, now)) for k, m in per_imu_tick]
         traffic += [(k, payload(k, m, now)) for k, m in per_torque_tick]
-        traffic += [CanFrameIn(now, 1, command), CanFrameIn(now + 300_000, 0, reply),
-                    CanFrameIn(now + 310_000, 0x101, sensor)]
+        for motor in (1, 2):
+            traffic += [CanFrameIn(now, motor, command), CanFrameIn(now + 300_000, 0, reply),
+                        CanFrameIn(now + 310_000, 0x100 + motor, sensor)]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
         with path.open("wb") as stream:
@@ -290,10 +298,9 @@ def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
 
 def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
     from deploy.zenoh_baseline import measure
-    from exolink.messages import ImuSample
+    from exolink.messages import ImuFrame
 
-    size = len(ImuSample(side="left", segment="thigh", sim_time_s=0.0, gyro=(0.0, 0.0, 0.0),
-                         accel=(0.0, 0.0, 0.0)).encode())
+    size = len(ImuFrame().encode())  # the chain's first hop carries IMU frames
     return {"zenoh_3hop": measure(seconds, 500.0, size)}
 
 

@@ -38,13 +38,11 @@ from exolink.zenoh_session import RateLimitedLog, TopicCounters, answer_flushes,
 
 log = logging.getLogger("exo.monitor")
 
-# What the report needs. IMU topics are left to their consumers (who count every
-# sample and every sequence gap): subscribing to 2500 samples/s here would only
-# load the machine the control chain runs on.
+# What the report needs. The IMU frames are left to their consumers (who count every
+# frame and every sequence gap): subscribing here would only load the machine the
+# control chain runs on.
 WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/measured", "exo/status/*")
-# The legs' IMUs only: the dashboard draws no pelvis panel, and every key costs the
-# monitor's receive threads CPU the loaded host may not have.
-DASHBOARD_KEYS = ("exo/left/imu/*", "exo/right/imu/*", "exo/*/torque/ref")
+DASHBOARD_KEYS = (keys.IMU_FRAME, "exo/*/torque/ref")
 IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
@@ -181,8 +179,8 @@ class Monitor:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        if "/imu/" in key and self._dashboard is not None:
-            # IMU samples are here only for the dashboard: count every one from its
+        if key == keys.IMU_FRAME and self._dashboard is not None:
+            # IMU frames are here only for the dashboard: count every one from its
             # header, decode only the ones the dashboard draws.
             if len(payload) < HEADER_SIZE:
                 self.counters.count_malformed(key)

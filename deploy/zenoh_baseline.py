@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=500.0)
-    parser.add_argument("--payload", type=int, default=58, help="bytes (an ImuSample is 58)")
+    parser.add_argument("--payload", type=int, default=58, help="bytes (an ImuFrame is 153)")
     args = parser.parse_args(argv)
     try:
         result = measure(args.seconds, args.rate, args.payload)

@@ -3,7 +3,8 @@
 =================================  =============  ====================================
 key                                message        publisher
 =================================  =============  ====================================
-``exo/{side}/imu/{segment}``       ImuSample      imu_bridge (side: left/right/center)
+``exo/imu``                        ImuFrame       imu_bridge (every IMU of one instant)
+``exo/{side}/imu/{segment}``       ImuSample      recordings made before ImuFrame (read only)
 ``exo/{side}/phase``               PhaseEstimate  phase
 ``exo/{side}/torque/ref``          TorqueRef      torque
 ``exo/{side}/torque/measured``     TorqueMeasured torque
@@ -20,7 +21,12 @@ ROOT = "exo"
 LEG_SIDES = ("left", "right")
 
 
+# One message per sampling instant with every IMU in it (ImuFrame).
+IMU_FRAME = f"{ROOT}/imu"
+
+
 def imu(side: str, segment: str) -> str:
+    """The per-sensor topic of recordings made before ImuFrame (nothing publishes it)."""
     return f"{ROOT}/{side}/imu/{segment}"
 
 
@@ -52,6 +58,10 @@ def flush(service: str) -> str:
     return f"{ROOT}/flush/{service}"
 
 
+# One subscription per node takes every leg's topic: each subscription has its own
+# callback thread, and each thread a wake-up per sample.
+ALL_PHASE = f"{ROOT}/*/phase"
+ALL_TRUTH = f"{ROOT}/sim/truth/*"
 ALL_ALIVE = f"{ROOT}/alive/*"
 # Every subscribing node answers a query here once it has taken in everything sent
 # to it before the query (a link delivers in order): a publisher asks before closing

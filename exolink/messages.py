@@ -165,6 +165,84 @@ class ImuSample(Message):
         _require_finite("sim_time_s", self.sim_time_s)
 
 
+# The sensors of one IMU frame, in their order on the wire (ImuFrame).
+IMU_SENSORS: tuple[tuple[str, str], ...] = (
+    ("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
+    ("center", "pelvis"),
+)
+_NAN6 = (math.nan,) * 6
+
+
+@dataclass(frozen=True, slots=True)
+class ImuFrame(Message):
+    """Every IMU of one sampling instant in one message (sensor frames, docs/frames.md).
+
+    One message per sample instead of one per sensor: a message costs its publisher and
+    every reader a wake-up, which on a small board is most of its price
+    (docs/performance.md). ``present`` has bit ``k`` set when sensor ``IMU_SENSORS[k]``
+    delivered a reading at this instant (a dropout clears it); a reading that came but
+    is faulty is NaN, as in ``ImuSample``. ``readings`` holds one (gyro xyz [rad/s],
+    accel xyz [m/s²]) sextuple per sensor, NaN where absent.
+    """
+
+    SCHEMA_ID: ClassVar[int] = 6
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<dB30f")
+
+    sim_time_s: float = 0.0
+    present: int = 0
+    readings: tuple[tuple[float, ...], ...] = (_NAN6,) * 5
+
+    @classmethod
+    def from_sensors(cls, sim_time_s: float,
+                     sensors: dict[tuple[str, str], tuple[Any, Any]]) -> ImuFrame:
+        """Build from ``{(side, segment): (gyro, accel)}``; sensors not given are absent."""
+        present = 0
+        readings = []
+        for k, channel in enumerate(IMU_SENSORS):
+            reading = sensors.get(channel)
+            if reading is None:
+                readings.append(_NAN6)
+            else:
+                present |= 1 << k
+                gyro, accel = reading
+                readings.append((*gyro, *accel))
+        return cls(sim_time_s=sim_time_s, present=present, readings=tuple(readings))
+
+    def reading(self, side: str, segment: str
+                ) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+        """(gyro, accel) of one sensor, or None when it delivered nothing at this instant."""
+        k = IMU_SENSORS.index((side, segment))
+        if not self.present >> k & 1:
+            return None
+        r = self.readings[k]
+        return (r[0], r[1], r[2]), (r[3], r[4], r[5])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Named columns per sensor (``right_thigh_gyro`` …), NaN where absent."""
+        tree: dict[str, Any] = {"seq": self.seq, "stamp_ns": self.stamp_ns,
+                                "origin_ns": self.origin_ns, "flags": self.flags,
+                                "sim_time_s": self.sim_time_s, "present": self.present}
+        for (side, segment), r in zip(IMU_SENSORS, self.readings, strict=True):
+            tree[f"{side}_{segment}_gyro"] = list(r[:3])
+            tree[f"{side}_{segment}_accel"] = list(r[3:])
+        return tree
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (self.sim_time_s, self.present, *(v for r in self.readings for v in r))
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> ImuFrame:
+        return cls(sim_time_s=v[0], present=v[1],
+                   readings=tuple(v[2 + 6 * k:8 + 6 * k] for k in range(5)), **header)
+
+    def validate(self) -> None:
+        _require_finite("sim_time_s", self.sim_time_s)
+        if self.present >> len(IMU_SENSORS):
+            raise DecodeError(f"present mask {self.present:#x} names unknown sensors")
+        if len(self.readings) != len(IMU_SENSORS) or any(len(r) != 6 for r in self.readings):
+            raise DecodeError("an IMU frame holds 5 readings of 6 values")
+
+
 @dataclass(frozen=True, slots=True)
 class PhaseEstimate(Message):
     """A gait-phase estimate for one leg. Phase is always finite and in [0, 100)."""
@@ -298,7 +376,8 @@ class TorqueMeasured(Message):
 
 
 MESSAGE_TYPES: dict[int, type[Message]] = {
-    cls.SCHEMA_ID: cls for cls in (ImuSample, PhaseEstimate, GaitTruth, TorqueRef, TorqueMeasured)
+    cls.SCHEMA_ID: cls for cls in (ImuSample, PhaseEstimate, GaitTruth, TorqueRef, TorqueMeasured,
+                                    ImuFrame)
 }
 
 

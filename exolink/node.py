@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, TypeVar
@@ -180,12 +181,16 @@ class NodeRuntime:
         self._declared.append(pub)
         return pub
 
-    def subscribe(self, key: str, msg_type: type[M], callback: Any) -> None:
+    def subscribe(self, key: str, msg_type: type[M], callback: Any,
+                  only_keys: Iterable[str] | None = None) -> None:
         """Decode, validate and count every sample; ``callback`` sees valid messages only.
 
-        The callback runs on a Zenoh thread and must not block.
+        The callback runs on the subscription's own thread and must not block. One
+        wildcard subscription for several topics (``only_keys`` names them) wakes one
+        thread where one per topic would wake each.
         """
-        handler = make_decoding_handler(msg_type, self.counters, callback, self._malformed_log)
+        handler = make_decoding_handler(msg_type, self.counters, callback, self._malformed_log,
+                                        None if only_keys is None else frozenset(only_keys))
         self._declared.append(self.session.declare_subscriber(key, handler))
 
     def subscribe_latest(self, key: str, msg_type: type[M]) -> LatestValue[M]:

@@ -225,12 +225,19 @@ class RateLimitedLog:
 
 def make_decoding_handler(
     msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None],
-    malformed_log: RateLimitedLog,
+    malformed_log: RateLimitedLog, only_keys: frozenset[str] | None = None,
 ) -> Callable[[zenoh.Sample], None]:
-    """Wrap a message callback so that only validated messages ever reach it."""
+    """Wrap a message callback so that only validated messages ever reach it.
+
+    ``only_keys``: a wildcard subscription's keys that carry ``msg_type``; samples on
+    other keys it matches (``exo/*/phase`` also matches ``exo/status/phase``) are not
+    this subscription's business and are ignored, not counted as malformed.
+    """
 
     def handler(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        if only_keys is not None and key not in only_keys:
+            return
         try:
             message = msg_type.decode(sample.payload.to_bytes())
         except DecodeError as exc:

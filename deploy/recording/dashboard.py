@@ -29,7 +29,9 @@ import rerun.blueprint as rrb
 
 from exolink import keys
 from exolink.messages import (
+    IMU_SENSORS,
     GaitTruth,
+    ImuFrame,
     ImuSample,
     Message,
     PhaseEstimate,
@@ -214,7 +216,9 @@ class DashboardSink:
     # --- messages -------------------------------------------------------------------
     def on_message(self, message: Message) -> None:
         with self._lock:
-            if isinstance(message, ImuSample):
+            if isinstance(message, ImuFrame):
+                self._imu_frame(message)
+            elif isinstance(message, ImuSample):
                 self._imu(message)
             elif isinstance(message, PhaseEstimate):
                 self._phase(message)
@@ -224,6 +228,16 @@ class DashboardSink:
                 self._torque_ref(message)
             elif isinstance(message, TorqueMeasured):
                 self._torque_measured(message)
+
+    def _imu_frame(self, m: ImuFrame) -> None:
+        if not self._due("imu", "/imu"):
+            return
+        self._time(m.sim_time_s, m.stamp_ns)
+        for side, segment in IMU_SENSORS:
+            reading = m.reading(side, segment)
+            if side != "center" and reading is not None:
+                self._scalar(f"/{side}/imu/{segment}/gyro", list(reading[0]))
+                self._scalar(f"/{side}/imu/{segment}/accel", list(reading[1]))
 
     def _imu(self, m: ImuSample) -> None:
         base = f"/{m.side}/imu/{m.segment}"

@@ -1,4 +1,4 @@
-"""Re-running the phase estimator offline against a recording's IMU samples.
+"""Re-running the phase estimator offline against a recording's IMU frames.
 
 The samples go through the phase service's own :class:`~services.phase.node.LegPipeline`
 (the code the live node runs), with a collecting publisher in place of Zenoh. With
@@ -7,9 +7,8 @@ bit: :func:`phase_signature` is every body byte of a PhaseEstimate (state, phase
 confidence, sample time, IMU sequence number); only the header's send stamps differ
 between runs.
 
-Samples are fed per leg in the order the recorder received them, which for a
-single-key estimator (the oscillator reads the thigh IMU only) is the order the
-live node saw them.
+Frames are fed in the order the recorder received them, which is the order the
+live node saw them (one topic, delivered in order).
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from typing import Any
 from deploy.recording.reading import iter_messages
 from exolink import keys
 from exolink.config import ExoConfig
-from exolink.messages import HEADER_SIZE, ImuSample, PhaseEstimate
+from exolink.messages import HEADER_SIZE, ImuFrame, PhaseEstimate
 
 
 def phase_signature(message: PhaseEstimate) -> bytes:
@@ -44,22 +43,19 @@ def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]
     from services.phase.estimators import create_estimator
     from services.phase.node import LegPipeline
 
-    pipelines: dict[str, Any] = {}
+    pipelines: list[Any] = []
     publishers: dict[str, CollectingPublisher] = {}
-    routes: dict[str, Any] = {}
     for side in config.phase.sides:
         model_path = getattr(config.phase, "model_path", None)
         estimator = (create_estimator(config.phase.estimator, model_path) if model_path
                      else create_estimator(config.phase.estimator))
         publishers[side] = CollectingPublisher()
-        pipelines[side] = LegPipeline(side, estimator, publishers[side])  # type: ignore[arg-type]
-        for segment in estimator.required_segments:
-            routes[keys.imu(side, segment)] = pipelines[side]
+        pipelines.append(LegPipeline(side, estimator, publishers[side]))  # type: ignore[arg-type]
     for msg in iter_messages(path, tolerant=True):
-        pipeline = routes.get(msg.topic)
-        if pipeline is not None:
-            sample = msg.message()
-            assert isinstance(sample, ImuSample)
-            pipeline.on_imu(sample)
+        if msg.topic == keys.IMU_FRAME:
+            frame = msg.message()
+            assert isinstance(frame, ImuFrame)
+            for pipeline in pipelines:
+                pipeline.on_frame(frame)
     return {(m.side, m.imu_seq): phase_signature(m)
             for pub in publishers.values() for m in pub.messages}

@@ -25,7 +25,7 @@ from rich.table import Table
 
 from deploy.recording.reading import iter_messages
 from exolink.can_codec import REPLY_ARBITRATION_ID, parse_special
-from exolink.messages import AssistState, ImuSample, PhaseEstimate, TorqueRef
+from exolink.messages import AssistState, ImuFrame, ImuSample, PhaseEstimate, TorqueRef
 
 HOPS = ("imu_to_phase", "phase_to_torque", "imu_to_can", "can_command_to_reply",
         "imu_publish_to_recorder")
@@ -56,7 +56,7 @@ class HopTracer:
         self._pending_command: dict[int, int] = {}
 
     def on_message(self, message: Any, receive_ns: int) -> None:
-        if isinstance(message, ImuSample):
+        if isinstance(message, (ImuFrame, ImuSample)):
             self.samples["imu_publish_to_recorder"].append(
                 (receive_ns - message.stamp_ns) / 1e6)
         elif isinstance(message, PhaseEstimate):

@@ -1,11 +1,11 @@
 """Replay the IMU topics of an MCAP recording made by ``exo record`` as an ImuSource.
 
-``imu_bridge.source: mcap`` with ``imu_bridge.mcap_path``. The recording's
-``exo/{side}/imu/{segment}`` and ``exo/sim/truth/{side}`` messages are grouped by
-their sample time (the bridge publishes all sensors of one sample with the same
-``sim_time_s``), rebased so that the first sample is at t = 0, and yielded in
+``imu_bridge.source: mcap`` with ``imu_bridge.mcap_path``. The recording's ``exo/imu``
+frames (or, in recordings made before ImuFrame, its per-sensor
+``exo/{side}/imu/{segment}`` samples) and ``exo/sim/truth/{side}`` messages are grouped
+by their sample time, rebased so that the first sample is at t = 0, and yielded in
 strictly increasing time order. A sensor absent from a sample (a recorded dropout)
-stays absent, so the node publishes nothing for it, as it did live.
+stays absent, as it was live.
 
 Readings are the recorded float32 values, so the republished IMU payloads carry the
 same bits as the recorded ones (only the header's sequence numbers and stamps are
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
-from exolink.messages import GaitTruth, ImuSample
+from exolink.messages import IMU_SENSORS, GaitTruth, ImuFrame, ImuSample
 from exolink.scenario import Scenario
 from services.imu_bridge.sources import reject_gait_events
 from services.imu_bridge.synthetic_source import GaitSample, LegTruth, SegmentImu
@@ -41,10 +41,16 @@ def load_samples(path: Path) -> list[tuple[float, _Slot]]:
 
     slots: dict[float, _Slot] = {}
     for msg in iter_messages(path, tolerant=True):
-        if not msg.is_exo_message or not ("/imu/" in msg.topic or "/truth/" in msg.topic):
+        if not msg.is_exo_message or not ("/imu" in msg.topic or "/truth/" in msg.topic):
             continue
         m = msg.message()
-        if isinstance(m, ImuSample):
+        if isinstance(m, ImuFrame):
+            slot = slots.setdefault(m.sim_time_s, _Slot())
+            for side, segment in IMU_SENSORS:
+                reading = m.reading(side, segment)
+                if reading is not None:
+                    slot.imu[(side, segment)] = SegmentImu(*reading)
+        elif isinstance(m, ImuSample):
             slot = slots.setdefault(m.sim_time_s, _Slot())
             slot.imu[(m.side, m.segment)] = SegmentImu(m.gyro, m.accel)
         elif isinstance(m, GaitTruth):

@@ -1,11 +1,13 @@
-"""imu_bridge node: streams IMU samples (and, in simulation, ground truth) over Zenoh.
+"""imu_bridge node: streams IMU frames (and, in simulation, ground truth) over Zenoh.
 
 The source (``imu_bridge.source``: synthetic, csv or live; services/imu_bridge/sources.py)
 is paced on the wall clock at ``rate_hz × replay_speed`` (not at all with
 ``as_fast_as_possible``, nor for a self-paced live source); it starts once the services
 named in ``imu_bridge.wait_for`` are alive and stops by itself after the scenario's
 duration or at the end of the source's stream, which is what ends an ``exo up`` run.
-A sensor missing from a sample (a dropout fault) is not published for that sample.
+Each sample leaves as one ImuFrame on ``exo/imu`` with every sensor of that instant
+(one message, one wake-up for each reader); a sensor missing from a sample (a dropout
+fault) is marked absent in that frame. The truths of both legs follow it back to back.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import time
 from exolink import keys
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
-from exolink.messages import GaitTruth, ImuSample
+from exolink.messages import IMU_SENSORS, GaitTruth, ImuFrame
 from exolink.metrics import StandingTracker
 from exolink.node import NodeRuntime
 from exolink.scenario import Scenario, load_scenario
@@ -25,8 +27,7 @@ from services.imu_bridge.sources import ImuSource, open_source
 
 log = logging.getLogger("exo.imu_bridge")
 
-IMU_CHANNELS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
-                ("center", "pelvis"))
+IMU_CHANNELS = IMU_SENSORS
 
 
 def build_source(config: ExoConfig, scenario: Scenario | None) -> ImuSource:
@@ -60,7 +61,7 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
     bridge = config.imu_bridge
     paced = not (bridge.as_fast_as_possible or source.self_paced)
     with NodeRuntime("imu_bridge", config) as rt:
-        imu_pubs = {ch: rt.publisher(keys.imu(*ch), ImuSample) for ch in IMU_CHANNELS}
+        frame_pub = rt.publisher(keys.IMU_FRAME, ImuFrame)
         truth_pubs = {side: rt.publisher(keys.truth(side), GaitTruth)
                       for side in keys.LEG_SIDES}
         rt.ready()
@@ -85,14 +86,14 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
             if paced:
                 loop.next_tick()
             tick_started = time.perf_counter_ns()
+            readings = {}
             for channel in IMU_CHANNELS:
                 imu = sample.imu.get(channel)
                 if imu is None:  # dropout: the sensor delivered nothing for this sample
                     missing_samples[channel] += 1
-                    continue
-                imu_pubs[channel].put(ImuSample(side=channel[0], segment=channel[1],
-                                                sim_time_s=sample.t_s, gyro=imu.gyro,
-                                                accel=imu.accel))
+                else:
+                    readings[channel] = (imu.gyro, imu.accel)
+            frame_pub.put(ImuFrame.from_sensors(sample.t_s, readings))
             for side, truth in sample.truth.items():
                 truth_pubs[side].put(GaitTruth(
                     side=side, walking=truth.walking, phase_pct=truth.phase_pct,

@@ -72,12 +72,15 @@ def main(config: ExoConfig) -> int:
         knee_lock = threading.Lock()
 
         def on_truth(truth: GaitTruth) -> None:
+            knee = knees.get(truth.side)
+            if knee is None:  # a leg this emulator does not drive
+                return
             with knee_lock:
-                knees[truth.side].push(time.monotonic(), truth.sim_time_s,
-                                       truth.knee_angle_rad, truth.knee_velocity_rad_s)
+                knee.push(time.monotonic(), truth.sim_time_s, truth.knee_angle_rad,
+                          truth.knee_velocity_rad_s)
 
-        for side in sides:
-            rt.subscribe(keys.truth(side), GaitTruth, on_truth)
+        rt.subscribe(keys.ALL_TRUTH, GaitTruth, on_truth,
+                     only_keys=[keys.truth(side) for side in sides])
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",

@@ -1,4 +1,9 @@
-"""Phase service node: IMU samples in, one PhaseEstimate per thigh sample out, per leg."""
+"""Phase service node: IMU frames in, one PhaseEstimate per leg per frame out.
+
+One subscription takes the whole IMU frame (every sensor of one instant), so one
+callback thread wakes once per sample for both legs; each leg's estimator takes its
+segments of the frame in a fixed order, and both legs' estimates leave back to back.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ import time
 
 from exolink import keys
 from exolink.config import ExoConfig
-from exolink.messages import GaitState, ImuSample, PhaseEstimate
+from exolink.messages import GaitState, ImuFrame, PhaseEstimate
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import TypedPublisher
 from services.phase.estimators import LegPhaseEstimator, create_estimator
@@ -17,7 +22,7 @@ log = logging.getLogger("exo.phase")
 
 
 class LegPipeline:
-    """One leg: estimator + publisher. Zenoh delivers a key's samples in order on one thread."""
+    """One leg: estimator + publisher."""
 
     def __init__(self, side: str, estimator: LegPhaseEstimator,
                  publisher: TypedPublisher[PhaseEstimate]) -> None:
@@ -25,22 +30,27 @@ class LegPipeline:
         self.estimator = estimator
         self.publisher = publisher
         self.compute_ns: list[int] = []
-        self._lock = threading.Lock()
+        self.missing_readings = 0
 
-    def on_imu(self, sample: ImuSample) -> None:
-        with self._lock:
-            started = time.perf_counter_ns()
-            output = self.estimator.update(sample.sim_time_s, sample.segment, sample.gyro,
-                                           sample.accel)
-            if output is None:
-                return
-            self.compute_ns.append(time.perf_counter_ns() - started)
-            self.publisher.put(
-                PhaseEstimate(side=self.side,
-                              state=GaitState.STANDING if output.standing else GaitState.WALKING,
-                              phase_pct=output.phase_pct, confidence=output.confidence,
-                              sim_time_s=sample.sim_time_s, imu_seq=sample.seq),
-                origin_ns=sample.stamp_ns)
+    def on_frame(self, frame: ImuFrame) -> None:
+        started = time.perf_counter_ns()
+        readings = [(segment, frame.reading(self.side, segment))
+                    for segment in self.estimator.required_segments]
+        if any(reading is None for _, reading in readings):
+            self.missing_readings += 1  # a dropout: this instant gives this leg no estimate
+            return
+        output = None
+        for segment, reading in readings:
+            output = self.estimator.update(frame.sim_time_s, segment, *reading)
+        if output is None:
+            return
+        self.compute_ns.append(time.perf_counter_ns() - started)
+        self.publisher.put(
+            PhaseEstimate(side=self.side,
+                          state=GaitState.STANDING if output.standing else GaitState.WALKING,
+                          phase_pct=output.phase_pct, confidence=output.confidence,
+                          sim_time_s=frame.sim_time_s, imu_seq=frame.seq),
+            origin_ns=frame.stamp_ns)
 
 
 def main(config: ExoConfig) -> int:
@@ -49,14 +59,21 @@ def main(config: ExoConfig) -> int:
         for side in config.phase.sides:
             estimator = create_estimator(config.phase.estimator, config.phase.model_path,
                                          config.phase.model_members)
-            pipeline = LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
-            for segment in estimator.required_segments:
-                rt.subscribe(keys.imu(side, segment), ImuSample, pipeline.on_imu)
-            pipelines.append(pipeline)
+            pipelines.append(LegPipeline(side, estimator,
+                                         rt.publisher(keys.phase(side), PhaseEstimate)))
+        lock = threading.Lock()
+
+        def on_frame(frame: ImuFrame) -> None:
+            with lock:  # one subscription, but the estimators' state is never shared
+                for pipeline in pipelines:
+                    pipeline.on_frame(frame)
+
+        rt.subscribe(keys.IMU_FRAME, ImuFrame, on_frame)
         rt.ready()
         log.info("phase estimator %s running for %s", config.phase.estimator, config.phase.sides)
         rt.stop_event.wait()
         rt.metrics["estimator"] = config.phase.estimator
+        rt.metrics["missing_readings"] = {p.side: p.missing_readings for p in pipelines}
         compute = sorted(ns for p in pipelines for ns in p.compute_ns)
         if compute:
             rt.metrics["compute_us"] = {

@@ -37,7 +37,7 @@ from exolink.errors import CanProtocolError
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import AssistState, PhaseEstimate, TorqueMeasured, TorqueRef
 from exolink.node import NodeRuntime
-from exolink.zenoh_session import RateLimitedLog, TelemetryBatch
+from exolink.zenoh_session import LatestValue, RateLimitedLog, TelemetryBatch
 from services.torque import user_control
 from services.torque.controller import (
     BusAction,
@@ -183,7 +183,17 @@ def main(config: ExoConfig) -> int:
     sign = config.torque.mounting_sign
 
     with NodeRuntime("torque", config) as rt, open_bus(config.can) as bus:
-        phases = {side: rt.subscribe_latest(keys.phase(side), PhaseEstimate) for side in sides}
+        phases = {side: LatestValue[PhaseEstimate]() for side in sides}
+
+        def on_phase(estimate: PhaseEstimate) -> None:
+            latest = phases.get(estimate.side)
+            if latest is not None:
+                latest.set(estimate)
+
+        # One subscription for both legs: one callback thread, woken once for the
+        # two estimates the phase service sends back to back.
+        rt.subscribe(keys.ALL_PHASE, PhaseEstimate, on_phase,
+                     only_keys=[keys.phase(side) for side in sides])
         ref_pubs = {side: rt.publisher(keys.torque_ref(side), TorqueRef) for side in sides}
         meas_pubs = {
             side: rt.publisher(keys.torque_measured(side), TorqueMeasured) for side in sides

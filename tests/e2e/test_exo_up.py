@@ -105,7 +105,7 @@ def test_no_message_lost_or_malformed(walk_run):
     where = {k: messages.get(k) for k in ("gaps_seen_by", "unreceived_per_topic")}
     assert messages["dropped"] == 0, (where, report["timing"])
     assert messages["malformed"] == 0
-    assert report["messages"]["published"]["exo/right/imu/thigh"] >= 0.99 * 15 * 500
+    assert report["messages"]["published"]["exo/imu"] >= 0.99 * 15 * 500
 
 
 def outside_load(report: dict) -> str:

@@ -143,7 +143,7 @@ def test_recording_holds_every_published_message_without_gaps(live_recording) ->
     check = json.loads(result.stdout)
     assert check["ok"] and check["sequence_gaps"] == 0
     published = {**stats(tmp, "imu_bridge")["published"], **stats(tmp, "phase")["published"]}
-    assert len(published) == 9  # 5 IMUs, 2 truths, 2 phase estimates
+    assert len(published) == 5  # the IMU frame, 2 truths, 2 phase estimates
     for key, n in published.items():
         topic = check["topics"][key]
         assert (topic["messages"], topic["first_seq"], topic["last_seq"]) == (n, 1, n), key
@@ -179,25 +179,26 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
     def on_sample(sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with lock:
-            if "/imu/" in key:
+            if key == keys.IMU_FRAME:
                 got_imu.append((key, payload))
             else:
                 m = PhaseEstimate.decode(payload)
                 got_phase[(m.side, m.imu_seq)] = phase_signature(m)
 
     with open_session(mesh(eps, "collector")) as session:
-        subs = [session.declare_subscriber("exo/*/imu/*", on_sample),
+        subs = [session.declare_subscriber(keys.IMU_FRAME, on_sample),
                 session.declare_subscriber("exo/*/phase", on_sample)]
         token = session.liveliness().declare_token(keys.alive("collector"))
         procs.start("phase", [*EXO, "run", "phase", "--config",
                               str(write_config(tmp_path, "phase", eps,
                                                phase__estimator=SINGLE_KEY_ESTIMATOR))])
         replay = procs.start("replay", [
-            *EXO, "replay", str(out), "--fast", "--topic", "exo/*/imu/*", "--no-can",
+            *EXO, "replay", str(out), "--fast", "--topic", keys.IMU_FRAME, "--no-can",
             "--config", str(write_config(tmp_path, "replay", eps)),
             "--wait-for", "phase", "--wait-for", "collector"])
         assert replay.wait(timeout=90) == 0, procs.log("replay")
-        recorded_imu = [(m.topic, m.payload()) for m in iter_messages(out) if "/imu/" in m.topic]
+        recorded_imu = [(m.topic, m.payload()) for m in iter_messages(out)
+                        if m.topic == keys.IMU_FRAME]
         assert wait_until(lambda: len(got_imu) >= len(recorded_imu), 20)
         expected = {(m.side, m.imu_seq): phase_signature(m) for m in _recorded_phase(out)}
         assert wait_until(lambda: len(got_phase) >= len(expected), 20), procs.log("phase")
@@ -232,9 +233,9 @@ def test_convert_to_rrd_verifies_and_csv_has_every_row(live_recording, tmp_path)
     csv_dir = tmp_path / "csv"
     subprocess.run([*EXO, "convert", str(out), "--to", "csv", "--out", str(csv_dir)], check=True,
                    capture_output=True, timeout=120)
-    lines = (csv_dir / "exo_right_imu_thigh.csv").read_text().splitlines()
+    lines = (csv_dir / "exo_imu.csv").read_text().splitlines()
     assert lines[0].startswith("log_time_ns,")
-    assert "gyro_0" in lines[0].split(",")
+    assert "right_thigh_gyro_0" in lines[0].split(",")
     assert len(lines) == 1 + 4 * 500
 
 
@@ -291,7 +292,7 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
             frame = msg.json()
             if frame["arbitration_id"] == 0x555:
                 frames.append(int.from_bytes(bytes.fromhex(frame["data_hex"]), "little"))
-        elif "/imu/" in msg.topic or "/truth/" in msg.topic:
+        elif msg.topic == keys.IMU_FRAME or "/truth/" in msg.topic:
             last_stamp[msg.topic] = msg.publish_time_ns
     assert set(last_stamp) == set(published)
     for key in published:

@@ -13,15 +13,18 @@ from deploy.recording.core import RecordingCore
 from exolink import keys
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
-from exolink.messages import GaitTruth, ImuSample, PhaseEstimate
+from exolink.messages import GaitTruth, ImuFrame, ImuSample, PhaseEstimate
 from services.imu_bridge.node import IMU_CHANNELS
 from services.imu_bridge.sources import SyntheticImuSource, open_source
 
 N = 300
 
 
-def _record(path: Path) -> list:
-    """What imu_bridge publishes for N synthetic samples, recorded; sample 7 lacks a sensor."""
+def _record(path: Path, frames: bool = True) -> list:
+    """What imu_bridge publishes for N synthetic samples, recorded; sample 7 lacks a sensor.
+
+    ``frames``: one ImuFrame per sample (today's bridge); else one ImuSample per sensor
+    (recordings made before ImuFrame)."""
     source = SyntheticImuSource.from_config(ExoConfig(), None)
     samples = [source.step() for _ in range(N)]
     with path.open("wb") as stream:
@@ -31,7 +34,13 @@ def _record(path: Path) -> list:
         seq: dict[str, int] = {}
         t_ns = 1_000
         for k, sample in enumerate(samples):
-            for side, segment in IMU_CHANNELS:
+            if frames:
+                readings = {ch: (imu.gyro, imu.accel) for ch, imu in sample.imu.items()
+                            if not (k == 7 and ch == ("right", "shank"))}
+                t_ns += 1
+                core.on_payload(keys.IMU_FRAME, ImuFrame.from_sensors(
+                    sample.t_s + 12.5, readings).encode_with(k + 1, t_ns, t_ns), t_ns)
+            for side, segment in IMU_CHANNELS if not frames else ():
                 if k == 7 and (side, segment) == ("right", "shank"):
                     continue
                 imu = sample.imu[(side, segment)]
@@ -62,9 +71,11 @@ def _config(path: Path, **bridge: object) -> ExoConfig:
         {"imu_bridge": {"source": "mcap", "mcap_path": str(path), **bridge}})
 
 
-def test_replays_recorded_samples_in_order_with_monotonic_time(tmp_path: Path) -> None:
+@pytest.mark.parametrize("frames", [True, False], ids=["imu-frames", "per-sensor-samples"])
+def test_replays_recorded_samples_in_order_with_monotonic_time(tmp_path: Path,
+                                                               frames: bool) -> None:
     path = tmp_path / "walk.mcap"
-    originals = _record(path)
+    originals = _record(path, frames)
     source = open_source(_config(path))
     assert source.rate_hz == pytest.approx(500.0)
     replayed = []

@@ -8,8 +8,10 @@ from hypothesis import strategies as st
 from exolink.errors import DecodeError
 from exolink.messages import (
     HEADER_SIZE,
+    IMU_SENSORS,
     GaitState,
     GaitTruth,
+    ImuFrame,
     ImuSample,
     PhaseEstimate,
     StatusReport,
@@ -29,6 +31,31 @@ def test_imu_round_trip(side, segment, t, gyro, accel, seq, stamp):
                     seq=seq, stamp_ns=stamp, origin_ns=stamp)
     assert ImuSample.decode(msg.encode()) == msg
     assert decode_any(msg.encode()) == msg
+
+
+@given(st.floats(0, 1e6), st.dictionaries(st.sampled_from(IMU_SENSORS),
+                                          st.tuples(triples, triples)),
+       st.integers(0, 2**32 - 1))
+def test_imu_frame_round_trip_keeps_every_reading_and_every_absence(t, sensors, seq):
+    frame = ImuFrame.from_sensors(t, sensors).with_header(seq=seq, stamp_ns=5)
+    back = decode_any(frame.encode())
+    assert isinstance(back, ImuFrame) and back.seq == seq and back.sim_time_s == t
+    for channel in IMU_SENSORS:
+        if channel in sensors:
+            assert back.reading(*channel) == sensors[channel]
+        else:
+            assert back.reading(*channel) is None
+
+
+def test_imu_frame_decoder_rejects_unknown_sensors_and_bad_time():
+    payload = bytearray(ImuFrame.from_sensors(1.0, {}).encode())
+    payload[HEADER_SIZE + 8] = 0x20  # a sixth sensor that does not exist
+    with pytest.raises(DecodeError, match="unknown sensors"):
+        ImuFrame.decode(bytes(payload))
+    with pytest.raises(DecodeError, match="sim_time_s"):
+        ImuFrame.decode(ImuFrame.from_sensors(math.nan, {}).encode())
+    with pytest.raises(DecodeError, match="153"):
+        ImuFrame.decode(ImuFrame().encode()[:-1])
 
 
 @given(st.floats(0, 99.98999786376953, width=32), st.floats(0, 1, width=32),
