@@ -162,10 +162,9 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
 
 
 # The full stack's traffic per second at the default rates (walk-1.0, both legs, torque
-# 1 kHz): one IMU frame, 2 truth and 2 phase topics at 500 Hz, TorqueRef +
-# TorqueMeasured per leg at 1 kHz, and per command a command, a reply and a
-# torque-sensor CAN frame.
-STACK_ZENOH_MSGS_PER_S = 5 * 500 + 4 * 1000
+# 1 kHz): one IMU frame, 2 truth and 2 phase topics at 500 Hz, one TorqueState per
+# leg at 1 kHz, and per command a command, a reply and a torque-sensor CAN frame.
+STACK_ZENOH_MSGS_PER_S = 5 * 500 + 2 * 1000
 STACK_CAN_FRAMES_PER_S = 2 * 3 * 1000
 
 
@@ -184,8 +183,7 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
         GaitTruth,
         ImuFrame,
         PhaseEstimate,
-        TorqueMeasured,
-        TorqueRef,
+        TorqueState,
     )
 
     frame = ImuFrame.from_sensors(0.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1))
@@ -194,8 +192,7 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
                     *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
                     *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0))
                       for s in ("left", "right"))]
-    per_torque_tick = [item for s in ("left", "right") for item in (
-        (keys.torque_ref(s), TorqueRef(side=s)), (keys.torque_measured(s), TorqueMeasured(side=s)))]
+    per_torque_tick = [(keys.torque_state(s), TorqueState(side=s)) for s in ("left", "right")]
     command = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
     reply = encode_reply(MitReply(1, 0.3, 1.2, 3.0, 30, 0), AK80_9_V1)
     sensor = bytes(8)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import importlib
 import json
 import logging
+import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -68,11 +69,31 @@ def run(
     configure_logging(name)
     module = importlib.import_module(SERVICES[name])
     try:
-        code = module.main(cfg)
+        code = _run_profiled(name, module.main, cfg)
     except ExoError as exc:
         logging.getLogger(f"exo.{name}").error("%s failed: %s", name, exc)
         raise typer.Exit(1) from exc
     raise typer.Exit(code)
+
+
+def _run_profiled(name: str, main: Any, cfg: Any) -> int:
+    """Run a service's main; with ``EXO_PROFILE_DIR`` set, under cProfile (its main
+    thread, CPU time), the statistics written to ``{dir}/{service}.pstats`` at exit
+    (docs/performance.md: a deterministic profile of where a loop's time goes)."""
+    directory = os.environ.get("EXO_PROFILE_DIR")
+    if not directory:
+        return main(cfg)
+    import cProfile
+    import time
+
+    # The thread's CPU clock, not the wall: time spent preempted, or waiting for the
+    # GIL or a socket, is not the loop's work.
+    profiler = cProfile.Profile(time.thread_time)
+    try:
+        return profiler.runcall(main, cfg)
+    finally:
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        profiler.dump_stats(str(Path(directory) / f"{name}.pstats"))
 
 
 @app.command()

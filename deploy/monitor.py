@@ -4,7 +4,7 @@ the report needs, and optionally feeds the rerun dashboard
 loopback).
 
 It is a Zenoh peer like any service, so what it counts is what crossed the wire.
-With a dashboard it also subscribes to the IMU and torque-reference topics.
+With a dashboard it also subscribes to the IMU frames.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from exolink.messages import (
     GaitTruth,
     PhaseEstimate,
     StatusReport,
-    TorqueMeasured,
+    TorqueState,
     decode_any,
 )
 from exolink.zenoh_session import RateLimitedLog, TopicCounters, answer_flushes, open_session
@@ -41,8 +41,8 @@ log = logging.getLogger("exo.monitor")
 # What the report needs. The IMU frames are left to their consumers (who count every
 # frame and every sequence gap): subscribing here would only load the machine the
 # control chain runs on.
-WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/measured", "exo/status/*")
-DASHBOARD_KEYS = (keys.IMU_FRAME, "exo/*/torque/ref")
+WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/state", "exo/status/*")
+DASHBOARD_KEYS = (keys.IMU_FRAME,)
 IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
@@ -97,7 +97,7 @@ class Monitor:
         if rerun_path is not None or rerun_url is not None:
             # No CAN reader here: a python-can client costs the launcher ~10 % of a
             # core at the stack's frame rate, so the CAN panels count the commands
-            # the torque service reports (one TorqueMeasured per command frame).
+            # the torque service reports (one TorqueState per command frame).
             self._dashboard = DashboardSink(save=rerun_path, connect_url=None if rerun_path
                                             else rerun_url, can_from_torque=True,
                                             decimation={"imu": 1})
@@ -220,7 +220,7 @@ class Monitor:
             self._on_truth(message)
         elif isinstance(message, PhaseEstimate):
             self._on_phase(message)
-        elif isinstance(message, TorqueMeasured):
+        elif isinstance(message, TorqueState):
             self._on_torque(message)
 
     def _on_truth(self, m: GaitTruth) -> None:
@@ -238,7 +238,7 @@ class Monitor:
             leg.est_phase.append(m.phase_pct)
             leg.est_standing.append(m.state == GaitState.STANDING)
 
-    def _on_torque(self, m: TorqueMeasured) -> None:
+    def _on_torque(self, m: TorqueState) -> None:
         leg = self.legs[m.side]
         with self._lock:
             leg.torque_ref.append(m.ref_nm)

@@ -71,6 +71,21 @@ def send_together(bus: can.BusABC, messages: list[can.Message]) -> None:
         bus.send(message)
 
 
+def recv_pending(bus: can.BusABC, limit: int) -> list[can.Message]:
+    """Every frame the bus already holds, up to ``limit``, without waiting: one call on
+    exo-loopback (``recv_pending``), ``recv(timeout=0)`` until empty elsewhere."""
+    pending = getattr(bus, "recv_pending", None)
+    if pending is not None:
+        return pending(limit)
+    frames = []
+    while len(frames) < limit:
+        frame = bus.recv(timeout=0.0)
+        if frame is None:
+            break
+        frames.append(frame)
+    return frames
+
+
 def bus_loss_stats(bus: can.BusABC) -> dict[str, int]:
     """What a bus client lost or dropped, where its interface counts it (exo-loopback)."""
     stats = getattr(bus, "stats", None)

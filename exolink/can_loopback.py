@@ -395,6 +395,30 @@ class LoopbackBus(BusABC):
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
 
+    def recv_pending(self, limit: int) -> list[Message]:
+        """Every frame already received, up to ``limit``, without waiting.
+
+        What a loop that reads its bus once per tick wants: one call instead of one
+        ``recv(timeout=0)`` per frame and a last one to find the queue empty.
+        """
+        sock = self._sock
+        if sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        pending = self._pending
+        while len(pending) < limit:
+            try:
+                datagram, sender = sock.recvfrom(_MAX_DATAGRAM + 1)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                raise can.CanOperationError(f"exo-loopback receive failed: {exc}") from exc
+            self._accept(datagram, sender)
+        count = min(limit, len(pending))
+        frames = [pending.popleft() for _ in range(count)]
+        if self._filters is None:
+            return frames
+        return [frame for frame in frames if self._matches_filters(frame)]
+
     def _accept(self, datagram: bytes, sender: tuple[str, int]) -> None:
         host, port = sender[0], sender[1]
         if host != "127.0.0.1":

@@ -145,7 +145,7 @@ class TorqueConfig(StrictModel):
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
     motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
     rate_hz: float = Field(default=1000.0, gt=0, le=5000)
-    # TorqueRef/TorqueMeasured of this many ticks leave together (every tick is kept,
+    # The TorqueStates of this many ticks leave together (every tick is kept,
     # each stamped at its own CAN send): one Zenoh wake-up per batch, not per tick.
     # Nothing in the control chain reads them; 1 publishes every tick at once.
     telemetry_batch_ticks: int = Field(default=10, ge=1, le=100)

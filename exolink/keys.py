@@ -6,8 +6,9 @@ key                                message        publisher
 ``exo/imu``                        ImuFrame       imu_bridge (every IMU of one instant)
 ``exo/{side}/imu/{segment}``       ImuSample      recordings made before ImuFrame (read only)
 ``exo/{side}/phase``               PhaseEstimate  phase
-``exo/{side}/torque/ref``          TorqueRef      torque
-``exo/{side}/torque/measured``     TorqueMeasured torque
+``exo/{side}/torque/state``        TorqueState    torque (one per leg per control tick)
+``exo/{side}/torque/ref``          TorqueRef      recordings made before TorqueState
+``exo/{side}/torque/measured``     TorqueMeasured recordings made before TorqueState
 ``exo/sim/truth/{side}``           GaitTruth      imu_bridge (simulation only)
 ``exo/status/{service}``           StatusReport   every service (JSON)
 ``exo/alive/{service}``            liveliness     every service
@@ -32,6 +33,10 @@ def imu(side: str, segment: str) -> str:
 
 def phase(side: str) -> str:
     return f"{ROOT}/{side}/phase"
+
+
+def torque_state(side: str) -> str:
+    return f"{ROOT}/{side}/torque/state"
 
 
 def torque_ref(side: str) -> str:

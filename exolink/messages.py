@@ -375,9 +375,87 @@ class TorqueMeasured(Message):
         _require_finite("command_nm", self.command_nm)
 
 
+class TorqueInputs:
+    """Bits of ``TorqueState.inputs``: which measurements the tick had."""
+
+    REPLY = 1  # a motor reply (position, velocity, motor torque, temperature, error)
+    SENSOR = 2  # a torque-sensor reading (measured_nm)
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueState(Message):
+    """One control tick of one leg: the reference, the command sent and what was measured.
+
+    Replaces the pair TorqueRef + TorqueMeasured (one message per leg per tick, not two).
+    ``stamp_ns`` is the send time of the tick's CAN command and ``origin_ns`` that of the
+    IMU frame behind the phase it used, so ``stamp_ns - origin_ns`` of the first state
+    after each new estimate is the report's IMU→CAN latency. A measurement the tick did
+    not have is 0.0 with its bit clear in ``inputs`` (:class:`TorqueInputs`).
+    """
+
+    SCHEMA_ID: ClassVar[int] = 7
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBBBBdfffffffff")
+
+    side: str = "right"
+    motor_id: int = 1
+    assist_state: AssistState = AssistState.STANDBY
+    error_code: int = 0
+    inputs: int = 0
+    sim_time_s: float = 0.0
+    ref_nm: float = 0.0
+    assist_scale: float = 0.0
+    phase_pct: float = 0.0
+    command_nm: float = 0.0
+    measured_nm: float = 0.0
+    motor_position_rad: float = 0.0
+    motor_velocity_rad_s: float = 0.0
+    motor_torque_nm: float = 0.0
+    temperature_c: float = 0.0
+
+    def _body_values(self) -> tuple[Any, ...]:
+        return (_side_code(self.side), self.motor_id, int(self.assist_state), self.error_code,
+                self.inputs, self.sim_time_s, self.ref_nm, self.assist_scale, self.phase_pct,
+                self.command_nm, self.measured_nm, self.motor_position_rad,
+                self.motor_velocity_rad_s, self.motor_torque_nm, self.temperature_c)
+
+    @classmethod
+    def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueState:
+        return cls(side=_side_name(v[0]), motor_id=v[1], assist_state=AssistState(v[2]),
+                   error_code=v[3], inputs=v[4], sim_time_s=v[5], ref_nm=v[6],
+                   assist_scale=v[7], phase_pct=v[8], command_nm=v[9], measured_nm=v[10],
+                   motor_position_rad=v[11], motor_velocity_rad_s=v[12],
+                   motor_torque_nm=v[13], temperature_c=v[14], **header)
+
+    def validate(self) -> None:
+        for name in ("command_nm", "ref_nm", "assist_scale", "sim_time_s"):
+            _require_finite(name, getattr(self, name))
+        if self.inputs > TorqueInputs.REPLY | TorqueInputs.SENSOR:
+            raise DecodeError(f"inputs {self.inputs:#x} has unknown bits")
+        if self.side == "center":
+            raise DecodeError("torque states are per leg")
+
+    def as_ref(self) -> TorqueRef:
+        """The TorqueRef view (what recordings made before TorqueState carried)."""
+        return TorqueRef(side=self.side, assist_state=self.assist_state, ref_nm=self.ref_nm,
+                         assist_scale=self.assist_scale, phase_pct=self.phase_pct,
+                         sim_time_s=self.sim_time_s, seq=self.seq, stamp_ns=self.stamp_ns,
+                         origin_ns=self.origin_ns)
+
+    def as_measured(self) -> TorqueMeasured:
+        """The TorqueMeasured view (what recordings made before TorqueState carried)."""
+        return TorqueMeasured(side=self.side, motor_id=self.motor_id,
+                              error_code=self.error_code, assist_state=self.assist_state,
+                              measured_nm=self.measured_nm, command_nm=self.command_nm,
+                              ref_nm=self.ref_nm, motor_position_rad=self.motor_position_rad,
+                              motor_velocity_rad_s=self.motor_velocity_rad_s,
+                              motor_torque_nm=self.motor_torque_nm,
+                              temperature_c=self.temperature_c, seq=self.seq,
+                              stamp_ns=self.stamp_ns, origin_ns=self.origin_ns)
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.SCHEMA_ID: cls for cls in (ImuSample, PhaseEstimate, GaitTruth, TorqueRef, TorqueMeasured,
-                                    ImuFrame)
+                                    ImuFrame, TorqueState)
 }
 
 

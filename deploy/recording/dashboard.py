@@ -38,6 +38,7 @@ from exolink.messages import (
     StatusReport,
     TorqueMeasured,
     TorqueRef,
+    TorqueState,
 )
 
 APP_ID = "exo"
@@ -135,7 +136,7 @@ class DashboardSink:
         self._last_send = time.monotonic()
         self._k_tn, self._r_ohm, self._k_bn = _actuator_constants()
         # Without a bus reader, the CAN panels count the torque service's command
-        # frames (one TorqueMeasured each) and the motors' reported error codes.
+        # frames (one TorqueState each) and the motors' reported error codes.
         self._can_from_torque = can_from_torque
         self._static()
 
@@ -224,6 +225,9 @@ class DashboardSink:
                 self._phase(message)
             elif isinstance(message, GaitTruth):
                 self._truth(message)
+            elif isinstance(message, TorqueState):
+                self._torque_ref(message.as_ref())
+                self._torque_measured(message.as_measured())
             elif isinstance(message, TorqueRef):
                 self._torque_ref(message)
             elif isinstance(message, TorqueMeasured):

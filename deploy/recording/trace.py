@@ -5,11 +5,11 @@ Every exo message carries ``stamp_ns`` (its publisher's send time) and
 chain's hops come out of the recording alone:
 
 - IMU → phase: ``PhaseEstimate.stamp_ns − origin_ns``.
-- phase → torque command: the first TorqueRef computed from a new estimate (the
-  torque node publishes one TorqueRef per CAN command it sends, right after
+- phase → torque command: the first TorqueState computed from a new estimate (the
+  torque node publishes one TorqueState per CAN command it sends, right after
   sending it, with the estimate's ``origin_ns``) minus that estimate's stamp.
-- IMU → CAN (the report's ``latency_ms.imu_to_can``): that TorqueRef's stamp minus
-  ``origin_ns``. The torque node stamps a TorqueRef with its CAN command's send time,
+- IMU → CAN (the report's ``latency_ms.imu_to_can``): that TorqueState's stamp minus
+  ``origin_ns``. The torque node stamps a TorqueState with its CAN command's send time,
   the very clock reading it measures latency with, so the numbers are the same.
 - CAN command → reply: both frames as read by the recorder's bus client.
 - publish → recorder: recorder receive time minus ``stamp_ns`` (transport).
@@ -25,7 +25,14 @@ from rich.table import Table
 
 from deploy.recording.reading import iter_messages
 from exolink.can_codec import REPLY_ARBITRATION_ID, parse_special
-from exolink.messages import AssistState, ImuFrame, ImuSample, PhaseEstimate, TorqueRef
+from exolink.messages import (
+    AssistState,
+    ImuFrame,
+    ImuSample,
+    PhaseEstimate,
+    TorqueRef,
+    TorqueState,
+)
 
 HOPS = ("imu_to_phase", "phase_to_torque", "imu_to_can", "can_command_to_reply",
         "imu_publish_to_recorder")
@@ -45,7 +52,7 @@ class HopTracer:
     """Folds recorded messages into hop latencies; pure (no I/O).
 
     The recorder receives each publisher's stream in order, but not the streams in
-    causal order (a TorqueRef can arrive before the estimate it was computed from),
+    causal order (a TorqueState can arrive before the estimate it was computed from),
     so torque references are matched to estimates only in :meth:`result`.
     """
 
@@ -62,7 +69,8 @@ class HopTracer:
         elif isinstance(message, PhaseEstimate):
             self.samples["imu_to_phase"].append((message.stamp_ns - message.origin_ns) / 1e6)
             self._phase_stamp[(message.side, message.origin_ns)] = message.stamp_ns
-        elif isinstance(message, TorqueRef) and message.assist_state != AssistState.CALIBRATING:
+        elif (isinstance(message, TorqueState | TorqueRef)
+              and message.assist_state != AssistState.CALIBRATING):
             # CALIBRATING frames are enter-motor-mode / set-zero, not commands.
             self._refs.append((message.side, message.origin_ns, message.stamp_ns))
 

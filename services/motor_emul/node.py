@@ -6,7 +6,9 @@ the core to the time the frame reached the bus (its bus stamp, see ``bus_time``;
 ``time.monotonic()`` when no frame came), take the knee truth for that time
 ``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at
 once. Frames queued while the host froze this process thus act on the physics when
-they arrived, not all at once on resume; only their replies are late.
+they arrived, not all at once on resume; only their replies are late. Every frame
+already waiting is handled in the same turn, and their replies leave together (one
+datagram on exo-loopback for both legs).
 
 Faults: ``motor_emul.faults`` are scheduled on the emulator clock (seconds since start)
 by the core itself; a scenario's ``can_fault`` events (``imu_bridge.scenario``) are
@@ -29,6 +31,7 @@ from exolink.can_bus import (
     CanBusError,
     bus_loss_stats,
     open_bus,
+    recv_pending,
     send_together,
 )
 from exolink.config import ExoConfig
@@ -46,6 +49,10 @@ log = logging.getLogger("exo.motor_emul")
 
 # Consecutive failed sends after which the bus is considered gone (fail loudly).
 MAX_CONSECUTIVE_SEND_ERRORS = 50
+# Frames taken in one turn beyond the first (a flood cannot hold the loop), and frames
+# per send (exo-loopback's datagram limit).
+MAX_BATCH = 32
+MAX_FRAMES_PER_SEND = 16
 
 
 def main(config: ExoConfig) -> int:
@@ -116,49 +123,56 @@ def main(config: ExoConfig) -> int:
                     due_s = core.next_delayed_due_s
                     if due_s is not None:
                         timeout_s = min(timeout_s, max(due_s - time.monotonic(), 0.0))
-                    msg = bus.recv(timeout=timeout_s)
+                    first = bus.recv(timeout=timeout_s)
+                    # Every frame already here is handled in this turn (both legs'
+                    # commands come in one datagram) and answered in one datagram.
+                    frames = [] if first is None else [first, *recv_pending(bus, MAX_BATCH)]
                 except BUS_IO_ERRORS as exc:
                     if rt.stop_event.is_set():
                         break
                     raise CanBusError(f"CAN receive failed: {exc!r}") from exc
-                mono_now = time.monotonic()
-                now = mono_now if msg is None else frame_arrival_s(
-                    msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
-                advanced_to = now
-                max_backlog_s = max(max_backlog_s, mono_now - now)
-                started = time.perf_counter()
-                core.advance_to(now)
-                with knee_lock:
-                    states = [(side, knees[side].at(now)) for side in sides]
-                    offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
-                delay_s = emul.knee_playback_delay_s
-                for side, state in states:
-                    if state is not None:
-                        core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
-                        knee_updates += 1
-                if scenario_faults.pending and offsets:
-                    sim_now = now - min(offsets) - delay_s
-                    for fault in scenario_faults.due(sim_now, now - core.t0_s):
-                        core.schedule_fault(fault)
-                        faults_released += 1
-                        log.warning("scenario fault at sim t %.3f s: %s", sim_now, fault)
-                send_all(core.poll(now))
-                if msg is None:
-                    continue
-                received += 1
-                malformed_before = core.malformed
-                replies = core.handle_frame(
-                    now,
-                    msg.arbitration_id,
-                    bytes(msg.data),
-                    is_extended_id=msg.is_extended_id,
-                    is_remote_frame=msg.is_remote_frame,
-                    is_error_frame=msg.is_error_frame,
-                )
-                if core.malformed != malformed_before:
-                    malformed_log.warning("dropped malformed CAN frame: %s", core.last_malformed)
-                send_all(replies)
-                max_step_s = max(max_step_s, time.perf_counter() - started)
+                outgoing: list[tuple[int, bytes]] = []
+                for msg in frames or [None]:
+                    mono_now = time.monotonic()
+                    now = mono_now if msg is None else frame_arrival_s(
+                        msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
+                    advanced_to = now
+                    max_backlog_s = max(max_backlog_s, mono_now - now)
+                    started = time.perf_counter()
+                    core.advance_to(now)
+                    with knee_lock:
+                        states = [(side, knees[side].at(now)) for side in sides]
+                        offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
+                    delay_s = emul.knee_playback_delay_s
+                    for side, state in states:
+                        if state is not None:
+                            core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
+                            knee_updates += 1
+                    if scenario_faults.pending and offsets:
+                        sim_now = now - min(offsets) - delay_s
+                        for fault in scenario_faults.due(sim_now, now - core.t0_s):
+                            core.schedule_fault(fault)
+                            faults_released += 1
+                            log.warning("scenario fault at sim t %.3f s: %s", sim_now, fault)
+                    outgoing.extend(core.poll(now))
+                    if msg is None:
+                        continue
+                    received += 1
+                    malformed_before = core.malformed
+                    outgoing.extend(core.handle_frame(
+                        now,
+                        msg.arbitration_id,
+                        bytes(msg.data),
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                    ))
+                    if core.malformed != malformed_before:
+                        malformed_log.warning("dropped malformed CAN frame: %s",
+                                              core.last_malformed)
+                    max_step_s = max(max_step_s, time.perf_counter() - started)
+                for k in range(0, len(outgoing), MAX_FRAMES_PER_SEND):
+                    send_all(outgoing[k:k + MAX_FRAMES_PER_SEND])
         finally:
             firmware = {m.motor_id: m.firmware for m in core.motors.values()}
             rt.metrics.update(

@@ -3,7 +3,7 @@
 The core (:mod:`services.torque.controller`) decides; this shell only moves
 bytes and reads clocks. At the start of every tick the loop drains the CAN bus
 without blocking into one-slot "latest" holders, then steps each leg. Its
-telemetry (TorqueRef, TorqueMeasured) leaves in batches of a few ticks
+telemetry (one TorqueState per leg per tick) leaves in batches of a few ticks
 (``torque.telemetry_batch_ticks``): the observers need every tick, not within
 the millisecond, and one burst per batch costs a fraction of a wake-up per tick.
 """
@@ -19,7 +19,13 @@ import numpy as np
 import zenoh
 
 from exolink import keys
-from exolink.can_bus import BUS_IO_ERRORS, bus_loss_stats, open_bus, send_together
+from exolink.can_bus import (
+    BUS_IO_ERRORS,
+    bus_loss_stats,
+    open_bus,
+    recv_pending,
+    send_together,
+)
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
@@ -35,7 +41,7 @@ from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
 from exolink.errors import CanProtocolError
 from exolink.firmware import ranges_for_firmware
-from exolink.messages import AssistState, PhaseEstimate, TorqueMeasured, TorqueRef
+from exolink.messages import AssistState, PhaseEstimate, TorqueInputs, TorqueState
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import LatestValue, RateLimitedLog, TelemetryBatch
 from services.torque import user_control
@@ -92,15 +98,13 @@ class BusDrain:
         self._error_log = RateLimitedLog(log)
 
     def drain(self, now: float) -> None:
-        for _ in range(self.MAX_FRAMES_PER_TICK):
-            try:
-                frame = self._bus.recv(timeout=0.0)
-            except BUS_IO_ERRORS as exc:
-                self.receive_errors += 1
-                self._error_log.warning("CAN receive failed: %s", exc)
-                return
-            if frame is None:
-                return
+        try:
+            frames = recv_pending(self._bus, self.MAX_FRAMES_PER_TICK)
+        except BUS_IO_ERRORS as exc:
+            self.receive_errors += 1
+            self._error_log.warning("CAN receive failed: %s", exc)
+            return
+        for frame in frames:
             self._take(frame, now)
 
     def _take(self, frame: can.Message, now: float) -> None:
@@ -194,10 +198,7 @@ def main(config: ExoConfig) -> int:
         # two estimates the phase service sends back to back.
         rt.subscribe(keys.ALL_PHASE, PhaseEstimate, on_phase,
                      only_keys=[keys.phase(side) for side in sides])
-        ref_pubs = {side: rt.publisher(keys.torque_ref(side), TorqueRef) for side in sides}
-        meas_pubs = {
-            side: rt.publisher(keys.torque_measured(side), TorqueMeasured) for side in sides
-        }
+        state_pubs = {side: rt.publisher(keys.torque_state(side), TorqueState) for side in sides}
         phase_alive = PeerLiveliness(rt, "phase")
         # Polled by the loop (no callback): user commands run on the control thread.
         control_queries = rt.declare(rt.session.declare_queryable(keys.TORQUE_CONTROL))
@@ -300,36 +301,30 @@ def main(config: ExoConfig) -> int:
                     link.last_phase_seq = phase_msg.seq
                     link.latencies_ns.append(send_ns - phase_msg.origin_ns)
                 sim_time = phase_msg.sim_time_s if phase_msg is not None else 0.0
+                motor = reply[0] if reply else None
                 telemetry.add(
-                    ref_pubs[side],
-                    TorqueRef(
+                    state_pubs[side],
+                    TorqueState(
                         side=side,
+                        motor_id=link.motor_id,
                         assist_state=out.state,
+                        error_code=int(motor.error) if motor else 0,
+                        inputs=(TorqueInputs.REPLY if motor else 0)
+                        | (TorqueInputs.SENSOR if measured_nm is not None else 0),
+                        sim_time_s=sim_time,
                         ref_nm=out.ref_nm,
                         assist_scale=out.assist_scale,
                         phase_pct=0.0 if out.phase_pct != out.phase_pct else out.phase_pct,
-                        sim_time_s=sim_time,
+                        command_nm=out.command_nm,
+                        measured_nm=measured_nm if measured_nm is not None else 0.0,
+                        motor_position_rad=motor.position if motor else 0.0,
+                        motor_velocity_rad_s=motor.velocity if motor else 0.0,
+                        motor_torque_nm=motor.torque if motor else 0.0,
+                        temperature_c=float(motor.temperature_c) if motor else 0.0,
                     ),
                     origin_ns=phase_msg.origin_ns if phase_msg is not None else None,
                     # The stamp is the CAN send time, so a recording's IMU→CAN latency
                     # (exo trace) is exactly the one this node measures.
-                    stamp_ns=send_ns,
-                )
-                telemetry.add(
-                    meas_pubs[side],
-                    TorqueMeasured(
-                        side=side,
-                        motor_id=link.motor_id,
-                        error_code=int(reply[0].error) if reply else 0,
-                        assist_state=out.state,
-                        measured_nm=measured_nm if measured_nm is not None else 0.0,
-                        command_nm=out.command_nm,
-                        ref_nm=out.ref_nm,
-                        motor_position_rad=reply[0].position if reply else 0.0,
-                        motor_velocity_rad_s=reply[0].velocity if reply else 0.0,
-                        motor_torque_nm=reply[0].torque if reply else 0.0,
-                        temperature_c=float(reply[0].temperature_c) if reply else 0.0,
-                    ),
                     stamp_ns=send_ns,
                 )
             telemetry.tick()

@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 import can
 import pytest
@@ -76,6 +77,22 @@ def test_frames_sent_together_arrive_in_order_in_one_datagram(bus_dir):
         assert b.recv(timeout=1.0).arbitration_id == 1 and b.frames_lost == 0
         with pytest.raises(can.CanOperationError):
             a.send_frames([])
+
+
+def test_recv_pending_takes_what_arrived_in_order_up_to_the_limit_and_keeps_the_rest(bus_dir):
+    with open_client(bus_dir) as a, open_client(bus_dir) as b:
+        assert b.recv_pending(8) == []  # nothing yet, and no waiting
+        a.send_frames([can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False)
+                       for i in (1, 2, 3)])
+        a.send(can.Message(arbitration_id=4, data=bytes(8), is_extended_id=False))
+        time.sleep(0.05)
+        assert [m.arbitration_id for m in b.recv_pending(3)] == [1, 2, 3]
+        assert [m.arbitration_id for m in b.recv_pending(8)] == [4]
+        b.set_filters([{"can_id": 2, "can_mask": 0x7FF}])
+        a.send_frames([can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False)
+                       for i in (1, 2)])
+        time.sleep(0.05)
+        assert [m.arbitration_id for m in b.recv_pending(8)] == [2]  # filters still apply
 
 
 def test_receive_own_messages(bus_dir):

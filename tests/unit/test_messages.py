@@ -15,8 +15,10 @@ from exolink.messages import (
     ImuSample,
     PhaseEstimate,
     StatusReport,
+    TorqueInputs,
     TorqueMeasured,
     TorqueRef,
+    TorqueState,
     decode_any,
 )
 
@@ -45,6 +47,27 @@ def test_imu_frame_round_trip_keeps_every_reading_and_every_absence(t, sensors, 
             assert back.reading(*channel) == sensors[channel]
         else:
             assert back.reading(*channel) is None
+
+
+@given(st.sampled_from(["left", "right"]), st.integers(1, 127), f32, f32,
+       st.integers(0, 3), st.sampled_from(list(GaitState)))
+def test_torque_state_round_trip_and_its_ref_and_measured_views(side, motor_id, ref, measured,
+                                                                inputs, _state):
+    state = TorqueState(side=side, motor_id=motor_id, ref_nm=ref, measured_nm=measured,
+                        command_nm=ref, inputs=inputs, sim_time_s=2.5, seq=9, stamp_ns=20,
+                        origin_ns=10)
+    assert TorqueState.decode(state.encode()) == state
+    assert state.as_ref().ref_nm == ref and state.as_ref().origin_ns == 10
+    assert state.as_measured().measured_nm == measured and state.as_measured().seq == 9
+
+
+def test_torque_state_decoder_rejects_nan_command_unknown_inputs_and_the_center():
+    with pytest.raises(DecodeError, match="command_nm"):
+        TorqueState.decode(TorqueState(command_nm=math.nan).encode())
+    with pytest.raises(DecodeError, match="inputs"):
+        TorqueState.decode(TorqueState(inputs=TorqueInputs.SENSOR * 2).encode())
+    with pytest.raises(DecodeError, match="per leg"):
+        TorqueState.decode(TorqueState(side="center").encode())
 
 
 def test_imu_frame_decoder_rejects_unknown_sensors_and_bad_time():
