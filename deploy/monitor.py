@@ -153,6 +153,7 @@ class Monitor:
         quiet_since: float | None = None
         while True:
             handled = 0
+            behind = False
             for subscriber in self._data:
                 # At most a batch per key per round: a key that arrives faster than this
                 # consumer takes it (both legs' torque at 2 kHz, with the dashboard on)
@@ -164,10 +165,15 @@ class Monitor:
                         break
                     self._on_sample(sample)
                     handled += 1
+                else:
+                    behind = True
             if handled:
                 quiet_since = None
-                continue
-            if not self._draining:
+                if behind:
+                    continue  # a full batch: more is waiting
+                # Otherwise pause: a steady stream is then taken a few milliseconds at
+                # a time, not one sample per wake-up (a polling loop that never slept).
+            elif not self._draining:
                 # Stop after 0.3 s of silence, not at the first empty poll: samples
                 # still in flight when the stack stopped belong to the report too.
                 now = time.monotonic()

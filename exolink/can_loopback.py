@@ -29,6 +29,7 @@ import collections
 import contextlib
 import errno
 import logging
+import math
 import os
 import re
 import select
@@ -65,6 +66,11 @@ RECEIVE_BUFFER_BYTES = 32 * 1024 * 1024
 RESCAN_PERIOD_S = 1.0
 RECENT_CHANGE_NS = 50_000_000
 DIRECTORY_CHECK_PERIOD_S = 0.001
+# A client that keeps reading hears a newcomer's HELLO itself; the directory check is
+# then only the backstop for a lost HELLO, and a stat per tick would cost 5 % of a
+# 1 kHz loop's CPU (docs/performance.md).
+READING_CHECK_PERIOD_S = 0.05
+READING_WINDOW_S = 0.1
 _CHANNEL_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 # Frames sent together (``send_frames``: a command per leg, a reply with its sensor
 # frame) share one datagram: one system call and one wake-up of each receiver.
@@ -151,8 +157,33 @@ def decode_frame(datagram: bytes, channel: str) -> tuple[int, Message | None, in
     return records[0]
 
 
+def _decode_classic8(datagram: bytes, channel: str
+                     ) -> list[tuple[int, Message | None, int]] | None:
+    """The stack's own traffic (classic 8-byte data frames, standard ids) in one pass, or
+    None when any record is something else (then the general decoder judges it)."""
+    size = len(datagram)
+    if not size or size % _CLASSIC8.size or size > MAX_FRAMES_PER_DATAGRAM * _CLASSIC8.size:
+        return None
+    records: list[tuple[int, Message | None, int]] = []
+    for magic, seq, timestamp, arbitration_id, flags, dlc, body in _CLASSIC8.iter_unpack(
+            datagram):
+        if (magic != MAGIC or flags or dlc != 8 or arbitration_id > 0x7FF
+                or not -_INF < timestamp < _INF):
+            return None
+        records.append((seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
+                                     is_extended_id=False, dlc=8, data=body, channel=channel,
+                                     is_rx=True, check=False), 0))
+    return records
+
+
+_INF = float("inf")
+
+
 def decode_datagram(datagram: bytes, channel: str) -> list[tuple[int, Message | None, int]]:
     """Every record of a datagram, in order; any bad record makes all of it malformed."""
+    fast = _decode_classic8(datagram, channel)
+    if fast is not None:
+        return fast
     records = []
     offset = 0
     size = len(datagram)
@@ -221,6 +252,7 @@ class LoopbackBus(BusABC):
         self._next_rescan = 0.0
         self._next_dir_check = 0.0
         self._pending: collections.deque[Message] = collections.deque()
+        self._last_read_s = -math.inf
         self.frames_lost = 0
         self.rx_queue_drops = 0
         self.send_drops = 0
@@ -305,7 +337,9 @@ class LoopbackBus(BusABC):
             if mtime != self._dir_mtime or recent:
                 self._dir_mtime = mtime
                 self._dirty = True
-            self._next_dir_check = now if recent else now + DIRECTORY_CHECK_PERIOD_S
+            reading = now - self._last_read_s < READING_WINDOW_S
+            self._next_dir_check = now if recent else now + (
+                READING_CHECK_PERIOD_S if reading else DIRECTORY_CHECK_PERIOD_S)
         if now >= self._next_rescan:
             self._next_rescan = now + RESCAN_PERIOD_S
             self._dirty = True
@@ -368,6 +402,7 @@ class LoopbackBus(BusABC):
                 sock.sendto(datagram, self._address)
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        self._last_read_s = time.monotonic()
         if self._pending:
             return self._pending.popleft(), False
         sock = self._sock
@@ -404,6 +439,7 @@ class LoopbackBus(BusABC):
         sock = self._sock
         if sock is None:
             raise can.CanOperationError("exo-loopback bus is shut down")
+        self._last_read_s = time.monotonic()
         pending = self._pending
         while len(pending) < limit:
             try:

@@ -16,6 +16,8 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     max_lateness_s: float = 0.0
+    # When the worst lateness happened (monotonic clock), to line it up with the logs.
+    max_lateness_at_s: float = 0.0
 
 
 class PacedLoop:
@@ -30,6 +32,7 @@ class PacedLoop:
         # (catch_up). A control loop must act on fresh data: late ticks are skipped.
         self._catch_up = catch_up
         self._next = time.monotonic()
+        self.started_s = self._next
         self.stats = LoopStats()
 
     def next_tick(self) -> float:
@@ -39,7 +42,9 @@ class PacedLoop:
         lateness = now - self._next
         if lateness > self.period_s:
             self.stats.overruns += 1
-            self.stats.max_lateness_s = max(self.stats.max_lateness_s, lateness)
+            if lateness > self.stats.max_lateness_s:
+                self.stats.max_lateness_s = lateness
+                self.stats.max_lateness_at_s = now
             if not self._catch_up:
                 self._next = now
         else:

@@ -228,7 +228,8 @@ class ImuFrame(Message):
         return tree
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (self.sim_time_s, self.present, *(v for r in self.readings for v in r))
+        r = self.readings
+        return (self.sim_time_s, self.present, *r[0], *r[1], *r[2], *r[3], *r[4])
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> ImuFrame:

@@ -10,6 +10,7 @@ launcher's report.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import signal
@@ -28,6 +29,7 @@ from exolink.config import ExoConfig
 from exolink.messages import Message, StatusReport
 from exolink.zenoh_session import (
     LatestValue,
+    PolledSubscription,
     RateLimitedLog,
     TopicCounters,
     TypedPublisher,
@@ -52,6 +54,21 @@ def configure_logging(service: str, level: int = logging.INFO) -> None:
         level=level,
         format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s",
     )
+
+
+def freeze_startup_heap() -> None:
+    """Move everything start-up allocated out of the garbage collector's sight.
+
+    A full collection walks every object: with torch loaded that is 20 ms with the GIL
+    held (measured in the phase service), a stall of every thread of the process, and
+    the interpreter starts one every few thousand surviving allocations. The imports,
+    models and sessions of start-up live as long as the process; after ``gc.freeze()``
+    a collection looks only at what the loop allocated since (docs/performance.md).
+    No collection first: it would be that very stall, and the torque service calls
+    this from inside its running loop (once calibrated). The freeze itself moves two
+    lists, whatever their length.
+    """
+    gc.freeze()
 
 
 class NodeRuntime:
@@ -150,6 +167,7 @@ class NodeRuntime:
         self._declared.append(answer_flushes(self.session, self.service))
         self._declared.append(self.session.liveliness().declare_token(keys.alive(self.service)))
         self.state = "ready"
+        freeze_startup_heap()
 
     def wait_for_peers(self, services: list[str], timeout_s: float) -> list[str]:
         """Block until the named services are alive; return the ones still missing."""
@@ -192,6 +210,23 @@ class NodeRuntime:
         handler = make_decoding_handler(msg_type, self.counters, callback, self._malformed_log,
                                         None if only_keys is None else frozenset(only_keys))
         self._declared.append(self.session.declare_subscriber(key, handler))
+
+    def subscribe_polled(self, key: str, msg_type: type[M],
+                         only_keys: Iterable[str] | None = None,
+                         capacity: int = 4096) -> PolledSubscription[M]:
+        """A subscription that a loop drains itself (``drain(callback)`` each turn).
+
+        Zenoh queues the samples without Python; no callback thread wakes, and the
+        loop never trades the GIL with one. For the real-time loops, whose own tick is
+        the right moment to take in what came (docs/performance.md). A full queue
+        drops the oldest, counted as sequence gaps like any loss.
+        """
+        handler = make_decoding_handler(msg_type, self.counters, lambda _m: None,
+                                        self._malformed_log,
+                                        None if only_keys is None else frozenset(only_keys))
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._declared.append(subscriber)
+        return PolledSubscription(subscriber, handler)
 
     def subscribe_latest(self, key: str, msg_type: type[M]) -> LatestValue[M]:
         latest: LatestValue[M] = LatestValue()

@@ -223,10 +223,33 @@ class RateLimitedLog:
             self._next_s = now + self._interval_s
 
 
+class PolledSubscription(Generic[M]):
+    """A Zenoh subscription read by its owner's loop; see ``NodeRuntime.subscribe_polled``."""
+
+    def __init__(self, subscriber: Any, handler: Callable[..., M | None]) -> None:
+        self._subscriber = subscriber
+        self._decode = handler
+
+    def drain(self, callback: Callable[[M], None], limit: int = 256) -> int:
+        """Decode, validate and count what arrived, oldest first; hand each valid
+        message to ``callback``. At most ``limit`` per call; returns how many came."""
+        taken = 0
+        try_recv = self._subscriber.try_recv
+        while taken < limit:
+            sample = try_recv()
+            if sample is None:
+                break
+            taken += 1
+            message = self._decode(sample)
+            if message is not None:
+                callback(message)
+        return taken
+
+
 def make_decoding_handler(
     msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None],
     malformed_log: RateLimitedLog, only_keys: frozenset[str] | None = None,
-) -> Callable[[zenoh.Sample], None]:
+) -> Callable[[zenoh.Sample], M | None]:
     """Wrap a message callback so that only validated messages ever reach it.
 
     ``only_keys``: a wildcard subscription's keys that carry ``msg_type``; samples on
@@ -234,17 +257,18 @@ def make_decoding_handler(
     this subscription's business and are ignored, not counted as malformed.
     """
 
-    def handler(sample: zenoh.Sample) -> None:
+    def handler(sample: zenoh.Sample) -> M | None:
         key = str(sample.key_expr)
         if only_keys is not None and key not in only_keys:
-            return
+            return None
         try:
             message = msg_type.decode(sample.payload.to_bytes())
         except DecodeError as exc:
             counters.count_malformed(key)
             malformed_log.warning("dropped malformed %s on %s: %s", msg_type.__name__, key, exc)
-            return
+            return None
         counters.count_received(key, message.seq)
         callback(message)
+        return message
 
     return handler

@@ -1,6 +1,6 @@
 """``exo convert``: a recording as a rerun ``.rrd`` (the dashboard, full rate) or as CSV.
 
-CSV: one file per topic (``exo/right/imu/thigh`` → ``exo_right_imu_thigh.csv``) with
+CSV: one file per topic (``exo/right/phase`` → ``exo_right_phase.csv``) with
 ``log_time_ns`` (recorder receive time), ``publish_time_ns`` and every message field;
 vectors become ``gyro_0..2`` and enumerations their names. CAN frames go to
 ``can_frames.csv`` with their DBC-decoded signals, so MATLAB or a spreadsheet needs

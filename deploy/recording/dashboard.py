@@ -381,11 +381,8 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
 
     sink = DashboardSink(save=save, connect_url=viewer_url)
     names = can_name_table()
-    stop = threading.Event()
     bus = open_bus(config.can) if read_can else None
-    tap = CanTap(bus, stop, capacity=300_000) if bus is not None else None
-    if tap is not None:
-        tap.start()
+    tap = CanTap(bus, capacity=300_000) if bus is not None else None
     deadline = None if duration_s is None else time.monotonic() + duration_s
     try:
         with open_session(config.zenoh) as session:
@@ -404,6 +401,8 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
                     except DecodeError:
                         pass  # counted by the services themselves; nothing to draw
                     sample = sub.try_recv()
+                if tap is not None:
+                    tap.poll()
                 while tap is not None and tap.frames:
                     frame = tap.frames.popleft()
                     sink.on_can(frame.timestamp_ns / 1e9, names.get(frame.arbitration_id,
@@ -415,9 +414,6 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
     except KeyboardInterrupt:
         pass
     finally:
-        stop.set()
-        if tap is not None:
-            tap.join(timeout=1.0)
         if bus is not None:
             bus.shutdown()
         sink.close()

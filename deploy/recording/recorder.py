@@ -29,7 +29,6 @@ statistics JSON (``{run.stats_dir}/recorder.json``, metrics ``recording``).
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -41,7 +40,7 @@ import zenoh
 from deploy.recording.core import CanFrameIn, RecordingCore
 from deploy.recording.mcap_writer import FastMcapWriter
 from exolink import keys
-from exolink.can_bus import BUS_IO_ERRORS, open_bus
+from exolink.can_bus import BUS_IO_ERRORS, open_bus, recv_pending
 from exolink.config import ExoConfig
 from exolink.node import NodeRuntime
 
@@ -73,37 +72,49 @@ class RecorderOptions:
             raise ValueError(f"compression must be lz4 or none, got {self.compression!r}")
 
 
-class CanTap(threading.Thread):
-    """Reads every frame on the bus into a deque (append is atomic under the GIL)."""
+# A batch this large means a backlog; below it the loop sleeps between batches, so a
+# steady stream is taken in bursts of a few milliseconds, not one wake-up per sample.
+BACKLOG_BATCH = 20_000
+POLL_PERIOD_S = 0.002
 
-    def __init__(self, bus: Any, stop: threading.Event, capacity: int) -> None:
-        super().__init__(name="can-tap", daemon=True)
+
+class CanTap:
+    """Takes in every frame on the bus, polled by the write loop (no reader thread).
+
+    A thread blocked in ``recv`` woke for every datagram (2 000 a second for two legs)
+    and traded the GIL with the writer each time; polled every few milliseconds, one
+    non-blocking read takes everything the socket holds. Frames keep the sender's
+    bus time stamp; their receive stamp is the poll's.
+    """
+
+    MAX_FRAMES_PER_POLL = 20_000
+
+    def __init__(self, bus: Any, capacity: int) -> None:
         self.bus = bus
         self.frames: deque[CanFrameIn] = deque()
         self.capacity = capacity
         self.dropped = 0
-        self._stop_requested = stop
         self.errors = 0
 
-    def run(self) -> None:
-        while not self._stop_requested.is_set():
-            try:
-                msg = self.bus.recv(timeout=0.05)
-            except BUS_IO_ERRORS as exc:
-                self.errors += 1
-                log.error("CAN receive failed: %r", exc)
-                if self._stop_requested.wait(0.05):
-                    return
-                continue
-            if msg is None:
-                continue
-            if len(self.frames) >= self.capacity:
+    def poll(self) -> int:
+        try:
+            batch = recv_pending(self.bus, self.MAX_FRAMES_PER_POLL)
+        except BUS_IO_ERRORS as exc:
+            self.errors += 1
+            if self.errors <= 5 or self.errors % 1000 == 0:
+                log.error("CAN receive failed: %r (%d so far)", exc, self.errors)
+            return 0
+        now_ns = time.time_ns()
+        frames = self.frames
+        for frame in batch:
+            if len(frames) >= self.capacity:
                 self.dropped += 1
                 continue
-            self.frames.append(CanFrameIn(
-                time.time_ns(), msg.arbitration_id, bytes(msg.data),
-                msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
-                float(msg.timestamp or 0.0)))
+            frames.append(CanFrameIn(
+                now_ns, frame.arbitration_id, bytes(frame.data),
+                frame.is_extended_id, frame.is_remote_frame, frame.is_error_frame,
+                float(frame.timestamp or 0.0)))
+        return len(batch)
 
 
 class _DbcDecoder:
@@ -140,11 +151,8 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
                              can_names=_can_names())
         subscriber = rt.declare(rt.session.declare_subscriber(
             options.key_expr, zenoh.handlers.RingChannel(options.queue_capacity)))
-        tap_stop = threading.Event()
         bus = open_bus(config.can) if options.record_can else None
-        tap = CanTap(bus, tap_stop, options.can_queue_capacity) if bus is not None else None
-        if tap is not None:
-            tap.start()
+        tap = CanTap(bus, options.can_queue_capacity) if bus is not None else None
         writer.add_metadata("exo", {"config": config.model_dump_json(), "key_expr":
                                     options.key_expr, "can_channel": config.can.channel})
         rt.ready()
@@ -152,9 +160,7 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
                  "CAN" if tap is not None else "no CAN", options.out)
         started = time.monotonic()
         counts = _write_loop(rt, subscriber, tap, core, writer, decoder, options, started)
-        tap_stop.set()
         if tap is not None:
-            tap.join(timeout=1.0)
             bus.shutdown()  # type: ignore[union-attr]
         writer.finish()
         stream.close()
@@ -193,12 +199,14 @@ def _write_loop(rt: NodeRuntime, subscriber: Any, tap: CanTap | None, core: Reco
     while True:
         handled = 0
         batch_start = time.perf_counter()
+        if tap is not None:
+            tap.poll()
         sample = subscriber.try_recv()
         # Bounded batches, so CAN frames and flushes are never starved by a backlog.
         while sample is not None:
             on_payload(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             handled += 1
-            if handled >= 20_000:
+            if handled >= BACKLOG_BATCH:
                 break
             sample = subscriber.try_recv()
         while frames:
@@ -216,11 +224,12 @@ def _write_loop(rt: NodeRuntime, subscriber: Any, tap: CanTap | None, core: Reco
             rt.stop_event.set()
         if handled:
             quiet_since = None
-            continue
-        if rt.stop_event.is_set():
+            if handled >= BACKLOG_BATCH:
+                continue  # behind: straight on with the next batch
+        elif rt.stop_event.is_set():
             # Stop after 100 ms without traffic: what was in flight at the stop
             # request (the launcher stops the recorder last) is then written too.
             quiet_since = now if quiet_since is None else quiet_since
             if now - quiet_since > 0.1:
                 return {"max_batch": max_batch, "busy_s": busy_s}
-        time.sleep(0.002)
+        time.sleep(POLL_PERIOD_S)

@@ -20,7 +20,6 @@ maps this clock onto the truth stream's simulation clock). Delayed replies are s
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 import can
@@ -76,18 +75,19 @@ def main(config: ExoConfig) -> int:
 
     with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
         knees = {side: KneePlayback(delay_s=emul.knee_playback_delay_s) for side in sides}
-        knee_lock = threading.Lock()
+
+        # The wearer's knees come through a subscription the loop drains each turn (no
+        # callback thread to wake), each sample placed at its publisher's send time on
+        # this clock, so the drain's own delay does not enter the playback offset.
+        truth_feed = rt.subscribe_polled(keys.ALL_TRUTH, GaitTruth,
+                                         only_keys=[keys.truth(side) for side in sides])
+        wall_to_mono = [0.0]
 
         def on_truth(truth: GaitTruth) -> None:
             knee = knees.get(truth.side)
-            if knee is None:  # a leg this emulator does not drive
-                return
-            with knee_lock:
-                knee.push(time.monotonic(), truth.sim_time_s, truth.knee_angle_rad,
-                          truth.knee_velocity_rad_s)
-
-        rt.subscribe(keys.ALL_TRUTH, GaitTruth, on_truth,
-                     only_keys=[keys.truth(side) for side in sides])
+            if knee is not None:  # else a leg this emulator does not drive
+                knee.push(truth.stamp_ns * 1e-9 + wall_to_mono[0], truth.sim_time_s,
+                          truth.knee_angle_rad, truth.knee_velocity_rad_s)
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",
@@ -115,6 +115,27 @@ def main(config: ExoConfig) -> int:
                 sent += len(frames)
                 consecutive_send_errors = 0
 
+        def advance_world(now: float) -> list[tuple[int, bytes]]:
+            """Physics to ``now``, the wearer's knees, due scenario faults; the delayed
+            replies now due."""
+            nonlocal knee_updates, faults_released
+            core.advance_to(now)
+            wall_to_mono[0] = time.monotonic() - time.time()
+            truth_feed.drain(on_truth)
+            states = [(side, knees[side].at(now)) for side in sides]
+            offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
+            for side, state in states:
+                if state is not None:
+                    core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
+                    knee_updates += 1
+            if scenario_faults.pending and offsets:
+                sim_now = now - min(offsets) - emul.knee_playback_delay_s
+                for fault in scenario_faults.due(sim_now, now - core.t0_s):
+                    core.schedule_fault(fault)
+                    faults_released += 1
+                    log.warning("scenario fault at sim t %.3f s: %s", sim_now, fault)
+            return core.poll(now)
+
         advanced_to = time.monotonic()
         try:
             while not rt.stop_event.is_set():
@@ -132,31 +153,21 @@ def main(config: ExoConfig) -> int:
                         break
                     raise CanBusError(f"CAN receive failed: {exc!r}") from exc
                 outgoing: list[tuple[int, bytes]] = []
+                sent_at: float | None = None
                 for msg in frames or [None]:
-                    mono_now = time.monotonic()
-                    now = mono_now if msg is None else frame_arrival_s(
-                        msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
-                    advanced_to = now
-                    max_backlog_s = max(max_backlog_s, mono_now - now)
                     started = time.perf_counter()
-                    core.advance_to(now)
-                    with knee_lock:
-                        states = [(side, knees[side].at(now)) for side in sides]
-                        offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
-                    delay_s = emul.knee_playback_delay_s
-                    for side, state in states:
-                        if state is not None:
-                            core.set_human_knee(side, state.theta_rad, state.theta_dot_rad_s)
-                            knee_updates += 1
-                    if scenario_faults.pending and offsets:
-                        sim_now = now - min(offsets) - delay_s
-                        for fault in scenario_faults.due(sim_now, now - core.t0_s):
-                            core.schedule_fault(fault)
-                            faults_released += 1
-                            log.warning("scenario fault at sim t %.3f s: %s", sim_now, fault)
-                    outgoing.extend(core.poll(now))
+                    if msg is None or msg.timestamp != sent_at:
+                        # Frames sent together carry one bus stamp: the physics, the
+                        # knees, the faults and the delayed replies move once for them.
+                        mono_now = time.monotonic()
+                        now = mono_now if msg is None else frame_arrival_s(
+                            msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
+                        advanced_to = now
+                        max_backlog_s = max(max_backlog_s, mono_now - now)
+                        outgoing.extend(advance_world(now))
                     if msg is None:
                         continue
+                    sent_at = msg.timestamp
                     received += 1
                     malformed_before = core.malformed
                     outgoing.extend(core.handle_frame(

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from exolink.errors import ConfigError, SafetyError
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class LimitedCommand:
     """The torque to send and why it differs from what was asked for."""
 

@@ -83,7 +83,9 @@ class ControllerParams:
             raise ConfigError("reply_fault_timeout_s must be at least reply_timeout_s")
 
 
-@dataclass(frozen=True, slots=True)
+# Per-tick values: slots without frozen (a frozen init is twice as slow, built 2000
+# times a second); nothing keeps or shares them past the tick.
+@dataclass(slots=True)
 class LegInputs:
     """Latest data with monotonic arrival times (None if never received)."""
 
@@ -102,7 +104,7 @@ class LegInputs:
     phase_source_alive: bool = True
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class LegOutput:
     action: BusAction
     command_nm: float

@@ -194,10 +194,11 @@ def main(config: ExoConfig) -> int:
             if latest is not None:
                 latest.set(estimate)
 
-        # One subscription for both legs: one callback thread, woken once for the
-        # two estimates the phase service sends back to back.
-        rt.subscribe(keys.ALL_PHASE, PhaseEstimate, on_phase,
-                     only_keys=[keys.phase(side) for side in sides])
+        # One subscription for both legs, drained by the loop at the start of each tick
+        # (no callback thread to wake and trade the GIL with): an estimate is taken in
+        # at the first tick after it arrived, as the bus replies are.
+        phase_feed = rt.subscribe_polled(keys.ALL_PHASE, PhaseEstimate,
+                                         only_keys=[keys.phase(side) for side in sides])
         state_pubs = {side: rt.publisher(keys.torque_state(side), TorqueState) for side in sides}
         phase_alive = PeerLiveliness(rt, "phase")
         # Polled by the loop (no callback): user commands run on the control thread.
@@ -245,6 +246,7 @@ def main(config: ExoConfig) -> int:
                     controller.request_disable()
                 shutdown_deadline = now + params.fade_time_s + 0.2
             reader.drain(now)
+            phase_feed.drain(on_phase)
             decided = []
             for side in sides:
                 controller = controllers[side]
@@ -398,6 +400,9 @@ def _record_metrics(
                 "ticks": loop.stats.ticks,
                 "overruns": loop.stats.overruns,
                 "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
+                # Seconds after the loop's first tick (0 when it was never late).
+                "max_lateness_after_s": loop.stats.max_lateness_at_s - loop.started_s
+                if loop.stats.max_lateness_s > 0 else 0.0,
             },
             "safety_events": safety_events,
         }
