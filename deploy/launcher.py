@@ -369,6 +369,7 @@ class Stack:
         self.can_server: ManagedProcess | None = None
         self.monitor: Monitor | None = None
         self.events: list[dict[str, Any]] = []
+        self._paused: dict[str, float] = {}  # service → monotonic time to resume it
         self.aborted: str | None = None
         self.configs: dict[str, ExoConfig] = {}
         self.record_path: Path | None = None
@@ -583,7 +584,11 @@ class Stack:
             now = time.monotonic()
             while pending and now - stream_start >= pending[0].t:
                 event = pending.pop(0)
-                self._kill(event.service or "")
+                if event.action == "pause":
+                    self._pause(event.service or "", now + (event.duration_s or 0.0))
+                else:
+                    self._kill(event.service or "")
+            self._resume_due(now)
             for name, proc in self.processes.items():
                 if name != "imu_bridge" and proc.returncode is not None \
                         and not proc.killed_by_scenario:
@@ -594,6 +599,22 @@ class Stack:
                 return
             time.sleep(0.01)
         self._event("stream finished", "imu_bridge")
+
+    def _pause(self, service: str, until_s: float) -> None:
+        proc = self.processes.get(service)
+        if proc is None or proc.returncode is not None:
+            log.warning("scenario asks to pause %s, which is not running", service)
+            return
+        proc.send_signal(signal.SIGSTOP)
+        self._paused[service] = until_s
+        self._event("paused by scenario", service)
+
+    def _resume_due(self, now: float, everything: bool = False) -> None:
+        for service, until_s in list(self._paused.items()):
+            if everything or now >= until_s:
+                del self._paused[service]
+                self.processes[service].send_signal(signal.SIGCONT)
+                self._event("resumed", service)
 
     def _kill(self, service: str) -> None:
         proc = self.processes.get(service)
@@ -614,6 +635,7 @@ class Stack:
 
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
+        self._resume_due(time.monotonic(), everything=True)  # a stopped process ignores TERM
         time.sleep(0.2)  # let the last samples of the stream drain through the chain
         if self.launcher_scheduling in ("fifo", "fifo-io"):
             for tid in _threads(os.getpid()):

@@ -11,6 +11,7 @@ A scenario is a small YAML file::
       - {t: 8.0, action: stop, duration_s: 2.0}
       - {t: 12.0, action: speed, value: 1.5}
       - {t: 14.0, action: kill, service: phase}
+      - {t: 15.0, action: pause, service: recorder, duration_s: 5.0}
       - {t: 16.0, action: imu_fault, side: right, segment: thigh, fault: dropout,
          duration_s: 0.5}
 
@@ -19,8 +20,10 @@ simulation clock, and so are sensor faults (``imu_fault``: dropout, stuck, spike
 one sensor for ``duration_s``; services/imu_bridge/sensor_faults.py); ``can_fault`` (an
 emulated-driver fault: ``fault`` one of exolink.config.CAN_FAULT_KINDS, ``value``,
 ``duration_s``, optional ``side``) is executed by motor_emul on the same simulation clock,
-mapped from its own clock through the knee playback offset; ``kill`` is executed
-by the launcher on the wall clock from the moment the IMU stream starts. Built-in
+mapped from its own clock through the knee playback offset; ``kill`` (SIGKILL) and
+``pause`` (SIGSTOP for ``duration_s``, then SIGCONT: a frozen process, such as a
+stopped observer) are executed by the launcher on the wall clock from the moment the
+IMU stream starts. Built-in
 scenarios live in ``deploy/scenarios``.
 """
 
@@ -42,7 +45,7 @@ SENSOR_ACTIONS = ("imu_fault",)
 # Emulated-driver faults, executed by motor_emul on the simulation clock (docs/can.md).
 CAN_ACTIONS = ("can_fault",)
 IMU_FAULTS = ("dropout", "stuck", "spike", "nan")
-LAUNCHER_ACTIONS = ("kill",)
+LAUNCHER_ACTIONS = ("kill", "pause")
 # The sensors a fault can hit: (side, segment) as in docs/frames.md.
 IMU_SENSORS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
                ("center", "pelvis"))
@@ -59,7 +62,7 @@ class GaitSettings(BaseModel):
 class ScenarioEvent(BaseModel):
     model_config = ConfigDict(extra="forbid")
     t: float = Field(ge=0.0)
-    action: Literal["speed", "stop", "kill", "imu_fault", "can_fault"]
+    action: Literal["speed", "stop", "kill", "pause", "imu_fault", "can_fault"]
     value: float | None = None
     duration_s: float | None = Field(default=None, gt=0)
     service: str | None = None
@@ -77,6 +80,8 @@ class ScenarioEvent(BaseModel):
             raise ValueError("a stop event needs duration_s")
         if self.action == "kill" and not self.service:
             raise ValueError("a kill event needs service")
+        if self.action == "pause" and (not self.service or self.duration_s is None):
+            raise ValueError("a pause event needs service and duration_s")
         if self.action == "can_fault":
             if self.fault not in CAN_FAULT_KINDS:
                 raise ValueError(f"a can_fault event needs fault among {CAN_FAULT_KINDS}")

@@ -4,7 +4,9 @@
 object as an entry of ``exo optimize --out``'s ``designs`` list, plus the model
 settings). Bad parameters get a JSON error reply via ``reply_err``. Answers depend only
 on the mass and the config, so they are memoised with an LRU cache of
-``optimizer.cache_size`` entries; the constraint grid is built once at start-up.
+``optimizer.cache_size`` entries. The solver (scipy) and the constraint grid are loaded
+at the first query, not at start-up: 1.3 s of CPU that a stack which never asks for a
+design would pay on every run (docs/performance.md). That first reply takes as long.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -23,8 +26,9 @@ from exolink.errors import ConfigError
 from exolink.node import NodeRuntime
 from services.optimizer.constraints import DesignSettings, requirements_for_mass
 from services.optimizer.model import NORMATIVE_KNEE_FLEXION
-from services.optimizer.report import design_to_dict, settings_to_dict
-from services.optimizer.solver import DesignGrid, evaluate_grid, optimize_mass
+
+if TYPE_CHECKING:
+    from services.optimizer.solver import DesignGrid
 
 log = logging.getLogger("exo.optimizer")
 
@@ -73,6 +77,9 @@ class DesignResponder:
 
     def __init__(self, settings: DesignSettings, cache_size: int,
                  grid: DesignGrid | None = None) -> None:
+        from services.optimizer.report import settings_to_dict
+        from services.optimizer.solver import evaluate_grid
+
         self.settings = settings
         self.grid = grid if grid is not None else evaluate_grid(settings)
         self._model = settings_to_dict(settings)
@@ -81,6 +88,9 @@ class DesignResponder:
         self.errors = 0
 
     def _design_json(self, mass: float) -> bytes:
+        from services.optimizer.report import design_to_dict
+        from services.optimizer.solver import optimize_mass
+
         design = optimize_mass(mass, self.settings, self.grid)
         return json.dumps({**design_to_dict(design), "model": self._model},
                           allow_nan=False).encode()
@@ -117,9 +127,35 @@ class DesignResponder:
                 "cache_misses": info.misses, "k_c_nm_per_rad": self.settings.stiffness}
 
 
+class LazyResponder:
+    """Builds the :class:`DesignResponder` at the first query (see the module docstring)."""
+
+    def __init__(self, settings: DesignSettings, cache_size: int) -> None:
+        self.settings = settings
+        self._cache_size = cache_size
+        self._responder: DesignResponder | None = None
+        self._lock = threading.Lock()
+
+    def responder(self) -> DesignResponder:
+        with self._lock:
+            if self._responder is None:
+                log.info("loading the solver and the constraint grid (first query)")
+                self._responder = DesignResponder(self.settings, self._cache_size)
+            return self._responder
+
+    def on_query(self, query: zenoh.Query) -> None:
+        self.responder().on_query(query)
+
+    def metrics(self) -> dict[str, Any]:
+        if self._responder is None:
+            return {"answered": 0, "errors": 0, "cache_hits": 0, "cache_misses": 0,
+                    "k_c_nm_per_rad": self.settings.stiffness, "solver_loaded": False}
+        return {**self._responder.metrics(), "solver_loaded": True}
+
+
 def main(config: ExoConfig) -> int:
-    responder = DesignResponder(settings_from_config(config.optimizer),
-                                config.optimizer.cache_size)
+    responder = LazyResponder(settings_from_config(config.optimizer),
+                              config.optimizer.cache_size)
     with NodeRuntime("optimizer", config) as rt:
         queryable = rt.session.declare_queryable(keys.OPTIMIZER_DESIGN, responder.on_query)
         try:

@@ -43,7 +43,12 @@ from services.optimizer.model import (
     scale_motor,
     torque_loop_coefficients,
 )
-from services.optimizer.node import DesignResponder, parse_parameters, settings_from_config
+from services.optimizer.node import (
+    DesignResponder,
+    LazyResponder,
+    parse_parameters,
+    settings_from_config,
+)
 from services.optimizer.report import ACTUATOR_FILE_KEYS, EMULATOR_K_C_NM_PER_RAD
 from services.optimizer.sensitivity import sensitivity
 from services.optimizer.solver import evaluate_grid, optimize_mass, sweep
@@ -483,3 +488,13 @@ def test_queryable_answers_over_loopback_zenoh():
         assert len(bad) == 1 and bad[0].err is not None
         assert json.loads(bad[0].err.payload.to_bytes())["error"] == "bad_parameters"
         queryable.undeclare()
+
+
+def test_the_node_loads_its_solver_only_when_a_design_is_asked_for():
+    lazy = LazyResponder(settings_from_config(OptimizerConfig()), cache_size=4)
+    assert lazy.metrics()["solver_loaded"] is False
+    assert lazy.metrics()["answered"] == 0
+    ok, payload = lazy.responder().respond("mass=45")
+    assert ok and json.loads(payload)["body_mass_kg"] == 45.0
+    assert lazy.responder() is lazy.responder()  # built once
+    assert lazy.metrics()["solver_loaded"] is True and lazy.metrics()["answered"] == 1

@@ -27,12 +27,22 @@ def test_unknown_scenario_lists_the_known_ones():
     {"t": 1.0, "action": "speed"},
     {"t": 1.0, "action": "stop"},
     {"t": 1.0, "action": "kill"},
+    {"t": 1.0, "action": "pause", "service": "recorder"},
+    {"t": 1.0, "action": "pause", "duration_s": 5.0},
     {"t": -1.0, "action": "speed", "value": 1.0},
     {"t": 1.0, "action": "teleport"},
 ])
 def test_invalid_events_are_rejected(event):
     with pytest.raises(ValueError):
         Scenario.model_validate({"name": "x", "description": "x", "events": [event]})
+
+
+def test_a_pause_is_a_launcher_event():
+    scenario = Scenario.model_validate({"name": "x", "description": "x", "events": [
+        {"t": 2.0, "action": "pause", "service": "recorder", "duration_s": 5.0},
+        {"t": 1.0, "action": "kill", "service": "phase"}]})
+    assert [e.action for e in scenario.launcher_events()] == ["kill", "pause"]
+    assert scenario.gait_events() == []
 
 
 def test_scenario_file_by_path(tmp_path):
