@@ -87,6 +87,8 @@ class Topology:
     # value for the whole process (topology.yaml says why).
     monitor_realtime: int | None = None
     monitor_nice: int | None = None
+    # The recorder's nice value when it is not real-time (topology.yaml says why).
+    recorder_nice: int | None = None
     # Which server for python-can's remote interface (exolink.can_bus.CAN_SERVERS).
     can_server: str = "exo-relay"
 
@@ -106,9 +108,11 @@ class Topology:
         if (tree.get("recorder") or {}).get("realtime"):
             realtime["recorder"] = int(tree["recorder"]["realtime"])
         monitor = tree.get("monitor") or {}
+        recorder = tree.get("recorder") or {}
         return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
                    int(monitor["realtime"]) if monitor.get("realtime") else None,
                    int(monitor["nice"]) if monitor.get("nice") is not None else None,
+                   int(recorder["nice"]) if recorder.get("nice") is not None else None,
                    str(tree["can_bus"].get("server", "exo-relay")))
 
 
@@ -162,7 +166,7 @@ def _renice(pid: int, nice: int, only_prefixes: tuple[str, ...],
             if tid in also or _thread_name(pid, tid).startswith(only_prefixes):
                 os.setpriority(os.PRIO_PROCESS, tid, nice)
     except (PermissionError, OSError) as exc:
-        log.warning("could not renice the monitor to %d: %s", nice, exc)
+        log.warning("could not renice process %d to %d: %s", pid, nice, exc)
         return "normal"
     return f"nice {nice}"
 
@@ -541,6 +545,9 @@ class Stack:
             # up instead of starving them, and the writer still outranks normal work
             # (the monitor's included).
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
+        elif recorder is not None and recorder.popen and self.topology.recorder_nice is not None:
+            recorder.scheduling = _renice(recorder.popen.pid, self.topology.recorder_nice,
+                                          ("",), ())
         # The monitor (this process) stays off the real-time levels, niced (the default)
         # or with only its Zenoh I/O threads raised: as a whole real-time process it
         # took the chain past the kernel's RT limit. topology.yaml has the figures.

@@ -27,13 +27,16 @@ services:
     role: IMU source and simulation ground truth; drives the scenario
     realtime: 30
 # exo up --record starts the MCAP recorder (deploy/recording) before every service and
-# stops it after all of them. It subscribes to every topic, so it must never stall the
-# chain: the lowest real-time level, below torque, for the threads that drain its
-# sockets, and its writer at 19, below every thread that reads a socket, so a backlog
-# queues instead of blocking publishers.
+# stops it after all of them. It is an observer: normal scheduling, niced so other
+# normal work does not starve it. It was real-time (23, its writer 19) while publishers
+# blocked on a slow reader; with congestion control DROP a slow recorder loses only its
+# own samples, counted as gaps, and as a real-time process its half a core took the
+# chain past the kernel's real-time limit (950 ms per second): the whole chain froze
+# for up to 50 ms at a time (worst torque-loop lateness 43-70 ms with --record, tracking
+# up to 5.8 % of peak; docs/performance.md).
 recorder:
   role: MCAP recorder of every Zenoh topic and CAN frame
-  realtime: 23
+  nice: -10
 # The launcher's monitor (report and dashboard) subscribes to the chain's topics too.
 # It runs at normal priority, its Zenoh I/O threads and consumer niced to -10 so other
 # normal work does not starve them.

@@ -71,6 +71,25 @@ def test_the_torque_loop_is_not_held_up_by_the_stopped_recorder(stalled_recorder
     assert report["can"]["timeouts"] <= 2, (report["can"], outside_load(report))
 
 
+def _drop_outs(report: dict) -> list[dict]:
+    """ASSIST → STANDBY transitions during the walk (the stream's end makes the last
+    estimate stale about 0.3 s before the launcher disables the legs: not counted)."""
+    events = report["torque"]["safety_events"]
+    disabled = [e["t_s"] for e in events if e["reason"] == "disable requested"]
+    end_s = min(disabled) - 1.0 if disabled else float("inf")
+    return [e for e in events if e["from_state"] == "ASSIST" and e["to_state"] == "STANDBY"
+            and e["t_s"] < end_s]
+
+
+def test_assistance_holds_while_the_recorder_stops_and_resumes(stalled_recorder_run):
+    report, _, _ = stalled_recorder_run
+    if host_starved(report):
+        pytest.skip(f"host starved by load from outside the stack: {outside_load(report)}")
+    assert not _drop_outs(report), outside_load(report)
+    for side, leg in report["torque"]["per_side"].items():
+        assert leg["rms_error_pct_of_peak"] <= 2.0, (side, leg, outside_load(report))
+
+
 def test_what_the_recorder_missed_is_counted_never_silent(stalled_recorder_run):
     report, mcap, _ = stalled_recorder_run
     check = validate(Path(mcap))
