@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-BLOCK_STEPS = (16, 4, 1)
+BLOCK_STEPS = (16, 8, 4, 2, 1)
 
 
 class DrivenBlocks:
