@@ -73,7 +73,9 @@ def record(
         cfg = build_config(config, set_, connect, listen)
         options = RecorderOptions(out=out, flush_period_s=flush_period, record_can=can,
                                   decode_can=decode_can, duration_s=duration, key_expr=key_expr)
-        code = run_recorder(cfg, options)
+        from deploy.cli import _run_profiled
+
+        code = _run_profiled("recorder", lambda c: run_recorder(c, options), cfg)
     except (ExoError, ValueError) as exc:
         raise _fail(str(exc), 1) from exc
     raise typer.Exit(code)

@@ -2,8 +2,8 @@
 
     python -m deploy.recording.soak_bench --duration 600 --out runs/soak
 
-runs ``walk-1.0`` (IMU 5 × 500 Hz, torque 1 kHz, CAN command/reply/sensor frames)
-for ``--duration`` seconds with the recorder, and writes ``soak.json``: the
+runs ``walk-1.0`` with both legs (IMU frames at 500 Hz, torque 1 kHz per leg, CAN
+command/reply/sensor frames) for ``--duration`` seconds with the recorder, and writes ``soak.json``: the
 recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
 lagged), ``exo check``'s validation of the file, and the host-timing section of
 the report (a shared VM's CPU steal shows there).
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -33,7 +34,7 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
     proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--duration",
          str(duration_s), "--record", str(mcap), "--report", str(report_path), "--run-dir",
-         str(out / "run"), "--set", "can.channel=ws://127.0.0.1:0/",
+         str(out / "run"), "--set", f"can.channel=soak-{os.getpid()}",
          "--rt-throttling", rt_throttling],
         capture_output=True, text=True, check=False, timeout=duration_s + 600)
     wall = time.monotonic() - started
