@@ -3,8 +3,8 @@
     python -m deploy.recording.soak_bench --duration 600 --out runs/soak
 
 runs ``walk-1.0`` with both legs (IMU frames at 500 Hz, torque 1 kHz per leg, CAN
-command/reply/sensor frames) for ``--duration`` seconds with the recorder, and writes ``soak.json``: the
-recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
+command/reply/sensor frames) for ``--duration`` seconds with the recorder, and writes
+``soak.json``: the recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
 lagged), ``exo check``'s validation of the file, and the host-timing section of
 the report (a shared VM's CPU steal shows there).
 """
