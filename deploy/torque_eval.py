@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from deploy.launcher import SIGNALS_FILE, UpOptions, up
+from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.config import load_config
 from exolink.errors import ConfigError
 
@@ -74,10 +76,15 @@ def run_speed(speed: float, out_dir: Path, *, estimator: str, duration_s: float,
               overrides: Sequence[str], rt_throttling: str = "keep") -> SpeedResult:
     name = f"walk-{speed:.1f}"
     run_dir = out_dir / name
+    # A bus of the run's own, so that another stack on this machine never shares it:
+    # a fresh exo-loopback channel, or any free port for a bus server (`remote`).
+    interface = load_config(overrides=list(overrides)).can.interface
+    channel = (f"eval-{os.getpid()}-{speed:.1f}" if interface == LOOPBACK_INTERFACE
+               else "ws://127.0.0.1:0/")
     options = UpOptions(scenario=name, duration_s=duration_s, report=out_dir / f"{name}.json",
                         run_dir=run_dir,
-                        overrides=[f"phase.estimator={estimator}",
-                                   "can.channel=ws://127.0.0.1:0/", *overrides],
+                        overrides=[f"phase.estimator={estimator}", f"can.channel={channel}",
+                                   *overrides],
                         rt_throttling=rt_throttling)
     report, _ = up(options)
     return SpeedResult(speed, report, _load_signals(run_dir))

@@ -172,12 +172,9 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
     # One retry, and only when the run itself reports a starved host: the 20 ms is a
     # real-time figure, and a host that stalls every process stalls this one too.
     for attempt in range(2):
-        # One leg: the test judges motor 1 on python-can's logger, and with both legs
-        # the stack fills this 2-core host and the normal-priority logger loses seconds
-        # of frames (docs/performance.md); the bilateral run is judged by walk_run.
+        # Both legs (the default); motor 1 is judged on python-can's logger.
         report, trace, output = exo_up_with_trace(tmp_path / f"run{attempt}",
-                                                  "--scenario", "phase-kill",
-                                                  "--set", "torque.sides=[right]")
+                                                  "--scenario", "phase-kill")
         assert report["services"]["phase"]["killed_by_scenario"]
         assert report["services"]["torque"]["exit_code"] == 0, output
         kill_t = next(e["t_wall_s"] for e in report["events"]
@@ -265,10 +262,10 @@ def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
 def test_abrupt_stop_with_the_lstm_fills_the_phase_report_and_fades_torque(tmp_path):
     """Acceptance (gait phase): the live LSTM fills the report's phase keys, and on the CAN
     trace the assistance fades to nothing while the wearer stands."""
-    # One leg, for the logger's sake, as in the phase-kill test.
+    # Both legs (the default); motor 1 is judged on python-can's logger.
     report, trace, output = exo_up_with_trace(
         tmp_path, "--scenario", "abrupt-stop", "--duration", "14",
-        "--set", "phase.estimator=lstm", "--set", "torque.sides=[right]")
+        "--set", "phase.estimator=lstm")
     assert report["aborted"] is None, output
     phase = report["phase"]
     assert phase["estimator"] == "lstm"
