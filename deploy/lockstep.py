@@ -61,20 +61,54 @@ class TruthPhase:
     required_segments: tuple[str, ...] = ()
 
 
+@dataclass
+class _Leg:
+    """One leg's controller and what its torque process has received and read."""
+
+    side: str
+    controller: LegController
+    estimator: object
+    motor_id: int
+    phase: PhaseEstimate | None = None
+    phase_t: float | None = None
+    reply: tuple[MitReply, float] | None = None
+    sensor: tuple[TorqueSensorReading, float] | None = None
+    # What the controller has read: (value, when it was read).
+    seen_phase: tuple[PhaseEstimate | None, float | None] = (None, None)
+    seen_reply: tuple[MitReply, float] | None = None
+    seen_sensor: tuple[TorqueSensorReading, float] | None = None
+    rows: list[tuple[float, ...]] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
+
+    def result(self) -> LockstepResult:
+        arr = np.array(self.rows)
+        return LockstepResult(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4] > 0.5,
+                              arr[:, 5], arr[:, 6], self.states)
+
+
 def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
-             duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
-             seed: int = 0, oracle_phase: bool = False,
-             stall_probability: float = 0.0, stall_ticks: tuple[int, int] = (5, 20),
-             late_reply_probability: float = 0.0, late_reply_ticks: tuple[int, int] = (10, 40),
-             ) -> LockstepResult:
-    """Run the chain; each reply becomes visible after a delay drawn uniformly from
-    ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
+             **options: object) -> LockstepResult:
+    """One leg of :func:`simulate_legs` (the chain as the single-leg stack ran it)."""
+    return simulate_legs(config, scenario, sides=(side,), **options)[side]  # type: ignore[arg-type]
+
+
+def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
+                  sides: tuple[str, ...] = ("left", "right"),
+                  duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
+                  seed: int = 0, oracle_phase: bool = False,
+                  stall_probability: float = 0.0, stall_ticks: tuple[int, int] = (5, 20),
+                  late_reply_probability: float = 0.0,
+                  late_reply_ticks: tuple[int, int] = (10, 40),
+                  ) -> dict[str, LockstepResult]:
+    """Run the chain for ``sides`` (both legs by default, one emulator and one bus for
+    them, as the stack runs); each reply becomes visible after a delay drawn uniformly
+    from ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
     ``oracle_phase`` replaces the configured estimator with the true phase.
 
     ``stall_probability`` models a host that deschedules the controller: at each tick
     the loop may freeze for a number of ticks drawn from ``stall_ticks`` (inclusive).
-    The physics, the wearer and the phase estimator go on meanwhile, the motor holding
-    its last command. The whole torque process is frozen: phase estimates and CAN
+    The physics, the wearer and the phase estimator go on meanwhile, the motors holding
+    their last commands. The whole torque process is frozen: phase estimates and CAN
     frames that arrive meanwhile are read (and stamped) one tick after the loop
     resumes, and the loop resumes with the whole gap as its time step (as
     ``PacedLoop`` does).
@@ -87,34 +121,28 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
     source = build_source(config, scenario)
-    estimator = TruthPhase() if oracle_phase else create_estimator(
-        config.phase.estimator, config.phase.model_path, config.phase.model_members)
-    controller = LegController(side, controller_params(config))
+    params = controller_params(config)
+    legs = [_Leg(side, LegController(side, params),
+                 TruthPhase() if oracle_phase else create_estimator(
+                     config.phase.estimator, config.phase.model_path,
+                     config.phase.model_members),
+                 config.torque.motor_ids[side]) for side in sides]
+    by_motor = {leg.motor_id: leg for leg in legs}
+    by_sensor = {leg.motor_id: leg for leg in legs}
     emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
-    motor_id = config.torque.motor_ids[side]
     sign = config.torque.mounting_sign
     control_dt = 1.0 / config.torque.rate_hz
     imu_dt = 1.0 / source.rate_hz
 
-    phase: PhaseEstimate | None = None
-    phase_t: float | None = None
-    reply: tuple[MitReply, float] | None = None
-    sensor: tuple[TorqueSensorReading, float] | None = None
-    pending: list[tuple[int, int, bytes]] = []  # (due tick, id, data)
+    pending: list[tuple[int, int, bytes]] = []  # (due tick, id, data): one bus, in order
     rng = np.random.default_rng(seed)
     tick = 0
-    rows: list[tuple[float, ...]] = []
-    states: list[str] = []
     sample = source.step()
-    truth = sample.truth[side]
-    controller.enable(0.0)
+    for leg in legs:
+        leg.controller.enable(0.0)
     t = 0.0
     stalled_until = 0
     last_step_t = 0.0
-    # What the controller has read: (value, when it was read).
-    seen_phase: tuple[PhaseEstimate | None, float | None] = (None, None)
-    seen_reply: tuple[MitReply, float] | None = None
-    seen_sensor: tuple[TorqueSensorReading, float] | None = None
     while t < duration:
         t += control_dt
         tick += 1
@@ -125,63 +153,76 @@ def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right"
         pending = [p for p in pending if p[0] > tick]
         for _, arb_id, data in arrived:
             frame = classify_frame(arb_id, data, ranges)
-            if isinstance(frame, MitReply):
-                reply = (frame, t)
-            elif isinstance(frame, TorqueSensorReading):
-                sensor = (frame, t)
+            if isinstance(frame, MitReply) and frame.motor_id in by_motor:
+                by_motor[frame.motor_id].reply = (frame, t)
+            elif isinstance(frame, TorqueSensorReading) and frame.sensor_id in by_sensor:
+                by_sensor[frame.sensor_id].sensor = (frame, t)
         while sample.t_s + imu_dt <= t:
             sample = source.step()
-            truth = sample.truth[side]
-            emulator.set_human_knee(side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
-            if isinstance(estimator, TruthPhase):
-                walking = truth.walking and truth.phase_pct == truth.phase_pct
-                phase = PhaseEstimate(
-                    side=side, phase_pct=truth.phase_pct if walking else 0.0, confidence=1.0,
-                    state=GaitState.WALKING if walking else GaitState.STANDING,
-                    sim_time_s=sample.t_s)
-                phase_t = t
-            for segment in estimator.required_segments:
-                imu = sample.imu[(side, segment)]
-                out = estimator.update(sample.t_s, segment, imu.gyro, imu.accel)
-                if out is not None:
-                    phase = PhaseEstimate(
-                        side=side, phase_pct=out.phase_pct, confidence=out.confidence,
-                        state=GaitState.STANDING if out.standing else GaitState.WALKING,
-                        sim_time_s=sample.t_s)
-                    phase_t = t
+            for leg in legs:
+                _take_sample(leg, sample, emulator, t)
         emulator.advance_to(t)
         if tick <= stalled_until:
             continue
-        if tick > stalled_until + 1:  # the receive threads ran since the last tick
-            resumed = t - last_step_t > 1.5 * control_dt
-            seen_phase = _read(seen_phase, (phase, phase_t), t, resumed)  # type: ignore[arg-type]
-            seen_reply = _read(seen_reply, reply, t, resumed)
-            seen_sensor = _read(seen_sensor, sensor, t, resumed)
-        phase_view, phase_seen_t = seen_phase
-        reply_view, sensor_view = seen_reply, seen_sensor
-        inputs = LegInputs(
-            phase=phase_view, phase_received_s=phase_seen_t,
-            sensor_torque_nm=sign * sensor_view[0].torque_nm if sensor_view else None,
-            sensor_received_s=sensor_view[1] if sensor_view else None,
-            reply=reply_view[0] if reply_view else None,
-            reply_received_s=reply_view[1] if reply_view else None,
-            output_velocity_rad_s=sign * reply_view[0].velocity if reply_view else None,
-            knee_flexion_rad=-sign * reply_view[0].position if reply_view else None)
-        out = controller.step(t, t - last_step_t, inputs)
+        resumed = t - last_step_t > 1.5 * control_dt
+        commands: list[tuple[int, bytes]] = []
+        for leg in legs:
+            if tick > stalled_until + 1:  # the receive threads ran since the last tick
+                leg.seen_phase = _read(leg.seen_phase, (leg.phase, leg.phase_t), t,  # type: ignore[assignment]
+                                       resumed)
+                leg.seen_reply = _read(leg.seen_reply, leg.reply, t, resumed)
+                leg.seen_sensor = _read(leg.seen_sensor, leg.sensor, t, resumed)
+            phase_view, phase_seen_t = leg.seen_phase
+            reply_view, sensor_view = leg.seen_reply, leg.seen_sensor
+            inputs = LegInputs(
+                phase=phase_view, phase_received_s=phase_seen_t,
+                sensor_torque_nm=sign * sensor_view[0].torque_nm if sensor_view else None,
+                sensor_received_s=sensor_view[1] if sensor_view else None,
+                reply=reply_view[0] if reply_view else None,
+                reply_received_s=reply_view[1] if reply_view else None,
+                output_velocity_rad_s=sign * reply_view[0].velocity if reply_view else None,
+                knee_flexion_rad=-sign * reply_view[0].position if reply_view else None)
+            out = leg.controller.step(t, t - last_step_t, inputs)
+            data = frame_for(out.action, sign * out.command_nm, ranges)
+            if data is not None:
+                commands.append((leg.motor_id, data))
+            truth = sample.truth[leg.side]
+            leg.states.append(out.state.name)
+            measured = sign * leg.sensor[0].torque_nm if leg.sensor else 0.0
+            leg.rows.append((t, out.ref_nm, measured, out.command_nm, float(truth.walking),
+                             truth.phase_pct, leg.phase.phase_pct if leg.phase else np.nan))
         last_step_t = t
-        data = frame_for(out.action, sign * out.command_nm, ranges)
-        if data is not None:
+        if commands:
+            # The legs' commands leave together; their replies share one delay.
             due = tick + int(rng.integers(reply_delay_ticks[0], reply_delay_ticks[1] + 1))
             if late_reply_probability > 0 and rng.random() < late_reply_probability:
                 due += int(rng.integers(late_reply_ticks[0], late_reply_ticks[1] + 1))
             if pending:
                 due = max(due, max(p[0] for p in pending))  # one bus: frames stay in order
-            pending.extend((due, arb_id, frame_data)
-                           for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
-        states.append(out.state.name)
-        measured = sign * sensor[0].torque_nm if sensor else 0.0
-        rows.append((t, out.ref_nm, measured, out.command_nm, float(truth.walking),
-                     truth.phase_pct, phase.phase_pct if phase else np.nan))
-    arr = np.array(rows)
-    return LockstepResult(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4] > 0.5,
-                          arr[:, 5], arr[:, 6], states)
+            for motor_id, data in commands:
+                pending.extend((due, arb_id, frame_data)
+                               for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
+    return {leg.side: leg.result() for leg in legs}
+
+
+def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: float) -> None:
+    """One IMU sample for one leg: the wearer's knee to the emulator, the estimator."""
+    truth = sample.truth[leg.side]  # type: ignore[attr-defined]
+    emulator.set_human_knee(leg.side, truth.knee_angle_rad, truth.knee_velocity_rad_s)
+    estimator = leg.estimator
+    if isinstance(estimator, TruthPhase):
+        walking = truth.walking and truth.phase_pct == truth.phase_pct
+        leg.phase = PhaseEstimate(
+            side=leg.side, phase_pct=truth.phase_pct if walking else 0.0, confidence=1.0,
+            state=GaitState.WALKING if walking else GaitState.STANDING,
+            sim_time_s=sample.t_s)  # type: ignore[attr-defined]
+        leg.phase_t = t
+    for segment in estimator.required_segments:  # type: ignore[attr-defined]
+        imu = sample.imu[(leg.side, segment)]  # type: ignore[attr-defined]
+        out = estimator.update(sample.t_s, segment, imu.gyro, imu.accel)  # type: ignore[attr-defined]
+        if out is not None:
+            leg.phase = PhaseEstimate(
+                side=leg.side, phase_pct=out.phase_pct, confidence=out.confidence,
+                state=GaitState.STANDING if out.standing else GaitState.WALKING,
+                sim_time_s=sample.t_s)  # type: ignore[attr-defined]
+            leg.phase_t = t
