@@ -16,8 +16,10 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     max_lateness_s: float = 0.0
-    # When the worst lateness happened (monotonic clock), to line it up with the logs.
+    # When the worst lateness happened: monotonic clock, and wall clock to line it up
+    # with the logs.
     max_lateness_at_s: float = 0.0
+    max_lateness_wall_s: float = 0.0
 
 
 class PacedLoop:
@@ -45,6 +47,7 @@ class PacedLoop:
             if lateness > self.stats.max_lateness_s:
                 self.stats.max_lateness_s = lateness
                 self.stats.max_lateness_at_s = now
+                self.stats.max_lateness_wall_s = time.time()
             if not self._catch_up:
                 self._next = now
         else:

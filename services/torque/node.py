@@ -403,6 +403,7 @@ def _record_metrics(
                 # Seconds after the loop's first tick (0 when it was never late).
                 "max_lateness_after_s": loop.stats.max_lateness_at_s - loop.started_s
                 if loop.stats.max_lateness_s > 0 else 0.0,
+                "max_lateness_wall_s": loop.stats.max_lateness_wall_s or None,
             },
             "safety_events": safety_events,
         }
