@@ -221,8 +221,7 @@ class NodeRuntime:
         the right moment to take in what came (docs/performance.md). A full queue
         drops the oldest, counted as sequence gaps like any loss.
         """
-        handler = make_decoding_handler(msg_type, self.counters, lambda _m: None,
-                                        self._malformed_log,
+        handler = make_decoding_handler(msg_type, self.counters, None, self._malformed_log,
                                         None if only_keys is None else frozenset(only_keys))
         subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._declared.append(subscriber)

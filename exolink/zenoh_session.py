@@ -247,10 +247,11 @@ class PolledSubscription(Generic[M]):
 
 
 def make_decoding_handler(
-    msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None],
+    msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None] | None,
     malformed_log: RateLimitedLog, only_keys: frozenset[str] | None = None,
 ) -> Callable[[zenoh.Sample], M | None]:
-    """Wrap a message callback so that only validated messages ever reach it.
+    """Wrap a message callback so that only validated messages ever reach it; the
+    handler also returns the message (None if dropped), for a loop that polls.
 
     ``only_keys``: a wildcard subscription's keys that carry ``msg_type``; samples on
     other keys it matches (``exo/*/phase`` also matches ``exo/status/phase``) are not
@@ -268,7 +269,8 @@ def make_decoding_handler(
             malformed_log.warning("dropped malformed %s on %s: %s", msg_type.__name__, key, exc)
             return None
         counters.count_received(key, message.seq)
-        callback(message)
+        if callback is not None:
+            callback(message)
         return message
 
     return handler

@@ -11,7 +11,7 @@ together) on the half-open window ``t_s <= t < t_s + duration_s`` of sample time
 - ``stuck``: the sensor repeats the reading of the first sample in the window.
 - ``spike``: each sample in the window is, with probability ``SPIKE_PROBABILITY``, a spike:
   every channel gets N(0, 1)·(``SPIKE_GYRO_RAD_S`` or ``SPIKE_ACCEL_M_S2``) added.
-- ``nan``: every channel reads NaN (the documented fault marker of ``ImuSample``).
+- ``nan``: every channel reads NaN (the documented fault marker of the IMU messages).
 
 The spike draws come from ``SeedSequence([seed, FAULT_STREAM, i])`` for the i-th fault, and
 a sample's draw is picked by its offset in the window, so streaming and arrays agree and a

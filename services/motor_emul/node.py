@@ -81,13 +81,17 @@ def main(config: ExoConfig) -> int:
         # this clock, so the drain's own delay does not enter the playback offset.
         truth_feed = rt.subscribe_polled(keys.ALL_TRUTH, GaitTruth,
                                          only_keys=[keys.truth(side) for side in sides])
-        wall_to_mono = [0.0]
 
-        def on_truth(truth: GaitTruth) -> None:
-            knee = knees.get(truth.side)
-            if knee is not None:  # else a leg this emulator does not drive
-                knee.push(truth.stamp_ns * 1e-9 + wall_to_mono[0], truth.sim_time_s,
-                          truth.knee_angle_rad, truth.knee_velocity_rad_s)
+        def take_truths() -> None:
+            wall_to_mono = time.monotonic() - time.time()
+
+            def on_truth(truth: GaitTruth) -> None:
+                knee = knees.get(truth.side)
+                if knee is not None:  # else a leg this emulator does not drive
+                    knee.push(truth.stamp_ns * 1e-9 + wall_to_mono, truth.sim_time_s,
+                              truth.knee_angle_rad, truth.knee_velocity_rad_s)
+
+            truth_feed.drain(on_truth)
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",
@@ -120,8 +124,7 @@ def main(config: ExoConfig) -> int:
             replies now due."""
             nonlocal knee_updates, faults_released
             core.advance_to(now)
-            wall_to_mono[0] = time.monotonic() - time.time()
-            truth_feed.drain(on_truth)
+            take_truths()
             states = [(side, knees[side].at(now)) for side in sides]
             offsets = [k.offset_s for k in knees.values() if k.offset_s is not None]
             for side, state in states:
