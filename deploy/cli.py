@@ -112,6 +112,10 @@ def up(
         "--rerun", help="Stream the dashboard live to a rerun viewer on 127.0.0.1 "
         "(start it with `rerun --bind 127.0.0.1`).")] = False,
     rt_throttling: RtThrottlingOption = RtThrottlingMode.KEEP,
+    pin_cpus: Annotated[bool, typer.Option(
+        "--pin-cpus/--no-pin-cpus",
+        help="Pin each process to the CPUs topology.yaml gives it (where the host has "
+        "them); --no-pin-cpus lets the OS place them.")] = True,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
     from deploy.launcher import UpOptions
@@ -121,7 +125,7 @@ def up(
     options = UpOptions(scenario=scenario, duration_s=duration, report=report,
                         rerun_save=rerun_save, config=config, overrides=set_ or [],
                         run_dir=run_dir, record=record, rerun=rerun,
-                        rt_throttling=rt_throttling.value)
+                        rt_throttling=rt_throttling.value, pin_cpus=pin_cpus)
     try:
         result, code = bring_up(options)
     except ExoError as exc:

@@ -77,6 +77,11 @@ def wait_for_stream(seen: threading.Event, bridge_exit_code: Callable[[], int | 
     return None
 
 
+RECORDER = "recorder"
+MONITOR = "monitor"
+RECORDER_STOP_TIMEOUT_S = 60.0
+
+
 @dataclass
 class Topology:
     services: list[str]
@@ -91,6 +96,9 @@ class Topology:
     recorder_nice: int | None = None
     # Which server for python-can's remote interface (exolink.can_bus.CAN_SERVERS).
     can_server: str = "exo-relay"
+    # CPU layout: the CPUs each process's threads may run on (``cpus:``), by service
+    # name, ``monitor`` (the launcher) and ``recorder``; topology.yaml says why.
+    cpus: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
@@ -109,11 +117,43 @@ class Topology:
             realtime["recorder"] = int(tree["recorder"]["realtime"])
         monitor = tree.get("monitor") or {}
         recorder = tree.get("recorder") or {}
+        cpus = {entry["name"]: _cpu_list(path, entry["name"], entry["cpus"])
+                for entry in tree["services"] if entry.get("cpus") is not None}
+        for name, section in (("can_bus", tree["can_bus"]), (MONITOR, monitor),
+                              (RECORDER, recorder)):
+            if section.get("cpus") is not None:
+                cpus[name] = _cpu_list(path, name, section["cpus"])
         return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
                    int(monitor["realtime"]) if monitor.get("realtime") else None,
                    int(monitor["nice"]) if monitor.get("nice") is not None else None,
                    int(recorder["nice"]) if recorder.get("nice") is not None else None,
-                   str(tree["can_bus"].get("server", "exo-relay")))
+                   str(tree["can_bus"].get("server", "exo-relay")), cpus)
+
+    def cpu_layout(self, available: set[int]) -> dict[str, tuple[int, ...]]:
+        """The layout to apply on a host whose usable CPUs are ``available``: all of
+        it, or nothing when the host lacks a CPU it names (a layout cut to fit would
+        put the whole chain on one CPU)."""
+        named = {cpu for cpus in self.cpus.values() for cpu in cpus}
+        return dict(self.cpus) if named <= available else {}
+
+
+def _cpu_list(path: Path, name: str, value: Any) -> tuple[int, ...]:
+    if (not isinstance(value, list) or not value
+            or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
+                       for c in value)):
+        raise ConfigError(f"{path}: {name}.cpus must be a non-empty list of CPU numbers, "
+                          f"got {value!r}")
+    return tuple(sorted(set(value)))
+
+
+def pin_threads(pid: int, cpus: tuple[int, ...]) -> bool:
+    """Restrict every thread of ``pid`` to ``cpus``; threads started later inherit it."""
+    try:
+        for tid in _threads(pid):
+            os.sched_setaffinity(tid, cpus)
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 def _threads(pid: int) -> list[int]:
@@ -217,10 +257,11 @@ class UpOptions:
     # exo up --rt-throttling off: lift the kernel's real-time runtime limit for the run
     # (deploy/rt_throttling.py); "keep" leaves the host as it is.
     rt_throttling: str = "keep"
+    # exo up --no-pin-cpus: leave every process free to run on any CPU (topology.yaml's
+    # ``cpus:`` layout is applied otherwise, where the host has those CPUs).
+    pin_cpus: bool = True
 
 
-RECORDER = "recorder"
-RECORDER_STOP_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -378,6 +419,8 @@ class Stack:
         self.configs: dict[str, ExoConfig] = {}
         self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
+        # What each process was pinned to (None: free), for the report.
+        self.cpu_affinity: dict[str, list[int] | None] = {}
         self.rt_throttling = RtThrottling()
         self.rt_throttling_state: dict[str, object] = self.rt_throttling.snapshot()
         # The launcher's own CPU (its monitor thread included) counts toward the stack's.
@@ -506,6 +549,27 @@ class Stack:
             self.processes[name].start(env)
             self._event("started", name)
 
+    def _apply_cpu_layout(self) -> None:
+        try:
+            available = os.sched_getaffinity(0)
+        except (OSError, AttributeError):
+            available = set()
+        layout = self.topology.cpu_layout(available) if self.options.pin_cpus else {}
+        if self.options.pin_cpus and self.topology.cpus and not layout:
+            log.warning("not pinning processes to CPUs: topology.yaml's layout names CPUs "
+                        "%s, this process may use %s",
+                        sorted({c for cpus in self.topology.cpus.values() for c in cpus}),
+                        sorted(available))
+        targets = [(name, proc.popen.pid) for name, proc in self.processes.items()
+                   if proc.popen is not None]
+        if self.can_server is not None and self.can_server.popen is not None:
+            targets.append((self.can_server.name, self.can_server.popen.pid))
+        targets.append((MONITOR, os.getpid()))
+        for name, pid in targets:
+            cpus = layout.get(name)
+            pinned = cpus is not None and pin_threads(pid, cpus)
+            self.cpu_affinity[name] = list(cpus) if pinned and cpus is not None else None
+
     def _chain_floor(self) -> int:
         """The lowest real-time level of the control chain (the recorder is not in it)."""
         return min(v for k, v in self.topology.realtime.items() if k != RECORDER)
@@ -533,10 +597,12 @@ class Stack:
         if missing:
             self.aborted = f"services never became alive: {missing}"
             return
-        # Real-time priority only now: CPU-bound imports at SCHED_FIFO would starve
-        # everything else during start-up.
+        # Real-time priority and the CPU layout only now: CPU-bound imports at
+        # SCHED_FIFO would starve everything else during start-up, and on one CPU each
+        # they would start up one after another.
         for proc in self.processes.values():
             self._maybe_realtime(proc)
+        self._apply_cpu_layout()
         recorder = self.processes.get(RECORDER)
         if recorder is not None and recorder.scheduling == "fifo" and recorder.popen:
             # Its Zenoh and CAN threads keep the sockets drained, so the chain's

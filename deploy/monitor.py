@@ -29,9 +29,11 @@ from exolink.messages import (
     AssistState,
     GaitState,
     GaitTruth,
+    Message,
     PhaseEstimate,
     StatusReport,
     TorqueState,
+    decode_all,
     decode_any,
 )
 from exolink.zenoh_session import RateLimitedLog, TopicCounters, answer_flushes, open_session
@@ -207,11 +209,15 @@ class Monitor:
                 if self._dashboard is not None:
                     self._dashboard.on_status(report)
                 return
-            message = decode_any(payload)
+            messages = decode_all(payload)
         except DecodeError as exc:
             self.counters.count_malformed(key)
             self._malformed_log.warning("monitor dropped malformed payload on %s: %s", key, exc)
             return
+        for message in messages:
+            self._on_message(key, message)
+
+    def _on_message(self, key: str, message: Message) -> None:
         self.counters.count_received(key, message.seq)
         if self._dashboard is not None:
             self._dashboard.on_message(message)

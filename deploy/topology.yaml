@@ -11,6 +11,16 @@ can_bus:
   server: exo-relay
   channel: exo
   realtime: 28
+# cpus: [N, ...] (per service, monitor, recorder) pins a process's threads to those
+# CPUs once it is up; a host without every CPU named is not pinned at all, and
+# `exo up --no-pin-cpus` ignores the layout. None is set: on this project's 2-vCPU
+# machine every layout measured was worse for real time, although pinning the two
+# 1 kHz loops together saved ~10 % of the stack's CPU (1.38 against 1.52 cores). This
+# kernel budgets real-time time per CPU (950 ms per second): with the loops on one CPU
+# and the rest free, that CPU passed the limit and the chain froze for 50-64 ms; with
+# the IMU path and the observers on the other CPU, the estimator went stale for over
+# 30 ms in 1-3 runs of 3 (docs/performance.md, "Measured and not adopted"). On a board
+# with more cores, a layout that gives the loops a CPU of their own is the place to start.
 services:
   - name: motor_emul
     role: actuator twin behind the CAN bus (Eq. 3-5, MIT-mode firmware)

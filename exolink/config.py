@@ -125,6 +125,15 @@ class ImuBridgeConfig(StrictModel):
     # The stream starts only once these services are alive, so nothing is missed.
     wait_for: list[str] = Field(default_factory=list)
     wait_timeout_s: float = Field(default=30.0, gt=0)
+    # Simulation truths leave in batches of this much stream time (one batch per leg; 0
+    # sends each sample at once): no control decision waits on them, and the emulator
+    # plays the knee back a jitter delay late (motor_emul.knee_playback_delay_s), which
+    # must cover the batch.
+    truth_batch_s: float = Field(default=0.02, ge=0, le=0.2)
+
+    @property
+    def truth_batch_samples(self) -> int:
+        return max(1, round(self.truth_batch_s * self.rate_hz))
 
 
 class PhaseConfig(StrictModel):
@@ -284,6 +293,19 @@ class ExoConfig(StrictModel):
     torque: TorqueConfig = Field(default_factory=TorqueConfig)
     motor_emul: MotorEmulConfig = Field(default_factory=MotorEmulConfig)
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
+
+    @model_validator(mode="after")
+    def _truth_batch_within_playback_delay(self) -> ExoConfig:
+        bridge = self.imu_bridge
+        batch_s = bridge.truth_batch_samples / (bridge.rate_hz * bridge.replay_speed)
+        if bridge.truth_batch_samples > 1 and batch_s >= self.motor_emul.knee_playback_delay_s:
+            # The emulator would run out of knee samples at the end of every batch.
+            raise ValueError(
+                f"imu_bridge.truth_batch_s spans {batch_s * 1e3:.0f} ms of wall time, not "
+                f"less than motor_emul.knee_playback_delay_s "
+                f"({self.motor_emul.knee_playback_delay_s * 1e3:.0f} ms): lower the batch or "
+                "raise the delay")
+        return self
 
 
 def _set_path(tree: dict[str, Any], dotted_key: str, value: Any) -> None:

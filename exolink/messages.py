@@ -461,15 +461,88 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
 
 
 def decode_any(payload: bytes) -> Message:
-    """Decode a payload whose type is only known from its header."""
+    """Decode a payload whose type is only known from its header (not a batch)."""
     if len(payload) < HEADER_SIZE:
         raise DecodeError(f"payload of {len(payload)} bytes is shorter than the header")
-    (schema_id,) = struct.unpack_from("<H", payload)
+    (schema_id,) = _SCHEMA_ID.unpack_from(payload)
     try:
         cls = MESSAGE_TYPES[schema_id]
     except KeyError:
+        if schema_id == BATCH_SCHEMA_ID:
+            raise DecodeError("a batch holds several messages: use decode_all") from None
         raise DecodeError(f"unknown schema id {schema_id}") from None
     return cls.decode(payload)
+
+
+# --- batches: several messages of one publisher in one payload ----------------
+#
+# Observer-only streams (torque telemetry, simulation truth) leave a few ticks at a time;
+# a put costs its publisher and every reader a wake-up, which on a small board is most
+# of a message's price (docs/performance.md). A batch is a container, not a message of
+# its own: each item is a complete encoded message with its own sequence number and
+# stamps, so readers see exactly the messages a publisher made one by one, and the
+# recorder stores the items, not the batch (recordings do not change).
+#
+#     header (schema 8, seq = first item's, stamp = send time) | uint16 item_schema_id |
+#     uint16 count | count x item payload (fixed size, header included)
+
+BATCH_SCHEMA_ID = 8
+BATCH_VERSION = 1
+MAX_BATCH_ITEMS = 1024
+_SCHEMA_ID = struct.Struct("<H")
+_BATCH_INFO = struct.Struct("<HH")
+_BATCH_PREFIX = HEADER_SIZE + _BATCH_INFO.size
+
+
+def encode_batch(items: list[bytes], stamp_ns: int) -> bytes:
+    """One payload holding ``items``: encoded messages of one type, in publish order."""
+    if not 1 <= len(items) <= MAX_BATCH_ITEMS:
+        raise ValueError(f"a batch holds 1-{MAX_BATCH_ITEMS} messages, got {len(items)}")
+    schema_id, _, _, first_seq = HEADER.unpack_from(items[0])[:4]
+    return b"".join((HEADER.pack(BATCH_SCHEMA_ID, BATCH_VERSION, 0, first_seq, stamp_ns, 0),
+                     _BATCH_INFO.pack(schema_id, len(items)), *items))
+
+
+def is_batch(payload: bytes) -> bool:
+    return len(payload) >= 2 and _SCHEMA_ID.unpack_from(payload)[0] == BATCH_SCHEMA_ID
+
+
+def split_batch(payload: bytes) -> list[bytes]:
+    """The item payloads of a batch, their framing checked (their bodies are not)."""
+    if len(payload) < _BATCH_PREFIX:
+        raise DecodeError(f"batch of {len(payload)} bytes is shorter than its prefix")
+    schema_id, version = HEADER.unpack_from(payload)[:2]
+    if schema_id != BATCH_SCHEMA_ID:
+        raise DecodeError(f"schema id {schema_id} is not a batch")
+    if version != BATCH_VERSION:
+        raise DecodeError(f"unsupported batch version {version}")
+    item_schema, count = _BATCH_INFO.unpack_from(payload, HEADER_SIZE)
+    cls = MESSAGE_TYPES.get(item_schema)
+    if cls is None:
+        raise DecodeError(f"batch of unknown schema id {item_schema}")
+    if not 1 <= count <= MAX_BATCH_ITEMS:
+        raise DecodeError(f"batch count {count} outside 1-{MAX_BATCH_ITEMS}")
+    size = HEADER_SIZE + cls._BODY.size
+    if len(payload) != _BATCH_PREFIX + count * size:
+        raise DecodeError(f"batch of {count} {cls.__name__} is {len(payload)} bytes, "
+                          f"expected {_BATCH_PREFIX + count * size}")
+    items = [payload[k:k + size] for k in range(_BATCH_PREFIX, len(payload), size)]
+    for item in items:
+        if _SCHEMA_ID.unpack_from(item)[0] != item_schema:
+            raise DecodeError(f"batch of {cls.__name__} holds another schema")
+    return items
+
+
+def decode_all(payload: bytes, msg_type: type[M] | None = None) -> list[M]:
+    """The messages of a payload: one, or every item of a batch (all valid, or DecodeError).
+
+    ``msg_type`` is the type the key carries; None takes the type from the header.
+    """
+    if not is_batch(payload):
+        return [msg_type.decode(payload) if msg_type else decode_any(payload)]  # type: ignore[list-item]
+    items = split_batch(payload)
+    decode = (msg_type or MESSAGE_TYPES[_BATCH_INFO.unpack_from(payload, HEADER_SIZE)[0]]).decode
+    return [decode(item) for item in items]  # type: ignore[misc]
 
 
 # --- status: low rate, so JSON for readability --------------------------------

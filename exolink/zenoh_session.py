@@ -15,7 +15,7 @@ import zenoh
 from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
-from exolink.messages import Message
+from exolink.messages import MAX_BATCH_ITEMS, Message, decode_all, encode_batch, is_batch
 
 log = logging.getLogger(__name__)
 
@@ -152,18 +152,45 @@ class TypedPublisher(Generic[M]):
         self._counters.count_published(self.key)
         return self._seq
 
+    def put_many(self, entries: list[tuple[M, int | None, int | None]]) -> None:
+        """Publish ``(message, origin_ns, stamp_ns)`` entries as one batch (one put).
+
+        Each message gets its own sequence number and stamps, exactly as if put one by
+        one (``exolink.messages.encode_batch``); a single entry goes out as a plain
+        message. For observer-only topics: a reader sees the batch's first message only
+        when the last is made.
+        """
+        if not entries:
+            return
+        encoded = []
+        for message, origin_ns, stamp_ns in entries:
+            if type(message) is not self.msg_type:
+                raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
+                                f"not {type(message).__name__}")
+            self._seq += 1
+            stamp_ns = time.time_ns() if stamp_ns is None else stamp_ns
+            encoded.append(message.encode_with(
+                self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns))
+        for start in range(0, len(encoded), MAX_BATCH_ITEMS):
+            chunk = encoded[start:start + MAX_BATCH_ITEMS]
+            self._publisher.put(chunk[0] if len(chunk) == 1
+                                else encode_batch(chunk, time.time_ns()))
+        published = self._counters.published
+        published[self.key] = published.get(self.key, 0) + len(encoded)
+
     def undeclare(self) -> None:
         self._publisher.undeclare()
 
 
 class TelemetryBatch:
-    """Holds a control loop's observer-only messages and publishes them every N ticks.
+    """Holds a node's observer-only messages and publishes them every N ticks.
 
     Each put that leaves alone wakes Zenoh's writer and every subscriber's reader
     threads; that wake-up, not the message, is most of its CPU cost (measured in
-    docs/performance.md). Messages put back to back share one. Every message keeps the
-    stamp of the moment it describes, so nothing downstream sees the batching but
-    the delay. For topics no control decision waits on; ``ticks=1`` publishes at once.
+    docs/performance.md). A flush sends each publisher's messages as one batch
+    (``TypedPublisher.put_many``): one put per key. Every message keeps the stamp of
+    the moment it describes, so nothing downstream sees the batching but the delay.
+    For topics no control decision waits on; ``ticks=1`` publishes at once.
     """
 
     def __init__(self, ticks: int) -> None:
@@ -171,13 +198,16 @@ class TelemetryBatch:
             raise ValueError(f"a telemetry batch spans at least 1 tick, got {ticks}")
         self._ticks = ticks
         self._count = 0
-        self._pending: list[tuple[TypedPublisher[Any], Message, int | None, int | None]] = []
+        self._pending: dict[TypedPublisher[Any], list[tuple[Message, int | None, int]]] = {}
 
     def add(self, publisher: TypedPublisher[Any], message: Message,
             origin_ns: int | None = None, stamp_ns: int | None = None) -> None:
         if stamp_ns is None:
             stamp_ns = time.time_ns()
-        self._pending.append((publisher, message, origin_ns, stamp_ns))
+        entries = self._pending.get(publisher)
+        if entries is None:
+            entries = self._pending[publisher] = []
+        entries.append((message, origin_ns, stamp_ns))
 
     def tick(self) -> None:
         self._count += 1
@@ -186,9 +216,9 @@ class TelemetryBatch:
 
     def flush(self) -> None:
         self._count = 0
-        pending, self._pending = self._pending, []
-        for publisher, message, origin_ns, stamp_ns in pending:
-            publisher.put(message, origin_ns=origin_ns, stamp_ns=stamp_ns)
+        pending, self._pending = self._pending, {}
+        for publisher, entries in pending.items():
+            publisher.put_many(entries)
 
 
 class LatestValue(Generic[M]):
@@ -232,7 +262,8 @@ class PolledSubscription(Generic[M]):
 
     def drain(self, callback: Callable[[M], None], limit: int = 256) -> int:
         """Decode, validate and count what arrived, oldest first; hand each valid
-        message to ``callback``. At most ``limit`` per call; returns how many came."""
+        message (each item of a batch) to ``callback``. At most ``limit`` samples per
+        call; returns how many came."""
         taken = 0
         try_recv = self._subscriber.try_recv
         while taken < limit:
@@ -240,8 +271,7 @@ class PolledSubscription(Generic[M]):
             if sample is None:
                 break
             taken += 1
-            message = self._decode(sample)
-            if message is not None:
+            for message in self._decode(sample):
                 callback(message)
         return taken
 
@@ -249,28 +279,33 @@ class PolledSubscription(Generic[M]):
 def make_decoding_handler(
     msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None] | None,
     malformed_log: RateLimitedLog, only_keys: frozenset[str] | None = None,
-) -> Callable[[zenoh.Sample], M | None]:
+) -> Callable[[zenoh.Sample], list[M]]:
     """Wrap a message callback so that only validated messages ever reach it; the
-    handler also returns the message (None if dropped), for a loop that polls.
+    handler also returns the messages (one, every item of a batch, or none if dropped),
+    for a loop that polls.
 
     ``only_keys``: a wildcard subscription's keys that carry ``msg_type``; samples on
     other keys it matches (``exo/*/phase`` also matches ``exo/status/phase``) are not
-    this subscription's business and are ignored, not counted as malformed.
+    this subscription's business and are ignored, not counted as malformed. A batch
+    with one bad item is dropped whole, counted once.
     """
 
-    def handler(sample: zenoh.Sample) -> M | None:
+    def handler(sample: zenoh.Sample) -> list[M]:
         key = str(sample.key_expr)
         if only_keys is not None and key not in only_keys:
-            return None
+            return []
+        payload = sample.payload.to_bytes()
         try:
-            message = msg_type.decode(sample.payload.to_bytes())
+            messages = ([msg_type.decode(payload)] if not is_batch(payload)
+                        else decode_all(payload, msg_type))
         except DecodeError as exc:
             counters.count_malformed(key)
             malformed_log.warning("dropped malformed %s on %s: %s", msg_type.__name__, key, exc)
-            return None
-        counters.count_received(key, message.seq)
-        if callback is not None:
-            callback(message)
-        return message
+            return []
+        for message in messages:
+            counters.count_received(key, message.seq)
+            if callback is not None:
+                callback(message)
+        return messages
 
     return handler

@@ -26,6 +26,8 @@ from deploy.recording.schemas import (
     classify_payload,
     raw_message,
 )
+from exolink.errors import DecodeError
+from exolink.messages import is_batch, split_batch
 
 
 class McapSink(Protocol):
@@ -168,6 +170,19 @@ class RecordingCore:
         return receive_ns
 
     def on_payload(self, key: str, payload: bytes, receive_ns: int) -> None:
+        if is_batch(payload):
+            # A batch is stored as its items, so a recording holds the messages the
+            # publisher made, whatever way they travelled (exolink/messages.py).
+            try:
+                items = split_batch(payload)
+            except DecodeError:
+                items = [payload]  # kept whole, as raw bytes, rather than lost
+            for item in items:
+                self._on_message_payload(key, item, receive_ns)
+            return
+        self._on_message_payload(key, payload, receive_ns)
+
+    def _on_message_payload(self, key: str, payload: bytes, receive_ns: int) -> None:
         schema, seq, stamp_ns = classify_payload(key, payload)
         entry = self._channels.get(key)
         cid = entry[0] if entry is not None and entry[1] is schema else \

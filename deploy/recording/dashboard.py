@@ -376,7 +376,7 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
     from deploy.recording.recorder import CanTap
     from exolink.can_bus import open_bus
     from exolink.errors import DecodeError
-    from exolink.messages import decode_any
+    from exolink.messages import decode_all
     from exolink.zenoh_session import open_session
 
     sink = DashboardSink(save=save, connect_url=viewer_url)
@@ -397,7 +397,8 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
                         if key.startswith("exo/status/"):
                             sink.on_status(StatusReport.decode(payload))
                         else:
-                            sink.on_message(decode_any(payload))
+                            for message in decode_all(payload):
+                                sink.on_message(message)
                     except DecodeError:
                         pass  # counted by the services themselves; nothing to draw
                     sample = sub.try_recv()

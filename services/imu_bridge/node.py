@@ -7,7 +7,9 @@ named in ``imu_bridge.wait_for`` are alive and stops by itself after the scenari
 duration or at the end of the source's stream, which is what ends an ``exo up`` run.
 Each sample leaves as one ImuFrame on ``exo/imu`` with every sensor of that instant
 (one message, one wake-up for each reader); a sensor missing from a sample (a dropout
-fault) is marked absent in that frame. The truths of both legs follow it back to back.
+fault) is marked absent in that frame. The truths of both legs leave every
+``imu_bridge.truth_batch_samples`` samples, one batch per leg, each truth stamped with
+the moment of its sample.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from exolink.messages import IMU_SENSORS, GaitTruth, ImuFrame
 from exolink.metrics import StandingTracker
 from exolink.node import NodeRuntime
 from exolink.scenario import Scenario, load_scenario
+from exolink.zenoh_session import TelemetryBatch
 from services.imu_bridge.sources import ImuSource, open_source
 
 log = logging.getLogger("exo.imu_bridge")
@@ -74,6 +77,9 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
                  scenario.name if scenario else "walking", bridge.source, source.rate_hz,
                  duration_s, "" if paced else " (unpaced)")
         standing = StandingTracker()
+        # Truths only feed the emulator's knee playback (which runs a jitter delay late)
+        # and the observers: they leave a batch per leg, not a put per sample.
+        truths = TelemetryBatch(bridge.truth_batch_samples)
         loop = PacedLoop(1.0 / (source.rate_hz * bridge.replay_speed), catch_up=True)
         started = time.monotonic()
         samples = 0
@@ -95,15 +101,17 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
                     readings[channel] = (imu.gyro, imu.accel)
             frame_pub.put(ImuFrame.from_sensors(sample.t_s, readings))
             for side, truth in sample.truth.items():
-                truth_pubs[side].put(GaitTruth(
+                truths.add(truth_pubs[side], GaitTruth(
                     side=side, walking=truth.walking, phase_pct=truth.phase_pct,
                     knee_angle_rad=truth.knee_angle_rad,
                     knee_velocity_rad_s=truth.knee_velocity_rad_s,
                     thigh_angle_rad=truth.thigh_angle_rad, sim_time_s=sample.t_s,
                     stride_index=truth.stride_index, heel_strike=truth.heel_strike))
                 standing.update(side, sample.t_s, truth.walking)
+            truths.tick()
             samples += 1
             work_ns.append(time.perf_counter_ns() - tick_started)
+        truths.flush()
         elapsed = time.monotonic() - started
         rt.metrics.update({
             "samples": samples, "wall_s": elapsed, "sim_s": samples / source.rate_hz,

@@ -48,6 +48,14 @@ def test_compose_runs_the_same_services_as_the_topology(compose):
     assert "can-bus" in compose["services"]
 
 
+def test_compose_pins_the_services_as_the_topology_does(compose):
+    layout = Topology.load().cpus
+    for entry in yaml.safe_load((DEPLOY / "topology.yaml").read_text())["services"]:
+        cpuset = compose["services"][entry["name"]].get("cpuset")
+        expected = layout.get(entry["name"])
+        assert cpuset == (",".join(map(str, expected)) if expected else None), entry["name"]
+
+
 def test_compose_stays_on_loopback(compose):
     for name, service in compose["services"].items():
         assert service.get("network_mode") == "host", name

@@ -7,8 +7,9 @@ import pytest
 
 from exolink import keys
 from exolink.config import ExoConfig, ZenohConfig
-from exolink.messages import PhaseEstimate
+from exolink.messages import GaitTruth, PhaseEstimate, encode_batch
 from exolink.node import NodeRuntime
+from exolink.zenoh_session import TelemetryBatch
 from tests.conftest import free_port, wait_until
 
 pytestmark = pytest.mark.integration
@@ -104,3 +105,50 @@ def test_a_closing_publisher_waits_until_a_slow_subscriber_has_everything(two_pe
     assert not missing, f"{len(missing)} of {behind_at_close} lost: {missing[:3]}..{missing[-3:]}"
     assert got == list(range(1, sent + 1))
     assert a.metrics["flush"]["answered"] == ["sub"]
+
+
+def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_peers):
+    a, b = two_peers
+    got: list[GaitTruth] = []
+    polled: list[GaitTruth] = []
+    b.subscribe(keys.truth("left"), GaitTruth, got.append)
+    feed = b.subscribe_polled(keys.truth("left"), GaitTruth)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    pub = a.publisher(keys.truth("left"), GaitTruth)
+    batch = TelemetryBatch(10)
+    for i in range(25):
+        batch.add(pub, GaitTruth(side="left", phase_pct=float(i), sim_time_s=i * 0.002),
+                  stamp_ns=1_000 + i)
+        batch.tick()
+    batch.flush()
+    assert wait_until(lambda: len(got) == 25, 10)
+    assert [m.seq for m in got] == list(range(1, 26))
+    assert [m.stamp_ns for m in got] == [1_000 + i for i in range(25)]
+    assert [m.phase_pct for m in got] == [float(i) for i in range(25)]
+    assert wait_until(lambda: feed.drain(polled.append) > 0 or len(polled) == 25, 5)
+    while feed.drain(polled.append):
+        pass
+    assert [m.seq for m in polled] == list(range(1, 26))
+    counters = b.counters.snapshot()
+    assert counters["gaps"] == {}
+    assert a.counters.snapshot()["published"][keys.truth("left")] == 25
+
+
+def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
+    a, b = two_peers
+    got: list[GaitTruth] = []
+    b.subscribe(keys.truth("right"), GaitTruth, got.append)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    raw = a.session.declare_publisher(keys.truth("right"))
+    good = GaitTruth(side="right", phase_pct=10.0).encode_with(1, 5, 5)
+    bad = GaitTruth(side="right", knee_angle_rad=float("nan")).encode_with(2, 6, 6)
+    raw.put(encode_batch([good, bad], 7))
+    raw.put(encode_batch([good], 7)[:-3])  # cut short
+    raw.put(encode_batch([GaitTruth(side="right", phase_pct=20.0).encode_with(3, 8, 8)], 9))
+    assert wait_until(lambda: len(got) == 1, 10)
+    assert got[0].phase_pct == 20.0
+    assert wait_until(
+        lambda: b.counters.snapshot()["malformed"].get(keys.truth("right")) == 2, 5)
+    raw.undeclare()
