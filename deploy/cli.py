@@ -230,6 +230,57 @@ def bench(
     console.print(f"benchmarks written to {out}")
 
 
+@app.command()
+def fuzz(
+    cases: Annotated[int, typer.Option(min=1, help="Inputs per target.")] = 10_000,
+    target: Annotated[list[str] | None, typer.Option(
+        "--target", help="Only this target (repeatable); default: every one.")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed: the same seed, the same inputs.")] = 0,
+    out: Annotated[Path | None, typer.Option(help="Write the results JSON here.")] = None,
+) -> None:
+    """Feed every decoder and parser that takes outside bytes hostile input (deploy/fuzz.py).
+
+    Exit code 1 if any input crashed a target, hung it, or made the motor move outside
+    ASSIST; each finding is printed with its input in hex, to become a regression test.
+    """
+    import logging
+
+    from rich.progress import Progress
+
+    from deploy.fuzz import TARGETS, run_target
+
+    names = list(target or TARGETS)
+    unknown = [n for n in names if n not in TARGETS]
+    if unknown:
+        raise _fail(f"unknown fuzz target(s) {', '.join(unknown)}; known: {', '.join(TARGETS)}")
+    logging.disable(logging.WARNING)  # the targets log every input they drop
+    results = []
+    with Progress(console=console, transient=True) as progress:
+        for name in names:
+            task = progress.add_task(name, total=cases)
+            results.append(run_target(TARGETS[name], cases, seed,
+                                      lambda n, task=task: progress.advance(task, n)))
+    logging.disable(logging.NOTSET)
+    table = Table(title=f"exo fuzz — {cases} inputs per target, seed {seed}")
+    for column in ("target", "inputs", "refused", "crashes", "hangs", "slowest ms", "s"):
+        table.add_column(column, justify="left" if column == "target" else "right")
+    for r in results:
+        style = None if r.ok else "bold red"
+        table.add_row(r.name, str(r.cases), str(r.rejected), str(r.crashes), str(r.hangs),
+                      f"{r.slowest_ms:.1f}", f"{r.seconds:.1f}", style=style)
+    console.print(table)
+    console.print("; ".join(f"{r.name}: {r.what}" for r in results), soft_wrap=True)
+    for r in results:
+        for finding in r.findings:
+            console.print(f"[red]{r.name}[/]: {finding['kind']}: {finding['message']}\n"
+                          f"  input: {finding['input_hex'][:400]}", soft_wrap=True)
+    if out is not None:
+        out.write_text(json.dumps({"cases": cases, "seed": seed, "targets": [
+            {**{k: v for k, v in vars(r).items()}, "ok": r.ok} for r in results]}, indent=2))
+        console.print(f"results written to {out}")
+    raise typer.Exit(0 if all(r.ok for r in results) else 1)
+
+
 def _register_subcommands(argv: list[str]) -> None:
     # A service process (`exo run NAME`, what the launcher starts) uses none of the tool
     # groups; importing them (cantools, the recording stack, plotting) cost every service

@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import resource
+import secrets
 import signal
 import socket
 import subprocess
@@ -29,12 +30,13 @@ import numpy as np
 import psutil
 import yaml
 
+from deploy.can_relay.server import SECRET_ENV as CAN_SECRET_ENV
 from deploy.host_load import read_cpu_times
 from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
 from exolink import keys
-from exolink.can_bus import remote_server_command
+from exolink.can_bus import public_channel, remote_server_command
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.can_loopback import live_clients
 from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
@@ -217,6 +219,13 @@ def lower_priority(tid: int, priority: int) -> None:
         os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:  # the thread may have ended
         log.debug("could not reset scheduling of %d: %s", tid, exc)
+
+
+def _dump_private(config: ExoConfig, path: Path) -> None:
+    """A service's config, readable by its user only: it may hold the bus secret."""
+    path.touch(mode=0o600, exist_ok=True)
+    path.chmod(0o600)
+    dump_config(config, path)
 
 
 def _check_channel_is_ours(channel: str) -> None:
@@ -419,6 +428,7 @@ class Stack:
         self.configs: dict[str, ExoConfig] = {}
         self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
+        self.can_secret: str | None = None
         # What each process was pinned to (None: free), for the report.
         self.cpu_affinity: dict[str, list[int] | None] = {}
         self.rt_throttling = RtThrottling()
@@ -449,11 +459,18 @@ class Stack:
             port = urlparse(can.channel).port
             if not port:
                 # Port 0 asks for any free port (tests, parallel runs).
-                can.channel = f"ws://127.0.0.1:{ports[-1]}/"
+                port = ports[-1]
             elif not port_is_free(port):
                 raise LaunchError(
                     f"CAN server port {port} is in use (another exo up?); set "
                     "--set can.channel=ws://127.0.0.1:0/ to pick a free port")
+            if self.topology.can_server == "exo-relay":
+                # A per-run secret, as the channel URL's path: only the processes this
+                # launcher configures may use the bus (deploy/can_relay).
+                self.can_secret = secrets.token_urlsafe(24)
+                can.channel = f"ws://127.0.0.1:{port}/{self.can_secret}"
+            else:
+                can.channel = f"ws://127.0.0.1:{port}/"
         duration = self.options.duration_s or self.scenario.duration_s
         given = Path(self.options.scenario)
         scenario_ref = str(given.resolve()) if given.is_file() else self.scenario.name
@@ -472,7 +489,7 @@ class Stack:
                     *(s for s in self.services if s != "imu_bridge"), "monitor",
                     *([RECORDER] if recording else [])]
             path = self.run_dir / f"config-{name}.json"
-            dump_config(config, path)
+            _dump_private(config, path)
             self.configs[name] = config
             self.processes[name] = ManagedProcess(
                 name, [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
@@ -482,6 +499,14 @@ class Stack:
             self._prepare_recorder(mesh(endpoints, RECORDER), can)
         self.can_interface = can.interface
         self.can_channel = can.channel
+        for event in self.scenario.launcher_events():
+            # A misspelled target would leave the fault it stands for untested.
+            if event.service not in self.processes:
+                raise LaunchError(
+                    f"scenario {self.scenario.name!r}: {event.action} at t = {event.t} s names "
+                    f"{event.service!r}, which this run does not start (it starts "
+                    f"{', '.join(self.processes)}"
+                    f"{'; the recorder only with --record' if not recording else ''})")
 
     def _prepare_recorder(self, zenoh_config: ZenohConfig, can: Any) -> None:
         assert self.options.record is not None
@@ -490,7 +515,7 @@ class Stack:
         config.can = can
         config.run.stats_dir = str(self.run_dir / "stats")
         path = self.run_dir / f"config-{RECORDER}.json"
-        dump_config(config, path)
+        _dump_private(config, path)
         self.configs[RECORDER] = config
         self.record_path = self.options.record.resolve()
         self.processes[RECORDER] = ManagedProcess(
@@ -534,7 +559,10 @@ class Stack:
                 "can_bus", remote_server_command(port, self.topology.can_channel,
                                                  self.topology.can_server),
                 self.run_dir / "logs" / "can_bus.log")
-            self.can_server.start(env)
+            server_env = dict(env)
+            if self.can_secret is not None:
+                server_env[CAN_SECRET_ENV] = self.can_secret
+            self.can_server.start(server_env)
             self._maybe_realtime(self.can_server)
             if not wait_for_port(port, 15.0):
                 raise LaunchError(f"CAN server did not open port {port}; "
@@ -805,7 +833,8 @@ def up(options: UpOptions) -> tuple[dict[str, Any], int]:
 def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
     with Stack(options) as stack:
         print(f"run directory: {stack.run_dir}")
-        print(f"CAN bus: interface={stack.can_interface} channel={stack.can_channel}")
+        print(f"CAN bus: interface={stack.can_interface} "
+              f"channel={public_channel(stack.can_channel)}")
         print(f"zenoh monitor endpoint: {stack.monitor_zenoh.listen[0]}", flush=True)
         try:
             stack.start()

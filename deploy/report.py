@@ -9,6 +9,7 @@ import numpy as np
 
 from deploy.host_load import foreign_load, read_cpu_times
 from exolink import keys
+from exolink.can_bus import public_channel
 from exolink.metrics import (
     circular_rmse_pct,
     json_safe,
@@ -158,7 +159,7 @@ def build_report(stack: Stack, codes: dict[str, int | None],
     torque_metrics = torque_stats.get("metrics", {})
     can = dict(torque_metrics.get("can", {}))
     can.setdefault("interface", stack.can_interface)
-    can.setdefault("channel", stack.can_channel)
+    can["channel"] = public_channel(stack.can_channel)
     for key in ("commands_sent", "replies_received", "timeouts", "malformed"):
         can.setdefault(key, 0)
     emul = stats.get("motor_emul", {}).get("metrics", {})

@@ -10,6 +10,7 @@ for hardware) works by config alone. python-can errors are translated into
 from __future__ import annotations
 
 import sys
+from urllib.parse import urlparse
 
 import can
 
@@ -102,6 +103,17 @@ CAN_SERVERS = {
     # python-can-remote's stock server.
     "python-can-remote": "can_remote",
 }
+
+
+def public_channel(channel: str) -> str:
+    """The channel as logs and reports may show it: a bus secret in a ``ws://`` URL's
+    path (deploy/can_relay) is replaced by ``***``."""
+    if "://" not in channel:
+        return channel
+    parsed = urlparse(channel)
+    if parsed.path in ("", "/"):
+        return channel
+    return parsed._replace(path="/***").geturl()
 
 
 def remote_server_command(port: int, channel: str = "exo",

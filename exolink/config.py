@@ -25,6 +25,10 @@ from pydantic import (
 
 from exolink.errors import ConfigError
 
+# MIT-mode motor ids (exolink.can_codec.MAX_MOTOR_ID; not imported: the codec imports
+# nothing of the config, and neither should the config of the codec).
+MAX_CAN_MOTOR_ID = 0x7F
+
 Side = Literal["left", "right"]
 
 
@@ -149,6 +153,16 @@ class PhaseConfig(StrictModel):
     model_members: int | None = Field(default=None, ge=1)
 
 
+def _check_motor_ids(section: str, motor_ids: dict[str, int]) -> None:
+    for side, motor_id in motor_ids.items():
+        if not 1 <= motor_id <= MAX_CAN_MOTOR_ID:
+            raise ValueError(f"{section}.motor_ids.{side} is {motor_id}: an MIT-mode motor id "
+                             f"is 1-{MAX_CAN_MOTOR_ID}")
+    if len(set(motor_ids.values())) != len(motor_ids):
+        raise ValueError(f"{section}.motor_ids {motor_ids}: each leg needs its own motor id "
+                         "(two legs on one id would both obey either leg's commands)")
+
+
 class TorqueConfig(StrictModel):
     # The exo is bilateral: both legs unless a config says otherwise.
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
@@ -160,24 +174,30 @@ class TorqueConfig(StrictModel):
     telemetry_batch_ticks: int = Field(default=10, ge=1, le=100)
     peak_assist_nm: float = Field(default=7.5, ge=0, le=30)
     max_torque_nm: float = Field(default=12.0, gt=0, le=30)
-    max_rate_nm_per_s: float = Field(default=2500.0, gt=0)
+    # Bounds of the safety-relevant numbers (docs/safety.md, "Config bounds"): past them
+    # a setting no longer protects anything. A torque rate over 20 000 N·m/s reaches the
+    # 30 N·m ceiling in 1.5 ms, i.e. no rate limit at 1 kHz.
+    max_rate_nm_per_s: float = Field(default=2500.0, gt=0, le=20000)
     # Stale-phase deadline. A killed phase service is caught sooner, through its
-    # liveliness token; this bound covers a live but silent or stalled one.
-    phase_timeout_s: float = Field(default=0.030, gt=0)
+    # liveliness token; this bound covers a live but silent or stalled one. At most
+    # 200 ms: a fifth of a stride at 1 Hz cadence, an estimate that old is a different
+    # moment of the gait.
+    phase_timeout_s: float = Field(default=0.030, gt=0, le=0.2)
     # A command unanswered this long zeroes the torque. 30 ms, like the phase deadline:
     # the round trip through the emulated bus of a starved host passes 10 ms now and
     # then, and each needless hard zero cost more tracking than the late reply itself
     # (lock-step, 0.3 % of replies 8-25 ms late: 11.3 % of peak at 10 ms, 2.9 % at 30 ms).
-    can_reply_timeout_s: float = Field(default=0.030, gt=0)
+    can_reply_timeout_s: float = Field(default=0.030, gt=0, le=0.1)
     # Only silence this long latches FAULT, so one scheduling hiccup of a non-real-time
-    # host does not end a session.
-    can_fault_timeout_s: float = Field(default=0.250, gt=0)
-    fade_time_s: float = Field(default=0.3, gt=0)
+    # host does not end a session; at most 1 s of an unanswered actuator.
+    can_fault_timeout_s: float = Field(default=0.250, gt=0, le=1.0)
+    fade_time_s: float = Field(default=0.3, gt=0, le=5.0)
     # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator for
     # robustness to 1-5 ms of reply jitter, not for the best case (docs/torque.md).
-    kp: float = 0.5
-    ki: float = 200.0
-    kd: float = 0.0
+    # Non-negative: a negative gain turns the torque loop into positive feedback.
+    kp: float = Field(default=0.5, ge=0, le=10)
+    ki: float = Field(default=200.0, ge=0, le=5000)
+    kd: float = Field(default=0.0, ge=0, le=1)
     # Feed-forward of the actuator's own drag n²·b_m and inertia n²·J_m, driven by the
     # wearer's knee velocity θ̇_2 − τ̇_a/k_c (services/torque/feed_forward.py). Defaults:
     # Table 3's motor at n = 9 (b_m 0.01, J_m 8.05e-6) and k_c 172, i.e. the emulator's
@@ -195,6 +215,26 @@ class TorqueConfig(StrictModel):
     # Actuator frame = mounting_sign × assistance frame (Eq. 13 profile: extension
     # positive; the emulator and an AK80-9 on a right knee: flexion positive).
     mounting_sign: Literal[1, -1] = -1
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TorqueConfig:
+        _check_motor_ids("torque", self.motor_ids)
+        missing = [side for side in self.sides if side not in self.motor_ids]
+        if missing:
+            raise ValueError(f"torque.sides {self.sides} but torque.motor_ids has no id for "
+                             f"{', '.join(missing)}")
+        if len(set(self.sides)) != len(self.sides):
+            raise ValueError(f"torque.sides {self.sides} names a leg twice")
+        if self.peak_assist_nm > self.max_torque_nm:
+            raise ValueError(f"torque.peak_assist_nm {self.peak_assist_nm} is above "
+                             f"torque.max_torque_nm {self.max_torque_nm}")
+        if self.can_reply_timeout_s > self.can_fault_timeout_s:
+            raise ValueError(f"torque.can_reply_timeout_s {self.can_reply_timeout_s} is above "
+                             f"torque.can_fault_timeout_s {self.can_fault_timeout_s}: a late "
+                             "reply must zero the torque before silence latches FAULT")
+        if self.knee_min_rad >= self.knee_max_rad:
+            raise ValueError("torque.knee_min_rad must be below torque.knee_max_rad")
+        return self
 
 
 CanFaultKind = Literal["drop", "delay", "silence", "encoder_stuck", "current_bias",
@@ -246,7 +286,9 @@ class MotorEmulConfig(StrictModel):
     """The emulated actuators (services/motor_emul); defaults are the paper's Table 3 motor."""
 
     motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
-    watchdog_s: float = Field(default=0.050, gt=0)
+    # The driver zeroes its current when commands stop this long (the AK80-9 firmware's
+    # CAN timeout); at most 0.5 s.
+    watchdog_s: float = Field(default=0.050, gt=0, le=0.5)
     # A JSON file written by ActuatorParams.to_json; None means Table 3 at r_g 0.039 m, n 9.
     actuator_file: str | None = None
     # Human-exo coupling (Eq. 5) overrides; None keeps the actuator's (k_c 172, b_c 0).
@@ -295,6 +337,18 @@ class ExoConfig(StrictModel):
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
 
     @model_validator(mode="after")
+    def _torque_and_emulator_agree(self) -> ExoConfig:
+        _check_motor_ids("motor_emul", self.motor_emul.motor_ids)
+        for side in self.torque.sides:
+            emulated = self.motor_emul.motor_ids.get(side)
+            if emulated is not None and emulated != self.torque.motor_ids[side]:
+                raise ValueError(
+                    f"the {side} leg is motor {self.torque.motor_ids[side]} for torque but "
+                    f"{emulated} for motor_emul: torque.motor_ids and motor_emul.motor_ids "
+                    "must agree")
+        return self
+
+    @model_validator(mode="after")
     def _truth_batch_within_playback_delay(self) -> ExoConfig:
         bridge = self.imu_bridge
         batch_s = bridge.truth_batch_samples / (bridge.rate_hz * bridge.replay_speed)
@@ -337,9 +391,11 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     if path is not None:
         file = Path(path)
         try:
-            text = file.read_text()
+            text = file.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"cannot read config file {file}: {exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file {file} is not UTF-8 text: {exc}") from exc
         try:
             loaded = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:

@@ -140,8 +140,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             known = ", ".join(p.stem for p in sorted(BUILTIN_DIR.glob("*.yaml")))
             raise ConfigError(f"unknown scenario {name_or_path!r}; built-in ones are: {known}")
     try:
-        tree = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
+        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read scenario {path}: {exc}") from exc
     try:
         return Scenario.model_validate(tree)

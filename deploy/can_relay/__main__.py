@@ -2,15 +2,18 @@
 
 The same options as ``python -m can_remote`` for the one case the stack uses: a
 virtual channel shared by every client. It listens on loopback unless told otherwise.
+With ``EXO_CAN_SECRET`` set in its environment, a client must give that secret as its
+URL's path (``ws://127.0.0.1:PORT/SECRET``); `exo up` makes one per run.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
-from deploy.can_relay.server import run
+from deploy.can_relay.server import SECRET_ENV, run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,8 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbosity else logging.INFO,
                         format="%(asctime)s can_relay %(levelname)s %(message)s")
+    secret = os.environ.get(SECRET_ENV) or None
     try:
-        return run(args.host, args.port, args.channel, args.max_pending)
+        return run(args.host, args.port, args.channel, args.max_pending, secret)
     except OSError as exc:
         logging.error("cannot listen on %s:%d: %s", args.host, args.port, exc)
         return 1

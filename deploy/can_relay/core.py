@@ -22,9 +22,12 @@ sockets.
 from __future__ import annotations
 
 import base64
+import binascii
 import hashlib
+import hmac
 import json
 import logging
+import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,6 +51,8 @@ OP_CONTINUATION, OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x0, 0x1, 0x2,
 MAX_HTTP_REQUEST = 16 * 1024
 MAX_CONTROL_MESSAGE = 64 * 1024  # JSON events; CAN frames are under 80 bytes
 DEFAULT_MAX_PENDING = 1 << 20  # bytes per client: ~13 000 frames, seconds of the stack's traffic
+# A closed client that does not read its close frame is dropped after this long.
+CLOSE_GRACE_S = 2.0
 
 
 class Phase(Enum):
@@ -70,6 +75,7 @@ class Client:
     dropped: int = 0
     malformed: int = 0
     close_reason: str = ""
+    closed_at: float | None = None
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,13 @@ class CanFrame:
 
 
 def accept_key(key: str) -> str:
+    """RFC 6455's Sec-WebSocket-Accept; the key must be base64 of 16 bytes (4.2.1)."""
+    try:
+        raw = base64.b64decode(key.encode("ascii"), validate=True)
+    except (UnicodeEncodeError, binascii.Error):
+        raise ProtocolError("Sec-WebSocket-Key is not base64") from None
+    if len(raw) != 16:
+        raise ProtocolError(f"Sec-WebSocket-Key holds {len(raw)} bytes, not 16")
     return base64.b64encode(hashlib.sha1(key.encode("ascii") + WS_GUID).digest()).decode()
 
 
@@ -171,20 +184,42 @@ def encode_can_binary(frame: CanFrame) -> bytes:
             + frame.data)
 
 
-def frame_from_json(payload: dict) -> CanFrame:
-    """A ``message`` event's payload (``can.Message`` keyword arguments) as a frame."""
-    data = bytes(payload.get("data", b""))
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def frame_from_json(payload: object) -> CanFrame:
+    """A ``message`` event's payload (``can.Message`` keyword arguments) as a frame.
+
+    Every field is checked for its JSON type and range: the payload comes from any
+    client, and nothing it holds may raise anything but :class:`CanProtocolError`.
+    """
+    if not isinstance(payload, dict):
+        raise CanProtocolError(f"a message payload is an object, not {type(payload).__name__}")
+    arbitration_id = payload.get("arbitration_id")
+    if not _is_int(arbitration_id) or not 0 <= arbitration_id <= 0x1FFFFFFF:
+        raise CanProtocolError(f"arbitration_id {arbitration_id!r} is not a CAN id")
+    raw = payload.get("data", [])
+    if (not isinstance(raw, list) or len(raw) > MAX_CAN_DATA
+            or not all(_is_int(b) and 0 <= b <= 255 for b in raw)):
+        raise CanProtocolError(f"data must be a list of at most {MAX_CAN_DATA} bytes")
+    data = bytes(raw)
+    dlc = payload.get("dlc", len(data))
+    if not _is_int(dlc) or not 0 <= dlc <= MAX_CAN_DATA:
+        raise CanProtocolError(f"dlc {dlc!r} is not a CAN length")
+    timestamp = payload.get("timestamp", 0.0)
+    if not isinstance(timestamp, int | float) or isinstance(timestamp, bool) \
+            or not math.isfinite(timestamp):
+        raise CanProtocolError(f"timestamp {timestamp!r} is not a finite number")
     flags = ((IS_EXTENDED_ID if payload.get("is_extended_id", True) else 0)
              | (IS_REMOTE_FRAME if payload.get("is_remote_frame") else 0)
              | (IS_ERROR_FRAME if payload.get("is_error_frame") else 0)
              | (IS_FD if payload.get("is_fd") else 0)
              | (IS_BRS if payload.get("bitrate_switch") else 0)
              | (IS_ESI if payload.get("error_state_indicator") else 0))
-    arbitration_id = int(payload["arbitration_id"])
-    if len(data) > MAX_CAN_DATA or not 0 <= arbitration_id <= 0x1FFFFFFF:
-        raise CanProtocolError(f"CAN frame id {arbitration_id:#x} with {len(data)} data bytes")
-    return CanFrame(float(payload.get("timestamp", 0.0)), arbitration_id,
-                    int(payload.get("dlc", len(data))), flags, data)
+    if not flags & IS_EXTENDED_ID and arbitration_id > 0x7FF:
+        raise CanProtocolError(f"standard id {arbitration_id:#x} is over 11 bits")
+    return CanFrame(float(timestamp), arbitration_id, dlc, flags, data)
 
 
 def frame_to_json(frame: CanFrame) -> dict:
@@ -207,13 +242,18 @@ class RelayCore:
     """All clients of one relayed channel; feed it bytes, take each client's output."""
 
     def __init__(self, channel: str, clock: Callable[[], float],
-                 max_pending: int = DEFAULT_MAX_PENDING) -> None:
+                 max_pending: int = DEFAULT_MAX_PENDING, secret: str | None = None) -> None:
         self.channel = channel
         self._clock = clock
         self.max_pending = max_pending
+        # With a secret, a client must ask for the path /SECRET (python-can's remote
+        # interface sends its channel URL's path: ws://127.0.0.1:PORT/SECRET).
+        self._secret_path = None if secret is None else f"/{secret}".encode()
         self.clients: dict[int, Client] = {}
         self._next_id = 1
         self.frames_relayed = 0
+        self.refused = 0  # upgrades refused: no secret, a browser's origin, bad requests
+        self.client_errors = 0  # clients closed because their bytes broke the relay
 
     @property
     def channel_info(self) -> str:
@@ -245,6 +285,20 @@ class RelayCore:
         except ProtocolError as exc:
             client.malformed += 1
             self._close(client, 1002, str(exc))
+        except Exception as exc:  # one client's bytes never stop the bus
+            # A bug this client's input reached: it loses its connection, the bus and
+            # every other client go on, and the log says what to fix.
+            self.client_errors += 1
+            client.malformed += 1
+            log.exception("client %d: closing after an internal error", client.cid)
+            client.inbound.clear()
+            self._close(client, 1011, f"internal error: {type(exc).__name__}")
+        if len(client.outbound) > self.max_pending + MAX_CONTROL_MESSAGE:
+            # Replies to a client that sends and never reads (pongs, error events):
+            # bounded like the frames relayed to it.
+            client.malformed += 1
+            client.outbound.clear()
+            self._close(client, 1008, "sends without reading its replies")
 
     def take_output(self, cid: int) -> bytearray:
         """The client's pending bytes; call :meth:`sent` with how many left the socket."""
@@ -254,9 +308,13 @@ class RelayCore:
         del self.clients[cid].outbound[:n]
 
     def finished(self, cid: int) -> bool:
-        """Closed, and everything for it is out: the socket can go."""
+        """Closed, and everything for it is out (or it has not read it in
+        ``CLOSE_GRACE_S``): the socket can go."""
         client = self.clients[cid]
-        return client.phase is Phase.CLOSED and not client.outbound
+        if client.phase is not Phase.CLOSED:
+            return False
+        return not client.outbound or (
+            client.closed_at is not None and self._clock() - client.closed_at > CLOSE_GRACE_S)
 
     # --- protocol -------------------------------------------------------------
     def _handshake(self, client: Client) -> None:
@@ -272,21 +330,43 @@ class RelayCore:
         for line in lines[1:]:
             name, _, value = line.partition(":")
             headers[name.strip().lower()] = value.strip()
-        if not lines[0].startswith("GET ") or headers.get("upgrade", "").lower() != "websocket" \
+        request_line = lines[0].split(" ")
+        if request_line[0] != "GET" or len(request_line) != 3 \
+                or headers.get("upgrade", "").lower() != "websocket" \
                 or "sec-websocket-key" not in headers:
-            client.outbound += (b"HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\n"
-                                b"Connection: close\r\n\r\n")
-            client.phase = Phase.CLOSED
-            client.close_reason = "not a WebSocket upgrade"
+            self._refuse(client, b"404 Not Found", "not a WebSocket upgrade")
+            return
+        if "origin" in headers:
+            # Browsers send Origin on every WebSocket upgrade and python-can never
+            # does: a web page must not reach the motors through a local browser.
+            self._refuse(client, b"403 Forbidden", f"browser origin {headers['origin']!r}")
+            return
+        path = request_line[1].encode("latin-1")
+        if self._secret_path is not None and not hmac.compare_digest(path, self._secret_path):
+            self._refuse(client, b"403 Forbidden", "wrong or missing bus secret")
+            return
+        try:
+            accept = accept_key(headers["sec-websocket-key"])
+        except ProtocolError as exc:
+            self._refuse(client, b"400 Bad Request", str(exc))
             return
         offered = [p.strip() for p in headers.get("sec-websocket-protocol", JSON_PROTOCOL)
                    .split(",")]
         client.protocol = BINARY_PROTOCOL if BINARY_PROTOCOL in offered else JSON_PROTOCOL
         client.outbound += (
             "HTTP/1.1 101 Switching Protocols\r\nUpgrade: WebSocket\r\nConnection: Upgrade\r\n"
-            f"Sec-WebSocket-Accept: {accept_key(headers['sec-websocket-key'])}\r\n"
+            f"Sec-WebSocket-Accept: {accept}\r\n"
             f"Sec-WebSocket-Protocol: {client.protocol}\r\n\r\n").encode("latin-1")
         client.phase = Phase.HANDSHAKEN
+
+    def _refuse(self, client: Client, status: bytes, reason: str) -> None:
+        self.refused += 1
+        client.outbound += (b"HTTP/1.1 " + status + b"\r\nContent-Length: 0\r\n"
+                            b"Connection: close\r\n\r\n")
+        client.phase = Phase.CLOSED
+        client.closed_at = self._clock()
+        client.close_reason = reason
+        log.warning("client %d refused: %s", client.cid, reason)
 
     def _on_message(self, client: Client, opcode: int, payload: bytes) -> None:
         if opcode == OP_BINARY:
@@ -314,23 +394,28 @@ class RelayCore:
     def _on_event(self, client: Client, payload: bytes) -> None:
         try:
             event = json.loads(payload)
-            kind = event["type"]
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, RecursionError) as exc:
+            event = exc
+        if not isinstance(event, dict) or not isinstance(event.get("type"), str):
             client.malformed += 1
-            client.outbound += _event("error", f"not an event: {exc}")
+            client.outbound += _event("error", "not an event: a JSON object with a 'type'")
             return
+        kind = event["type"]
         if client.phase is Phase.HANDSHAKEN:
             if kind != "bus_request":
-                raise ProtocolError(f"expected a bus_request, got {kind!r}")
-            config = (event.get("payload") or {}).get("config") or {}
-            client.receive_own = bool(config.get("receive_own_messages", False))
+                raise ProtocolError(f"expected a bus_request, got {kind[:40]!r}")
+            request = event.get("payload")
+            config = request.get("config") if isinstance(request, dict) else None
+            if not isinstance(config, dict):
+                config = {}
+            client.receive_own = config.get("receive_own_messages") is True
             client.phase = Phase.OPEN
             client.outbound += _event("bus_response", {"channel_info": self.channel_info})
             return
         if kind == "message":
             try:
-                frame = frame_from_json(event["payload"])
-            except (ValueError, KeyError, TypeError) as exc:
+                frame = frame_from_json(event.get("payload"))
+            except CanProtocolError as exc:
                 client.malformed += 1
                 client.outbound += _event("error", f"bad message: {exc}")
                 return
@@ -338,7 +423,7 @@ class RelayCore:
         else:
             # periodic_start/stop: the relay keeps no timers; a client that needs
             # periodic frames sends them itself.
-            client.outbound += _event("error", f"{kind!r} is not supported by this relay")
+            client.outbound += _event("error", f"{kind[:40]!r} is not supported by this relay")
 
     def _relay(self, sender: Client, frame: CanFrame) -> None:
         sender.frames_in += 1
@@ -367,4 +452,5 @@ class RelayCore:
         client.outbound += encode_ws_frame(OP_CLOSE, struct.pack(">H", status)
                                            + reason.encode()[:120])
         client.phase = Phase.CLOSED
+        client.closed_at = self._clock()
         client.close_reason = reason

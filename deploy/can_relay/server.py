@@ -25,12 +25,19 @@ from deploy.can_relay.core import DEFAULT_MAX_PENDING, RelayCore
 log = logging.getLogger(__name__)
 
 RECV_BYTES = 256 * 1024
+# The bus secret, from the environment (never the command line, which `ps` shows).
+SECRET_ENV = "EXO_CAN_SECRET"
+# The stack needs a handful of clients; a process that opens connections without end
+# must not exhaust the relay's file descriptors.
+MAX_CLIENTS = 64
 
 
 class RelayServer:
     def __init__(self, host: str, port: int, channel: str,
-                 max_pending: int | None = None) -> None:
-        self.core = RelayCore(channel, time.time, max_pending or DEFAULT_MAX_PENDING)
+                 max_pending: int | None = None, secret: str | None = None) -> None:
+        self.core = RelayCore(channel, time.time, max_pending or DEFAULT_MAX_PENDING,
+                              secret=secret)
+        self.clients_refused = 0
         self._listener = socket.create_server((host, port), backlog=16, reuse_port=False)
         self._listener.setblocking(False)
         self.address = self._listener.getsockname()
@@ -75,6 +82,13 @@ class RelayServer:
             sock, peer = self._listener.accept()
         except BlockingIOError:
             return
+        if len(self._sockets) >= MAX_CLIENTS:
+            self.clients_refused += 1
+            if self.clients_refused <= 5 or self.clients_refused % 1000 == 0:
+                log.warning("refused a client from %s:%d: %d clients already (%d refused)",
+                            *peer[:2], MAX_CLIENTS, self.clients_refused)
+            sock.close()
+            return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         cid = self.core.connect()
@@ -99,10 +113,10 @@ class RelayServer:
     def _flush_all(self) -> None:
         """After a round of reads: everything relayed goes out in one send per client."""
         for cid in list(self._sockets):
-            if self.core.take_output(cid):
-                self._write(cid)
-            elif self.core.finished(cid):
+            if self.core.finished(cid):
                 self._drop(cid, self.core.clients[cid].close_reason)
+            elif self.core.take_output(cid):
+                self._write(cid)
 
     def _write(self, cid: int) -> None:
         sock = self._sockets[cid]
@@ -135,8 +149,12 @@ class RelayServer:
                      client.dropped, client.malformed)
 
 
-def run(host: str, port: int, channel: str, max_pending: int | None = None) -> int:
-    server = RelayServer(host, port, channel, max_pending)
+def run(host: str, port: int, channel: str, max_pending: int | None = None,
+        secret: str | None = None) -> int:
+    server = RelayServer(host, port, channel, max_pending, secret)
+    if secret is None:
+        log.warning("no bus secret (%s): any process on this machine may use the bus",
+                    SECRET_ENV)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("received %s, stopping", signal.Signals(signum).name)

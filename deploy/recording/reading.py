@@ -29,9 +29,17 @@ from deploy.recording.schemas import (
 from exolink.messages import Message as ExoMessage
 from exolink.messages import decode_any
 
+try:
+    from zstandard import ZstdError
+except ImportError:  # zstandard comes with mcap; without it no chunk is zstd-compressed
+    ZstdError = RuntimeError
+
 # What a cut-off or corrupt tail raises inside the mcap reader (EndOfFile is an
-# McapError; lz4 raises RuntimeError on a torn frame; struct on short fields).
-TRUNCATION_ERRORS = (McapError, EOFError, ValueError, struct.error, RuntimeError)
+# McapError; lz4 raises RuntimeError on a torn frame, zstandard its own error; struct
+# on short fields). A corrupt length field can ask for more memory than exists: that
+# MemoryError or OverflowError is the file's fault too (exo fuzz found all three).
+TRUNCATION_ERRORS = (McapError, EOFError, ValueError, struct.error, RuntimeError, ZstdError,
+                     MemoryError, OverflowError)
 
 
 @dataclass(frozen=True, slots=True)

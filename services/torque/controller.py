@@ -173,6 +173,15 @@ class LegController:
         self._disable_requested = False
         self._exit_sent = False
 
+    def foreign_frame(self, now_s: float, description: str) -> None:
+        """Another node addressed this leg's motor (a command, SET_ZERO, EXIT): the
+        actuator may now do what nobody here decided. FAULT, which zeroes the torque at
+        the next step and needs a user's reset; a wiring error or an intruder, either
+        way a person must look."""
+        if self.state != S.DISABLED:
+            self.limiter.force_zero()
+            self.safety.fault(now_s, f"foreign frame for this motor: {description}")
+
     def request_disable(self) -> None:
         """Fade assistance out, then leave motor mode (shutdown, or a user's disable)."""
         self._disable_requested = True
@@ -357,8 +366,10 @@ class LegController:
             pending = self._unanswered_since_s = None
         silence = 0.0 if pending is None else now_s - pending
         knee = inputs.knee_flexion_rad
-        if inputs.reply is not None and inputs.reply.error != MitError.NONE:
-            self.safety.fault(now_s, f"driver error {MitError(inputs.reply.error).name}")
+        # error None: the 6-byte reply of the mini-cheetah firmware reports no errors.
+        error = None if inputs.reply is None else inputs.reply.error
+        if error is not None and error != MitError.NONE:
+            self.safety.fault(now_s, f"driver error {_error_name(error)}")
         elif knee is not None and not self.params.knee_min_rad <= knee <= self.params.knee_max_rad:
             self.safety.fault(now_s, f"knee angle {knee:.2f} rad outside "
                                      f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]")
@@ -402,3 +413,11 @@ class LegController:
             return LegOutput(BusAction.EXIT_MOTOR_MODE, 0.0, 0.0, 0.0, self.safety.state, math.nan)
         self._exit_sent = True
         return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, self.safety.state, math.nan)
+
+
+def _error_name(code: int) -> str:
+    """A driver error code's name; a code the protocol does not define is still a fault."""
+    try:
+        return MitError(code).name
+    except ValueError:
+        return f"code {code} (not an MIT-mode error code)"

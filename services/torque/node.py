@@ -11,6 +11,7 @@ the millisecond, and one burst per batch costs a fraction of a wake-up per tick.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -23,6 +24,7 @@ from exolink.can_bus import (
     BUS_IO_ERRORS,
     bus_loss_stats,
     open_bus,
+    public_channel,
     recv_pending,
     send_together,
 )
@@ -93,6 +95,8 @@ class BusDrain:
         self._links = links
         self.malformed = 0
         self.foreign = 0
+        # (motor id, what it was) of the foreign frames since the loop last looked.
+        self.foreign_frames: list[tuple[int, str]] = []
         self.receive_errors = 0
         self._malformed_log = RateLimitedLog(log)
         self._error_log = RateLimitedLog(log)
@@ -113,8 +117,12 @@ class BusDrain:
             self._malformed_log.warning("dropped unexpected CAN frame %s", frame)
             return
         if frame.arbitration_id in self._links:
-            # Another host commanding our motor would be a wiring error; never act on it.
+            # A frame on our motor's id that we did not send: another node commanding
+            # our motor (we never read our own frames back). Never acted on; the loop
+            # FAULTs that leg (LegController.foreign_frame).
             self.foreign += 1
+            self.foreign_frames.append((frame.arbitration_id, describe_command(
+                bytes(frame.data))))
             return
         try:
             decoded = classify_frame(frame.arbitration_id, bytes(frame.data), self._ranges)
@@ -184,6 +192,7 @@ def main(config: ExoConfig) -> int:
         config.torque.motor_ids[side]: MotorLink(config.torque.motor_ids[side]) for side in sides
     }
     controllers = {side: LegController(side, params) for side in sides}
+    side_of_motor = {config.torque.motor_ids[side]: side for side in sides}
     sign = config.torque.mounting_sign
 
     with NodeRuntime("torque", config) as rt, open_bus(config.can) as bus:
@@ -246,6 +255,13 @@ def main(config: ExoConfig) -> int:
                     controller.request_disable()
                 shutdown_deadline = now + params.fade_time_s + 0.2
             reader.drain(now)
+            if reader.foreign_frames:
+                for motor_id, description in reader.foreign_frames:
+                    side = side_of_motor.get(motor_id)
+                    if side is not None:
+                        controllers[side].foreign_frame(now, f"{description} to motor "
+                                                             f"{motor_id}")
+                reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
             decided = []
             for side in sides:
@@ -310,7 +326,8 @@ def main(config: ExoConfig) -> int:
                         side=side,
                         motor_id=link.motor_id,
                         assist_state=out.state,
-                        error_code=int(motor.error) if motor else 0,
+                        # The 6-byte mini-cheetah reply has no error or temperature.
+                        error_code=int(motor.error or 0) if motor else 0,
                         inputs=(TorqueInputs.REPLY if motor else 0)
                         | (TorqueInputs.SENSOR if measured_nm is not None else 0),
                         sim_time_s=sim_time,
@@ -322,7 +339,8 @@ def main(config: ExoConfig) -> int:
                         motor_position_rad=motor.position if motor else 0.0,
                         motor_velocity_rad_s=motor.velocity if motor else 0.0,
                         motor_torque_nm=motor.torque if motor else 0.0,
-                        temperature_c=float(motor.temperature_c) if motor else 0.0,
+                        temperature_c=float(motor.temperature_c)
+                        if motor and motor.temperature_c is not None else math.nan,
                     ),
                     origin_ns=phase_msg.origin_ns if phase_msg is not None else None,
                     # The stamp is the CAN send time, so a recording's IMU→CAN latency
@@ -347,6 +365,15 @@ def main(config: ExoConfig) -> int:
         rt.metrics["phase_service_lost"] = phase_alive.lost
         rt.metrics["control_queries"] = control_answered
     return 0
+
+
+def describe_command(data: bytes) -> str:
+    """What a frame sent to a motor asks of it, for the safety event."""
+    special = {ENTER_MOTOR_MODE: "ENTER_MOTOR_MODE", EXIT_MOTOR_MODE: "EXIT_MOTOR_MODE",
+               SET_ZERO: "SET_ZERO"}.get(data)
+    if special is not None:
+        return special
+    return "a command" if len(data) == 8 else f"a {len(data)}-byte frame"
 
 
 def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
@@ -377,7 +404,7 @@ def _record_metrics(
         {
             "can": {
                 "interface": config.can.interface,
-                "channel": config.can.channel,
+                "channel": public_channel(config.can.channel),
                 "commands_sent": sum(link.commands_sent for link in links.values()),
                 "replies_received": sum(link.replies_received for link in links.values()),
                 "sensor_frames": sum(link.sensor_frames for link in links.values()),

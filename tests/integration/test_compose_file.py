@@ -75,3 +75,13 @@ def test_compose_stays_on_loopback(compose):
     config = load_config(DEPLOY / "compose" / "exo-peer.yaml")
     assert config.zenoh.multicast_scouting is False
     assert all(ep.startswith("tcp/127.0.0.1:") for ep in config.zenoh.connect)
+
+
+def test_the_image_runs_as_an_unprivileged_user_and_a_failed_install_fails_the_build():
+    lines = [line.strip() for line in (DEPLOY / "Dockerfile").read_text().splitlines()
+             if line.strip() and not line.strip().startswith("#")]
+    users = [line.split()[1] for line in lines if line.startswith("USER ")]
+    assert users and users[-1] not in ("root", "0"), users
+    assert not any("|| true" in line or "|| :" in line for line in lines)
+    install = next(i for i, line in enumerate(lines) if "pip install" in line)
+    assert lines.index(f"USER {users[-1]}") > install  # installed as root, run as the user

@@ -212,3 +212,45 @@ def test_disable_and_enable_over_zenoh(torque_stack):
     assert exits and enters, trace.specials
     assert not zeros, "a re-enable must keep the first zero"
 
+
+
+def test_a_foreign_frame_to_our_motor_faults_the_leg(torque_stack):
+    """Another node's SET_ZERO to our motor: FAULT at once, a named safety event, and
+    no torque after it (acceptance of the Hardening issue, item 4)."""
+    channel, tester_zenoh, _ = torque_stack
+    torque_endpoint = tester_zenoh.connect[1]
+    session = open_session(tester_zenoh)
+    transitions: list[tuple[str, str, str]] = []
+
+    def on_status(sample) -> None:
+        with contextlib.suppress(DecodeError, KeyError, ValueError):
+            report = StatusReport.decode(bytes(sample.payload))
+            transitions.extend((e["from_state"], e["to_state"], e["reason"])
+                               for e in report.events if e.get("kind") == "safety")
+
+    session.declare_subscriber(keys.status("torque"), on_status)
+    trace = BusTrace(channel)
+    trace.start()
+    intruder = can.Bus(interface="remote", channel=channel)
+    try:
+        assert wait_until(lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint,
+                                                                  check=False),
+                          60, 0.5), "torque service never reached STANDBY"
+        sent_at = time.monotonic()
+        intruder.send(can.Message(arbitration_id=1, data=b"\xff" * 7 + b"\xfe",
+                                  is_extended_id=False))
+        assert wait_until(lambda: "right: FAULT" in _exo_torque("status", torque_endpoint),
+                          10, 0.2)
+        assert wait_until(lambda: any(to == "FAULT" for _, to, _ in transitions), 5, 0.05)
+    finally:
+        intruder.shutdown()
+        session.close()
+        trace.stop.set()
+        trace.join(timeout=5)
+        trace.bus.shutdown()
+    fault = next(reason for _, to, reason in transitions if to == "FAULT")
+    assert fault == "foreign frame for this motor: SET_ZERO to motor 1"
+    lsb = AK80_9_V1.lsb("t")
+    assert not [t for ts, t in trace.commands if ts > sent_at + 0.05 and abs(t) > lsb]
+    # The service left motor mode (EXIT, 0xFD) after the fault.
+    assert any(ts > sent_at and code == 0xFD for ts, code in trace.specials)

@@ -14,8 +14,8 @@ S = AssistState
 DT = 0.001
 
 
-def reply(error: int = 0) -> MitReply:
-    return MitReply(1, 0.0, 0.0, 0.0, 30, error)
+def reply(error: int | None = 0) -> MitReply:
+    return MitReply(1, 0.0, 0.0, 0.0, None if error is None else 30, error)
 
 
 class Harness:
@@ -28,7 +28,7 @@ class Harness:
         self.ctl.enable(self.now)
 
     def tick(self, *, phase: float | None = 20.0, state: GaitState = GaitState.WALKING,
-             phase_age: float = 0.0, reply_at: float | None = None, error: int = 0,
+             phase_age: float = 0.0, reply_at: float | None = None, error: int | None = 0,
              sensor: float = 0.0, confidence: float = 1.0, dt: float = DT,
              phase_at: float | None = None):
         """One control tick ``dt`` after the last; the driver's reply and the sensor
@@ -108,6 +108,25 @@ def test_driver_error_codes_fault(code):
     h.tick(error=int(code))
     assert h.ctl.state == S.FAULT
     assert h.ctl.safety.events[-1].reason.endswith(code.name)
+
+
+def test_the_6_byte_mini_cheetah_reply_without_an_error_field_assists():
+    # Its error is None: no driver error reported, which must neither crash nor fault.
+    h = Harness()
+    h.to_assist()
+    for _ in range(20):
+        out = h.tick(error=None)
+    assert h.ctl.state == S.ASSIST and out.command_nm != 0.0
+
+
+@pytest.mark.parametrize("code", [7, 15, 255])
+def test_an_error_code_the_protocol_does_not_define_faults_by_number(code):
+    h = Harness()
+    h.to_assist()
+    out = h.tick(error=code)
+    assert h.ctl.state == S.FAULT and out.command_nm == 0.0
+    assert h.ctl.safety.events[-1].reason == (
+        f"driver error code {code} (not an MIT-mode error code)")
 
 
 def test_standing_fades_assistance_out():
