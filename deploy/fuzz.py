@@ -218,11 +218,16 @@ def _torque_control_seeds() -> list[bytes]:
             b"action=status", b"action=enable&side=left&side=right"]
 
 
-def _config(data: bytes) -> None:
+def _from_file(data: bytes, name: str, load: Callable[[Path], object]) -> None:
+    """Loaders take paths: the input goes through a file, as a user's would."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "exo.yaml"
+        path = Path(tmp) / name
         path.write_bytes(data)
-        load_config(path)
+        load(path)
+
+
+def _config(data: bytes) -> None:
+    _from_file(data, "exo.yaml", load_config)
 
 
 def _config_seeds() -> list[bytes]:
@@ -232,10 +237,7 @@ def _config_seeds() -> list[bytes]:
 
 
 def _scenario(data: bytes) -> None:
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "scenario.yaml"
-        path.write_bytes(data)
-        load_scenario(path)
+    _from_file(data, "scenario.yaml", load_scenario)
 
 
 def _scenario_seeds() -> list[bytes]:

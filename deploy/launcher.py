@@ -9,6 +9,7 @@ report JSON of CONTRACTS.md from the services' own statistics and the monitor.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -273,6 +274,26 @@ class UpOptions:
 
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _hang_up_when_the_launcher_dies() -> None:
+    """In the child before exec: SIGHUP when the launcher's thread that started it dies.
+
+    A SIGKILLed launcher cleans up nothing, and each service in its own session would
+    otherwise run on unsupervised; on SIGHUP a service stops at once (NodeRuntime), the
+    torque service with a hard zero (docs/safety.md, the kill matrix). Linux only; where
+    prctl is missing the services simply do not get the signal.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGHUP, 0, 0, 0)
+        if os.getppid() == 1:  # the launcher died before prctl took effect
+            os.kill(os.getpid(), signal.SIGHUP)
+    except (OSError, AttributeError):
+        pass
+
+
 @dataclass
 class ManagedProcess:
     name: str
@@ -290,7 +311,8 @@ class ManagedProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         logfile = self.log_path.open("wb")
         self.popen = subprocess.Popen(self.argv, stdout=logfile, stderr=subprocess.STDOUT,
-                                      env=env, start_new_session=True)
+                                      env=env, start_new_session=True,
+                                      preexec_fn=_hang_up_when_the_launcher_dies)
         logfile.close()
         self.started_s = time.monotonic()
 
@@ -706,16 +728,20 @@ class Stack:
         if proc is None or proc.returncode is not None:
             log.warning("scenario asks to pause %s, which is not running", service)
             return
+        paused_at = time.time()  # before the signal: see _resume_due
         proc.send_signal(signal.SIGSTOP)
         self._paused[service] = until_s
-        self._event("paused by scenario", service)
+        self._event("paused by scenario", service, paused_at)
 
     def _resume_due(self, now: float, everything: bool = False) -> None:
         for service, until_s in list(self._paused.items()):
             if everything or now >= until_s:
                 del self._paused[service]
+                # Stamped before the signal, as kills and pauses are: a resumed real-time
+                # service outruns this (niced) launcher.
+                resumed_at = time.time()
                 self.processes[service].send_signal(signal.SIGCONT)
-                self._event("resumed", service)
+                self._event("resumed", service, resumed_at)
 
     def _kill(self, service: str) -> None:
         proc = self.processes.get(service)
@@ -723,8 +749,11 @@ class Stack:
             log.warning("scenario asks to kill %s, which is not running", service)
             return
         proc.killed_by_scenario = True
+        # Stamped before the signal: the chain reacts to a death within a millisecond,
+        # often before this niced launcher runs again (docs/safety.md, the kill matrix).
+        killed_at = time.time()
         proc.send_signal(signal.SIGKILL)
-        self._event("killed by scenario", service)
+        self._event("killed by scenario", service, killed_at)
 
     def _event(self, what: str, service: str, t_wall_s: float | None = None) -> None:
         entry = {"t_wall_s": time.time() if t_wall_s is None else t_wall_s, "event": what,

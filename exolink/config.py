@@ -179,10 +179,12 @@ class TorqueConfig(StrictModel):
     # 30 N·m ceiling in 1.5 ms, i.e. no rate limit at 1 kHz.
     max_rate_nm_per_s: float = Field(default=2500.0, gt=0, le=20000)
     # Stale-phase deadline. A killed phase service is caught sooner, through its
-    # liveliness token; this bound covers a live but silent or stalled one. At most
+    # liveliness token; this bound covers a live but silent or stalled one: 16 ms (8
+    # estimates at 500 Hz), so a frozen estimator's last estimate stops driving the
+    # motor within 20 ms (docs/safety.md, the kill matrix; it was 30 ms). At most
     # 200 ms: a fifth of a stride at 1 Hz cadence, an estimate that old is a different
     # moment of the gait.
-    phase_timeout_s: float = Field(default=0.030, gt=0, le=0.2)
+    phase_timeout_s: float = Field(default=0.016, gt=0, le=0.2)
     # A command unanswered this long zeroes the torque. 30 ms, like the phase deadline:
     # the round trip through the emulated bus of a starved host passes 10 ms now and
     # then, and each needless hard zero cost more tracking than the late reply itself

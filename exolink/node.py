@@ -78,6 +78,7 @@ class NodeRuntime:
         self.service = service
         self.config = config
         self.stop_event = threading.Event()
+        self.supervisor_gone = False  # SIGHUP: see _on_signal
         self.counters = TopicCounters()
         self.metrics: dict[str, Any] = {}
         self.state = "starting"
@@ -100,7 +101,7 @@ class NodeRuntime:
         self._status_pub = self._session.declare_publisher(keys.status(self.service))
         self._status_lock = threading.Lock()  # the status thread and the control loop
         if self._handle_signals and threading.current_thread() is threading.main_thread():
-            for signum in (signal.SIGTERM, signal.SIGINT):
+            for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
                 self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
         self._status_thread = threading.Thread(target=self._status_loop, name="status",
                                                daemon=True)
@@ -152,7 +153,14 @@ class NodeRuntime:
                         self.service, result.waited_s)
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
-        log.info("%s received %s, stopping", self.service, signal.Signals(signum).name)
+        if signum == signal.SIGHUP:
+            # The launcher asks the kernel for SIGHUP when it dies (PR_SET_PDEATHSIG):
+            # the run's supervisor is gone, nobody will stop this service or read its
+            # report; it stops now, the torque service without a fade.
+            self.supervisor_gone = True
+            log.warning("%s: supervisor gone (SIGHUP), stopping now", self.service)
+        else:
+            log.info("%s received %s, stopping", self.service, signal.Signals(signum).name)
         self.stop_event.set()
 
     def ready(self) -> None:

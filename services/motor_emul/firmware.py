@@ -131,6 +131,9 @@ class MitFirmware:
         self.current_ref_a = 0.0
         self.commands_ignored = 0
         self.watchdog_trips = 0
+        # When each trip zeroed the current (this firmware's clock): the kill matrix
+        # times the watchdog from a dead controller's last command (docs/safety.md).
+        self.watchdog_trip_times_s: list[float] = []
         self._integral_v = 0.0
         self._frozen_position: float | None = None
         # Injected hardware faults (0 = healthy); see services/motor_emul/faults.py.
@@ -284,6 +287,8 @@ class MitFirmware:
                 if until <= 0:
                     self.watchdog_tripped = True
                     self.watchdog_trips += 1
+                    if len(self.watchdog_trip_times_s) < 100:
+                        self.watchdog_trip_times_s.append(deadline)
                     continue
                 segment = min(segment, until)
             age0 = theta_h_age_s + (done + 0.5) * dt

@@ -189,6 +189,7 @@ def main(config: ExoConfig) -> int:
                     send_all(outgoing[k:k + MAX_FRAMES_PER_SEND])
         finally:
             firmware = {m.motor_id: m.firmware for m in core.motors.values()}
+            wall_minus_mono = time.time() - time.monotonic()
             rt.metrics.update(
                 frames_received=received,
                 frames_sent=sent,
@@ -206,6 +207,10 @@ def main(config: ExoConfig) -> int:
                 max_frame_processing_ms=max_step_s * 1e3,
                 max_frame_backlog_ms=max_backlog_s * 1e3,
                 watchdog_trips={mid: fw.watchdog_trips for mid, fw in firmware.items()},
+                # Wall clock, to line up with the launcher's events and CAN traces.
+                watchdog_trips_wall_s={mid: [t + wall_minus_mono for t in
+                                             fw.watchdog_trip_times_s]
+                                       for mid, fw in firmware.items()},
                 commands_ignored={mid: fw.commands_ignored for mid, fw in firmware.items()},
                 motors=core.telemetry(),
                 k_c_nm_per_rad=core.motor(sides[0]).params.k_c,

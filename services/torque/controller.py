@@ -40,7 +40,7 @@ class ControllerParams:
     peak_assist_nm: float = 7.5
     max_torque_nm: float = 12.0
     max_rate_nm_per_s: float = 2500.0
-    phase_timeout_s: float = 0.030
+    phase_timeout_s: float = 0.016
     reply_timeout_s: float = 0.030
     reply_fault_timeout_s: float = 0.250
     fade_time_s: float = 0.3
@@ -114,10 +114,13 @@ class LegOutput:
     phase_pct: float
 
 
-# The hard bound on an estimate's age, in phase timeouts (see the phase watchdog): it
-# is also how late the backstop for a live but silent phase service may come when the
-# host keeps freezing the loop (a killed one is caught through its liveliness token).
+# The hard bound on an estimate's age (see the phase watchdog): it is also how late the
+# backstop for a live but silent phase service may come when the host keeps freezing
+# the loop (a killed one is caught through its liveliness token). Two phase timeouts,
+# and at least 60 ms: a freeze of the loop itself up to that long is forgiven, as it
+# was when the timeout was 30 ms (tests/unit/test_torque_host_freezes.py).
 STALE_PHASE_LIMIT = 2.0
+STALE_PHASE_FLOOR_S = 0.060
 
 
 def _age(now_s: float, received_s: float | None) -> float:
@@ -182,6 +185,25 @@ class LegController:
             self.limiter.force_zero()
             self.safety.fault(now_s, f"foreign frame for this motor: {description}")
 
+    def stop_now(self, now_s: float, reason: str) -> None:
+        """A hard stop: zero at once and leave motor mode at the next step, no fade
+        (the run's supervisor died; nobody is there to see a fade finish)."""
+        self._disable_requested = True
+        self.assist_scale = 0.0
+        self.limiter.force_zero()
+        self._reset_feedback()
+        if self.state in (S.CALIBRATING, S.STANDBY, S.ASSIST):
+            self.safety.transition(now_s, S.DISABLED, reason)
+
+    def actuator_gone(self, now_s: float, reason: str) -> None:
+        """The emulated actuator's process died (its liveliness token went): the
+        torque stops now instead of after the reply timeout, and the leg FAULTs as
+        lasting silence would. A real actuator has no token: its death is found by
+        the reply timeout (``torque.can_reply_timeout_s``)."""
+        if self.state not in (S.DISABLED, S.FAULT):
+            self.limiter.force_zero()
+            self.safety.fault(now_s, reason)
+
     def request_disable(self) -> None:
         """Fade assistance out, then leave motor mode (shutdown, or a user's disable)."""
         self._disable_requested = True
@@ -239,7 +261,7 @@ class LegController:
             and inputs.phase_source_alive
             and min(phase_age, now_s - self._observing_since_s) <= timeout
             # However the loop was starved, an estimate this old is never used.
-            and phase_age <= STALE_PHASE_LIMIT * timeout
+            and phase_age <= max(STALE_PHASE_LIMIT * timeout, STALE_PHASE_FLOOR_S)
         )
         if self.safety.state == S.ASSIST and not phase_fresh:
             # Stale phase is an immediate hard zero, not a fade: we no longer know
@@ -247,7 +269,7 @@ class LegController:
             self.limiter.force_zero()
             self._reset_feedback()
             self.assist_scale = 0.0
-            reason = "phase stale" if inputs.phase_source_alive else "phase service gone"
+            reason = "phase stale" if inputs.phase_source_alive else "phase source gone"
             self.safety.transition(now_s, S.STANDBY, reason)
         elif (
             self.safety.state == S.STANDBY

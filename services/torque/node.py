@@ -149,9 +149,15 @@ class PeerLiveliness:
     def __init__(self, rt: NodeRuntime, service: str) -> None:
         self.service = service
         self.alive = False
+        self.seen = False
         self.lost = 0
         rt.declare(rt.session.liveliness().declare_subscriber(
             keys.alive(service), self._on_change, history=True))
+
+    @property
+    def gone(self) -> bool:
+        """Seen, then lost: a peer that never came (a user's own source) is not gone."""
+        return self.seen and not self.alive
 
     def _on_change(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -159,6 +165,7 @@ class PeerLiveliness:
             self.lost += 1
             log.warning("%s service liveliness lost", self.service)
         self.alive = alive
+        self.seen = self.seen or alive
 
 
 def controller_params(config: ExoConfig) -> ControllerParams:
@@ -210,6 +217,12 @@ def main(config: ExoConfig) -> int:
                                          only_keys=[keys.phase(side) for side in sides])
         state_pubs = {side: rt.publisher(keys.torque_state(side), TorqueState) for side in sides}
         phase_alive = PeerLiveliness(rt, "phase")
+        # The IMU source's death stops the estimates too: caught at once through its
+        # token, not 16 ms later by the phase timeout. And the emulated actuator's, for
+        # the same reason (a real actuator has no token; its reply timeout applies).
+        imu_alive = PeerLiveliness(rt, "imu_bridge")
+        actuator_alive = PeerLiveliness(rt, "motor_emul")
+        actuator_gone_told = False
         # Polled by the loop (no callback): user commands run on the control thread.
         control_queries = rt.declare(rt.session.declare_queryable(keys.TORQUE_CONTROL))
         control_answered = 0
@@ -252,8 +265,15 @@ def main(config: ExoConfig) -> int:
                 query = control_queries.try_recv()
             if rt.stop_event.is_set() and shutdown_deadline is None:
                 for controller in controllers.values():
-                    controller.request_disable()
+                    if rt.supervisor_gone:
+                        controller.stop_now(now, "supervisor gone")
+                    else:
+                        controller.request_disable()
                 shutdown_deadline = now + params.fade_time_s + 0.2
+            if actuator_alive.gone and not actuator_gone_told:
+                actuator_gone_told = True
+                for controller in controllers.values():
+                    controller.actuator_gone(now, "motor_emul service gone")
             reader.drain(now)
             if reader.foreign_frames:
                 for motor_id, description in reader.foreign_frames:
@@ -284,7 +304,7 @@ def main(config: ExoConfig) -> int:
                     reply_received_s=reply[1] if reply else None,
                     output_velocity_rad_s=sign * reply[0].velocity if reply else None,
                     knee_flexion_rad=-sign * reply[0].position if reply else None,
-                    phase_source_alive=phase_alive.alive,
+                    phase_source_alive=phase_alive.alive and not imu_alive.gone,
                 )
                 out = controller.step(now, dt, inputs)
                 data = frame_for(out.action, sign * out.command_nm, ranges)

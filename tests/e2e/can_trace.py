@@ -33,6 +33,8 @@ class CanTrace:
 
     commands: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # id → (t, τ)
     replies: dict[int, list[tuple[float, MitReply]]] = field(default_factory=dict)
+    # id → (t, last byte): 0xFC enter motor mode, 0xFD exit, 0xFE set zero.
+    specials: dict[int, list[tuple[float, int]]] = field(default_factory=dict)
     sensor_frames: int = 0
     undecoded: int = 0
     end_s: float = 0.0  # when recording stopped (wall clock)
@@ -59,6 +61,9 @@ def read_trace(path: Path) -> CanTrace:
         elif data[:7] != SPECIAL_PREFIX:
             trace.commands.setdefault(frame.arbitration_id, []).append(
                 (frame.timestamp, decode_command(data, AK80_9_V1).t_ff))
+        else:
+            trace.specials.setdefault(frame.arbitration_id, []).append(
+                (frame.timestamp, data[7]))
     return trace
 
 

@@ -228,7 +228,7 @@ def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
         sensor_torque_nm=0.0, sensor_received_s=h.now, reply=reply(),
         reply_received_s=h.now, phase_source_alive=False))
     assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
-    assert h.ctl.safety.events[-1].reason == "phase service gone"
+    assert h.ctl.safety.events[-1].reason == "phase source gone"
 
 
 def test_every_torque_setting_reaches_the_controller():

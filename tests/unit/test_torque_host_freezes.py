@@ -6,8 +6,8 @@ from exolink.config import load_config
 
 
 def test_freezes_longer_than_the_phase_timeout_do_not_drop_assistance():
-    """20–50 ms freezes (up to past the 30 ms phase timeout) while walking: the loop stays
-    in ASSIST, and tracking stays within a few % of peak (1.5 % without freezes)."""
+    """20–50 ms freezes (past the 16 ms phase timeout) while walking: the loop stays in
+    ASSIST, and tracking stays within a few % of peak (1.5 % without freezes)."""
     result = simulate(load_config(), "walk-1.0", duration_s=6, reply_delay_ticks=(2, 5),
                       oracle_phase=True, stall_probability=0.002, stall_ticks=(20, 50), seed=3)
     states = result.states
