@@ -31,6 +31,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import can
+
 from deploy.can_relay.core import (
     OP_BINARY,
     OP_TEXT,
@@ -50,7 +52,14 @@ from exolink.can_codec import (
     encode_reply,
     encode_torque_sensor,
 )
-from exolink.can_loopback import _CLASSIC8, MAGIC, MalformedDatagram, decode_datagram
+from exolink.can_loopback import (
+    CONTROL,
+    HEADER,
+    MAGIC,
+    MalformedDatagram,
+    decode_datagram,
+    encode_frame,
+)
 from exolink.config import load_config
 from exolink.errors import CanProtocolError, ConfigError, DecodeError
 from exolink.firmware import FIRMWARE_RANGES
@@ -159,8 +168,12 @@ def _loopback(data: bytes) -> None:
 
 
 def _loopback_seeds() -> list[bytes]:
-    frame = _CLASSIC8.pack(MAGIC, 1, 1.5, 0x01, 0, 8, bytes(range(8)))
-    return [frame, frame * 3, struct.pack("<4sIdIBB", MAGIC, 0, 1.0, 0, 0x80, 0)]
+    frame = encode_frame(can.Message(arbitration_id=0x01, data=bytes(range(8)),
+                                     is_extended_id=False), 1, 1.5)
+    fd = encode_frame(can.Message(arbitration_id=0x1ABCDE, data=bytes(12), is_fd=True,
+                                  is_extended_id=True), 2, 1.5)
+    hello = HEADER.pack(MAGIC, 0, 1.0, 0, CONTROL, 0)
+    return [frame, frame * 3, fd, hello]
 
 
 def _relay(data: bytes) -> None:
