@@ -105,8 +105,9 @@ def test_assistance_holds_while_the_recorder_stops_and_resumes(stalled_recorder_
     # after it resumed, is the recorder's doing.
     loop = report["timing"]["torque_loop"]
     events = {e["event"]: e["t_wall_s"] for e in report["events"] if e["service"] == "recorder"}
-    worst_at = loop["max_lateness_wall_s"]
-    in_window = events["paused by scenario"] <= worst_at <= events["resumed"] + 1.0
+    worst_at = loop["max_lateness_wall_s"]  # None: the loop was never late at all
+    in_window = worst_at is not None and (
+        events["paused by scenario"] <= worst_at <= events["resumed"] + 1.0)
     assert not (in_window and loop["max_lateness_ms"] > OWN_STALL_MS), (loop, events)
 
 
