@@ -42,6 +42,10 @@ TRUNCATION_ERRORS = (McapError, EOFError, ValueError, struct.error, RuntimeError
                      MemoryError, OverflowError)
 
 
+class UndefinedChannel(ValueError):
+    """A message refers to a channel the recording has not defined: the file is corrupt."""
+
+
 @dataclass(frozen=True, slots=True)
 class RecordedMessage:
     topic: str
@@ -114,7 +118,15 @@ def iter_messages(path: Path, *, tolerant: bool = False,
     for record in iter_records(path, tolerant=tolerant, state=state):
         if not isinstance(record, Message):
             continue
-        channel = state.channels[record.channel_id]
+        channel = state.channels.get(record.channel_id)
+        if channel is None:
+            # Only corruption puts a message before (or without) its channel record.
+            error = UndefinedChannel(f"message on channel {record.channel_id}, which the "
+                                     "recording never defined")
+            if not tolerant:
+                raise error
+            state.error = f"{type(error).__name__}: {error}"
+            return
         schema = state.schemas.get(channel.schema_id)
         yield RecordedMessage(channel.topic, schema.name if schema else "",
                               channel.message_encoding, record.log_time, record.publish_time,

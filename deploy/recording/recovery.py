@@ -60,7 +60,14 @@ def recover(source: Path, output: Path, chunk_size: int = 1024 * 1024) -> Recove
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))
             elif isinstance(record, Message):
-                new_id, channel = channel_ids[record.channel_id]
+                known = channel_ids.get(record.channel_id)
+                if known is None:
+                    # A message on a channel never defined: corruption; what came
+                    # before it is kept, as after a cut (exo fuzz found it).
+                    state.error = (f"message on channel {record.channel_id}, which the "
+                                   "recording never defined")
+                    break
+                new_id, channel = known
                 writer.add_message(new_id, record.log_time, record.data, record.publish_time,
                                    record.sequence)
                 result.messages += 1

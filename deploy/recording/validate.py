@@ -61,8 +61,10 @@ def validate(path: Path) -> dict[str, Any]:
         with path.open("rb") as stream:
             try:
                 summary = make_reader(stream).get_summary()
-            except TRUNCATION_ERRORS as exc:
-                problems.append(f"summary unreadable: {exc}")
+            except (*TRUNCATION_ERRORS, OSError) as exc:
+                # OSError too: a corrupt footer can point the reader's seek before the
+                # start of the file (exo fuzz found it).
+                problems.append(f"summary unreadable: {type(exc).__name__}: {exc}")
         if summary is None or summary.statistics is None:
             problems.append("no summary statistics")
         elif summary.statistics.message_count != messages:

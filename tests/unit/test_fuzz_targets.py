@@ -93,3 +93,32 @@ def test_exo_fuzz_prints_a_table_and_writes_json(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "deploy.cli", "fuzz", "--target", "nope"],
                          capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode == 2 and "unknown fuzz target(s) nope" in bad.stdout + bad.stderr
+
+
+@pytest.mark.parametrize("case, problem", [
+    # exo fuzz --cases 100000 (seed 0) found both: a footer whose summary offset sends
+    # the reader's seek before the file's start (OSError), and a message on a channel
+    # the file never defined (KeyError).
+    ("mcap-footer-seeks-before-start.bin", "summary unreadable: OSError"),
+    ("mcap-message-on-undefined-channel.bin", "never defined"),
+])
+def test_corrupt_recordings_found_by_the_fuzzer_get_a_verdict(case: str, problem: str) -> None:
+    path = Path(__file__).resolve().parents[1] / "data" / "fuzz" / case
+    result = validate(path)
+    assert not result["ok"]
+    assert any(problem in p for p in result["problems"]), result["problems"]
+
+
+def test_recover_keeps_what_precedes_a_message_on_an_undefined_channel(tmp_path: Path) -> None:
+    from deploy.recording.recovery import recover
+
+    source = Path(__file__).resolve().parents[1] / "data" / "fuzz" / (
+        "mcap-message-on-undefined-channel.bin")
+    result = recover(source, tmp_path / "out.mcap")
+    assert result.stopped_at is not None and "never defined" in result.stopped_at
+    # Nothing came before it here; what recover wrote is a complete, finished file.
+    from deploy.recording.reading import ReadState, iter_records
+
+    state = ReadState()
+    list(iter_records(tmp_path / "out.mcap", state=state))
+    assert state.complete and result.messages == 0
