@@ -272,8 +272,6 @@ class UpOptions:
     pin_cpus: bool = True
 
 
-
-
 _PR_SET_PDEATHSIG = 1
 
 

@@ -23,11 +23,8 @@ from pydantic import (
     model_validator,
 )
 
+from exolink.can_codec import MAX_MOTOR_ID
 from exolink.errors import ConfigError
-
-# MIT-mode motor ids (exolink.can_codec.MAX_MOTOR_ID; not imported: the codec imports
-# nothing of the config, and neither should the config of the codec).
-MAX_CAN_MOTOR_ID = 0x7F
 
 Side = Literal["left", "right"]
 
@@ -155,9 +152,9 @@ class PhaseConfig(StrictModel):
 
 def _check_motor_ids(section: str, motor_ids: dict[str, int]) -> None:
     for side, motor_id in motor_ids.items():
-        if not 1 <= motor_id <= MAX_CAN_MOTOR_ID:
+        if not 1 <= motor_id <= MAX_MOTOR_ID:
             raise ValueError(f"{section}.motor_ids.{side} is {motor_id}: an MIT-mode motor id "
-                             f"is 1-{MAX_CAN_MOTOR_ID}")
+                             f"is 1-{MAX_MOTOR_ID}")
     if len(set(motor_ids.values())) != len(motor_ids):
         raise ValueError(f"{section}.motor_ids {motor_ids}: each leg needs its own motor id "
                          "(two legs on one id would both obey either leg's commands)")
@@ -313,6 +310,11 @@ class MotorEmulConfig(StrictModel):
     # A stuck encoder is reported as ENCODER this long after it freezes (docs/can.md).
     encoder_fault_detect_s: float = Field(default=0.005, ge=0, le=1.0)
 
+    @model_validator(mode="after")
+    def _unique_motor_ids(self) -> MotorEmulConfig:
+        _check_motor_ids("motor_emul", self.motor_ids)
+        return self
+
 
 class OptimizerConfig(StrictModel):
     """Actuator-design queryable; docs/optimizer.md explains every modelling choice."""
@@ -340,7 +342,6 @@ class ExoConfig(StrictModel):
 
     @model_validator(mode="after")
     def _torque_and_emulator_agree(self) -> ExoConfig:
-        _check_motor_ids("motor_emul", self.motor_emul.motor_ids)
         for side in self.torque.sides:
             emulated = self.motor_emul.motor_ids.get(side)
             if emulated is not None and emulated != self.torque.motor_ids[side]:

@@ -15,7 +15,7 @@ import zenoh
 from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
-from exolink.messages import MAX_BATCH_ITEMS, Message, decode_all, encode_batch, is_batch
+from exolink.messages import MAX_BATCH_ITEMS, Message, decode_all, encode_batch
 
 log = logging.getLogger(__name__)
 
@@ -296,8 +296,7 @@ def make_decoding_handler(
             return []
         payload = sample.payload.to_bytes()
         try:
-            messages = ([msg_type.decode(payload)] if not is_batch(payload)
-                        else decode_all(payload, msg_type))
+            messages = decode_all(payload, msg_type)
         except DecodeError as exc:
             counters.count_malformed(key)
             malformed_log.warning("dropped malformed %s on %s: %s", msg_type.__name__, key, exc)

@@ -176,14 +176,15 @@ class LegController:
         self._disable_requested = False
         self._exit_sent = False
 
-    def foreign_frame(self, now_s: float, description: str) -> None:
-        """Another node addressed this leg's motor (a command, SET_ZERO, EXIT): the
-        actuator may now do what nobody here decided. FAULT, which zeroes the torque at
-        the next step and needs a user's reset; a wiring error or an intruder, either
-        way a person must look."""
+    def external_fault(self, now_s: float, reason: str) -> None:
+        """FAULT for what the node saw outside this controller's inputs: another node
+        addressing this leg's motor (the actuator may now do what nobody here decided),
+        or the emulated actuator's process gone (caught through its liveliness token,
+        sooner than the reply timeout that finds a real actuator's death). The torque
+        is zeroed at once; a user's reset is needed, because a person must look."""
         if self.state != S.DISABLED:
             self.limiter.force_zero()
-            self.safety.fault(now_s, f"foreign frame for this motor: {description}")
+            self.safety.fault(now_s, reason)
 
     def stop_now(self, now_s: float, reason: str) -> None:
         """A hard stop: zero at once and leave motor mode at the next step, no fade
@@ -194,15 +195,6 @@ class LegController:
         self._reset_feedback()
         if self.state in (S.CALIBRATING, S.STANDBY, S.ASSIST):
             self.safety.transition(now_s, S.DISABLED, reason)
-
-    def actuator_gone(self, now_s: float, reason: str) -> None:
-        """The emulated actuator's process died (its liveliness token went): the
-        torque stops now instead of after the reply timeout, and the leg FAULTs as
-        lasting silence would. A real actuator has no token: its death is found by
-        the reply timeout (``torque.can_reply_timeout_s``)."""
-        if self.state not in (S.DISABLED, S.FAULT):
-            self.limiter.force_zero()
-            self.safety.fault(now_s, reason)
 
     def request_disable(self) -> None:
         """Fade assistance out, then leave motor mode (shutdown, or a user's disable)."""

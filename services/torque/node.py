@@ -119,7 +119,7 @@ class BusDrain:
         if frame.arbitration_id in self._links:
             # A frame on our motor's id that we did not send: another node commanding
             # our motor (we never read our own frames back). Never acted on; the loop
-            # FAULTs that leg (LegController.foreign_frame).
+            # FAULTs that leg (LegController.external_fault).
             self.foreign += 1
             self.foreign_frames.append((frame.arbitration_id, describe_command(
                 bytes(frame.data))))
@@ -273,14 +273,15 @@ def main(config: ExoConfig) -> int:
             if actuator_alive.gone and not actuator_gone_told:
                 actuator_gone_told = True
                 for controller in controllers.values():
-                    controller.actuator_gone(now, "motor_emul service gone")
+                    controller.external_fault(now, "motor_emul service gone")
             reader.drain(now)
             if reader.foreign_frames:
                 for motor_id, description in reader.foreign_frames:
                     side = side_of_motor.get(motor_id)
                     if side is not None:
-                        controllers[side].foreign_frame(now, f"{description} to motor "
-                                                             f"{motor_id}")
+                        controllers[side].external_fault(
+                            now, f"foreign frame for this motor: {description} to motor "
+                                 f"{motor_id}")
                 reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
             decided = []
