@@ -23,9 +23,11 @@ from deploy.recording.dashboard import DashboardSink
 from exolink import keys
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
+from exolink.message_columns import batch_items, decode_columns
 from exolink.messages import (
     HEADER,
     HEADER_SIZE,
+    SIDES,
     AssistState,
     GaitState,
     GaitTruth,
@@ -49,6 +51,12 @@ IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
 DRAIN_BATCH = 256  # samples per key per round of the monitor's consumer
+# The streams the report keeps, by key: their payloads are decoded in bulk.
+STREAM_TYPES: dict[str, type[Message]] = {
+    **{keys.truth(side): GaitTruth for side in keys.LEG_SIDES},
+    **{keys.phase(side): PhaseEstimate for side in keys.LEG_SIDES},
+    **{keys.torque_state(side): TorqueState for side in keys.LEG_SIDES},
+}
 
 
 @dataclass
@@ -91,11 +99,12 @@ class Monitor:
         self.stream_start_wall_s: float | None = None
         self.alive: set[str] = set()
         self.alive_changed = threading.Condition()
-        self._last_sim_t = 0.0
         self._lock = threading.Lock()
         self._malformed_log = RateLimitedLog(log)
         self._dashboard: DashboardSink | None = None
         self._imu_seen: dict[str, int] = {}
+        # Raw item payloads per stream key, decoded in bulk (`_columns`).
+        self._raw: dict[str, list[bytes]] = {}
         if rerun_path is not None or rerun_url is not None:
             # No CAN reader here: a python-can client costs the launcher ~10 % of a
             # core at the stack's frame rate, so the CAN panels count the commands
@@ -202,62 +211,91 @@ class Monitor:
                 except DecodeError:
                     self.counters.count_malformed(key)
             return
-        try:
-            if key.startswith("exo/status/"):
+        if key.startswith("exo/status/"):
+            try:
                 report = StatusReport.decode(payload)
-                self.status[report.service] = report
-                if self._dashboard is not None:
-                    self._dashboard.on_status(report)
+            except DecodeError as exc:
+                self.counters.count_malformed(key)
+                self._malformed_log.warning("monitor dropped malformed status on %s: %s",
+                                            key, exc)
                 return
-            messages = decode_all(payload)
+            self.status[report.service] = report
+            if self._dashboard is not None:
+                self._dashboard.on_status(report)
+            return
+        cls = STREAM_TYPES.get(key)
+        if cls is None:
+            return  # another key under a watched wildcard
+        if cls is GaitTruth and not self.stream_started.is_set():
+            self._mark_stream_start(key, payload)
+        try:
+            items = batch_items(payload, cls)
         except DecodeError as exc:
             self.counters.count_malformed(key)
             self._malformed_log.warning("monitor dropped malformed payload on %s: %s", key, exc)
             return
-        for message in messages:
-            self._on_message(key, message)
-
-    def _on_message(self, key: str, message: Message) -> None:
-        self.counters.count_received(key, message.seq)
+        # Kept as bytes and decoded in bulk when the report asks (`arrays`): an object
+        # per message here cost the launcher a tenth of a core (docs/performance.md).
+        with self._lock:
+            self._raw.setdefault(key, []).append(items)
         if self._dashboard is not None:
-            self._dashboard.on_message(message)
-        if isinstance(message, GaitTruth):
-            if not self.stream_started.is_set():
-                # When the stream began on the bridge's clock, not when this (lowest
-                # priority) consumer got to its first sample: a starved monitor can be
-                # seconds behind, and the launcher times scenario events from this.
-                self.stream_start_wall_s = message.stamp_ns * 1e-9 - message.sim_time_s
-                self.stream_started.set()
-            self._last_sim_t = message.sim_time_s
-            self._on_truth(message)
-        elif isinstance(message, PhaseEstimate):
-            self._on_phase(message)
-        elif isinstance(message, TorqueState):
-            self._on_torque(message)
+            try:
+                for message in decode_all(payload, cls):
+                    self._dashboard.on_message(message)
+            except DecodeError:
+                pass  # counted when the rows are judged
 
-    def _on_truth(self, m: GaitTruth) -> None:
-        leg = self.legs[m.side]
-        with self._lock:
-            leg.truth_t.append(m.sim_time_s)
-            leg.truth_phase.append(m.phase_pct if m.walking else np.nan)
-            leg.truth_walking.append(m.walking)
-            leg.truth_stamp_s.append(m.stamp_ns * 1e-9)
+    def _mark_stream_start(self, key: str, payload: bytes) -> None:
+        """When the stream began on the bridge's clock, not when this (lowest priority)
+        consumer got to its first sample: a starved monitor can be seconds behind, and
+        the launcher times scenario events from this."""
+        try:
+            first = decode_all(payload, GaitTruth)[0]
+        except DecodeError:
+            return
+        self.stream_start_wall_s = first.stamp_ns * 1e-9 - first.sim_time_s
+        self.stream_started.set()
 
-    def _on_phase(self, m: PhaseEstimate) -> None:
-        leg = self.legs[m.side]
+    def _columns(self) -> None:
+        """Decode what was kept since the last call into the per-leg series and the
+        counters (each row judged as ``decode`` would)."""
         with self._lock:
-            leg.est_t.append(m.sim_time_s)
-            leg.est_phase.append(m.phase_pct)
-            leg.est_standing.append(m.state == GaitState.STANDING)
+            raw, self._raw = self._raw, {}
+            for key, chunks in raw.items():
+                cls = STREAM_TYPES[key]
+                rows, valid = decode_columns(cls, b"".join(chunks))
+                bad = int((~valid).sum())
+                if bad:
+                    self.counters.count_malformed(key, bad)
+                    self._malformed_log.warning("monitor dropped %d malformed %s on %s",
+                                                bad, cls.__name__, key)
+                rows = rows[valid]
+                self.counters.count_received_many(key, rows["seq"])
+                self._take_rows(cls, rows)
 
-    def _on_torque(self, m: TorqueState) -> None:
-        leg = self.legs[m.side]
-        with self._lock:
-            leg.torque_ref.append(m.ref_nm)
-            leg.torque_measured.append(m.measured_nm)
-            leg.torque_command.append(m.command_nm)
-            leg.torque_stamp_s.append(m.stamp_ns * 1e-9)
-            leg.torque_assisting.append(m.assist_state == AssistState.ASSIST)
+    def _take_rows(self, cls: type[Message], rows: np.ndarray) -> None:
+        for side in keys.LEG_SIDES:
+            mine = rows[rows["side"] == SIDES.index(side)]
+            if not mine.size:
+                continue
+            leg = self.legs[side]
+            if cls is GaitTruth:
+                walking = mine["walking"] != 0
+                leg.truth_t.extend(mine["sim_time_s"].tolist())
+                leg.truth_phase.extend(np.where(walking, mine["phase_pct"], np.nan).tolist())
+                leg.truth_walking.extend(walking.tolist())
+                leg.truth_stamp_s.extend((mine["stamp_ns"] * 1e-9).tolist())
+            elif cls is PhaseEstimate:
+                leg.est_t.extend(mine["sim_time_s"].tolist())
+                leg.est_phase.extend(mine["phase_pct"].astype(float).tolist())
+                leg.est_standing.extend((mine["state"] == GaitState.STANDING).tolist())
+            else:
+                leg.torque_ref.extend(mine["ref_nm"].astype(float).tolist())
+                leg.torque_measured.extend(mine["measured_nm"].astype(float).tolist())
+                leg.torque_command.extend(mine["command_nm"].astype(float).tolist())
+                leg.torque_stamp_s.extend((mine["stamp_ns"] * 1e-9).tolist())
+                leg.torque_assisting.extend(
+                    (mine["assist_state"] == AssistState.ASSIST).tolist())
 
     def log_event(self, text: str) -> None:
         if self._dashboard is not None:
@@ -275,6 +313,7 @@ class Monitor:
                       "draining", DRAIN_TIMEOUT_S)
         elif time.monotonic() - started > 5:
             log.warning("monitor needed %.1f s to drain its queue", time.monotonic() - started)
+        self._columns()
         self._handles.extend(self._data)
         for handle in self._handles:
             try:
@@ -286,6 +325,7 @@ class Monitor:
             self._dashboard.close()
 
     def arrays(self, side: str) -> dict[str, np.ndarray]:
+        self._columns()
         leg = self.legs[side]
         with self._lock:
             arrays = {name: np.asarray(getattr(leg, name)) for name in (

@@ -6,10 +6,11 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import zenoh
 
 from exolink import keys
@@ -107,9 +108,25 @@ class TopicCounters:
                     self.gaps[key] = self.gaps.get(key, 0) + missing
             self._last_seq[key] = seq
 
-    def count_malformed(self, key: str) -> None:
+    def count_received_many(self, key: str, seqs: Sequence[int] | np.ndarray) -> None:
+        """``count_received`` for each of ``seqs`` in order, at once (the same rule)."""
+        seq = np.asarray(seqs, dtype=np.int64)
+        if not seq.size:
+            return
         with self._lock:
-            self.malformed[key] = self.malformed.get(key, 0) + 1
+            last = self._last_seq.get(key)
+            seq_from = seq if last is None else np.concatenate([[last], seq])
+            missing = (seq_from[1:] - seq_from[:-1] - 1) & 0xFFFFFFFF
+            lost = int(missing[(missing > 0) & (missing < 0x7FFFFFFF)
+                               & (seq_from[1:] != 1)].sum())
+            self.received[key] = self.received.get(key, 0) + int(seq.size)
+            if lost:
+                self.gaps[key] = self.gaps.get(key, 0) + lost
+            self._last_seq[key] = int(seq[-1])
+
+    def count_malformed(self, key: str, count: int = 1) -> None:
+        with self._lock:
+            self.malformed[key] = self.malformed.get(key, 0) + count
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         with self._lock:

@@ -1,0 +1,147 @@
+"""Many messages of one type at once, as numpy columns.
+
+For an observer that keeps every sample of a stream and needs no object per message:
+the launcher's monitor takes about 4 000 messages a second from a bilateral run, and
+decoding each into a validated dataclass as it arrives cost it a tenth of a core
+(docs/performance.md, change 20). Here the raw payloads are joined and read in one
+``np.frombuffer`` call, and the checks of ``Message.decode`` and ``validate`` run on
+whole columns. The verdict per row is the scalar decoder's, exactly: a row is valid if
+and only if ``cls.decode`` of its payload succeeds (tests/unit/test_message_columns.py
+holds the two to it on random and corrupted payloads).
+
+Only the fixed-layout types observers keep are supported (:data:`COLUMN_TYPES`).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import fields
+
+import numpy as np
+
+from exolink.errors import DecodeError
+from exolink.messages import (
+    _BATCH_INFO,
+    _BATCH_PREFIX,
+    BATCH_SCHEMA_ID,
+    BATCH_VERSION,
+    HEADER,
+    HEADER_SIZE,
+    MAX_BATCH_ITEMS,
+    SIDES,
+    AssistState,
+    GaitState,
+    GaitTruth,
+    Message,
+    PhaseEstimate,
+    TorqueInputs,
+    TorqueState,
+)
+
+_NUMPY_CODES = {"B": "u1", "H": "u2", "I": "u4", "i": "i4", "q": "i8", "f": "f4", "d": "f8"}
+_HEADER_NAMES = ("schema_id", "version", "flags", "seq", "stamp_ns", "origin_ns")
+_CENTER = SIDES.index("center")
+
+
+def _codes(layout: struct.Struct) -> list[str]:
+    fmt = layout.format.lstrip("<")
+    if any(c.isdigit() for c in fmt):
+        raise TypeError(f"layout {layout.format!r} has repeated fields; not columnar")
+    return [_NUMPY_CODES[c] for c in fmt]
+
+
+def column_dtype(cls: type[Message]) -> np.dtype:
+    """The packed little-endian row of ``cls``: the header, then its body fields by name."""
+    body_names = [f.name for f in fields(cls) if f.name not in ("seq", "stamp_ns",
+                                                                  "origin_ns", "flags")]
+    body_codes = _codes(cls._BODY)
+    if len(body_names) != len(body_codes):
+        raise TypeError(f"{cls.__name__}: {len(body_codes)} body fields on the wire, "
+                        f"{len(body_names)} in the class")
+    names = [*_HEADER_NAMES, *body_names]
+    dtype = np.dtype([(name, "<" + code) for name, code in
+                      zip(names, [*_codes(HEADER), *body_codes], strict=True)])
+    assert dtype.itemsize == HEADER_SIZE + cls._BODY.size
+    return dtype
+
+
+def _finite(rows: np.ndarray, *names: str) -> np.ndarray:
+    ok = np.ones(rows.shape, dtype=bool)
+    for name in names:
+        ok &= np.isfinite(rows[name])
+    return ok
+
+
+def _phase_valid(rows: np.ndarray) -> np.ndarray:
+    phase, confidence = rows["phase_pct"], rows["confidence"]
+    with np.errstate(invalid="ignore"):
+        return (np.isin(rows["state"], [int(s) for s in GaitState])
+                & (rows["side"] < _CENTER)
+                & np.isfinite(phase) & (phase >= 0.0) & (phase < 100.0)
+                & np.isfinite(confidence) & (confidence >= 0.0) & (confidence <= 1.0))
+
+
+def _truth_valid(rows: np.ndarray) -> np.ndarray:
+    phase = rows["phase_pct"]
+    with np.errstate(invalid="ignore"):
+        phase_ok = (rows["walking"] == 0) | ((phase >= 0.0) & (phase < 100.0))
+    return ((rows["side"] < len(SIDES)) & phase_ok
+            & _finite(rows, "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad",
+                      "sim_time_s"))
+
+
+def _torque_valid(rows: np.ndarray) -> np.ndarray:
+    return (np.isin(rows["assist_state"], [int(s) for s in AssistState])
+            & (rows["side"] < _CENTER)
+            & (rows["inputs"] <= int(TorqueInputs.REPLY | TorqueInputs.SENSOR))
+            & _finite(rows, "command_nm", "ref_nm", "assist_scale", "sim_time_s"))
+
+
+_VALIDATORS: dict[type[Message], Callable[[np.ndarray], np.ndarray]] = {
+    PhaseEstimate: _phase_valid,
+    GaitTruth: _truth_valid,
+    TorqueState: _torque_valid,
+}
+COLUMN_TYPES: tuple[type[Message], ...] = tuple(_VALIDATORS)
+_DTYPES = {cls: column_dtype(cls) for cls in COLUMN_TYPES}
+
+
+def decode_columns(cls: type[Message], items: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """``items``: whole payloads of ``cls`` end to end → (rows, valid).
+
+    ``rows`` is a structured array (fields as :func:`column_dtype`); ``valid[k]`` says
+    whether ``cls.decode`` would accept row ``k``. DecodeError if ``items`` is not a
+    whole number of rows.
+    """
+    dtype = _DTYPES[cls]
+    if len(items) % dtype.itemsize:
+        raise DecodeError(f"{len(items)} bytes are not whole {cls.__name__} payloads "
+                          f"of {dtype.itemsize}")
+    rows = np.frombuffer(items, dtype=dtype)
+    valid = ((rows["schema_id"] == cls.SCHEMA_ID) & (rows["version"] == cls.VERSION)
+             & _VALIDATORS[cls](rows))
+    return rows, valid
+
+
+def batch_items(payload: bytes, cls: type[Message]) -> bytes:
+    """The item payloads of a batch of ``cls``, end to end, its framing checked (the
+    items themselves are judged by :func:`decode_columns`); a plain payload of ``cls``
+    is returned as it is. DecodeError for a batch of another type or a broken frame."""
+    if len(payload) < 2 or struct.unpack_from("<H", payload)[0] != BATCH_SCHEMA_ID:
+        if len(payload) != _DTYPES[cls].itemsize:
+            raise DecodeError(f"{cls.__name__}: payload is {len(payload)} bytes, "
+                              f"expected {_DTYPES[cls].itemsize}")
+        return payload
+    if len(payload) < _BATCH_PREFIX:
+        raise DecodeError(f"batch of {len(payload)} bytes is shorter than its prefix")
+    if HEADER.unpack_from(payload)[1] != BATCH_VERSION:
+        raise DecodeError("unsupported batch version")
+    item_schema, count = _BATCH_INFO.unpack_from(payload, HEADER_SIZE)
+    if item_schema != cls.SCHEMA_ID:
+        raise DecodeError(f"batch of schema {item_schema}, expected {cls.__name__}")
+    if not 1 <= count <= MAX_BATCH_ITEMS:
+        raise DecodeError(f"batch count {count} outside 1-{MAX_BATCH_ITEMS}")
+    if len(payload) != _BATCH_PREFIX + count * _DTYPES[cls].itemsize:
+        raise DecodeError(f"batch of {count} {cls.__name__} is {len(payload)} bytes")
+    return payload[_BATCH_PREFIX:]
