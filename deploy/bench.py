@@ -298,7 +298,18 @@ def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
     from exolink.messages import ImuFrame
 
     size = len(ImuFrame().encode())  # the chain's first hop carries IMU frames
-    return {"zenoh_3hop": measure(seconds, 500.0, size)}
+    # The stack's sessions authenticate and apply access rules (exolink/access.py), so
+    # the relay the chain is judged by does too; the open relay beside it is what the
+    # access control costs.
+    guarded = measure(seconds, 500.0, size, access_control=True)
+    open_ = measure(seconds, 500.0, size, access_control=False)
+    cost: dict[str, Any] = {}
+    if guarded.get("cpu_us_per_sample") and open_.get("cpu_us_per_sample"):
+        cost["cpu_us_per_sample"] = guarded["cpu_us_per_sample"] - open_["cpu_us_per_sample"]
+        cost["cpu_ratio"] = guarded["cpu_us_per_sample"] / open_["cpu_us_per_sample"]
+    if guarded.get("p50_us") is not None and open_.get("p50_us") is not None:
+        cost["p50_delta_us"] = guarded["p50_us"] - open_["p50_us"]
+    return {"zenoh_3hop": guarded, "zenoh_3hop_open": open_, "access_control_cost": cost}
 
 
 def run_benchmarks(*, quick: bool = False, console: Console | None = None,
@@ -361,6 +372,10 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None,
         results["full_chain"]["ratio_to_baseline"] = ratios
         table.add_row("full_chain / baseline [×]", f"{ratios['p50']:.2f}",
                       f"{ratios['p99']:.2f}")
+    cost = results["baseline"].get("access_control_cost", {})
+    if cost.get("cpu_us_per_sample") is not None:
+        table.add_row("access_control.cpu_per_sample_3_hops [µs]",
+                      f"{cost['cpu_us_per_sample']:.1f}", "")
     for label, value in results["full_chain"].get("cpu_per_unit", {}).items():
         if value is not None:
             table.add_row(f"cpu.{label} [µs]", f"{value:.1f}", "")

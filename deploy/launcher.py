@@ -37,6 +37,7 @@ from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
 from exolink import keys
+from exolink.access import GUARDED, connects_to, read_password, write_credentials
 from exolink.can_bus import public_channel, remote_server_command
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.can_loopback import live_clients
@@ -419,10 +420,20 @@ def wait_for_port(port: int, timeout_s: float) -> bool:
     return False
 
 
-def mesh(endpoints: dict[str, str], me: str) -> ZenohConfig:
-    """Each peer listens on its own loopback port and connects to every other one."""
+def mesh(endpoints: dict[str, str], me: str, credentials: Path | None = None) -> ZenohConfig:
+    """Each peer listens on its own loopback port; every pair is linked once, opened by
+    the side exolink/access.py names (publishers open links to their consumers, so each
+    consumer authenticates its sources). With ``credentials`` (the run's file), the
+    session presents ``me``'s identity, takes only peers with a run credential, and, if
+    it is one of the guarded consumers, applies its identity's access rules."""
+    peers = [name for name in endpoints if name != me]
+    settings: dict[str, Any] = {}
+    if credentials is not None:
+        settings = {"identity": me, "password": read_password(credentials.parent, me),
+                    "dictionary_file": str(credentials), "access_control": me in GUARDED}
     return ZenohConfig(mode="peer", listen=[endpoints[me]],
-                       connect=[ep for name, ep in endpoints.items() if name != me])
+                       connect=[endpoints[name] for name in connects_to(me, peers)],
+                       **settings)
 
 
 def _default_run_dir(scenario: str) -> Path:
@@ -449,6 +460,7 @@ class Stack:
         self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
         self.can_secret: str | None = None
+        self.credentials: Path | None = None
         # What each process was pinned to (None: free), for the report.
         self.cpu_affinity: dict[str, list[int] | None] = {}
         self.rt_throttling = RtThrottling()
@@ -472,6 +484,8 @@ class Stack:
         ports = free_ports(len(names) + 1)
         endpoints = {name: f"tcp/127.0.0.1:{port}"
                      for name, port in zip(names, ports, strict=False)}
+        self.credentials = (write_credentials(self.run_dir) if self.base.run.access_control
+                            else None)
         can = self.base.can.model_copy()
         if can.interface == LOOPBACK_INTERFACE:
             _check_channel_is_ours(can.channel)
@@ -496,7 +510,7 @@ class Stack:
         scenario_ref = str(given.resolve()) if given.is_file() else self.scenario.name
         for name in self.services:
             config = self.base.model_copy(deep=True)
-            config.zenoh = mesh(endpoints, name)
+            config.zenoh = mesh(endpoints, name, self.credentials)
             config.can = can
             config.run.stats_dir = str(self.run_dir / "stats")
             config.run.seed = self.scenario.seed
@@ -514,9 +528,9 @@ class Stack:
             self.processes[name] = ManagedProcess(
                 name, [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
                 self.run_dir / "logs" / f"{name}.log")
-        self.monitor_zenoh = mesh(endpoints, "monitor")
+        self.monitor_zenoh = mesh(endpoints, "monitor", self.credentials)
         if recording:
-            self._prepare_recorder(mesh(endpoints, RECORDER), can)
+            self._prepare_recorder(mesh(endpoints, RECORDER, self.credentials), can)
         self.can_interface = can.interface
         self.can_channel = can.channel
         for event in self.scenario.launcher_events():

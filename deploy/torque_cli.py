@@ -13,6 +13,7 @@ import zenoh
 from rich.console import Console
 
 from exolink import keys
+from exolink.access import CREDENTIALS_FILE, OPERATOR, read_password
 from exolink.config import ZenohConfig, load_config
 from exolink.errors import ConfigError
 from exolink.zenoh_session import open_session
@@ -36,15 +37,26 @@ def _endpoint(connect: str | None, run_dir: Path | None) -> str:
     return listen[0]
 
 
+def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
+    """A client of ``endpoint``; with the run dir of an ``exo up``, as the operator (the
+    only identity whose commands the torque service takes when access control is on)."""
+    if run_dir is None or not (run_dir / CREDENTIALS_FILE).exists():
+        return ZenohConfig(mode="client", connect=[endpoint])
+    return ZenohConfig(mode="client", connect=[endpoint], identity=OPERATOR,
+                       password=read_password(run_dir, OPERATOR))
+
+
 def _query(action: str, side: str, connect: str | None, run_dir: Path | None) -> None:
     try:
         endpoint = _endpoint(connect, run_dir)
-        session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+        session = open_session(operator_session(endpoint, run_dir))
     except ConfigError as exc:
         err_console.print(f"[bold red]error:[/] {exc}")
         raise typer.Exit(2) from exc
     except zenoh.ZError as exc:
-        err_console.print(f"[bold red]error:[/] cannot reach {endpoint}: {exc}")
+        hint = "" if run_dir else (" (a stack with access control takes commands only "
+                                   "from its operator: give --run-dir)")
+        err_console.print(f"[bold red]error:[/] cannot reach {endpoint}: {exc}{hint}")
         raise typer.Exit(1) from exc
     try:
         # A fresh session learns the service's queryable a moment after it connects; a
@@ -74,7 +86,8 @@ def _query(action: str, side: str, connect: str | None, run_dir: Path | None) ->
 ConnectOption = Annotated[str | None, typer.Option(
     help="Zenoh endpoint of the torque service, e.g. tcp/127.0.0.1:7447.")]
 RunDirOption = Annotated[Path | None, typer.Option(
-    help="Run dir of an exo up (its config-torque.json gives the endpoint).")]
+    help="Run dir of an exo up: its config-torque.json gives the endpoint, its "
+         "credentials the operator identity.")]
 SideOption = Annotated[str, typer.Option(help="left, right or all.")]
 
 

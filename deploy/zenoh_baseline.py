@@ -32,14 +32,26 @@ from typing import Any
 import numpy as np
 
 STAMP = struct.Struct("<q")
-KEYS = ("exo/baseline/hop0", "exo/baseline/hop1", "exo/baseline/hop2")
+# The chain's own keys, published by the identities that own them, so that with access
+# control on (``--access-control``) every hop passes the same rules as in the stack.
+KEYS = ("exo/imu", "exo/right/phase", "exo/right/torque/state")
+IDENTITY_OF = {KEYS[0]: "imu_bridge", KEYS[1]: "phase", KEYS[2]: "torque", "sink": "monitor"}
+# Set to the run's credentials file: every process authenticates and applies its rules.
+CREDENTIALS_ENV = "EXO_BASELINE_CREDENTIALS"
 
 
-def _session(listen: list[str], connect: list[str]) -> Any:
+def _session(listen: list[str], connect: list[str], identity: str) -> Any:
+    from exolink.access import read_password
     from exolink.config import ZenohConfig
     from exolink.zenoh_session import open_session
 
-    return open_session(ZenohConfig(listen=listen, connect=connect))
+    credentials = os.environ.get(CREDENTIALS_ENV)
+    if not credentials:
+        return open_session(ZenohConfig(listen=listen, connect=connect))
+    return open_session(ZenohConfig(
+        listen=listen, connect=connect, identity=identity,
+        password=read_password(Path(credentials).parent, identity),
+        dictionary_file=credentials, access_control=True))
 
 
 def _publisher(session: Any, key: str) -> Any:
@@ -55,7 +67,7 @@ def run_relay(listen: str, connect: str, source_key: str, out_key: str,
     """Take every sample on ``source_key`` and republish it unchanged on ``out_key``."""
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    with _session([listen], [connect]) as session:
+    with _session([listen], [connect], IDENTITY_OF[out_key]) as session:
         publisher = _publisher(session, out_key)
         subscriber = session.declare_subscriber(
             source_key, lambda sample: publisher.put(sample.payload.to_bytes()))
@@ -72,7 +84,7 @@ def run_sink(listen: str, source_key: str, ready_file: str, out_file: str) -> No
     def take(sample: Any) -> None:
         latencies.append(time.time_ns() - STAMP.unpack_from(sample.payload.to_bytes())[0])
 
-    with _session([listen], []) as session:
+    with _session([listen], [], IDENTITY_OF["sink"]) as session:
         subscriber = session.declare_subscriber(source_key, take)
         Path(ready_file).write_text("ready")
         done.wait(300.0)
@@ -81,9 +93,14 @@ def run_sink(listen: str, source_key: str, ready_file: str, out_file: str) -> No
 
 
 def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 58,
-            warmup_s: float = 1.0) -> dict[str, Any]:
-    """Run the four processes and return the latency percentiles (µs) and counts."""
+            warmup_s: float = 1.0, access_control: bool = False) -> dict[str, Any]:
+    """Run the four processes and return the latency percentiles (µs), counts and the
+    CPU the relays and the sink took per sample. ``access_control``: every session
+    authenticates with a fresh credential and applies its identity's rules."""
+    import psutil
+
     from deploy.launcher import free_ports
+    from exolink.access import write_credentials
 
     if not (0 < seconds <= 600 and 0 < rate_hz <= 10_000 and STAMP.size <= payload_bytes
             <= 65_000):
@@ -92,25 +109,37 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
     endpoint = [f"tcp/127.0.0.1:{port}" for port in ports]
     python = [sys.executable, "-m", "deploy.zenoh_baseline"]
     procs: list[subprocess.Popen[bytes]] = []
+    cpu_s = 0.0
+    previous = os.environ.pop(CREDENTIALS_ENV, None)
     with tempfile.TemporaryDirectory() as tmp:
         ready = [Path(tmp) / f"ready{i}" for i in range(3)]
         out = Path(tmp) / "latencies.json"
+        env = dict(os.environ)
+        if access_control:
+            env[CREDENTIALS_ENV] = os.environ[CREDENTIALS_ENV] = str(
+                write_credentials(Path(tmp)))
         try:
-            # Sink first (it listens), then the relays, each connecting downstream.
+            # Sink first (it listens), then the relays, each connecting downstream (the
+            # direction in which the stack's publishers open their links).
             procs.append(subprocess.Popen([*python, "--sink", endpoint[2], KEYS[2],
-                                           str(ready[2]), str(out)]))
+                                           str(ready[2]), str(out)], env=env))
             procs.append(subprocess.Popen([*python, "--relay", endpoint[1], endpoint[2],
-                                           KEYS[1], KEYS[2], str(ready[1])]))
+                                           KEYS[1], KEYS[2], str(ready[1])], env=env))
             procs.append(subprocess.Popen([*python, "--relay", endpoint[0], endpoint[1],
-                                           KEYS[0], KEYS[1], str(ready[0])]))
+                                           KEYS[0], KEYS[1], str(ready[0])], env=env))
             deadline = time.monotonic() + 60.0
             while not all(r.exists() for r in ready):
                 if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
                     raise RuntimeError("the baseline relays did not come up")
                 time.sleep(0.05)
+            before = _cpu_s(procs, psutil)
             sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes)
             time.sleep(0.5)
+            cpu_s = _cpu_s(procs, psutil) - before
         finally:
+            os.environ.pop(CREDENTIALS_ENV, None)
+            if previous is not None:
+                os.environ[CREDENTIALS_ENV] = previous
             for proc in procs:
                 if proc.poll() is None:
                     proc.send_signal(signal.SIGTERM)
@@ -125,7 +154,11 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
     steady = latencies[skip:] / 1e3
     result: dict[str, Any] = {"hops": 3, "rate_hz": rate_hz, "payload_bytes": payload_bytes,
                               "seconds": seconds, "sent": sent,
-                              "received": int(latencies.size)}
+                              "received": int(latencies.size),
+                              "access_control": access_control,
+                              # Both relays and the sink, start-up excluded.
+                              "cpu_us_per_sample": cpu_s / latencies.size * 1e6
+                              if latencies.size else None}
     if steady.size:
         result.update(p50_us=float(np.percentile(steady, 50)),
                       p99_us=float(np.percentile(steady, 99)),
@@ -133,9 +166,17 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
     return result
 
 
+def _cpu_s(procs: list[subprocess.Popen[bytes]], psutil: Any) -> float:
+    total = 0.0
+    for proc in procs:
+        times = psutil.Process(proc.pid).cpu_times()
+        total += times.user + times.system
+    return total
+
+
 def _source(connect: str, seconds: float, rate_hz: float, payload_bytes: int) -> int:
     padding = bytes(payload_bytes - STAMP.size)
-    with _session([], [connect]) as session:
+    with _session([], [connect], IDENTITY_OF[KEYS[0]]) as session:
         publisher = _publisher(session, KEYS[0])
         time.sleep(1.0)  # the first relay's subscription reaches this session
         period = 1.0 / rate_hz
@@ -165,9 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=500.0)
     parser.add_argument("--payload", type=int, default=58, help="bytes (an ImuFrame is 153)")
+    parser.add_argument("--access-control", action="store_true",
+                        help="every session authenticates and applies the stack's rules")
     args = parser.parse_args(argv)
     try:
-        result = measure(args.seconds, args.rate, args.payload)
+        result = measure(args.seconds, args.rate, args.payload,
+                         access_control=args.access_control)
     except ValueError as exc:
         parser.error(str(exc))
     print(json.dumps(result, indent=2))

@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from exolink.access import IDENTITIES
 from exolink.can_codec import MAX_MOTOR_ID
 from exolink.errors import ConfigError
 
@@ -41,6 +42,14 @@ class ZenohConfig(StrictModel):
     connect: list[str] = Field(default_factory=list)
     # Multicast scouting is off by design: our machines must never multicast.
     multicast_scouting: Literal[False] = False
+    # Zenoh's own authentication and access control (exolink/access.py). ``identity``
+    # is the user this session presents (with ``password``); ``dictionary_file`` holds
+    # the credentials its listener accepts; ``access_control`` applies the identity's
+    # rules to this session. ``exo up`` sets all four per run; unset, the session is open.
+    identity: str | None = None
+    password: str | None = Field(default=None, repr=False)
+    dictionary_file: str | None = None
+    access_control: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
@@ -51,6 +60,18 @@ class ZenohConfig(StrictModel):
                     f"zenoh endpoint {endpoint!r} must be explicit, e.g. tcp/127.0.0.1:7447"
                 )
         return endpoints
+
+    @model_validator(mode="after")
+    def _credentials_complete(self) -> ZenohConfig:
+        if self.identity is not None and self.identity not in IDENTITIES:
+            raise ValueError(f"zenoh identity {self.identity!r} is not one of "
+                             f"{', '.join(IDENTITIES)}")
+        if (self.identity is None) != (self.password is None):
+            raise ValueError("zenoh identity and password go together")
+        if self.access_control and (self.identity is None or self.dictionary_file is None):
+            raise ValueError("zenoh access_control needs an identity, its password and a "
+                             "dictionary_file")
+        return self
 
 
 def leaves_loopback(interface: str) -> bool:
@@ -88,6 +109,9 @@ class RunConfig(StrictModel):
     status_period_s: float = Field(default=0.5, gt=0)
     seed: int = 0
     gil_switch_interval_s: float = Field(default=0.0002, gt=0, le=0.005)
+    # exo up: per-run Zenoh credentials and access rules for every process it starts
+    # (exolink/access.py); false leaves the run's sessions open to any local process.
+    access_control: bool = True
 
 
 class ImuBridgeConfig(StrictModel):

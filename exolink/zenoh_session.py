@@ -14,6 +14,7 @@ import numpy as np
 import zenoh
 
 from exolink import keys
+from exolink.access import acl_for
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.messages import MAX_BATCH_ITEMS, Message, decode_all, encode_batch
@@ -44,6 +45,17 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     # Room for a reader's hiccup before anything is dropped: batches of up to 64 KiB,
     # several seconds of the stack's whole data stream.
     conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
+    if settings.identity is not None:
+        usrpwd: dict[str, str] = {"user": settings.identity, "password": settings.password or ""}
+        if settings.dictionary_file is not None:
+            usrpwd["dictionary_file"] = settings.dictionary_file
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if settings.access_control:
+        assert settings.identity is not None
+        conf.insert_json5("access_control", json.dumps(acl_for(settings.identity)))
+        # Links go only where the config says (exolink/access.py: their direction
+        # decides who is authenticated); gossip would open others.
+        conf.insert_json5("scouting/gossip/enabled", "false")
     return conf
 
 

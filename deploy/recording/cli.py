@@ -16,6 +16,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from exolink.access import CREDENTIALS_FILE, read_password
 from exolink.config import ExoConfig, ZenohConfig, load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
@@ -37,15 +38,38 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+RunDirOption = Annotated[Path | None, typer.Option(
+    "--run-dir", help="Run dir of the exo up to join: its credentials give this command "
+                      "its read-only identity (needed when the run has access control).")]
+
+
 def build_config(config: Path | None, overrides: list[str] | None, connect: list[str] | None,
-                 listen: list[str] | None) -> ExoConfig:
+                 listen: list[str] | None, run_dir: Path | None = None,
+                 identity: str | None = None) -> ExoConfig:
+    """The command's config; ``--connect``/``--listen`` replace its Zenoh endpoints. With
+    the ``run_dir`` of an access-controlled run, the session presents ``identity``, as a
+    client of the endpoint it connects to (the monitor authenticates it and forwards it
+    the stack's topics)."""
     cfg = load_config(config, overrides or [])
+    credentials = None if run_dir is None else run_dir / CREDENTIALS_FILE
+    if credentials is not None and not credentials.exists():
+        raise ConfigError(f"{run_dir} holds no {CREDENTIALS_FILE}: not the run dir of an "
+                          "exo up with access control")
+    if credentials is not None and (listen or not connect):
+        raise ConfigError("--run-dir joins as a client: give --connect (the monitor endpoint "
+                          "exo up prints) and no --listen")
     if connect or listen:
         try:
-            cfg.zenoh = ZenohConfig(mode="peer", listen=list(listen or []),
-                                    connect=list(connect or []))
+            if credentials is not None:
+                assert identity is not None
+                cfg.zenoh = ZenohConfig(mode="client", connect=list(connect or []),
+                                        identity=identity,
+                                        password=read_password(credentials.parent, identity))
+            else:
+                cfg.zenoh = ZenohConfig(mode="peer", listen=list(listen or []),
+                                        connect=list(connect or []))
         except ValueError as exc:
-            raise ConfigError(f"invalid Zenoh endpoint: {exc}") from exc
+            raise ConfigError(f"invalid Zenoh settings: {exc}") from exc
     return cfg
 
 
@@ -64,13 +88,14 @@ def record(
     duration: Annotated[float | None, typer.Option(
         help="Stop after this many seconds (default: until SIGTERM/Ctrl-C).")] = None,
     key_expr: Annotated[str, typer.Option("--keys", help="Zenoh key expression.")] = "exo/**",
+    run_dir: RunDirOption = None,
 ) -> None:
     """Record every Zenoh topic and every CAN frame into a chunked, compressed MCAP."""
     from deploy.recording.recorder import RecorderOptions, run_recorder
 
     configure_logging("recorder")
     try:
-        cfg = build_config(config, set_, connect, listen)
+        cfg = build_config(config, set_, connect, listen, run_dir, "recorder")
         options = RecorderOptions(out=out, flush_period_s=flush_period, record_can=can,
                                   decode_can=decode_can, duration_s=duration, key_expr=key_expr)
         from deploy.cli import _run_profiled
@@ -213,13 +238,14 @@ def dashboard_command(
         help="Stop after this many seconds (default: Ctrl-C).")] = None,
     can: Annotated[bool, typer.Option(
         "--can/--no-can", help="Also read the CAN bus (frame rates, errors).")] = True,
+    run_dir: RunDirOption = None,
 ) -> None:
     """Live rerun dashboard of a running stack (default blueprint: docs/recording.md)."""
     from deploy.recording.dashboard import run_dashboard
 
     configure_logging("dashboard")
     try:
-        cfg = build_config(config, set_, connect, listen)
+        cfg = build_config(config, set_, connect, listen, run_dir, "dashboard")
         run_dashboard(cfg, save=save, viewer_url=None if save else viewer,
                       duration_s=duration, read_can=can)
     except (ExoError, ValueError) as exc:

@@ -186,6 +186,10 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
     return 0
 
 
+# How long past --duration what is still in flight is written.
+DEADLINE_GRACE_S = 0.2
+
+
 def _write_loop(rt: NodeRuntime, subscriber: Any, tap: CanTap | None, core: RecordingCore,
                 writer: FastMcapWriter, decoder: _DbcDecoder | None, options: RecorderOptions,
                 started: float) -> dict[str, Any]:
@@ -222,6 +226,10 @@ def _write_loop(rt: NodeRuntime, subscriber: Any, tap: CanTap | None, core: Reco
             next_flush = now + options.flush_period_s
         if deadline is not None and now >= deadline:
             rt.stop_event.set()
+            if now >= deadline + DEADLINE_GRACE_S:
+                # A live stack never goes quiet: a set duration ends here, not at the
+                # first lull (which is what a stop request of the launcher waits for).
+                return {"max_batch": max_batch, "busy_s": busy_s}
         if handled:
             quiet_since = None
             if handled >= BACKLOG_BATCH:

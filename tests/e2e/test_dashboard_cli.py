@@ -37,7 +37,8 @@ def test_dashboard_records_a_running_bilateral_stack(tmp_path):
         endpoint = _endpoint(stack, 60)
         rrd = tmp_path / "live.rrd"
         result = subprocess.run(
-            [*EXO, "dashboard", "--connect", endpoint, "--set", f"can.channel={channel}",
+            [*EXO, "dashboard", "--connect", endpoint, "--run-dir", str(tmp_path / "run"),
+             "--set", f"can.channel={channel}",
              "--save", str(rrd), "--duration", "4"],
             capture_output=True, text=True, timeout=90, check=False)
         assert result.returncode == 0, result.stdout + result.stderr

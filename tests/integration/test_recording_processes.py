@@ -342,3 +342,24 @@ def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
     finally:
         bus.shutdown()
     assert got == frames
+
+
+def test_a_recording_with_a_duration_ends_while_the_stack_streams_on(tmp_path, procs) -> None:
+    """--duration ends the recording on time: a live stack never goes quiet, so it may
+    not wait for a lull (it did, and recorded until the stream ended)."""
+    eps = endpoints("recorder", "imu_bridge")
+    out = tmp_path / "timed.mcap"
+    procs.start("imu_bridge", [*EXO, "run", "imu_bridge", "--config", str(write_config(
+        tmp_path, "imu_bridge", eps, imu_bridge__scenario="walk-1.0",
+        imu_bridge__duration_s=60.0, imu_bridge__wait_for=["recorder"]))])
+    recorder = procs.start("recorder", [
+        *EXO, "record", "--config", str(write_config(tmp_path, "recorder", eps)),
+        "--out", str(out), "--no-can", "--duration", "2"])
+    assert recorder.wait(timeout=30) == 0, procs.log("recorder")
+    assert procs.running["imu_bridge"].poll() is None, "the stream ended first"
+    check = json.loads(subprocess.run([*EXO, "check", str(out), "--json"],
+                                      capture_output=True, text=True, timeout=60,
+                                      check=False).stdout)
+    assert check["ok"], check["problems"]
+    # 2 s of a 500 Hz stream (the stream starts once the recorder is up), and not more.
+    assert 500 <= check["topics"][keys.IMU_FRAME]["messages"] <= 1_300

@@ -27,7 +27,7 @@ import pytest
 from deploy.launcher import free_ports, mesh
 from exolink import keys
 from exolink.can_codec import AK80_9_V1, decode_command
-from exolink.config import dump_config, load_config
+from exolink.config import ZenohConfig, dump_config, load_config
 from exolink.errors import DecodeError
 from exolink.messages import GaitState, PhaseEstimate, StatusReport
 from exolink.zenoh_session import open_session
@@ -91,7 +91,11 @@ def torque_stack(tmp_path: Path):
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
                 stdout=log, stderr=subprocess.STDOUT, env=ENV))
-        yield channel, mesh(endpoints, "tester"), stats
+        # The tester links to both services itself (its endpoint list names them in the
+        # order motor_emul, torque), so it can also reach torque's control queryable.
+        tester = ZenohConfig(mode="peer", listen=[endpoints["tester"]],
+                             connect=[endpoints["motor_emul"], endpoints["torque"]])
+        yield channel, tester, stats
     finally:
         for proc in reversed(procs):
             if proc.poll() is None:

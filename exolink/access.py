@@ -1,0 +1,135 @@
+"""Who may do what on the stack's Zenoh network: identities and their access rules.
+
+This is Zenoh's own authentication (usrpwd) and access control, configured per session;
+there is no scheme of ours on the wire. ``exo up`` gives every process an identity with
+a per-run password (docs/safety.md, "Who may do what on Zenoh"):
+
+* every session's listener takes only peers that present a run credential, so a
+  process without one opens no session with the stack: it reads nothing and reaches no
+  queryable;
+* the guarded sessions (:data:`GUARDED`: the consumers that act on what they take in)
+  accept a put only from the identity that owns the topic (only phase publishes phase,
+  only imu_bridge the IMU and truth topics, only torque the torque topics), a query on
+  ``exo/torque/control`` only from the operator, and from the observers (monitor,
+  recorder, dashboard) nothing but subscriptions and their own status: they are
+  read-only.
+
+Why the links have a direction: usrpwd authenticates the side that opens a link to
+the side that accepts it, not the other way, so only the accepting side knows who is at
+the other end. Each rule above is therefore enforced where the publisher opened the
+link: a publisher connects to its consumers (imu_bridge to phase and motor_emul, phase
+to torque, every service to the observers) and the operator to the torque service
+(:func:`connects_to`). An observer outside the run (``exo record --run-dir``) is a
+client of the monitor, which authenticates it and forwards it the topics. What a
+session accepts from a peer it opened a link to itself (an endpoint the launcher gave
+it) is only what carries no authority: declarations, liveliness tokens, replies, and the
+flush and optimizer queries.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+from exolink import keys
+from exolink.errors import ConfigError
+
+# What each service publishes besides its own status (exo/status/{service}).
+SERVICE_TOPICS: dict[str, tuple[str, ...]] = {
+    "imu_bridge": (keys.IMU_FRAME, keys.ALL_TRUTH),
+    "phase": (keys.ALL_PHASE,),
+    "torque": (f"{keys.ROOT}/*/torque/state",),
+    "motor_emul": (),
+    "optimizer": (),
+}
+OBSERVERS = ("monitor", "recorder", "dashboard")
+# The sessions whose rules stand between the network and the motor: the consumers that
+# act on what they take in (phase on IMU frames, motor_emul on the wearer's knee, torque
+# on phase estimates and commands). Every other session authenticates its peers but
+# applies no rules: a rule check costs every message in and out of a session
+# (docs/performance.md, change 21), and what the others take in
+# (liveliness, flush replies, design queries, observed topics) moves nothing.
+GUARDED = ("phase", "motor_emul", "torque")
+OPERATOR = "operator"
+IDENTITIES = (*SERVICE_TOPICS, *OBSERVERS, OPERATOR)
+# Who opens the link to whom (a session connects to every one after it): publishers
+# before their consumers, so each consumer accepts, and so authenticates, its sources.
+CONNECT_ORDER = ("imu_bridge", "phase", "motor_emul", "torque", "optimizer", "monitor",
+                 "recorder", "dashboard")
+
+# In a run directory: every identity's ``user:password``, the listeners' dictionary
+# (zenoh's format), readable by the run's user only.
+CREDENTIALS_FILE = "zenoh-credentials.txt"
+
+_DECLARATIONS = ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber",
+                 "liveliness_query"]
+# Queries anyone on the stack may send: a subscriber's flush check and a design query.
+_OPEN_QUERIES = [f"{keys.ROOT}/flush/**", keys.OPTIMIZER_DESIGN]
+
+
+def connects_to(me: str, peers: list[str]) -> list[str]:
+    """The peers ``me`` opens links to: those after it in CONNECT_ORDER (names not in
+    it come last, in the order given)."""
+    order = [*(name for name in CONNECT_ORDER if name in peers or name == me),
+             *(name for name in peers if name not in CONNECT_ORDER)]
+    if me not in order:
+        order.append(me)
+    return [name for name in order[order.index(me) + 1:] if name in peers]
+
+
+def acl_for(identity: str) -> dict[str, Any]:
+    """The ``access_control`` section of ``identity``'s session (deny by default)."""
+    if identity not in IDENTITIES:
+        raise ValueError(f"unknown identity {identity!r}; known: {', '.join(IDENTITIES)}")
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    # Every link: only the stack's processes can open one (usrpwd), and a link this
+    # session opened goes to an endpoint the launcher named.
+    subjects: list[dict[str, Any]] = [{"id": "stack", "link_protocols": ["tcp"]}]
+
+    def allow(rule_id: str, subject: str, flows: list[str], messages: list[str],
+              key_exprs: list[str]) -> None:
+        rules.append({"id": rule_id, "permission": "allow", "flows": flows,
+                      "messages": messages, "key_exprs": key_exprs})
+        policies.append({"rules": [rule_id], "subjects": [subject]})
+
+    root = f"{keys.ROOT}/**"
+    allow("declarations", "stack", ["ingress", "egress"],
+          [*_DECLARATIONS, "liveliness_token", "reply"], [root])
+    allow("open-queries", "stack", ["ingress"], ["query"], _OPEN_QUERIES)
+    allow("send-anything", "stack", ["egress"], ["put", "delete", "query"], [root])
+    for name in (*SERVICE_TOPICS, *OBSERVERS):
+        subjects.append({"id": name, "usernames": [name]})
+        allow(f"{name}-publishes", name, ["ingress"], ["put"],
+              [*SERVICE_TOPICS.get(name, ()), keys.status(name)])
+    subjects.append({"id": OPERATOR, "usernames": [OPERATOR]})
+    allow("operator-commands", OPERATOR, ["ingress"], ["query"], [keys.TORQUE_CONTROL])
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def write_credentials(run_dir: Path) -> Path:
+    """A fresh password for every identity, in ``run_dir/CREDENTIALS_FILE`` (mode 0600)."""
+    path = run_dir / CREDENTIALS_FILE
+    lines = "".join(f"{name}:{secrets.token_urlsafe(18)}\n" for name in IDENTITIES)
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w") as out:
+        out.write(lines)
+    os.chmod(path, 0o600)
+    return path
+
+
+def read_password(run_dir: Path, identity: str) -> str:
+    """``identity``'s password for the run in ``run_dir`` (ConfigError if there is none)."""
+    path = run_dir / CREDENTIALS_FILE
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ConfigError(f"cannot read the run's credentials {path}: {exc.strerror}") from exc
+    for line in lines:
+        user, _, password = line.partition(":")
+        if user == identity and password:
+            return password
+    raise ConfigError(f"{path} holds no credential for {identity!r}")

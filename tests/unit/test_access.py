@@ -1,0 +1,102 @@
+"""The stack's identities, link directions and access rules (exolink/access.py)."""
+
+from __future__ import annotations
+
+import itertools
+import stat
+
+import pytest
+from pydantic import ValidationError
+
+from exolink.access import (
+    IDENTITIES,
+    OBSERVERS,
+    SERVICE_TOPICS,
+    acl_for,
+    connects_to,
+    read_password,
+    write_credentials,
+)
+from exolink.config import ZenohConfig
+from exolink.errors import ConfigError
+
+STACK = ["imu_bridge", "phase", "motor_emul", "torque", "optimizer", "monitor", "recorder"]
+
+
+def opens(me: str) -> set[str]:
+    return set(connects_to(me, [n for n in STACK if n != me]))
+
+
+def test_every_pair_is_linked_once() -> None:
+    for a, b in itertools.combinations(STACK, 2):
+        assert (b in opens(a)) != (a in opens(b)), (a, b)
+
+
+@pytest.mark.parametrize(("source", "consumer"), [
+    ("imu_bridge", "phase"), ("imu_bridge", "motor_emul"), ("phase", "torque"),
+    ("motor_emul", "torque"), *((s, o) for s in SERVICE_TOPICS for o in ("monitor", "recorder")),
+])
+def test_a_source_opens_the_link_to_its_consumer(source, consumer) -> None:
+    # Only the accepting side of a link learns (authenticated) who is at the other end.
+    assert consumer in opens(source)
+
+
+def test_a_name_outside_the_order_is_linked_to_by_everyone() -> None:
+    assert connects_to("tester", ["phase", "torque"]) == []
+    assert "tester" in connects_to("torque", ["phase", "tester"])
+
+
+def rules_of(identity: str, subject: str) -> list[dict]:
+    acl = acl_for(identity)
+    ids = {rule for p in acl["policies"] if subject in p["subjects"] for rule in p["rules"]}
+    return [r for r in acl["rules"] if r["id"] in ids]
+
+
+@pytest.mark.parametrize("identity", [*SERVICE_TOPICS, *OBSERVERS])
+def test_each_session_denies_by_default_and_takes_puts_only_from_owners(identity) -> None:
+    acl = acl_for(identity)
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in acl["rules"])
+    ingress_puts = {subject: [k for r in rules_of(identity, subject)
+                              if "ingress" in r["flows"] and "put" in r["messages"]
+                              for k in r["key_exprs"]]
+                    for subject in ("stack", *IDENTITIES)}
+    assert ingress_puts["stack"] == []
+    assert ingress_puts["operator"] == []
+    assert ingress_puts["phase"] == ["exo/*/phase", "exo/status/phase"]
+    for observer in OBSERVERS:
+        assert ingress_puts[observer] == [f"exo/status/{observer}"]
+
+
+def test_only_the_operator_may_query_the_torque_control() -> None:
+    for subject in ("stack", *IDENTITIES):
+        queries = [k for r in rules_of("torque", subject)
+                   if "ingress" in r["flows"] and "query" in r["messages"]
+                   for k in r["key_exprs"]]
+        assert ("exo/torque/control" in queries) == (subject == "operator"), subject
+
+
+def test_an_unknown_identity_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown identity 'intruder'"):
+        acl_for("intruder")
+    with pytest.raises(ValidationError, match="zenoh identity 'intruder' is not one of"):
+        ZenohConfig(identity="intruder", password="x")
+
+
+def test_credentials_go_together() -> None:
+    with pytest.raises(ValidationError, match="identity and password go together"):
+        ZenohConfig(identity="phase")
+    with pytest.raises(ValidationError, match="access_control needs an identity"):
+        ZenohConfig(identity="phase", password="x", access_control=True)
+
+
+def test_the_credentials_file_is_private_and_holds_every_identity(tmp_path) -> None:
+    path = write_credentials(tmp_path)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    passwords = {name: read_password(tmp_path, name) for name in IDENTITIES}
+    assert len(set(passwords.values())) == len(IDENTITIES)
+    assert write_credentials(tmp_path) and read_password(tmp_path, "phase") != passwords["phase"]
+    with pytest.raises(ConfigError, match="no credential for 'nobody'"):
+        read_password(tmp_path, "nobody")
+    with pytest.raises(ConfigError, match="cannot read the run's credentials"):
+        read_password(tmp_path / "absent", "phase")
