@@ -82,6 +82,7 @@ def wait_for_stream(seen: threading.Event, bridge_exit_code: Callable[[], int | 
 
 
 RECORDER = "recorder"
+CAN_BUS = "can_bus"  # the CAN bus server's name in logs, reports and scenario events
 MONITOR = "monitor"
 RECORDER_STOP_TIMEOUT_S = 60.0
 
@@ -425,7 +426,7 @@ def mesh(endpoints: dict[str, str], me: str, credentials: Path | None = None) ->
     the side exolink/access.py names (publishers open links to their consumers, so each
     consumer authenticates its sources). With ``credentials`` (the run's file), the
     session presents ``me``'s identity, takes only peers with a run credential, and, if
-    it is one of the guarded consumers, applies its identity's access rules."""
+    it is a consumer of topics (``GUARDED``), applies its identity's access rules."""
     peers = [name for name in endpoints if name != me]
     settings: dict[str, Any] = {}
     if credentials is not None:
@@ -461,6 +462,8 @@ class Stack:
         self.launcher_scheduling = "normal"
         self.can_secret: str | None = None
         self.credentials: Path | None = None
+        self.starts_can_server = False
+        self.can_server_code: int | None = None
         # What each process was pinned to (None: free), for the report.
         self.cpu_affinity: dict[str, list[int] | None] = {}
         self.rt_throttling = RtThrottling()
@@ -489,7 +492,8 @@ class Stack:
         can = self.base.can.model_copy()
         if can.interface == LOOPBACK_INTERFACE:
             _check_channel_is_ours(can.channel)
-        if self._starts_can_server(can.interface, can.channel):
+        self.starts_can_server = self._starts_can_server(can.interface, can.channel)
+        if self.starts_can_server:
             port = urlparse(can.channel).port
             if not port:
                 # Port 0 asks for any free port (tests, parallel runs).
@@ -535,12 +539,15 @@ class Stack:
         self.can_channel = can.channel
         for event in self.scenario.launcher_events():
             # A misspelled target would leave the fault it stands for untested.
-            if event.service not in self.processes:
+            if event.service not in self.processes and not (
+                    event.service == CAN_BUS and self.starts_can_server):
                 raise LaunchError(
                     f"scenario {self.scenario.name!r}: {event.action} at t = {event.t} s names "
                     f"{event.service!r}, which this run does not start (it starts "
                     f"{', '.join(self.processes)}"
-                    f"{'; the recorder only with --record' if not recording else ''})")
+                    f"{'; the recorder only with --record' if not recording else ''}"
+                    f"{'' if self.starts_can_server else '; can_bus only with a CAN server'}"
+                    ")")
 
     def _prepare_recorder(self, zenoh_config: ZenohConfig, can: Any) -> None:
         assert self.options.record is not None
@@ -590,7 +597,7 @@ class Stack:
             port = urlparse(self.can_channel).port
             assert port is not None
             self.can_server = ManagedProcess(
-                "can_bus", remote_server_command(port, self.topology.can_channel,
+                CAN_BUS, remote_server_command(port, self.topology.can_channel,
                                                  self.topology.can_server),
                 self.run_dir / "logs" / "can_bus.log")
             server_env = dict(env)
@@ -735,15 +742,21 @@ class Stack:
             time.sleep(0.01)
         self._event("stream finished", "imu_bridge")
 
+    def _target(self, service: str) -> ManagedProcess | None:
+        """The process a scenario event names (``can_bus``: the CAN bus server)."""
+        if service == CAN_BUS:
+            return self.can_server
+        return self.processes.get(service)
+
     def _pause(self, service: str, until_s: float) -> None:
-        proc = self.processes.get(service)
+        proc = self._target(service)
         if proc is None or proc.returncode is not None:
             log.warning("scenario asks to pause %s, which is not running", service)
             return
         paused_at = time.time()  # before the signal: see _resume_due
         proc.send_signal(signal.SIGSTOP)
         self._paused[service] = until_s
-        self._event("paused by scenario", service, paused_at)
+        self._event("paused by scenario", service, paused_at, signalled_wall_s=time.time())
 
     def _resume_due(self, now: float, everything: bool = False) -> None:
         for service, until_s in list(self._paused.items()):
@@ -752,11 +765,13 @@ class Stack:
                 # Stamped before the signal, as kills and pauses are: a resumed real-time
                 # service outruns this (niced) launcher.
                 resumed_at = time.time()
-                self.processes[service].send_signal(signal.SIGCONT)
+                target = self._target(service)
+                assert target is not None
+                target.send_signal(signal.SIGCONT)
                 self._event("resumed", service, resumed_at)
 
     def _kill(self, service: str) -> None:
-        proc = self.processes.get(service)
+        proc = self._target(service)
         if proc is None:
             log.warning("scenario asks to kill %s, which is not running", service)
             return
@@ -765,11 +780,14 @@ class Stack:
         # often before this niced launcher runs again (docs/safety.md, the kill matrix).
         killed_at = time.time()
         proc.send_signal(signal.SIGKILL)
-        self._event("killed by scenario", service, killed_at)
+        # And after it: the kill happened between the two (this niced launcher may wait
+        # for the CPU in between; docs/safety.md, the kill matrix).
+        self._event("killed by scenario", service, killed_at, signalled_wall_s=time.time())
 
-    def _event(self, what: str, service: str, t_wall_s: float | None = None) -> None:
+    def _event(self, what: str, service: str, t_wall_s: float | None = None,
+               **extra: float) -> None:
         entry = {"t_wall_s": time.time() if t_wall_s is None else t_wall_s, "event": what,
-                 "service": service}
+                 "service": service, **extra}
         self.events.append(entry)
         if self.monitor is not None:
             self.monitor.log_event(f"{service}: {what}")
@@ -799,7 +817,7 @@ class Stack:
             self._event(f"exited with {codes[RECORDER]}", RECORDER)
         if self.can_server is not None:
             # python-can-remote shuts down cleanly on SIGINT (KeyboardInterrupt).
-            self.can_server.stop(signal.SIGINT, timeout_s=3.0)
+            self.can_server_code = self.can_server.stop(signal.SIGINT, timeout_s=3.0)
         if self.monitor is not None:
             self.monitor.close()
         return codes

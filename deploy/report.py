@@ -185,7 +185,10 @@ def build_report(stack: Stack, codes: dict[str, int | None],
                        "imu_to_can_max": latency.get("max"), "samples": latency.get("count", 0),
                        "superseded_samples": latency.get("superseded", 0)},
         "messages": _messages_section(stack, stats),
-        "can": can,
+        "can": {**can, **({"server": {
+            "exit_code": stack.can_server_code,
+            "killed_by_scenario": stack.can_server.killed_by_scenario}}
+            if stack.can_server is not None else {})},
         "truth": {"standing_intervals_s": bridge.get("standing_intervals_s", {})},
         "timing": {**_cpu_section(stack),
                    "imu_overruns": bridge.get("overruns"),

@@ -9,7 +9,10 @@ for hardware) works by config alone. python-can errors are translated into
 
 from __future__ import annotations
 
+import logging
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from urllib.parse import urlparse
 
 import can
@@ -59,6 +62,24 @@ def open_bus(can_config: CanConfig) -> can.BusABC:
         raise ConfigError(
             f"invalid CAN settings for {interface}:{can_config.channel}: {exc}"
         ) from exc
+
+
+@contextmanager
+def bus_of(can_config: CanConfig) -> Iterator[can.BusABC]:
+    """``open_bus`` for the length of a ``with``: shut down at the end, also when the
+    bus went away under it (a dead bus server), which is logged, not raised: a service
+    that ran on safely without its bus exits cleanly."""
+    bus = open_bus(can_config)
+    try:
+        yield bus
+    finally:
+        try:
+            bus.shutdown()
+        except (*BUS_IO_ERRORS, OSError) as exc:
+            logging.getLogger(__name__).warning(
+                "CAN bus %s:%s was already gone at shutdown: %r", can_config.interface,
+                public_channel(can_config.channel), exc)
+            can.BusABC.shutdown(bus)  # marks it shut down (no second try at exit)
 
 
 def send_together(bus: can.BusABC, messages: list[can.Message]) -> None:

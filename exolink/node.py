@@ -127,7 +127,9 @@ class NodeRuntime:
         if self._status_thread is not None:
             self._status_thread.join(timeout=2.0)
         self._publish_status()
-        if self._session is not None and self.counters.published:
+        # Without its supervisor nobody reads this run's report: no waiting for the
+        # readers to take in the last messages (up to FLUSH_TIMEOUT_S), out at once.
+        if self._session is not None and self.counters.published and not self.supervisor_gone:
             self._flush()
         self.write_stats()
         for handle in reversed(self._declared):

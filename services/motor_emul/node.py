@@ -29,7 +29,7 @@ from exolink.can_bus import (
     BUS_IO_ERRORS,
     CanBusError,
     bus_loss_stats,
-    open_bus,
+    bus_of,
     recv_pending,
     send_together,
 )
@@ -73,7 +73,7 @@ def main(config: ExoConfig) -> int:
     max_step_s = 0.0
     max_backlog_s = 0.0
 
-    with NodeRuntime("motor_emul", config) as rt, open_bus(config.can) as bus:
+    with NodeRuntime("motor_emul", config) as rt, bus_of(config.can) as bus:
         knees = {side: KneePlayback(delay_s=emul.knee_playback_delay_s) for side in sides}
 
         # The wearer's knees come through a subscription the loop drains each turn (no
@@ -103,7 +103,7 @@ def main(config: ExoConfig) -> int:
             # A reply and its torque-sensor frame leave together (one datagram on
             # exo-loopback, so the controller wakes once for both).
             nonlocal sent, send_errors, consecutive_send_errors
-            if not frames:
+            if not frames or bus_lost_at is not None:
                 return
             try:
                 send_together(bus, [can.Message(arbitration_id=arbitration_id, data=data,
@@ -140,21 +140,31 @@ def main(config: ExoConfig) -> int:
             return core.poll(now)
 
         advanced_to = time.monotonic()
+        bus_lost_at: float | None = None
         try:
             while not rt.stop_event.is_set():
-                try:
-                    timeout_s = emul.recv_timeout_s
-                    due_s = core.next_delayed_due_s
-                    if due_s is not None:
-                        timeout_s = min(timeout_s, max(due_s - time.monotonic(), 0.0))
-                    first = bus.recv(timeout=timeout_s)
-                    # Every frame already here is handled in this turn (both legs'
-                    # commands come in one datagram) and answered in one datagram.
-                    frames = [] if first is None else [first, *recv_pending(bus, MAX_BATCH)]
-                except BUS_IO_ERRORS as exc:
-                    if rt.stop_event.is_set():
-                        break
-                    raise CanBusError(f"CAN receive failed: {exc!r}") from exc
+                timeout_s = emul.recv_timeout_s
+                due_s = core.next_delayed_due_s
+                if due_s is not None:
+                    timeout_s = min(timeout_s, max(due_s - time.monotonic(), 0.0))
+                frames = []
+                if bus_lost_at is not None:
+                    rt.stop_event.wait(timeout_s)
+                else:
+                    try:
+                        first = bus.recv(timeout=timeout_s)
+                        # Every frame already here is handled in this turn (both legs'
+                        # commands come in one datagram) and answered in one datagram.
+                        if first is not None:
+                            frames = [first, *recv_pending(bus, MAX_BATCH)]
+                    except BUS_IO_ERRORS as exc:
+                        if rt.stop_event.is_set():
+                            break
+                        # A driver whose bus is cut runs on: no command reaches it, so
+                        # its watchdog zeroes the current, as the firmware's does.
+                        bus_lost_at = time.monotonic()
+                        log.error("CAN bus lost (%r): emulating on without it; the "
+                                  "drivers' watchdogs hold the motors at zero current", exc)
                 outgoing: list[tuple[int, bytes]] = []
                 sent_at: float | None = None
                 for msg in frames or [None]:
@@ -191,6 +201,7 @@ def main(config: ExoConfig) -> int:
             firmware = {m.motor_id: m.firmware for m in core.motors.values()}
             wall_minus_mono = time.time() - time.monotonic()
             rt.metrics.update(
+                bus_lost_wall_s=None if bus_lost_at is None else bus_lost_at + wall_minus_mono,
                 frames_received=received,
                 frames_sent=sent,
                 malformed=core.malformed,

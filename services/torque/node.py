@@ -23,7 +23,7 @@ from exolink import keys
 from exolink.can_bus import (
     BUS_IO_ERRORS,
     bus_loss_stats,
-    open_bus,
+    bus_of,
     public_channel,
     recv_pending,
     send_together,
@@ -202,7 +202,7 @@ def main(config: ExoConfig) -> int:
     side_of_motor = {config.torque.motor_ids[side]: side for side in sides}
     sign = config.torque.mounting_sign
 
-    with NodeRuntime("torque", config) as rt, open_bus(config.can) as bus:
+    with NodeRuntime("torque", config) as rt, bus_of(config.can) as bus:
         phases = {side: LatestValue[PhaseEstimate]() for side in sides}
 
         def on_phase(estimate: PhaseEstimate) -> None:

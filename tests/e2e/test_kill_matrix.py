@@ -9,6 +9,7 @@ the torque service itself dies, when the emulated driver's watchdog zeroes the c
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -158,6 +159,43 @@ def test_when_torque_dies_the_drivers_watchdog_zeroes_the_current_within_60_ms(t
             assert report["services"][name]["exit_code"] == 0, name
 
 
+def test_when_the_can_bus_server_dies_the_drivers_watchdogs_zero_the_current(tmp_path):
+    """The bus server exists with the ``remote`` interface only. Its death takes every
+    client's bus: the torque service can send nothing, so the drivers' watchdogs are what
+    zero the current; the emulator runs on without its bus, as a driver whose bus is
+    cut does, and nothing else dies."""
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [*EXO, "up", "--scenario", str(_scenario(tmp_path, "kill", "can_bus")), "--run-dir",
+         str(run_dir), "--set", "can.interface=remote",
+         "--set", "can.channel=ws://127.0.0.1:0/"],
+        capture_output=True, text=True, timeout=180, env=ENV, check=False)
+    assert result.returncode == 0, result.stdout[-3000:]
+    report = json.loads((run_dir / "report.json").read_text())
+    kill = next(e for e in report["events"]
+                if e["event"] == "killed by scenario" and e["service"] == "can_bus")
+    signalled = kill["signalled_wall_s"]  # the server was dead by then
+    trips = report["can"]["emulator"]["watchdog_trips_wall_s"]
+    for motor in MOTORS:
+        tripped = [t for t in trips.get(str(motor), []) if t > kill["t_wall_s"] - 0.01]
+        assert tripped, (motor, trips)
+        print(f"kill can_bus: motor {motor}'s watchdog zeroed the current "
+              f"{1e3 * (tripped[0] - signalled):.1f} ms after the signal "
+              f"({1e3 * (tripped[0] - kill['t_wall_s']):.1f} ms after the launcher's stamp)")
+        assert tripped[0] - signalled <= ZERO_BY_WATCHDOG_S
+    assert report["can"]["emulator"]["bus_lost_wall_s"] is not None
+    assert report["can"]["server"] == {"exit_code": -signal.SIGKILL, "killed_by_scenario": True}
+    # Both legs were assisting, and fault on the replies that stopped.
+    transitions = [(e["side"], e["to_state"], e["reason"])
+                   for e in report["torque"]["safety_events"]]
+    for side in ("left", "right"):
+        assert (side, "ASSIST", "fresh walking phase") in transitions, transitions
+        assert (side, "FAULT", "CAN replies stale") in transitions, transitions
+    for name, entry in report["services"].items():
+        assert entry["exit_code"] == 0, (name, entry)
+    assert report["aborted"] is None
+
+
 @pytest.mark.parametrize("service", ["optimizer", "recorder"])
 def test_an_observer_or_the_optimizer_dying_changes_nothing_for_the_wearer(tmp_path, service):
     args = ["--record", str(tmp_path / "r.mcap")] if service == "recorder" else []
@@ -203,7 +241,8 @@ def test_when_the_launcher_dies_every_service_stops_and_the_motors_get_zero(tmp_
         stack.wait(timeout=10)
         # (Their exit codes are their dead parent's to read; their logs say how they ended.)
         _gone, alive = psutil.wait_procs(services, timeout=15)
-        assert not alive, f"left running after the launcher died: {[p.pid for p in alive]}"
+        assert not alive, ("left running after the launcher died: "
+                           f"{[(p.pid, ' '.join(p.cmdline()[-4:])) for p in alive]}")
     finally:
         logger.send_signal(signal.SIGINT)
         logger.wait(timeout=20)
