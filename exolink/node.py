@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 # host) was once 8 s behind the IMU stream at its end. Below the launcher's stop
 # timeout (15 s), so a node that waits on a reader still exits by itself.
 FLUSH_TIMEOUT_S = 10.0
+# How often a main thread that only waits looks at the signals that came (wait_for_stop).
+SIGNAL_CHECK_S = 0.1
 
 
 def configure_logging(service: str, level: int = logging.INFO) -> None:
@@ -153,6 +155,15 @@ class NodeRuntime:
         if result.waited_s > 0.5:
             log.warning("%s waited %.2f s for its subscribers to take in its last messages",
                         self.service, result.waited_s)
+
+    def wait_for_stop(self) -> None:
+        """Block until the service is asked to stop (SIGTERM, SIGINT, SIGHUP).
+
+        In slices: the kernel may hand a signal to any thread, one of Zenoh's too, and its
+        Python handler then runs only once the main thread runs Python again, which an
+        untimed wait never does (an optimizer outlived its dead launcher so)."""
+        while not self.stop_event.wait(SIGNAL_CHECK_S):
+            pass
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         if signum == signal.SIGHUP:

@@ -162,7 +162,7 @@ def main(config: ExoConfig) -> int:
             rt.ready()
             log.info("optimizer answering %s?mass=KG (k_c = %.2f N·m/rad)",
                      keys.OPTIMIZER_DESIGN, responder.settings.stiffness)
-            rt.stop_event.wait()
+            rt.wait_for_stop()
         finally:
             queryable.undeclare()
             rt.metrics.update(responder.metrics())

@@ -71,7 +71,7 @@ def main(config: ExoConfig) -> int:
         rt.subscribe(keys.IMU_FRAME, ImuFrame, on_frame)
         rt.ready()
         log.info("phase estimator %s running for %s", config.phase.estimator, config.phase.sides)
-        rt.stop_event.wait()
+        rt.wait_for_stop()
         rt.metrics["estimator"] = config.phase.estimator
         rt.metrics["missing_readings"] = {p.side: p.missing_readings for p in pipelines}
         compute = sorted(ns for p in pipelines for ns in p.compute_ns)
