@@ -7,8 +7,8 @@ a per-run password (docs/safety.md, "Who may do what on Zenoh"):
 * every session's listener takes only peers that present a run credential, so a
   process without one opens no session with the stack: it reads nothing and reaches no
   queryable;
-* the guarded sessions (:data:`GUARDED`: every consumer of a topic) accept a put only
-  from the identity that owns the topic (only phase publishes phase,
+* the guarded sessions (:data:`GUARDED`: the consumers that act on what they take in)
+  accept a put only from the identity that owns the topic (only phase publishes phase,
   only imu_bridge the IMU and truth topics, only torque the torque topics), a query on
   ``exo/torque/control`` only from the operator, and from the observers (monitor,
   recorder, dashboard) nothing but subscriptions and their own status: they are
@@ -45,15 +45,13 @@ SERVICE_TOPICS: dict[str, tuple[str, ...]] = {
     "optimizer": (),
 }
 OBSERVERS = ("monitor", "recorder", "dashboard")
-# The sessions that apply rules: every consumer of a topic, so that each topic reaches
-# them from its owner only. The consumers that act on what they take in (phase on IMU
-# frames, motor_emul on the wearer's knee, torque on phase estimates and commands) stand
-# between the network and the motor; the observers keep the run's record honest.
-# imu_bridge and the optimizer take in nothing with authority (liveliness, flush
-# replies, design queries): they authenticate their peers and apply no rules, as a
-# rule check costs every message in and out of a session (docs/performance.md,
-# change 21).
-GUARDED = ("phase", "motor_emul", "torque", *OBSERVERS)
+# The sessions that apply rules: the consumers that act on what they take in (phase on
+# IMU frames, motor_emul on the wearer's knee, torque on phase estimates and commands),
+# the ones that stand between the network and the motor. The others authenticate their
+# peers and apply no rules: imu_bridge and the optimizer take in nothing with authority,
+# and with rules on the observers' sessions the chain lost its phase more often while a
+# recorder was stopped and resumed (docs/performance.md, change 21).
+GUARDED = ("phase", "motor_emul", "torque")
 OPERATOR = "operator"
 IDENTITIES = (*SERVICE_TOPICS, *OBSERVERS, OPERATOR)
 # Who opens the link to whom (a session connects to every one after it): publishers
