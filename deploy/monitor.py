@@ -227,7 +227,7 @@ class Monitor:
         if cls is None:
             return  # another key under a watched wildcard
         if cls is GaitTruth and not self.stream_started.is_set():
-            self._mark_stream_start(key, payload)
+            self._mark_stream_start(payload)
         try:
             items = batch_items(payload, cls)
         except DecodeError as exc:
@@ -245,7 +245,7 @@ class Monitor:
             except DecodeError:
                 pass  # counted when the rows are judged
 
-    def _mark_stream_start(self, key: str, payload: bytes) -> None:
+    def _mark_stream_start(self, payload: bytes) -> None:
         """When the stream began on the bridge's clock, not when this (lowest priority)
         consumer got to its first sample: a starved monitor can be seconds behind, and
         the launcher times scenario events from this."""

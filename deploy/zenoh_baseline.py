@@ -40,12 +40,14 @@ IDENTITY_OF = {KEYS[0]: "imu_bridge", KEYS[1]: "phase", KEYS[2]: "torque", "sink
 CREDENTIALS_ENV = "EXO_BASELINE_CREDENTIALS"
 
 
-def _session(listen: list[str], connect: list[str], identity: str) -> Any:
+def _session(listen: list[str], connect: list[str], identity: str,
+             credentials: str | None = None) -> Any:
+    """A session as the stack's; with ``credentials`` (the relay processes get them in
+    CREDENTIALS_ENV), authenticated as ``identity`` and applying its rules."""
     from exolink.access import read_password
     from exolink.config import ZenohConfig
     from exolink.zenoh_session import open_session
 
-    credentials = os.environ.get(CREDENTIALS_ENV)
     if not credentials:
         return open_session(ZenohConfig(listen=listen, connect=connect))
     return open_session(ZenohConfig(
@@ -67,7 +69,8 @@ def run_relay(listen: str, connect: str, source_key: str, out_key: str,
     """Take every sample on ``source_key`` and republish it unchanged on ``out_key``."""
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    with _session([listen], [connect], IDENTITY_OF[out_key]) as session:
+    with _session([listen], [connect], IDENTITY_OF[out_key],
+                  os.environ.get(CREDENTIALS_ENV)) as session:
         publisher = _publisher(session, out_key)
         subscriber = session.declare_subscriber(
             source_key, lambda sample: publisher.put(sample.payload.to_bytes()))
@@ -84,7 +87,7 @@ def run_sink(listen: str, source_key: str, ready_file: str, out_file: str) -> No
     def take(sample: Any) -> None:
         latencies.append(time.time_ns() - STAMP.unpack_from(sample.payload.to_bytes())[0])
 
-    with _session([listen], [], IDENTITY_OF["sink"]) as session:
+    with _session([listen], [], IDENTITY_OF["sink"], os.environ.get(CREDENTIALS_ENV)) as session:
         subscriber = session.declare_subscriber(source_key, take)
         Path(ready_file).write_text("ready")
         done.wait(300.0)
@@ -110,14 +113,13 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
     python = [sys.executable, "-m", "deploy.zenoh_baseline"]
     procs: list[subprocess.Popen[bytes]] = []
     cpu_s = 0.0
-    previous = os.environ.pop(CREDENTIALS_ENV, None)
     with tempfile.TemporaryDirectory() as tmp:
         ready = [Path(tmp) / f"ready{i}" for i in range(3)]
         out = Path(tmp) / "latencies.json"
-        env = dict(os.environ)
-        if access_control:
-            env[CREDENTIALS_ENV] = os.environ[CREDENTIALS_ENV] = str(
-                write_credentials(Path(tmp)))
+        env = {k: v for k, v in os.environ.items() if k != CREDENTIALS_ENV}
+        credentials = str(write_credentials(Path(tmp))) if access_control else None
+        if credentials is not None:
+            env[CREDENTIALS_ENV] = credentials
         try:
             # Sink first (it listens), then the relays, each connecting downstream (the
             # direction in which the stack's publishers open their links).
@@ -133,13 +135,11 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
                     raise RuntimeError("the baseline relays did not come up")
                 time.sleep(0.05)
             before = _cpu_s(procs, psutil)
-            sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes)
+            sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes,
+                           credentials)
             time.sleep(0.5)
             cpu_s = _cpu_s(procs, psutil) - before
         finally:
-            os.environ.pop(CREDENTIALS_ENV, None)
-            if previous is not None:
-                os.environ[CREDENTIALS_ENV] = previous
             for proc in procs:
                 if proc.poll() is None:
                     proc.send_signal(signal.SIGTERM)
@@ -174,9 +174,10 @@ def _cpu_s(procs: list[subprocess.Popen[bytes]], psutil: Any) -> float:
     return total
 
 
-def _source(connect: str, seconds: float, rate_hz: float, payload_bytes: int) -> int:
+def _source(connect: str, seconds: float, rate_hz: float, payload_bytes: int,
+            credentials: str | None) -> int:
     padding = bytes(payload_bytes - STAMP.size)
-    with _session([], [connect], IDENTITY_OF[KEYS[0]]) as session:
+    with _session([], [connect], IDENTITY_OF[KEYS[0]], credentials) as session:
         publisher = _publisher(session, KEYS[0])
         time.sleep(1.0)  # the first relay's subscription reaches this session
         period = 1.0 / rate_hz

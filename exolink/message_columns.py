@@ -22,13 +22,8 @@ import numpy as np
 
 from exolink.errors import DecodeError
 from exolink.messages import (
-    _BATCH_INFO,
-    _BATCH_PREFIX,
-    BATCH_SCHEMA_ID,
-    BATCH_VERSION,
     HEADER,
     HEADER_SIZE,
-    MAX_BATCH_ITEMS,
     SIDES,
     AssistState,
     GaitState,
@@ -37,6 +32,8 @@ from exolink.messages import (
     PhaseEstimate,
     TorqueInputs,
     TorqueState,
+    is_batch,
+    split_batch,
 )
 
 _NUMPY_CODES = {"B": "u1", "H": "u2", "I": "u4", "i": "i4", "q": "i8", "f": "f4", "d": "f8"}
@@ -125,23 +122,16 @@ def decode_columns(cls: type[Message], items: bytes) -> tuple[np.ndarray, np.nda
 
 
 def batch_items(payload: bytes, cls: type[Message]) -> bytes:
-    """The item payloads of a batch of ``cls``, end to end, its framing checked (the
-    items themselves are judged by :func:`decode_columns`); a plain payload of ``cls``
-    is returned as it is. DecodeError for a batch of another type or a broken frame."""
-    if len(payload) < 2 or struct.unpack_from("<H", payload)[0] != BATCH_SCHEMA_ID:
+    """The item payloads of a batch of ``cls``, end to end, its framing checked by
+    ``split_batch`` (the items themselves are judged by :func:`decode_columns`); a plain
+    payload of ``cls`` is returned as it is. DecodeError for a batch of another type or a
+    broken frame."""
+    if not is_batch(payload):
         if len(payload) != _DTYPES[cls].itemsize:
             raise DecodeError(f"{cls.__name__}: payload is {len(payload)} bytes, "
                               f"expected {_DTYPES[cls].itemsize}")
         return payload
-    if len(payload) < _BATCH_PREFIX:
-        raise DecodeError(f"batch of {len(payload)} bytes is shorter than its prefix")
-    if HEADER.unpack_from(payload)[1] != BATCH_VERSION:
-        raise DecodeError("unsupported batch version")
-    item_schema, count = _BATCH_INFO.unpack_from(payload, HEADER_SIZE)
-    if item_schema != cls.SCHEMA_ID:
-        raise DecodeError(f"batch of schema {item_schema}, expected {cls.__name__}")
-    if not 1 <= count <= MAX_BATCH_ITEMS:
-        raise DecodeError(f"batch count {count} outside 1-{MAX_BATCH_ITEMS}")
-    if len(payload) != _BATCH_PREFIX + count * _DTYPES[cls].itemsize:
-        raise DecodeError(f"batch of {count} {cls.__name__} is {len(payload)} bytes")
-    return payload[_BATCH_PREFIX:]
+    items = split_batch(payload)
+    if HEADER.unpack_from(items[0])[0] != cls.SCHEMA_ID:
+        raise DecodeError(f"batch of another schema, expected {cls.__name__}")
+    return b"".join(items)
