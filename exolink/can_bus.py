@@ -17,6 +17,7 @@ from urllib.parse import urlparse
 
 import can
 
+from exolink.can_loopback import RawFrame, raw_of
 from exolink.config import CanConfig, leaves_loopback
 from exolink.errors import ConfigError, ExoError
 
@@ -91,6 +92,31 @@ def send_together(bus: can.BusABC, messages: list[can.Message]) -> None:
         return
     for message in messages:
         bus.send(message)
+
+
+def send_raw(bus: can.BusABC, frames: list[tuple[int, bytes]]) -> None:
+    """``send_together`` for classic data frames with standard ids given as (id, data):
+    no Message is made on exo-loopback (``send_raw``); elsewhere one per frame."""
+    native = getattr(bus, "send_raw", None)
+    if native is not None:
+        native(frames)
+        return
+    send_together(bus, [can.Message(arbitration_id=arbitration_id, data=data,
+                                    is_extended_id=False) for arbitration_id, data in frames])
+
+
+def recv_raw(bus: can.BusABC, limit: int, timeout: float = 0.0) -> list[RawFrame]:
+    """Every frame the bus holds, up to ``limit``, as (id, flags, data, time stamp) tuples,
+    waiting up to ``timeout`` for the first: exo-loopback's ``recv_raw`` makes no
+    Message; any other bus's frames are converted (``can_loopback.raw_of``)."""
+    native = getattr(bus, "recv_raw", None)
+    if native is not None:
+        return native(limit, timeout)
+    first = bus.recv(timeout=timeout) if timeout > 0 else None
+    if first is None and timeout > 0:
+        return []
+    rest = recv_pending(bus, limit - 1 if first is not None else limit)
+    return [raw_of(m) for m in ([first] if first is not None else []) + rest]
 
 
 def recv_pending(bus: can.BusABC, limit: int) -> list[can.Message]:

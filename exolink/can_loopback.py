@@ -178,6 +178,49 @@ def _decode_classic8(datagram: bytes, channel: str
 
 _INF = float("inf")
 
+# A frame without a python-can Message around it, for the stack's own 1 kHz loops:
+# (arbitration id, flags, data, bus time stamp); flags are the header's EXTENDED, REMOTE,
+# ERROR, FD, BRS and ESI bits, 0 for a classic data frame with a standard id (a remote
+# frame, which has no data, carries its dlc in bits 8-15). A Message costs its maker
+# several µs, four times per control tick (docs/performance.md).
+RawFrame = tuple[int, int, bytes, float]
+
+
+def raw_of(msg: Message) -> RawFrame:
+    """The RawFrame of a python-can Message."""
+    flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
+             | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
+             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    if msg.is_remote_frame:
+        return (msg.arbitration_id, flags | msg.dlc << 8, b"", msg.timestamp)
+    return (msg.arbitration_id, flags, bytes(msg.data or b""), msg.timestamp)
+
+
+def message_of(frame: RawFrame, channel: str | None = None) -> Message:
+    """The python-can Message of a RawFrame."""
+    arbitration_id, flags, data, timestamp = frame
+    return Message(timestamp=timestamp, arbitration_id=arbitration_id,
+                   is_extended_id=bool(flags & EXTENDED), is_remote_frame=bool(flags & REMOTE),
+                   is_error_frame=bool(flags & ERROR), is_fd=bool(flags & FD),
+                   bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI),
+                   dlc=flags >> 8 if flags & REMOTE else len(data), data=data,
+                   channel=channel, is_rx=True, check=False)
+
+
+def _decode_classic8_raw(datagram: bytes) -> list[tuple[int, RawFrame]] | None:
+    """``_decode_classic8`` without the Messages: (sequence, RawFrame) per record."""
+    size = len(datagram)
+    if not size or size % _CLASSIC8.size or size > MAX_FRAMES_PER_DATAGRAM * _CLASSIC8.size:
+        return None
+    records: list[tuple[int, RawFrame]] = []
+    for magic, seq, timestamp, arbitration_id, flags, dlc, body in _CLASSIC8.iter_unpack(
+            datagram):
+        if (magic != MAGIC or flags or dlc != 8 or arbitration_id > 0x7FF
+                or not -_INF < timestamp < _INF):
+            return None
+        records.append((seq, (arbitration_id, 0, body, timestamp)))
+    return records
+
 
 def decode_datagram(datagram: bytes, channel: str) -> list[tuple[int, Message | None, int]]:
     """Every record of a datagram, in order; any bad record makes all of it malformed."""
@@ -252,6 +295,8 @@ class LoopbackBus(BusABC):
         self._next_rescan = 0.0
         self._next_dir_check = 0.0
         self._pending: collections.deque[Message] = collections.deque()
+        # Frames taken by recv_raw beyond its limit (recv() hands them out too).
+        self._pending_raw: collections.deque[RawFrame] = collections.deque()
         self._last_read_s = -math.inf
         self.frames_lost = 0
         self.rx_queue_drops = 0
@@ -384,27 +429,59 @@ class LoopbackBus(BusABC):
                 except ValueError as exc:
                     raise can.CanOperationError(str(exc)) from exc
         self._seq = seq
-        datagram = parts[0] if len(parts) == 1 else b"".join(parts)
+        self._send_datagram(parts[0] if len(parts) == 1 else b"".join(parts), len(messages))
+
+    def send_raw(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        """``send_frames`` for classic data frames with standard ids, given as (id, data)."""
+        sock = self._sock
+        if sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        if not 0 < len(frames) <= MAX_FRAMES_PER_DATAGRAM:
+            raise can.CanOperationError(
+                f"send_raw takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {len(frames)}")
+        self._refresh_peers()
+        stamp = time.time()
+        parts = []
+        seq = self._seq
+        for arbitration_id, data in frames:
+            seq += 1
+            if not 0 <= arbitration_id <= 0x7FF or len(data) > 8:
+                raise can.CanOperationError(
+                    f"send_raw: frame {arbitration_id:#x} of {len(data)} bytes is not a classic "
+                    "frame with a standard id")
+            if len(data) == 8:
+                parts.append(_CLASSIC8.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0,
+                                            8, data))
+            else:
+                parts.append(HEADER.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0,
+                                         len(data)) + bytes(data))
+        self._seq = seq
+        self._send_datagram(parts[0] if len(parts) == 1 else b"".join(parts), len(frames))
+
+    def _send_datagram(self, datagram: bytes, count: int) -> None:
+        sock = self._sock
         for peer in self._peers:
             try:
-                sock.sendto(datagram, peer)
+                sock.sendto(datagram, peer)  # type: ignore[union-attr]
             except BlockingIOError:
-                self.send_drops += len(messages)
+                self.send_drops += count
             except ConnectionRefusedError:
                 self._dirty = True
             except OSError as exc:
                 if exc.errno in (errno.ENOBUFS, errno.EAGAIN):
-                    self.send_drops += len(messages)
+                    self.send_drops += count
                 else:
                     raise can.CanOperationError(f"exo-loopback send failed: {exc}") from exc
         if self._receive_own:
             with contextlib.suppress(BlockingIOError):
-                sock.sendto(datagram, self._address)
+                sock.sendto(datagram, self._address)  # type: ignore[union-attr]
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         self._last_read_s = time.monotonic()
         if self._pending:
             return self._pending.popleft(), False
+        if self._pending_raw:
+            return message_of(self._pending_raw.popleft(), self._channel), False
         sock = self._sock
         if sock is None:
             raise can.CanOperationError("exo-loopback bus is shut down")
@@ -441,6 +518,8 @@ class LoopbackBus(BusABC):
             raise can.CanOperationError("exo-loopback bus is shut down")
         self._last_read_s = time.monotonic()
         pending = self._pending
+        while self._pending_raw:
+            pending.append(message_of(self._pending_raw.popleft(), self._channel))
         while len(pending) < limit:
             try:
                 datagram, sender = sock.recvfrom(_MAX_DATAGRAM + 1)
@@ -455,40 +534,94 @@ class LoopbackBus(BusABC):
             return frames
         return [frame for frame in frames if self._matches_filters(frame)]
 
+    def recv_raw(self, limit: int, timeout: float = 0.0) -> list[RawFrame]:
+        """``recv_pending`` as RawFrame tuples, waiting up to ``timeout`` for the first.
+
+        The same frames, checks and loss counts as ``recv``, without a Message per frame.
+        """
+        sock = self._sock
+        if sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        if self._filters is not None:
+            first = self.recv(timeout) if timeout > 0 else None
+            rest = self.recv_pending(limit - 1 if first is not None else limit)
+            return [raw_of(m) for m in ([first] if first is not None else []) + rest]
+        self._last_read_s = time.monotonic()
+        frames: list[RawFrame] = []
+        while self._pending and len(frames) < limit:
+            frames.append(raw_of(self._pending.popleft()))
+        pending_raw = self._pending_raw
+        while pending_raw and len(frames) < limit:
+            frames.append(pending_raw.popleft())
+        deadline = None
+        while len(frames) < limit:
+            try:
+                datagram, sender = sock.recvfrom(_MAX_DATAGRAM + 1)
+            except BlockingIOError:
+                if frames or timeout <= 0:
+                    break
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not select.select((sock,), (), (), remaining)[0]:
+                    break
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"exo-loopback receive failed: {exc}") from exc
+            records = self._accept_records(datagram, sender, raw=True)
+            room = limit - len(frames)
+            frames.extend(records[:room])  # type: ignore[arg-type]
+            pending_raw.extend(records[room:])  # type: ignore[arg-type]
+        return frames
+
     def _accept(self, datagram: bytes, sender: tuple[str, int]) -> None:
+        self._pending.extend(self._accept_records(datagram, sender, raw=False))  # type: ignore[arg-type]
+
+    def _accept_records(self, datagram: bytes, sender: tuple[str, int], raw: bool
+                        ) -> list[Message] | list[RawFrame]:
+        """The frames of one datagram (Messages, or RawFrames if ``raw``), after its
+        checks and the loss count; none for a control, foreign or malformed datagram."""
         host, port = sender[0], sender[1]
         if host != "127.0.0.1":
             self.foreign += 1
-            return
-        try:
-            records = decode_datagram(datagram, self._channel)
-        except MalformedDatagram as exc:
-            self.malformed += 1
-            if self.malformed <= 5 or self.malformed % 1000 == 0:
-                log.warning("exo-loopback %s: dropped malformed datagram from port %d: %s "
-                            "(%d so far)", self._channel, port, exc, self.malformed)
-            return
-        if records[0][1] is None:
-            self._dirty = True  # HELLO or BYE: the set of clients changed
-            if records[0][2] == _BYE:
-                self._last_seq.pop(port, None)
-            return
+            return []
+        records: list[tuple[int, Any, int]] | list[tuple[int, RawFrame]] | None = (
+            _decode_classic8_raw(datagram) if raw else None)
+        if records is None:
+            try:
+                records = decode_datagram(datagram, self._channel)
+            except MalformedDatagram as exc:
+                self.malformed += 1
+                if self.malformed <= 5 or self.malformed % 1000 == 0:
+                    log.warning("exo-loopback %s: dropped malformed datagram from port %d: %s "
+                                "(%d so far)", self._channel, port, exc, self.malformed)
+                return []
+            if records[0][1] is None:
+                self._dirty = True  # HELLO or BYE: the set of clients changed
+                if records[0][2] == _BYE:  # type: ignore[misc]
+                    self._last_seq.pop(port, None)
+                return []
+            if raw:
+                records = [(r[0], raw_of(r[1])) for r in records]
         if port != self._port and port not in self._peer_ports:
             # Only registered clients are on the bus; a HELLO has marked a newcomer.
             self._refresh_peers()
             if port not in self._peer_ports:
                 self.foreign += 1
-                return
+                return []
         last = self._last_seq.get(port)
-        for seq, message, _code in records:
+        frames = []
+        for record in records:
+            seq = record[0]
             if last is not None:
                 missing = (seq - last - 1) & 0xFFFFFFFF
                 # A restarted sender starts again from 1; that is not loss.
                 if 0 < missing < 0x7FFFFFFF and seq != 1:
                     self.frames_lost += missing
             last = seq
-            self._pending.append(message)  # type: ignore[arg-type]
+            frames.append(record[1])
         self._last_seq[port] = last  # type: ignore[assignment]
+        return frames
 
     def fileno(self) -> int:
         if self._sock is None:

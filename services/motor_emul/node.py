@@ -22,17 +22,16 @@ from __future__ import annotations
 import logging
 import time
 
-import can
-
 from exolink import keys
 from exolink.can_bus import (
     BUS_IO_ERRORS,
     CanBusError,
     bus_loss_stats,
     bus_of,
-    recv_pending,
-    send_together,
+    recv_raw,
+    send_raw,
 )
+from exolink.can_loopback import ERROR, EXTENDED, REMOTE
 from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import GaitTruth
@@ -106,9 +105,7 @@ def main(config: ExoConfig) -> int:
             if not frames or bus_lost_at is not None:
                 return
             try:
-                send_together(bus, [can.Message(arbitration_id=arbitration_id, data=data,
-                                                 is_extended_id=False)
-                                     for arbitration_id, data in frames])
+                send_raw(bus, frames)
             except BUS_IO_ERRORS as exc:
                 send_errors += len(frames)
                 consecutive_send_errors += 1
@@ -152,11 +149,9 @@ def main(config: ExoConfig) -> int:
                     rt.stop_event.wait(timeout_s)
                 else:
                     try:
-                        first = bus.recv(timeout=timeout_s)
                         # Every frame already here is handled in this turn (both legs'
                         # commands come in one datagram) and answered in one datagram.
-                        if first is not None:
-                            frames = [first, *recv_pending(bus, MAX_BATCH)]
+                        frames = recv_raw(bus, MAX_BATCH, timeout=timeout_s)
                     except BUS_IO_ERRORS as exc:
                         if rt.stop_event.is_set():
                             break
@@ -169,27 +164,27 @@ def main(config: ExoConfig) -> int:
                 sent_at: float | None = None
                 for msg in frames or [None]:
                     started = time.perf_counter()
-                    if msg is None or msg.timestamp != sent_at:
+                    if msg is None or msg[3] != sent_at:
                         # Frames sent together carry one bus stamp: the physics, the
                         # knees, the faults and the delayed replies move once for them.
                         mono_now = time.monotonic()
                         now = mono_now if msg is None else frame_arrival_s(
-                            msg.timestamp, time.time(), mono_now, not_before_s=advanced_to)
+                            msg[3], time.time(), mono_now, not_before_s=advanced_to)
                         advanced_to = now
                         max_backlog_s = max(max_backlog_s, mono_now - now)
                         outgoing.extend(advance_world(now))
                     if msg is None:
                         continue
-                    sent_at = msg.timestamp
+                    arbitration_id, flags, data, sent_at = msg
                     received += 1
                     malformed_before = core.malformed
                     outgoing.extend(core.handle_frame(
                         now,
-                        msg.arbitration_id,
-                        bytes(msg.data),
-                        is_extended_id=msg.is_extended_id,
-                        is_remote_frame=msg.is_remote_frame,
-                        is_error_frame=msg.is_error_frame,
+                        arbitration_id,
+                        data,
+                        is_extended_id=bool(flags & EXTENDED),
+                        is_remote_frame=bool(flags & REMOTE),
+                        is_error_frame=bool(flags & ERROR),
                     ))
                     if core.malformed != malformed_before:
                         malformed_log.warning("dropped malformed CAN frame: %s",

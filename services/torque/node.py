@@ -25,8 +25,8 @@ from exolink.can_bus import (
     bus_loss_stats,
     bus_of,
     public_channel,
-    recv_pending,
-    send_together,
+    recv_raw,
+    send_raw,
 )
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
@@ -39,6 +39,7 @@ from exolink.can_codec import (
     classify_frame,
     encode_command,
 )
+from exolink.can_loopback import ERROR, EXTENDED, REMOTE, RawFrame, message_of
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
 from exolink.errors import CanProtocolError
@@ -103,7 +104,7 @@ class BusDrain:
 
     def drain(self, now: float) -> None:
         try:
-            frames = recv_pending(self._bus, self.MAX_FRAMES_PER_TICK)
+            frames = recv_raw(self._bus, self.MAX_FRAMES_PER_TICK)
         except BUS_IO_ERRORS as exc:
             self.receive_errors += 1
             self._error_log.warning("CAN receive failed: %s", exc)
@@ -111,21 +112,22 @@ class BusDrain:
         for frame in frames:
             self._take(frame, now)
 
-    def _take(self, frame: can.Message, now: float) -> None:
-        if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
+    def _take(self, frame: RawFrame, now: float) -> None:
+        arbitration_id, flags, data, _ = frame
+        if flags & (EXTENDED | ERROR | REMOTE):
             self.malformed += 1
-            self._malformed_log.warning("dropped unexpected CAN frame %s", frame)
+            self._malformed_log.warning("dropped unexpected CAN frame %s",
+                                        message_of(frame))
             return
-        if frame.arbitration_id in self._links:
+        if arbitration_id in self._links:
             # A frame on our motor's id that we did not send: another node commanding
             # our motor (we never read our own frames back). Never acted on; the loop
             # FAULTs that leg (LegController.external_fault).
             self.foreign += 1
-            self.foreign_frames.append((frame.arbitration_id, describe_command(
-                bytes(frame.data))))
+            self.foreign_frames.append((arbitration_id, describe_command(data)))
             return
         try:
-            decoded = classify_frame(frame.arbitration_id, bytes(frame.data), self._ranges)
+            decoded = classify_frame(arbitration_id, data, self._ranges)
         except CanProtocolError as exc:
             self.malformed += 1
             self._malformed_log.warning("dropped malformed CAN frame: %s", exc)
@@ -314,8 +316,7 @@ def main(config: ExoConfig) -> int:
             if decided:
                 try:
                     # Both legs' frames leave together: one datagram on exo-loopback.
-                    send_together(bus, [can.Message(arbitration_id=d[1].motor_id, data=d[6],
-                                                    is_extended_id=False) for d in decided])
+                    send_raw(bus, [(d[1].motor_id, d[6]) for d in decided])
                 except BUS_IO_ERRORS as exc:
                     send_log.warning("CAN send failed: %s", exc)
                     decided.clear()

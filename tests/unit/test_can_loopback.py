@@ -14,9 +14,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from exolink.can_loopback import (
+    BRS,
+    EXTENDED,
+    FD,
     HEADER,
     MAGIC,
     MAX_FRAMES_PER_DATAGRAM,
+    REMOTE,
     LoopbackBus,
     MalformedDatagram,
     channel_directory,
@@ -24,6 +28,8 @@ from exolink.can_loopback import (
     decode_frame,
     encode_frame,
     live_clients,
+    message_of,
+    raw_of,
 )
 
 
@@ -93,6 +99,68 @@ def test_recv_pending_takes_what_arrived_in_order_up_to_the_limit_and_keeps_the_
                        for i in (1, 2)])
         time.sleep(0.05)
         assert [m.arbitration_id for m in b.recv_pending(8)] == [2]  # filters still apply
+
+
+def test_raw_frames_are_the_messages_frames_without_the_messages(bus_dir):
+    with open_client(bus_dir) as a, open_client(bus_dir) as b:
+        assert b.recv_raw(8) == []  # nothing yet, and no waiting
+        started = time.monotonic()
+        assert b.recv_raw(8, timeout=0.05) == [] and time.monotonic() - started >= 0.04
+        a.send_raw([(1, bytes(range(8))), (2, b"\x05\x06")])
+        a.send_frames([
+            can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
+            can.Message(arbitration_id=5, is_remote_frame=True, dlc=4, is_extended_id=False),
+            can.Message(arbitration_id=7, data=bytes(range(12)), is_fd=True,
+                        bitrate_switch=True, is_extended_id=False)])
+        frames = b.recv_raw(16, timeout=1.0)
+        while len(frames) < 5:
+            frames += b.recv_raw(16, timeout=1.0)
+        assert [(f[0], f[1], f[2]) for f in frames] == [
+            (1, 0, bytes(range(8))), (2, 0, b"\x05\x06"), (0x1ABCDE, EXTENDED, b"\x01"),
+            (5, REMOTE | 4 << 8, b""), (7, FD | BRS, bytes(range(12)))]
+        assert frames[0][3] == frames[1][3] and abs(frames[0][3] - time.time()) < 5
+        # Round trip through a Message, for the tools and the logs.
+        for frame in frames:
+            assert raw_of(message_of(frame)) == frame
+        assert message_of(frames[3]).dlc == 4 and message_of(frames[3]).is_remote_frame
+        assert b.frames_lost == 0
+        with pytest.raises(can.CanOperationError):
+            a.send_raw([(0x800, bytes(8))])  # not a standard id
+        with pytest.raises(can.CanOperationError):
+            a.send_raw([])
+
+
+def test_raw_receive_keeps_what_is_over_its_limit_for_any_reader(bus_dir):
+    with open_client(bus_dir) as a, open_client(bus_dir) as b:
+        a.send_raw([(i, bytes([i] * 8)) for i in range(1, 6)])
+        assert [f[0] for f in b.recv_raw(2, timeout=1.0)] == [1, 2]
+        assert b.recv(timeout=0.1).arbitration_id == 3  # the rest wait, in order
+        assert [m.arbitration_id for m in b.recv_pending(8)] == [4, 5]
+        a.send_raw([(9, bytes(8))])
+        b.recv(timeout=1.0)
+        b.set_filters([{"can_id": 2, "can_mask": 0x7FF}])
+        a.send_raw([(1, bytes(8)), (2, bytes(8))])
+        time.sleep(0.05)
+        assert [f[0] for f in b.recv_raw(8)] == [2]  # filters apply to raw frames too
+
+
+def test_raw_receive_counts_loss_and_garbage_as_the_message_path_does(bus_dir):
+    with open_client(bus_dir) as receiver:
+        directory = channel_directory("t", bus_dir)
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            raw.bind(("127.0.0.1", 0))
+            (directory / str(raw.getsockname()[1])).write_text(str(os.getpid()))
+            target = ("127.0.0.1", receiver._port)
+            for seq in (1, 2, 5, 6):  # 3 and 4 never arrive
+                raw.sendto(HEADER.pack(MAGIC, seq, 1.0, 1, 0, 8) + bytes(8), target)
+            raw.sendto(HEADER.pack(MAGIC, 7, 1.0, 1, 0, 9) + bytes(9), target)  # dlc 9
+            raw.sendto(b"XXXX" + bytes(30), target)
+            time.sleep(0.05)
+            frames = receiver.recv_raw(16, timeout=1.0)
+        finally:
+            raw.close()
+        assert len(frames) == 4 and receiver.frames_lost == 2 and receiver.malformed == 2
 
 
 def test_receive_own_messages(bus_dir):
