@@ -29,6 +29,7 @@ from exolink.config import ExoConfig
 from exolink.messages import Message, StatusReport
 from exolink.zenoh_session import (
     LatestValue,
+    PolledColumns,
     PolledSubscription,
     RateLimitedLog,
     TopicCounters,
@@ -247,6 +248,16 @@ class NodeRuntime:
         subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._declared.append(subscriber)
         return PolledSubscription(subscriber, handler)
+
+    def subscribe_columns(self, key: str, msg_type: type[M],
+                          only_keys: Iterable[str] | None = None,
+                          capacity: int = 4096) -> PolledColumns:
+        """``subscribe_polled`` for a stream a loop takes in bulk, as numpy rows
+        (``PolledColumns``; the types of ``message_columns.COLUMN_TYPES``)."""
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._declared.append(subscriber)
+        return PolledColumns(subscriber, msg_type, self.counters, self._malformed_log,
+                             None if only_keys is None else frozenset(only_keys))
 
     def subscribe_latest(self, key: str, msg_type: type[M]) -> LatestValue[M]:
         latest: LatestValue[M] = LatestValue()

@@ -17,6 +17,7 @@ from exolink import keys
 from exolink.access import acl_for
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
+from exolink.message_columns import batch_items, decode_columns
 from exolink.messages import MAX_BATCH_ITEMS, Message, decode_all, encode_batch
 
 log = logging.getLogger(__name__)
@@ -303,6 +304,47 @@ class PolledSubscription(Generic[M]):
             for message in self._decode(sample):
                 callback(message)
         return taken
+
+
+class PolledColumns:
+    """A polled subscription whose messages come out as numpy rows (``message_columns``),
+    for a loop that takes a stream in bulk: each payload (one message or a batch) is
+    judged as ``make_decoding_handler`` judges it (a batch with a bad item is dropped
+    whole, counted once) at a fraction of the cost of a dataclass per message."""
+
+    def __init__(self, subscriber: Any, msg_type: type[Message], counters: TopicCounters,
+                 malformed_log: RateLimitedLog, only_keys: frozenset[str] | None) -> None:
+        self._subscriber = subscriber
+        self._type = msg_type
+        self._counters = counters
+        self._malformed_log = malformed_log
+        self._only_keys = only_keys
+
+    def drain(self, limit: int = 256) -> list[np.ndarray]:
+        """The valid rows of each payload that arrived, oldest first (at most ``limit``
+        payloads per call), each counted as received."""
+        out = []
+        try_recv = self._subscriber.try_recv
+        for _ in range(limit):
+            sample = try_recv()
+            if sample is None:
+                break
+            key = str(sample.key_expr)
+            if self._only_keys is not None and key not in self._only_keys:
+                continue
+            try:
+                rows, valid = decode_columns(self._type,
+                                             batch_items(sample.payload.to_bytes(), self._type))
+                if not valid.all():
+                    raise DecodeError(f"{int((~valid).sum())} of {len(valid)} items invalid")
+            except DecodeError as exc:
+                self._counters.count_malformed(key)
+                self._malformed_log.warning("dropped malformed %s on %s: %s",
+                                            self._type.__name__, key, exc)
+                continue
+            self._counters.count_received_many(key, rows["seq"])
+            out.append(rows)
+        return out
 
 
 def make_decoding_handler(

@@ -15,6 +15,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from exolink.errors import ConfigError
@@ -79,6 +80,40 @@ class KneePlayback:
             self._sim_t.popleft()
             self._theta.popleft()
             self._theta_dot.popleft()
+
+    def push_many(self, arrival_s: Sequence[float], sim_t_s: Sequence[float],
+                  theta_rad: Sequence[float], theta_dot_rad_s: Sequence[float]) -> None:
+        """``push`` for each sample in order (the same checks and state), for a batch."""
+        times, thetas, theta_dots = self._sim_t, self._theta, self._theta_dot
+        offset, updated = self._offset, self._offset_updated_s
+        drift = self.offset_drift_s_per_s
+        isfinite = math.isfinite
+        for arrival, sim_t, theta, theta_dot in zip(arrival_s, sim_t_s, theta_rad,
+                                                    theta_dot_rad_s, strict=True):
+            if not (isfinite(arrival) and isfinite(sim_t) and isfinite(theta)
+                    and isfinite(theta_dot)):
+                self.rejected += 1
+                continue
+            if times and sim_t <= times[-1]:
+                self.rejected += 1  # out of order or duplicate: the stream is ordered
+                continue
+            candidate = arrival - sim_t
+            if offset is None:
+                offset = candidate
+            else:
+                crept = offset + drift * max(0.0, arrival - updated)
+                offset = min(crept, candidate)
+            updated = arrival
+            times.append(sim_t)
+            thetas.append(theta)
+            theta_dots.append(theta_dot)
+        self._offset, self._offset_updated_s = offset, updated
+        if times:
+            oldest = times[-1] - self.horizon_s
+            while times and times[0] < oldest:
+                times.popleft()
+                thetas.popleft()
+                theta_dots.popleft()
 
     def at(self, now_s: float) -> KneeState | None:
         """The knee at emulator time ``now_s`` (None before the first sample)."""

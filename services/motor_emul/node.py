@@ -34,7 +34,7 @@ from exolink.can_bus import (
 from exolink.can_loopback import ERROR, EXTENDED, REMOTE
 from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
-from exolink.messages import GaitTruth
+from exolink.messages import SIDES, GaitTruth
 from exolink.node import NodeRuntime
 from exolink.scenario import load_scenario
 from exolink.zenoh_session import RateLimitedLog
@@ -77,20 +77,24 @@ def main(config: ExoConfig) -> int:
 
         # The wearer's knees come through a subscription the loop drains each turn (no
         # callback thread to wake), each sample placed at its publisher's send time on
-        # this clock, so the drain's own delay does not enter the playback offset.
-        truth_feed = rt.subscribe_polled(keys.ALL_TRUTH, GaitTruth,
-                                         only_keys=[keys.truth(side) for side in sides])
+        # this clock, so the drain's own delay does not enter the playback offset. The
+        # truths come in batches, taken as columns: no message object per sample.
+        truth_feed = rt.subscribe_columns(keys.ALL_TRUTH, GaitTruth,
+                                          only_keys=[keys.truth(side) for side in sides])
+        knee_of_code = {SIDES.index(side): knee for side, knee in knees.items()}
 
         def take_truths() -> None:
             wall_to_mono = time.monotonic() - time.time()
-
-            def on_truth(truth: GaitTruth) -> None:
-                knee = knees.get(truth.side)
-                if knee is not None:  # else a leg this emulator does not drive
-                    knee.push(truth.stamp_ns * 1e-9 + wall_to_mono, truth.sim_time_s,
-                              truth.knee_angle_rad, truth.knee_velocity_rad_s)
-
-            truth_feed.drain(on_truth)
+            for rows in truth_feed.drain():
+                for code in set(rows["side"].tolist()):
+                    knee = knee_of_code.get(code)
+                    if knee is None:  # a leg this emulator does not drive
+                        continue
+                    mine = rows[rows["side"] == code] if len(rows) > 1 else rows
+                    knee.push_many((mine["stamp_ns"] * 1e-9 + wall_to_mono).tolist(),
+                                   mine["sim_time_s"].tolist(),
+                                   mine["knee_angle_rad"].astype(float).tolist(),
+                                   mine["knee_velocity_rad_s"].astype(float).tolist())
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",

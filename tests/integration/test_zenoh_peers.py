@@ -113,6 +113,7 @@ def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_pee
     polled: list[GaitTruth] = []
     b.subscribe(keys.truth("left"), GaitTruth, got.append)
     feed = b.subscribe_polled(keys.truth("left"), GaitTruth)
+    columns = b.subscribe_columns(keys.truth("left"), GaitTruth)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
     pub = a.publisher(keys.truth("left"), GaitTruth)
@@ -130,6 +131,11 @@ def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_pee
     while feed.drain(polled.append):
         pass
     assert [m.seq for m in polled] == list(range(1, 26))
+    rows = columns.drain()
+    assert [len(r) for r in rows] == [10, 10, 5]  # a payload (batch) at a time
+    assert [int(s) for r in rows for s in r["seq"]] == list(range(1, 26))
+    assert [int(s) for r in rows for s in r["stamp_ns"]] == [1_000 + i for i in range(25)]
+    assert [float(p) for r in rows for p in r["phase_pct"]] == [float(i) for i in range(25)]
     counters = b.counters.snapshot()
     assert counters["gaps"] == {}
     assert a.counters.snapshot()["published"][keys.truth("left")] == 25
@@ -139,6 +145,7 @@ def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     a, b = two_peers
     got: list[GaitTruth] = []
     b.subscribe(keys.truth("right"), GaitTruth, got.append)
+    columns = b.subscribe_columns(keys.truth("right"), GaitTruth)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
     raw = a.session.declare_publisher(keys.truth("right"))
@@ -149,6 +156,10 @@ def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     raw.put(encode_batch([GaitTruth(side="right", phase_pct=20.0).encode_with(3, 8, 8)], 9))
     assert wait_until(lambda: len(got) == 1, 10)
     assert got[0].phase_pct == 20.0
+    # Both subscriptions judge alike, and each counts what it dropped.
     assert wait_until(
         lambda: b.counters.snapshot()["malformed"].get(keys.truth("right")) == 2, 5)
+    rows = columns.drain()
+    assert [float(r["phase_pct"][0]) for r in rows] == [20.0]
+    assert b.counters.snapshot()["malformed"][keys.truth("right")] == 4
     raw.undeclare()

@@ -68,3 +68,25 @@ def test_invalid_or_out_of_order_samples_are_rejected(values):
     assert playback.rejected == len(values) + 1
     state = playback.at(1.0)
     assert state is not None and state.theta_rad == 0.2
+
+
+samples = st.lists(st.tuples(
+    st.floats(-1e3, 1e3) | st.just(math.nan),  # arrival
+    st.floats(0, 50),                          # sim time (any order, duplicates)
+    st.floats(-3, 3) | st.just(math.inf),      # angle
+    st.floats(-20, 20)), max_size=60)
+
+
+@given(first=samples, batch=samples, now=st.floats(0, 1e3))
+@settings(max_examples=300, deadline=None)
+def test_push_many_is_push_for_each_sample(first, batch, now):
+    one, many = KneePlayback(horizon_s=0.5), KneePlayback(horizon_s=0.5)
+    for sample in first:
+        one.push(*sample)
+        many.push(*sample)
+    for sample in batch:
+        one.push(*sample)
+    many.push_many(*(zip(*batch, strict=True) if batch else ((), (), (), ())))
+    assert (one.rejected, one.offset_s) == (many.rejected, many.offset_s)
+    assert (list(one._sim_t), list(one._theta)) == (list(many._sim_t), list(many._theta))
+    assert one.at(now) == many.at(now)
