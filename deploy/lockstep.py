@@ -217,9 +217,16 @@ def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: floa
             state=GaitState.WALKING if walking else GaitState.STANDING,
             sim_time_s=sample.t_s)  # type: ignore[attr-defined]
         leg.phase_t = t
-    for segment in estimator.required_segments:  # type: ignore[attr-defined]
-        imu = sample.imu[(leg.side, segment)]  # type: ignore[attr-defined]
-        out = estimator.update(sample.t_s, segment, imu.gyro, imu.accel)  # type: ignore[attr-defined]
+    imus = sample.imu  # type: ignore[attr-defined]
+    readings = {segment: (imus[(leg.side, segment)].gyro, imus[(leg.side, segment)].accel)
+                for segment in estimator.required_segments}  # type: ignore[attr-defined]
+    whole = getattr(estimator, "update_frame", None)
+    if whole is not None and readings:
+        outputs = [whole(sample.t_s, readings)]  # type: ignore[attr-defined]
+    else:
+        outputs = [estimator.update(sample.t_s, segment, *reading)  # type: ignore[attr-defined]
+                   for segment, reading in readings.items()]
+    for out in outputs:
         if out is not None:
             leg.phase = PhaseEstimate(
                 side=leg.side, phase_pct=out.phase_pct, confidence=out.confidence,

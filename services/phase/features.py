@@ -192,13 +192,14 @@ class StreamingFeatures:
     def __init__(self, spec: FeatureSpec) -> None:
         self.spec = spec
         dt_s = 1.0 / spec.rate_hz
-        self._pitch = {seg: StreamingPitch(spec.filter_weight, dt_s) for seg in spec.segments}
+        # Per-sample work is the live path's cost: the segments, key names and the
+        # channel order are resolved once, not per sample.
+        self._segments = spec.segments
+        self._pitch = {seg: StreamingPitch(spec.filter_weight, dt_s) for seg in self._segments}
         self._channels = spec.channels
         self._count = 0
         self._angle_idx = [i for i, ch in enumerate(self._channels) if ch.endswith("_angle")]
         self._raw_axes = any(ch[-1] in "xyz" for ch in self._channels)
-        # Per-sample work is the live path's cost: key names and the channel order are
-        # resolved once, not per sample.
         self._keys = {seg: (f"{seg}_rate", f"{seg}_ae", f"{seg}_an", f"{seg}_angle")
                       for seg in spec.segments}
         self._raw_keys = {seg: [(q, i, f"{seg}_{q}{ax}") for q in ("gyro", "accel")
@@ -209,7 +210,7 @@ class StreamingFeatures:
                ) -> np.ndarray | None:
         """``frame``: segment → (gyro, accel) of one instant. Returns a row at block ends."""
         values: dict[str, float] = {}
-        for seg in self.spec.segments:
+        for seg in self._segments:
             gyro, accel = frame[seg]
             rate, ae, an = sagittal(seg, gyro, accel)
             k_rate, k_ae, k_an, k_angle = self._keys[seg]

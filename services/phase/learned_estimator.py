@@ -73,9 +73,30 @@ class FrameAssembler:
         self._last_emitted = key
         return parts
 
+    def whole(self, t_s: float, readings: dict[str, tuple[Sequence[float], Sequence[float]]]
+              ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
+        """A complete instant given at once: ``add`` of each segment in turn, in one step
+        (the same frame out, order and drop counts)."""
+        key = round(t_s * 1e6)
+        if self._last_emitted is not None and key <= self._last_emitted:
+            self.dropped += len(self.segments)  # as ``add`` counts each segment
+            return None
+        frame = {segment: readings[segment] for segment in self.segments}
+        if self._pending:
+            partial = self._pending.pop(key, None)
+            if partial is not None:
+                frame = {**partial, **frame}
+            for older in [k for k in self._pending if k < key]:
+                del self._pending[older]
+                self.dropped += 1
+        self._last_emitted = key
+        return frame
+
 
 def _finite(frame: dict[str, tuple[Sequence[float], Sequence[float]]]) -> bool:
-    return all(math.isfinite(float(v)) for g, a in frame.values() for v in (*g, *a))
+    # A sum is finite exactly when every term is (NaN and ±inf propagate; readings are
+    # far below the float range, so no finite sum overflows).
+    return all(math.isfinite(sum(g) + sum(a)) for g, a in frame.values())
 
 
 class LearnedPhaseEstimator:
@@ -121,6 +142,20 @@ class LearnedPhaseEstimator:
         frame = self._assembler.add(t_s, segment, gyro, accel)
         if frame is None:
             return None
+        return self._fold(t_s, frame)
+
+    def update_frame(self, t_s: float,
+                     readings: dict[str, tuple[Sequence[float], Sequence[float]]]
+                     ) -> PhaseOutput | None:
+        """Every required segment of one instant at once (an IMU frame): what ``update``
+        per segment returns for its last one, without the assembler's bookkeeping."""
+        frame = self._assembler.whole(t_s, readings)
+        if frame is None:
+            return None
+        return self._fold(t_s, frame)
+
+    def _fold(self, t_s: float, frame: dict[str, tuple[Sequence[float], Sequence[float]]]
+              ) -> PhaseOutput:
         if not _finite(frame):
             # A corrupt reading must not enter the filter or the network state.
             self.rejected += 1

@@ -31,6 +31,8 @@ class LegPipeline:
         self.publisher = publisher
         self.compute_ns: list[int] = []
         self.missing_readings = 0
+        # An estimator that takes a whole frame at once skips collecting its segments.
+        self._whole = getattr(estimator, "update_frame", None)
 
     def on_frame(self, frame: ImuFrame) -> None:
         started = time.perf_counter_ns()
@@ -40,8 +42,11 @@ class LegPipeline:
             self.missing_readings += 1  # a dropout: this instant gives this leg no estimate
             return
         output = None
-        for segment, reading in readings:
-            output = self.estimator.update(frame.sim_time_s, segment, *reading)
+        if self._whole is not None:
+            output = self._whole(frame.sim_time_s, dict(readings))
+        else:
+            for segment, reading in readings:
+                output = self.estimator.update(frame.sim_time_s, segment, *reading)
         if output is None:
             return
         self.compute_ns.append(time.perf_counter_ns() - started)

@@ -127,3 +127,38 @@ def test_committed_default_never_saw_the_file_it_holds_out(name: str) -> None:
     held = card["loso"]["held_out_real_file"]
     assert held not in card["loso"]["real_training_files"]
     assert check_never_seen(card, held)["held_out_real_file"] == held
+
+
+@pytest.mark.parametrize("name", ["lstm", "cnn"])
+def test_a_whole_frame_at_once_is_its_segments_one_by_one(name: str) -> None:
+    """update_frame (the phase node's path for an IMU frame) gives what update per segment
+    gives, sample for sample, through corrupt readings and repeated or late instants."""
+    rng = np.random.default_rng(4)
+    one, whole = create_estimator(name), create_estimator(name)
+    t = 0.0
+    for k in range(3000):
+        t = t - 0.004 if k % 997 == 0 else t + 0.002  # now and then an instant from the past
+        readings = {}
+        for segment in one.required_segments:
+            gyro = rng.normal(0.0, 2.0, 3)
+            accel = rng.normal(0.0, 5.0, 3) + (0.0, 9.8, 0.0)
+            if k % 613 == 0:
+                gyro[1] = math.nan
+            readings[segment] = (tuple(gyro.tolist()), tuple(accel.tolist()))
+        outputs = [one.update(t, segment, *reading) for segment, reading in readings.items()]
+        assert whole.update_frame(t, readings) == outputs[-1], k
+        assert all(out is None for out in outputs[:-1])
+    assert one.rejected == whole.rejected > 0
+    assert one._assembler.dropped == whole._assembler.dropped > 0
+
+
+def test_a_whole_instant_completes_one_started_segment_by_segment() -> None:
+    assembler = FrameAssembler(("thigh", "shank"))
+    assert assembler.add(0.002, "thigh", (1.0,), (2.0,)) is None
+    assert assembler.add(0.004, "shank", (3.0,), (4.0,)) is None
+    frame = assembler.whole(0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,)),
+                                    "pelvis": ((0.0,), (0.0,))})
+    assert frame == {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,))}
+    assert assembler.dropped == 1  # the incomplete instant before it
+    assert assembler.whole(0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,))}) is None
+    assert assembler.dropped == 3  # as add would count each of its two segments
