@@ -37,7 +37,7 @@ from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
 from exolink import keys
-from exolink.access import GUARDED, connects_to, read_password, write_credentials
+from exolink.access import GUARDED, OBSERVERS, connects_to, read_password, write_credentials
 from exolink.can_bus import public_channel, remote_server_command
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.can_loopback import live_clients
@@ -431,7 +431,8 @@ def mesh(endpoints: dict[str, str], me: str, credentials: Path | None = None) ->
     settings: dict[str, Any] = {}
     if credentials is not None:
         settings = {"identity": me, "password": read_password(credentials.parent, me),
-                    "dictionary_file": str(credentials), "access_control": me in GUARDED}
+                    "dictionary_file": str(credentials),
+                    "access_control": me in GUARDED or me in OBSERVERS}
     return ZenohConfig(mode="peer", listen=[endpoints[me]],
                        connect=[endpoints[name] for name in connects_to(me, peers)],
                        **settings)

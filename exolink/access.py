@@ -12,7 +12,9 @@ a per-run password (docs/safety.md, "Who may do what on Zenoh"):
   only imu_bridge the IMU and truth topics, only torque the torque topics), a query on
   ``exo/torque/control`` only from the operator, and from the observers (monitor,
   recorder, dashboard) nothing but subscriptions and their own status: they are
-  read-only.
+  read-only;
+* the observers' sessions take in everything but a put on a topic another identity
+  owns (:func:`observer_acl`), so what they record came from the topic's owner.
 
 Why the links have a direction: usrpwd authenticates the side that opens a link to
 the side that accepts it, not the other way, so only the accepting side knows who is at
@@ -45,12 +47,11 @@ SERVICE_TOPICS: dict[str, tuple[str, ...]] = {
     "optimizer": (),
 }
 OBSERVERS = ("monitor", "recorder", "dashboard")
-# The sessions that apply rules: the consumers that act on what they take in (phase on
-# IMU frames, motor_emul on the wearer's knee, torque on phase estimates and commands),
-# the ones that stand between the network and the motor. The others authenticate their
-# peers and apply no rules: imu_bridge and the optimizer take in nothing with authority,
-# and with rules on the observers' sessions the chain lost its phase more often while a
-# recorder was stopped and resumed (docs/performance.md, change 21).
+# The sessions that apply the deny-by-default rules of acl_for: the consumers that act
+# on what they take in (phase on IMU frames, motor_emul on the wearer's knee, torque on
+# phase estimates and commands), the ones between the network and the motor. The
+# observers apply observer_acl; imu_bridge and the optimizer take in nothing with
+# authority and apply no rules.
 GUARDED = ("phase", "motor_emul", "torque")
 OPERATOR = "operator"
 IDENTITIES = (*SERVICE_TOPICS, *OBSERVERS, OPERATOR)
@@ -107,6 +108,31 @@ def acl_for(identity: str) -> dict[str, Any]:
     subjects.append({"id": OPERATOR, "usernames": [OPERATOR]})
     allow("operator-commands", OPERATOR, ["ingress"], ["query"], [keys.TORQUE_CONTROL])
     return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def observer_acl() -> dict[str, Any]:
+    """The ``access_control`` section of an observer's session (monitor, recorder,
+    dashboard): everything is allowed but a put on a topic another identity owns, so
+    what an observer records or reports as torque came from torque, phase from phase
+    and the IMU and truth streams from imu_bridge.
+
+    Allow by default, not deny: with the guarded sessions' deny-by-default rules on the
+    observers too, the chain lost its phase more often while a recorder was stopped
+    and resumed (docs/performance.md, change 21), and an observer acts on nothing.
+    """
+    owned = {name: [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
+             for name in (*SERVICE_TOPICS, *OBSERVERS)}
+    subjects: list[dict[str, Any]] = []
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name in (*SERVICE_TOPICS, *OBSERVERS, OPERATOR):
+        foreign = [key for other, topics in owned.items() if other != name for key in topics]
+        subjects.append({"id": name, "usernames": [name]})
+        rules.append({"id": f"{name}-not-others", "permission": "deny", "flows": ["ingress"],
+                      "messages": ["put", "delete"], "key_exprs": foreign})
+        policies.append({"rules": [f"{name}-not-others"], "subjects": [name]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules,
             "subjects": subjects, "policies": policies}
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import zenoh
 
 from exolink import keys
-from exolink.access import acl_for
+from exolink.access import OBSERVERS, acl_for, observer_acl
 from exolink.config import ZenohConfig
 from exolink.errors import DecodeError
 from exolink.message_columns import batch_items, decode_columns
@@ -53,7 +53,9 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     if settings.access_control:
         assert settings.identity is not None
-        conf.insert_json5("access_control", json.dumps(acl_for(settings.identity)))
+        rules = (observer_acl() if settings.identity in OBSERVERS
+                 else acl_for(settings.identity))
+        conf.insert_json5("access_control", json.dumps(rules))
         # Links go only where the config says (exolink/access.py: their direction
         # decides who is authenticated); gossip would open others.
         conf.insert_json5("scouting/gossip/enabled", "false")

@@ -92,11 +92,17 @@ def test_an_observer_takes_each_topic_only_from_its_owner(run) -> None:
     monitor.declare_subscriber(keys.ALL_DATA, seen)
     # As exo up links them: the publisher opens the link to the observer.
     publisher = run["session"]("phase", connect=[run["observer_ep"]])
+    torque = run["session"]("torque", connect=[run["observer_ep"]], acl=False)
     time.sleep(SETTLE_S)
     publisher.put(keys.phase("right"), b"estimate")
     publisher.put(keys.torque_state("right"), b"forged")
+    publisher.put(keys.status("torque"), b"forged")
+    publisher.put(keys.status("phase"), b"status")
+    torque.put(keys.phase("left"), b"forged")
+    torque.put(keys.torque_state("left"), b"state")
     time.sleep(0.3)
-    assert seen.keys == [keys.phase("right")]
+    assert sorted(seen.keys) == sorted([keys.phase("right"), keys.status("phase"),
+                                        keys.torque_state("left")])
 
 
 def test_only_the_operator_reaches_the_control_queryable(run) -> None:

@@ -8,12 +8,14 @@ import stat
 import pytest
 from pydantic import ValidationError
 
+from exolink import keys
 from exolink.access import (
     IDENTITIES,
     OBSERVERS,
     SERVICE_TOPICS,
     acl_for,
     connects_to,
+    observer_acl,
     read_password,
     write_credentials,
 )
@@ -100,3 +102,21 @@ def test_the_credentials_file_is_private_and_holds_every_identity(tmp_path) -> N
         read_password(tmp_path, "nobody")
     with pytest.raises(ConfigError, match="cannot read the run's credentials"):
         read_password(tmp_path / "absent", "phase")
+
+
+def test_an_observer_allows_all_but_a_put_on_a_topic_another_identity_owns() -> None:
+    acl = observer_acl()
+    assert acl["enabled"] and acl["default_permission"] == "allow"
+    assert all(rule["permission"] == "deny" and rule["flows"] == ["ingress"]
+               for rule in acl["rules"])
+    denied = {policy["subjects"][0]: next(r for r in acl["rules"]
+                                          if r["id"] == policy["rules"][0])["key_exprs"]
+              for policy in acl["policies"]}
+    assert set(denied) == set(IDENTITIES)
+    for identity in IDENTITIES:
+        own = {*SERVICE_TOPICS.get(identity, ()), keys.status(identity)}
+        assert not own & set(denied[identity])
+        for other in (*SERVICE_TOPICS, *OBSERVERS):
+            if other != identity:
+                assert {*SERVICE_TOPICS.get(other, ()), keys.status(other)} <= set(
+                    denied[identity])
