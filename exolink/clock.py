@@ -37,6 +37,12 @@ class PacedLoop:
         self.started_s = self._next
         self.stats = LoopStats()
 
+    def shift(self, delta_s: float) -> None:
+        """Move every later deadline by ``delta_s`` (at most half a period per call), for
+        a loop that aligns its ticks to a stream (services/torque/tick_alignment.py)."""
+        limit = 0.5 * self.period_s
+        self._next += min(max(delta_s, -limit), limit)
+
     def next_tick(self) -> float:
         """Wait for the next deadline and return the current monotonic time."""
         self._next += self.period_s

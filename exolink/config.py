@@ -206,6 +206,11 @@ class TorqueConfig(StrictModel):
     # 200 ms: a fifth of a stride at 1 Hz cadence, an estimate that old is a different
     # moment of the gait.
     phase_timeout_s: float = Field(default=0.016, gt=0, le=0.2)
+    # Move the loop's ticks until each phase estimate is sent this long before one, so an
+    # estimate does not wait up to a whole period for the tick that takes it in
+    # (services/torque/tick_alignment.py); the margin then adapts to the transport.
+    align_ticks_to_phase: bool = True
+    tick_alignment_margin_s: float = Field(default=0.0003, gt=0, le=0.0005)
     # A command unanswered this long zeroes the torque. 30 ms, like the phase deadline:
     # the round trip through the emulated bus of a starved host passes 10 ms now and
     # then, and each needless hard zero cost more tracking than the late reply itself

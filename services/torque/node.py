@@ -55,6 +55,7 @@ from services.torque.controller import (
     LegInputs,
 )
 from services.torque.safety import SafetyEvent
+from services.torque.tick_alignment import TickAligner
 
 log = logging.getLogger("exo.torque")
 
@@ -207,10 +208,18 @@ def main(config: ExoConfig) -> int:
     with NodeRuntime("torque", config) as rt, bus_of(config.can) as bus:
         phases = {side: LatestValue[PhaseEstimate]() for side in sides}
 
+        period_s = 1.0 / config.torque.rate_hz
+        aligner = TickAligner(
+            period_s, margin_s=min(config.torque.tick_alignment_margin_s, 0.4 * period_s),
+            min_margin_s=min(0.1e-3, 0.2 * period_s)) if config.torque.align_ticks_to_phase \
+            else None
+        fresh_stamps_ns: list[int] = []
+
         def on_phase(estimate: PhaseEstimate) -> None:
             latest = phases.get(estimate.side)
             if latest is not None:
                 latest.set(estimate)
+                fresh_stamps_ns.append(estimate.stamp_ns)
 
         # One subscription for both legs, drained by the loop at the start of each tick
         # (no callback thread to wake and trade the GIL with): an estimate is taken in
@@ -232,7 +241,7 @@ def main(config: ExoConfig) -> int:
         telemetry = TelemetryBatch(config.torque.telemetry_batch_ticks)
         send_log = RateLimitedLog(log)
 
-        loop = PacedLoop(1.0 / config.torque.rate_hz)
+        loop = PacedLoop(period_s)
         now = time.monotonic()
         for controller in controllers.values():
             controller.enable(now)
@@ -252,6 +261,7 @@ def main(config: ExoConfig) -> int:
         shutdown_deadline: float | None = None
         while True:
             now = loop.next_tick()
+            tick_ns = time.time_ns()
             dt = now - last
             last = now
             query = control_queries.try_recv()
@@ -286,6 +296,11 @@ def main(config: ExoConfig) -> int:
                                  f"{motor_id}")
                 reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
+            if fresh_stamps_ns:
+                if aligner is not None:
+                    loop.shift(sum(aligner.observe((tick_ns - stamp) * 1e-9)
+                                   for stamp in fresh_stamps_ns))
+                fresh_stamps_ns.clear()
             decided = []
             for side in sides:
                 controller = controllers[side]
@@ -384,6 +399,11 @@ def main(config: ExoConfig) -> int:
 
         telemetry.flush()
         _record_metrics(rt, links, reader, bus, loop, safety_events, config)
+        if aligner is not None:
+            rt.metrics["loop"]["phase_alignment"] = {
+                "margin_ms": aligner.margin_s * 1e3, "estimates_on_time": aligner.hits,
+                "estimates_a_tick_late": aligner.misses,
+                "ticks_moved_ms": aligner.shifted_s * 1e3}
         rt.metrics["phase_service_lost"] = phase_alive.lost
         rt.metrics["control_queries"] = control_answered
     return 0
