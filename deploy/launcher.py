@@ -32,7 +32,7 @@ import psutil
 import yaml
 
 from deploy.can_relay.server import SECRET_ENV as CAN_SECRET_ENV
-from deploy.host_load import read_cpu_times
+from deploy.host_load import read_cpu_times, read_process_times
 from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
@@ -473,6 +473,7 @@ class Stack:
         self.launcher_cpu_at_start_s = process_cpu_s()
         self.started_monotonic_s = time.monotonic()
         self.host_cpu_at_start = read_cpu_times()
+        self.processes_at_start = read_process_times()
 
     def launcher_cpu_s(self) -> float:
         return process_cpu_s() - self.launcher_cpu_at_start_s

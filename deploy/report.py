@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deploy.host_load import foreign_load, read_cpu_times
+from deploy.host_load import foreign_load, outside_cpu_s, read_cpu_times, read_process_times
 from exolink import keys
 from exolink.can_bus import public_channel
 from exolink.metrics import (
@@ -150,7 +151,9 @@ def _cpu_section(stack: Stack) -> dict[str, Any]:
     return {"cpu_s": per_process, "stack_cpu_s": total, "wall_s": wall_s,
             "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None,
             # Load from outside the stack over the same span (deploy/host_load.py).
-            "host": foreign_load(stack.host_cpu_at_start, read_cpu_times(), total, wall_s)}
+            "host": foreign_load(stack.host_cpu_at_start, read_cpu_times(), total, wall_s,
+                                 outside_cpu_s(stack.processes_at_start, read_process_times(),
+                                               os.getpid()))}
 
 
 def build_report(stack: Stack, codes: dict[str, int | None],
