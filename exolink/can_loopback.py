@@ -404,14 +404,7 @@ class LoopbackBus(BusABC):
 
     def send_frames(self, messages: Sequence[Message]) -> None:
         """Send frames that leave together (in order) as one datagram."""
-        sock = self._sock
-        if sock is None:
-            raise can.CanOperationError("exo-loopback bus is shut down")
-        if not 0 < len(messages) <= MAX_FRAMES_PER_DATAGRAM:
-            raise can.CanOperationError(
-                f"send_frames takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {len(messages)}")
-        self._refresh_peers()
-        stamp = time.time()
+        stamp = self._begin_send("send_frames", len(messages))
         parts = []
         seq = self._seq
         for msg in messages:
@@ -433,14 +426,7 @@ class LoopbackBus(BusABC):
 
     def send_raw(self, frames: Sequence[tuple[int, bytes]]) -> None:
         """``send_frames`` for classic data frames with standard ids, given as (id, data)."""
-        sock = self._sock
-        if sock is None:
-            raise can.CanOperationError("exo-loopback bus is shut down")
-        if not 0 < len(frames) <= MAX_FRAMES_PER_DATAGRAM:
-            raise can.CanOperationError(
-                f"send_raw takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {len(frames)}")
-        self._refresh_peers()
-        stamp = time.time()
+        stamp = self._begin_send("send_raw", len(frames))
         parts = []
         seq = self._seq
         for arbitration_id, data in frames:
@@ -457,6 +443,16 @@ class LoopbackBus(BusABC):
                                          len(data)) + bytes(data))
         self._seq = seq
         self._send_datagram(parts[0] if len(parts) == 1 else b"".join(parts), len(frames))
+
+    def _begin_send(self, what: str, count: int) -> float:
+        """Checks before a send of ``count`` frames; the bus time stamp they carry."""
+        if self._sock is None:
+            raise can.CanOperationError("exo-loopback bus is shut down")
+        if not 0 < count <= MAX_FRAMES_PER_DATAGRAM:
+            raise can.CanOperationError(
+                f"{what} takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {count}")
+        self._refresh_peers()
+        return time.time()
 
     def _send_datagram(self, datagram: bytes, count: int) -> None:
         sock = self._sock

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -144,22 +145,27 @@ def test_raw_receive_keeps_what_is_over_its_limit_for_any_reader(bus_dir):
         assert [f[0] for f in b.recv_raw(8)] == [2]  # filters apply to raw frames too
 
 
+@contextlib.contextmanager
+def registered_socket(bus_dir: str, receiver: LoopbackBus):
+    """A bare UDP socket registered on channel "t", and the receiver's address."""
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        raw.bind(("127.0.0.1", 0))
+        (channel_directory("t", bus_dir) / str(raw.getsockname()[1])).write_text(
+            str(os.getpid()))
+        yield raw, ("127.0.0.1", receiver._port)
+    finally:
+        raw.close()
+
+
 def test_raw_receive_counts_loss_and_garbage_as_the_message_path_does(bus_dir):
-    with open_client(bus_dir) as receiver:
-        directory = channel_directory("t", bus_dir)
-        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            raw.bind(("127.0.0.1", 0))
-            (directory / str(raw.getsockname()[1])).write_text(str(os.getpid()))
-            target = ("127.0.0.1", receiver._port)
-            for seq in (1, 2, 5, 6):  # 3 and 4 never arrive
-                raw.sendto(HEADER.pack(MAGIC, seq, 1.0, 1, 0, 8) + bytes(8), target)
-            raw.sendto(HEADER.pack(MAGIC, 7, 1.0, 1, 0, 9) + bytes(9), target)  # dlc 9
-            raw.sendto(b"XXXX" + bytes(30), target)
-            time.sleep(0.05)
-            frames = receiver.recv_raw(16, timeout=1.0)
-        finally:
-            raw.close()
+    with open_client(bus_dir) as receiver, registered_socket(bus_dir, receiver) as (raw, to):
+        for seq in (1, 2, 5, 6):  # 3 and 4 never arrive
+            raw.sendto(HEADER.pack(MAGIC, seq, 1.0, 1, 0, 8) + bytes(8), to)
+        raw.sendto(HEADER.pack(MAGIC, 7, 1.0, 1, 0, 9) + bytes(9), to)  # dlc 9
+        raw.sendto(b"XXXX" + bytes(30), to)
+        time.sleep(0.05)
+        frames = receiver.recv_raw(16, timeout=1.0)
         assert len(frames) == 4 and receiver.frames_lost == 2 and receiver.malformed == 2
 
 
@@ -191,18 +197,10 @@ def test_channels_are_separate(bus_dir):
 
 
 def test_a_receiver_that_falls_behind_counts_what_it_missed(bus_dir):
-    with open_client(bus_dir) as receiver:
-        directory = channel_directory("t", bus_dir)
-        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            raw.bind(("127.0.0.1", 0))
-            (directory / str(raw.getsockname()[1])).write_text(str(os.getpid()))
-            target = ("127.0.0.1", receiver._port)
-            for seq in (1, 2, 5, 6):  # 3 and 4 never arrive
-                raw.sendto(HEADER.pack(MAGIC, seq, 1.0, 1, 0, 1) + b"\x00", target)
-            frames = [receiver.recv(timeout=1.0) for _ in range(4)]
-        finally:
-            raw.close()
+    with open_client(bus_dir) as receiver, registered_socket(bus_dir, receiver) as (raw, to):
+        for seq in (1, 2, 5, 6):  # 3 and 4 never arrive
+            raw.sendto(HEADER.pack(MAGIC, seq, 1.0, 1, 0, 1) + b"\x00", to)
+        frames = [receiver.recv(timeout=1.0) for _ in range(4)]
         assert all(frame is not None for frame in frames)
         assert receiver.frames_lost == 2
 
