@@ -9,6 +9,7 @@ report JSON of CONTRACTS.md from the services' own statistics and the monitor.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import json
 import logging
@@ -461,6 +462,9 @@ class Stack:
         self.configs: dict[str, ExoConfig] = {}
         self.record_path: Path | None = None
         self.launcher_scheduling = "normal"
+        # The thread that starts the services (their PR_SET_PDEATHSIG follows it).
+        self.supervising_tid = threading.get_native_id()
+        self.supervising_realtime = False
         self.can_secret: str | None = None
         self.credentials: Path | None = None
         self.starts_can_server = False
@@ -641,6 +645,33 @@ class Stack:
             pinned = cpus is not None and pin_threads(pid, cpus)
             self.cpu_affinity[name] = list(cpus) if pinned and cpus is not None else None
 
+    def _raise_supervising_thread(self) -> None:
+        """This thread, which started the services, to one real-time level above the
+        chain for the run.
+
+        Why: the kernel tells the services their launcher died (``PR_SET_PDEATHSIG``,
+        SIGHUP) when the thread that started them exits. At normal priority, a killed
+        launcher's thread waited for the CPU behind the real-time chain and the
+        monitor's threads: 19-24 ms from the SIGKILL to the services' SIGHUP in two of
+        five runs of the kill matrix, against a 20 ms budget for the zero torque. It
+        sleeps nearly all the time, and its scenario events leave on time as well.
+        """
+        if threading.get_native_id() != self.supervising_tid or not self.topology.realtime:
+            return
+        level = max(self.topology.realtime.values()) + 1
+        try:
+            os.sched_setscheduler(self.supervising_tid, os.SCHED_FIFO, os.sched_param(level))
+        except OSError as exc:
+            log.debug("the launcher's thread stays at normal priority: %s", exc)
+            return
+        self.supervising_realtime = True
+
+    def _lower_supervising_thread(self) -> None:
+        if self.supervising_realtime:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(self.supervising_tid, os.SCHED_OTHER, os.sched_param(0))
+            self.supervising_realtime = False
+
     def _chain_floor(self) -> int:
         """The lowest real-time level of the control chain (the recorder is not in it)."""
         return min(v for k, v in self.topology.realtime.items() if k != RECORDER)
@@ -685,6 +716,7 @@ class Stack:
         elif recorder is not None and recorder.popen and self.topology.recorder_nice is not None:
             recorder.scheduling = _renice(recorder.popen.pid, self.topology.recorder_nice,
                                           ("",), ())
+        self._raise_supervising_thread()
         # The monitor (this process) stays off the real-time levels, niced (the default)
         # or with only its Zenoh I/O threads raised: as a whole real-time process it
         # took the chain past the kernel's RT limit. topology.yaml has the figures.
@@ -797,6 +829,7 @@ class Stack:
 
     def stop(self) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
+        self._lower_supervising_thread()
         self._resume_due(time.monotonic(), everything=True)  # a stopped process ignores TERM
         time.sleep(0.2)  # let the last samples of the stream drain through the chain
         if self.launcher_scheduling in ("fifo", "fifo-io"):
