@@ -17,7 +17,7 @@ from urllib.parse import urlparse
 
 import can
 
-from exolink.can_loopback import RawFrame, raw_of
+from exolink.can_loopback import RawFrame, recv_raw_via_messages
 from exolink.config import CanConfig, leaves_loopback
 from exolink.errors import ConfigError, ExoError
 
@@ -112,11 +112,7 @@ def recv_raw(bus: can.BusABC, limit: int, timeout: float = 0.0) -> list[RawFrame
     native = getattr(bus, "recv_raw", None)
     if native is not None:
         return native(limit, timeout)
-    first = bus.recv(timeout=timeout) if timeout > 0 else None
-    if first is None and timeout > 0:
-        return []
-    rest = recv_pending(bus, limit - 1 if first is not None else limit)
-    return [raw_of(m) for m in ([first] if first is not None else []) + rest]
+    return recv_raw_via_messages(bus, limit, timeout, lambda n: recv_pending(bus, n))
 
 
 def recv_pending(bus: can.BusABC, limit: int) -> list[can.Message]:

@@ -37,7 +37,7 @@ import socket
 import struct
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -161,19 +161,9 @@ def _decode_classic8(datagram: bytes, channel: str
                      ) -> list[tuple[int, Message | None, int]] | None:
     """The stack's own traffic (classic 8-byte data frames, standard ids) in one pass, or
     None when any record is something else (then the general decoder judges it)."""
-    size = len(datagram)
-    if not size or size % _CLASSIC8.size or size > MAX_FRAMES_PER_DATAGRAM * _CLASSIC8.size:
-        return None
-    records: list[tuple[int, Message | None, int]] = []
-    for magic, seq, timestamp, arbitration_id, flags, dlc, body in _CLASSIC8.iter_unpack(
-            datagram):
-        if (magic != MAGIC or flags or dlc != 8 or arbitration_id > 0x7FF
-                or not -_INF < timestamp < _INF):
-            return None
-        records.append((seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
-                                     is_extended_id=False, dlc=8, data=body, channel=channel,
-                                     is_rx=True, check=False), 0))
-    return records
+    records = _decode_classic8_raw(datagram)
+    return None if records is None else [(seq, message_of(frame, channel), 0)
+                                         for seq, frame in records]
 
 
 _INF = float("inf")
@@ -207,8 +197,20 @@ def message_of(frame: RawFrame, channel: str | None = None) -> Message:
                    channel=channel, is_rx=True, check=False)
 
 
+def recv_raw_via_messages(bus: BusABC, limit: int, timeout: float,
+                          pending: Callable[[int], list[Message]]) -> list[RawFrame]:
+    """``recv_raw`` through python-can Messages, for a bus (or filters) without a raw
+    path: the first frame by ``bus.recv`` within ``timeout``, the rest by ``pending``."""
+    first = bus.recv(timeout=timeout) if timeout > 0 else None
+    if first is None and timeout > 0:
+        return []
+    rest = pending(limit - 1 if first is not None else limit)
+    return [raw_of(m) for m in ([first] if first is not None else []) + rest]
+
+
 def _decode_classic8_raw(datagram: bytes) -> list[tuple[int, RawFrame]] | None:
-    """``_decode_classic8`` without the Messages: (sequence, RawFrame) per record."""
+    """The stack's own traffic (classic 8-byte data frames, standard ids) as (sequence,
+    RawFrame) per record, or None when any record is something else."""
     size = len(datagram)
     if not size or size % _CLASSIC8.size or size > MAX_FRAMES_PER_DATAGRAM * _CLASSIC8.size:
         return None
@@ -539,9 +541,7 @@ class LoopbackBus(BusABC):
         if sock is None:
             raise can.CanOperationError("exo-loopback bus is shut down")
         if self._filters is not None:
-            first = self.recv(timeout) if timeout > 0 else None
-            rest = self.recv_pending(limit - 1 if first is not None else limit)
-            return [raw_of(m) for m in ([first] if first is not None else []) + rest]
+            return recv_raw_via_messages(self, limit, timeout, self.recv_pending)
         self._last_read_s = time.monotonic()
         frames: list[RawFrame] = []
         while self._pending and len(frames) < limit:
