@@ -288,6 +288,7 @@ def _register_subcommands(argv: list[str]) -> None:
     if len(argv) > 1 and argv[1] == "run":
         return
     from deploy.can_tools import can_app
+    from deploy.compose_secrets import compose_app
     from deploy.eval_cli import eval_app
     from deploy.torque_cli import torque_app
     from services.imu_bridge.cli import gait_app
@@ -298,6 +299,7 @@ def _register_subcommands(argv: list[str]) -> None:
     app.add_typer(eval_app, name="eval", help="System evaluations: torque tracking at four speeds.")
     app.add_typer(torque_app, name="torque", help="Enable, disable or reset a running torque loop.")
     app.add_typer(phase_app, name="phase", help="Gait-phase estimators: train, evaluate.")
+    app.add_typer(compose_app, name="compose", help="The docker-compose bring-up's secrets.")
     from deploy.recording.cli import register as register_recording
 
     register_recording(app)

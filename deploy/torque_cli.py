@@ -13,7 +13,7 @@ import zenoh
 from rich.console import Console
 
 from exolink import keys
-from exolink.access import CREDENTIALS_FILE, OPERATOR, read_password
+from exolink.access import CREDENTIALS_FILE, OPERATOR, read_password, tls_root_ca
 from exolink.config import ZenohConfig, load_config
 from exolink.errors import ConfigError
 from exolink.zenoh_session import open_session
@@ -40,10 +40,11 @@ def _endpoint(connect: str | None, run_dir: Path | None) -> str:
 def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
     """A client of ``endpoint``; with the run dir of an ``exo up``, as the operator (the
     only identity whose commands the torque service takes when access control is on)."""
+    ca = tls_root_ca(run_dir, endpoint)
     if run_dir is None or not (run_dir / CREDENTIALS_FILE).exists():
-        return ZenohConfig(mode="client", connect=[endpoint])
+        return ZenohConfig(mode="client", connect=[endpoint], tls_root_ca=ca)
     return ZenohConfig(mode="client", connect=[endpoint], identity=OPERATOR,
-                       password=read_password(run_dir, OPERATOR))
+                       password=read_password(run_dir, OPERATOR), tls_root_ca=ca)
 
 
 def _query(action: str, side: str, connect: str | None, run_dir: Path | None) -> None:

@@ -63,6 +63,9 @@ CONNECT_ORDER = ("imu_bridge", "phase", "motor_emul", "torque", "optimizer", "mo
 # In a run directory: every identity's ``user:password``, the listeners' dictionary
 # (zenoh's format), readable by the run's user only.
 CREDENTIALS_FILE = "zenoh-credentials.txt"
+# In the compose bring-up's secrets directory (deploy/compose_secrets.py): the CA that
+# signed its router's TLS certificate.
+CA_CERTIFICATE_FILE = "tls/ca.pem"
 
 _DECLARATIONS = ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber",
                  "liveliness_query"]
@@ -136,6 +139,41 @@ def observer_acl() -> dict[str, Any]:
             "subjects": subjects, "policies": policies}
 
 
+def router_acl() -> dict[str, Any]:
+    """The ``access_control`` section of the compose bring-up's router (deploy/compose).
+
+    There every service is a client of one router, so the router authenticates every
+    link (each client opens its own) and applies the rules of :func:`acl_for` to what
+    each identity sends in: a put only on the topics it owns and its own status, a
+    query on ``exo/torque/control`` only from the operator, a liveliness token only
+    under its own name (a token is how torque sees that its phase source lives). Deny
+    by default; what the router forwards to its clients is not restricted.
+    """
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = [{"id": name, "usernames": [name]} for name in IDENTITIES]
+    everyone = list(IDENTITIES)
+
+    def allow(rule_id: str, who: list[str], flows: list[str], messages: list[str],
+              key_exprs: list[str]) -> None:
+        rules.append({"id": rule_id, "permission": "allow", "flows": flows,
+                      "messages": messages, "key_exprs": key_exprs})
+        policies.append({"rules": [rule_id], "subjects": who})
+
+    root = f"{keys.ROOT}/**"
+    allow("declarations", everyone, ["ingress", "egress"], [*_DECLARATIONS, "reply"], [root])
+    allow("open-queries", everyone, ["ingress"], ["query"], _OPEN_QUERIES)
+    allow("deliver", everyone, ["egress"], ["put", "delete", "query", "liveliness_token"],
+          [root])
+    for name in (*SERVICE_TOPICS, *OBSERVERS):
+        allow(f"{name}-publishes", [name], ["ingress"], ["put"],
+              [*SERVICE_TOPICS.get(name, ()), keys.status(name)])
+        allow(f"{name}-is-alive", [name], ["ingress"], ["liveliness_token"], [keys.alive(name)])
+    allow("operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL])
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
 def write_credentials(run_dir: Path) -> Path:
     """A fresh password for every identity, in ``run_dir/CREDENTIALS_FILE`` (mode 0600)."""
     path = run_dir / CREDENTIALS_FILE
@@ -145,6 +183,17 @@ def write_credentials(run_dir: Path) -> Path:
         out.write(lines)
     os.chmod(path, 0o600)
     return path
+
+
+def tls_root_ca(run_dir: Path | None, endpoint: str) -> str | None:
+    """The CA to trust for ``endpoint``: the directory's, for a ``tls/`` endpoint."""
+    if run_dir is None or not endpoint.startswith("tls/"):
+        return None
+    path = run_dir / CA_CERTIFICATE_FILE
+    if not path.exists():
+        raise ConfigError(f"{endpoint} is TLS, and {run_dir} holds no {CA_CERTIFICATE_FILE} "
+                          "(exo compose secrets writes it)")
+    return str(path)
 
 
 def read_password(run_dir: Path, identity: str) -> str:

@@ -50,12 +50,16 @@ class ZenohConfig(StrictModel):
     password: str | None = Field(default=None, repr=False)
     dictionary_file: str | None = None
     access_control: bool = False
+    # The CA certificate (PEM) a session trusts for its ``tls/`` endpoints: the compose
+    # bring-up's router (``exo compose secrets``). Without it zenoh would trust the
+    # public web's CAs, which never sign a private router's certificate.
+    tls_root_ca: str | None = None
 
     @field_validator("listen", "connect")
     @classmethod
     def _explicit_tcp_endpoints(cls, endpoints: list[str]) -> list[str]:
         for endpoint in endpoints:
-            if not endpoint.startswith(("tcp/", "udp/", "unixsock-stream/")):
+            if not endpoint.startswith(("tcp/", "tls/", "udp/", "unixsock-stream/")):
                 raise ValueError(
                     f"zenoh endpoint {endpoint!r} must be explicit, e.g. tcp/127.0.0.1:7447"
                 )
@@ -71,6 +75,14 @@ class ZenohConfig(StrictModel):
         if self.access_control and (self.identity is None or self.dictionary_file is None):
             raise ValueError("zenoh access_control needs an identity, its password and a "
                              "dictionary_file")
+        if any(e.startswith("tls/") for e in self.listen):
+            raise ValueError("zenoh listen: the stack's sessions do not listen on TLS; the "
+                             "compose bring-up's router does (exo compose secrets)")
+        tls = [e for e in self.connect if e.startswith("tls/")]
+        if tls and self.tls_root_ca is None:
+            raise ValueError(f"zenoh endpoint {tls[0]!r} is TLS: set zenoh.tls_root_ca to the "
+                             "CA certificate that signed its router's (exo compose secrets "
+                             "writes both)")
         return self
 
 

@@ -51,6 +51,9 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
         if settings.dictionary_file is not None:
             usrpwd["dictionary_file"] = settings.dictionary_file
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if settings.tls_root_ca is not None:
+        conf.insert_json5("transport/link/tls/root_ca_certificate",
+                          json.dumps(settings.tls_root_ca))
     if settings.access_control:
         assert settings.identity is not None
         rules = (observer_acl() if settings.identity in OBSERVERS

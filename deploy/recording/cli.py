@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from exolink.access import CREDENTIALS_FILE, read_password
+from exolink.access import CREDENTIALS_FILE, read_password, tls_root_ca
 from exolink.config import ExoConfig, ZenohConfig, load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
@@ -62,9 +62,11 @@ def build_config(config: Path | None, overrides: list[str] | None, connect: list
         try:
             if credentials is not None:
                 assert identity is not None
-                cfg.zenoh = ZenohConfig(mode="client", connect=list(connect or []),
-                                        identity=identity,
-                                        password=read_password(credentials.parent, identity))
+                endpoints = list(connect or [])
+                cfg.zenoh = ZenohConfig(
+                    mode="client", connect=endpoints, identity=identity,
+                    password=read_password(credentials.parent, identity),
+                    tls_root_ca=tls_root_ca(credentials.parent, endpoints[0]))
             else:
                 cfg.zenoh = ZenohConfig(mode="peer", listen=list(listen or []),
                                         connect=list(connect or []))

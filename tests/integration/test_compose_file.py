@@ -11,6 +11,7 @@ import jsonschema
 import pytest
 import yaml
 
+from deploy.compose_secrets import DEFAULT_MOUNT, DEFAULT_ROUTER_ENDPOINT, router_config
 from deploy.launcher import Topology
 from exolink.can_bus import CAN_SERVERS
 from exolink.config import load_config
@@ -70,11 +71,25 @@ def test_compose_stays_on_loopback(compose):
     topology = Topology.load()
     entry = compose["services"]["can-bus"]["entrypoint"]
     assert entry == ["python", "-m", CAN_SERVERS[topology.can_server]]
-    router = (DEPLOY / "zenoh" / "router.json5").read_text()
-    assert "multicast: { enabled: false }" in router and "tcp/127.0.0.1:7447" in router
-    config = load_config(DEPLOY / "compose" / "exo-peer.yaml")
+    router = router_config(DEFAULT_ROUTER_ENDPOINT, DEFAULT_MOUNT)
+    assert router["scouting"]["multicast"]["enabled"] is False
+    assert router["listen"]["endpoints"] == ["tls/127.0.0.1:7447"]
+    config = load_config(DEPLOY / "compose" / "service-base.yaml")
     assert config.zenoh.multicast_scouting is False
-    assert all(ep.startswith("tcp/127.0.0.1:") for ep in config.zenoh.connect)
+    assert all(ep.startswith("tls/127.0.0.1:") for ep in config.zenoh.connect)
+
+
+def test_each_container_mounts_only_its_own_secrets(compose):
+    for name in yaml.safe_load((DEPLOY / "topology.yaml").read_text())["services"]:
+        service = compose["services"][name["name"]]
+        mounts = sorted(volume.split(":")[0] for volume in service["volumes"])
+        assert mounts == sorted([f"./compose/secrets/config-{name['name']}.yaml",
+                                 "./compose/secrets/tls/ca.pem"]), name
+        assert service["user"] == "${EXO_UID:-10001}:${EXO_GID:-10001}"
+    router = compose["services"]["zenoh-router"]
+    assert router["command"] == ["-c", "/secrets/router.json5"]
+    assert not any("ca-key" in volume for volume in router["volumes"])
+    assert compose["services"]["can-bus"]["env_file"] == "./compose/secrets/can.env"
 
 
 def test_the_image_runs_as_an_unprivileged_user_and_a_failed_install_fails_the_build():
