@@ -7,6 +7,12 @@ command/reply/sensor frames) for ``--duration`` seconds with the recorder, and w
 ``soak.json``: the recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
 lagged), ``exo check``'s validation of the file, and the host-timing section of
 the report (a shared VM's CPU steal shows there).
+
+Beside the stack runs the host stall witness (``deploy.host_witness``): one idle
+real-time sleeper per CPU, above every stage. ``stall_attribution`` lines the torque
+loop's worst lateness up with what the witnesses saw at that moment: a witness as late
+as the loop means the host (hypervisor or kernel) stopped that CPU, none means the
+stack stalled itself.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from deploy.host_witness import WitnessRun, matching_events
 from deploy.recording.trace import trace
 from deploy.recording.validate import validate
 from deploy.rt_throttling import RtThrottlingMode
@@ -31,12 +38,18 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
     mcap = out / "soak.mcap"
     report_path = out / "report.json"
     started = time.monotonic()
-    proc = subprocess.run(
+    # The witnesses outlive the run (start-up and teardown included) and stop with it.
+    witness = WitnessRun(duration_s + 600, out / "witness.json")
+    try:
+        proc = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--duration",
          str(duration_s), "--record", str(mcap), "--report", str(report_path), "--run-dir",
          str(out / "run"), "--set", f"can.channel=soak-{os.getpid()}",
          "--rt-throttling", rt_throttling],
-        capture_output=True, text=True, check=False, timeout=duration_s + 600)
+            capture_output=True, text=True, check=False, timeout=duration_s + 600)
+    finally:
+        witness.stop()
+    witnessed = witness.result()
     wall = time.monotonic() - started
     report = json.loads(report_path.read_text())
     check = validate(mcap)
@@ -52,9 +65,36 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
         "latency_ms": report.get("latency_ms"), "timing": report.get("timing"),
         "services_cpu_s": {name: s.get("cpu_s") for name, s in report["services"].items()},
         "messages_dropped": report["messages"]["dropped"],
+        "host_witness": _witness_summary(witnessed),
+        "stall_attribution": _attribute(report, witnessed),
     }
     (out / "soak.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _witness_summary(witnessed: dict[str, Any]) -> dict[str, Any]:
+    if "error" in witnessed:
+        return witnessed
+    return {f"cpu{c['cpu']}": {k: c[k] for k in ("scheduling", "wakes", "late_wakes",
+                                                  "worst_lateness_ms")}
+            | {"events": c["events"][:50]} for c in witnessed["cpus"]}
+
+
+def _attribute(report: dict[str, Any], witnessed: dict[str, Any]) -> dict[str, Any]:
+    """What the witnesses saw when the torque loop was at its latest."""
+    loop = (report.get("timing") or {}).get("torque_loop") or {}
+    wall_s = loop.get("max_lateness_wall_s")
+    lateness_ms = loop.get("max_lateness_ms")
+    if wall_s is None or "error" in witnessed:
+        return {"torque_worst_lateness_ms": lateness_ms, "verdict": "unknown"}
+    seen = matching_events(witnessed, wall_s)
+    host_ms = max((e["late_ms"] for e in seen), default=0.0)
+    # The loop's wake-up is a stall of at least its lateness; a witness that lost at
+    # least half as much at that moment stopped with it.
+    verdict = ("host" if lateness_ms and host_ms >= 0.5 * lateness_ms
+               else "stack" if lateness_ms and lateness_ms > 5.0 else "none")
+    return {"torque_worst_lateness_ms": lateness_ms, "at_wall_s": wall_s,
+            "witness_events": seen, "witness_worst_then_ms": host_ms, "verdict": verdict}
 
 
 def main() -> None:
@@ -68,7 +108,8 @@ def main() -> None:
     args = parser.parse_args()
     result = run(args.duration, args.out, args.scenario, args.rt_throttling)
     print(json.dumps({k: result[k] for k in ("exo_up_exit_code", "recording", "check",
-                                            "messages_dropped")}, indent=2))
+                                            "messages_dropped", "stall_attribution")},
+                     indent=2))
 
 
 if __name__ == "__main__":
