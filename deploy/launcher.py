@@ -34,6 +34,7 @@ import yaml
 
 from deploy.can_relay.server import SECRET_ENV as CAN_SECRET_ENV
 from deploy.host_load import read_cpu_times, read_process_times
+from deploy.kernel_preemption import kernel_preemption
 from deploy.monitor import Monitor
 from deploy.report import build_report
 from deploy.rt_throttling import RtThrottling
@@ -472,6 +473,7 @@ class Stack:
         # What each process was pinned to (None: free), for the report.
         self.cpu_affinity: dict[str, list[int] | None] = {}
         self.rt_throttling = RtThrottling()
+        self.kernel_preemption = kernel_preemption()
         self.rt_throttling_state: dict[str, object] = self.rt_throttling.snapshot()
         # The launcher's own CPU (its monitor thread included) counts toward the stack's.
         self.launcher_cpu_at_start_s = process_cpu_s()
@@ -598,6 +600,12 @@ class Stack:
                         "it can), every real-time thread freezes for up to 50 ms; "
                         "--rt-throttling off lifts the limit for the run",
                         self.rt_throttling_state["runtime_us"], os.cpu_count())
+        if self.topology.realtime and self.kernel_preemption.preempts_for_realtime is False:
+            log.warning("this kernel does not preempt its own code (preemption %s, from %s): "
+                        "a real-time loop may wait several ms for another process's system "
+                        "call or page fault on its CPU; boot with preempt=full or run a "
+                        "PREEMPT_RT kernel (docs/torque.md, 'Host setup')",
+                        self.kernel_preemption.model, self.kernel_preemption.source)
         env = self._env()
         if self.can_interface == "remote":
             port = urlparse(self.can_channel).port
