@@ -223,6 +223,9 @@ class TorqueConfig(StrictModel):
     # (services/torque/tick_alignment.py); the margin then adapts to the transport.
     align_ticks_to_phase: bool = True
     tick_alignment_margin_s: float = Field(default=0.0003, gt=0, le=0.0005)
+    # How long an aligned tick may wait for an estimate that is due but late (0: never),
+    # instead of leaving it to the next tick (services/torque/tick_alignment.py).
+    phase_wait_s: float = Field(default=0.0005, ge=0, le=0.0005)
     # A command unanswered this long zeroes the torque. 30 ms, like the phase deadline:
     # the round trip through the emulated bus of a starved host passes 10 ms now and
     # then, and each needless hard zero cost more tracking than the late reply itself

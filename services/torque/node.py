@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import can
@@ -46,7 +47,12 @@ from exolink.errors import CanProtocolError
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import AssistState, PhaseEstimate, TorqueInputs, TorqueState
 from exolink.node import NodeRuntime
-from exolink.zenoh_session import LatestValue, RateLimitedLog, TelemetryBatch
+from exolink.zenoh_session import (
+    LatestValue,
+    PolledSubscription,
+    RateLimitedLog,
+    TelemetryBatch,
+)
 from services.torque import user_control
 from services.torque.controller import (
     BusAction,
@@ -55,7 +61,7 @@ from services.torque.controller import (
     LegInputs,
 )
 from services.torque.safety import SafetyEvent
-from services.torque.tick_alignment import TickAligner
+from services.torque.tick_alignment import EstimateWait, TickAligner
 
 log = logging.getLogger("exo.torque")
 
@@ -194,6 +200,22 @@ def controller_params(config: ExoConfig) -> ControllerParams:
     )
 
 
+
+ESTIMATE_POLL_S = 40e-6
+
+
+def _wait_for_estimates(feed: PolledSubscription[PhaseEstimate],
+                        on_phase: Callable[[PhaseEstimate], None], fresh: list[int],
+                        wanted: int, deadline_ns: int) -> int:
+    """Poll the phase feed until ``wanted`` estimates are in or ``deadline_ns`` (wall
+    clock) passes; returns when it stopped."""
+    while True:
+        now_ns = time.time_ns()
+        if len(fresh) >= wanted or now_ns >= deadline_ns:
+            return now_ns
+        time.sleep(min(ESTIMATE_POLL_S, (deadline_ns - now_ns) * 1e-9))
+        feed.drain(on_phase)
+
 def main(config: ExoConfig) -> int:
     ranges = ranges_for_firmware(config.can.firmware)
     params = controller_params(config)
@@ -213,6 +235,10 @@ def main(config: ExoConfig) -> int:
             period_s, margin_s=min(config.torque.tick_alignment_margin_s, 0.4 * period_s),
             min_margin_s=min(0.1e-3, 0.2 * period_s)) if config.torque.align_ticks_to_phase \
             else None
+        # A due estimate that is late is waited for, briefly (tick_alignment.EstimateWait).
+        waiter = EstimateWait(round(1e9 / config.imu_bridge.rate_hz), round(period_s * 1e9),
+                              round(min(config.torque.phase_wait_s, 0.5 * period_s) * 1e9)) \
+            if aligner is not None and config.torque.phase_wait_s > 0 else None
         fresh_stamps_ns: list[int] = []
 
         def on_phase(estimate: PhaseEstimate) -> None:
@@ -296,10 +322,27 @@ def main(config: ExoConfig) -> int:
                                  f"{motor_id}")
                 reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
+            taken_at_ns = tick_ns
+            if waiter is not None and not fresh_stamps_ns:
+                deadline_ns = waiter.deadline_ns(tick_ns)
+                if deadline_ns is not None:
+                    taken_at_ns = _wait_for_estimates(phase_feed, on_phase, fresh_stamps_ns,
+                                                      len(sides), deadline_ns)
+                    waiter.waited(taken_at_ns - tick_ns, bool(fresh_stamps_ns))
+                    # The tick acts now: its time and time step include the wait.
+                    waited_s = (taken_at_ns - tick_ns) * 1e-9
+                    now += waited_s
+                    dt += waited_s
+                    last = now
             if fresh_stamps_ns:
                 if aligner is not None:
-                    loop.shift(sum(aligner.observe((tick_ns - stamp) * 1e-9)
+                    # An estimate the wait caught would have gone to the next tick: the
+                    # aligner is told so, and steers as it would without the wait.
+                    late_ns = 0 if taken_at_ns == tick_ns else round(period_s * 1e9)
+                    loop.shift(sum(aligner.observe((tick_ns + late_ns - stamp) * 1e-9)
                                    for stamp in fresh_stamps_ns))
+                if waiter is not None:
+                    waiter.taken(fresh_stamps_ns)
                 fresh_stamps_ns.clear()
             decided = []
             for side in sides:
@@ -404,6 +447,10 @@ def main(config: ExoConfig) -> int:
                 "margin_ms": aligner.margin_s * 1e3, "estimates_on_time": aligner.hits,
                 "estimates_a_tick_late": aligner.misses,
                 "ticks_moved_ms": aligner.shifted_s * 1e3}
+        if waiter is not None:
+            rt.metrics["loop"]["phase_wait"] = {
+                "waits": waiter.waits, "estimates_caught": waiter.caught,
+                "waited_ms": waiter.waited_ns * 1e-6}
         rt.metrics["phase_service_lost"] = phase_alive.lost
         rt.metrics["control_queries"] = control_answered
     return 0

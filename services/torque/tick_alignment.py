@@ -73,3 +73,53 @@ class TickAligner:
         shift = min(max(-self.gain * error, -self.max_shift_s), self.max_shift_s)
         self.shifted_s += shift
         return shift
+
+
+@dataclass
+class EstimateWait:
+    """Whether a tick waits, briefly, for an estimate that is due (pure).
+
+    Why: the aligned tick still misses about 10 % of the estimates (the transport's
+    tail), and each miss waits for the next tick, a whole period: that tail is the
+    chain's IMU→CAN p99. A tick whose estimate is due but not yet in waits up to
+    ``budget_ns`` for it instead, so a late estimate costs its lateness, not a period.
+    Only then: an estimate is due when the last one taken plus the IMU period falls
+    within the tick's window; one overdue by more than a tick means the stream has
+    stalled or stopped, and nothing is waited for.
+    """
+
+    estimate_period_ns: int
+    tick_period_ns: int
+    budget_ns: int
+
+    def __post_init__(self) -> None:
+        if self.estimate_period_ns <= 0 or self.tick_period_ns <= 0:
+            raise ConfigError("estimate and tick periods must be > 0")
+        if not 0 <= self.budget_ns <= self.tick_period_ns // 2:
+            raise ConfigError(f"an estimate wait of {self.budget_ns} ns must be within half "
+                              f"the tick period ({self.tick_period_ns // 2} ns)")
+        self.last_stamp_ns: int | None = None
+        self.waits = 0
+        self.caught = 0
+        self.waited_ns = 0
+
+    def taken(self, stamps_ns: list[int]) -> None:
+        if stamps_ns:
+            newest = max(stamps_ns)
+            if self.last_stamp_ns is None or newest > self.last_stamp_ns:
+                self.last_stamp_ns = newest
+
+    def deadline_ns(self, tick_ns: int) -> int | None:
+        """Until when this tick waits (same clock as the stamps), or None: it does not."""
+        if self.budget_ns == 0 or self.last_stamp_ns is None:
+            return None
+        expected = self.last_stamp_ns + self.estimate_period_ns
+        if not tick_ns - self.tick_period_ns <= expected <= tick_ns + self.budget_ns:
+            return None
+        return tick_ns + self.budget_ns
+
+    def waited(self, waited_ns: int, caught: bool) -> None:
+        self.waits += 1
+        self.waited_ns += max(0, waited_ns)
+        if caught:
+            self.caught += 1

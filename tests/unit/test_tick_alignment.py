@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from exolink.clock import PacedLoop
 from exolink.errors import ConfigError
-from services.torque.tick_alignment import TickAligner
+from services.torque.tick_alignment import EstimateWait, TickAligner
 
 PERIOD = 1e-3
 
@@ -82,3 +82,43 @@ def test_a_paced_loop_moves_its_later_deadlines_by_at_most_half_a_period():
     loop.shift(30e-6)
     loop.shift(-1.0)
     assert loop._next == pytest.approx(deadline + 30e-6 - 0.5 * PERIOD)
+
+
+# --- EstimateWait ------------------------------------------------------------------
+
+def _waiter(budget_us: int = 300) -> EstimateWait:
+    return EstimateWait(estimate_period_ns=2_000_000, tick_period_ns=1_000_000,
+                        budget_ns=budget_us * 1000)
+
+
+def test_nothing_is_waited_for_before_the_first_estimate_or_with_no_budget():
+    assert _waiter().deadline_ns(5_000_000) is None
+    idle = _waiter(0)
+    idle.taken([1_000_000])
+    assert idle.deadline_ns(3_000_000) is None
+
+
+def test_a_tick_waits_only_for_an_estimate_due_within_its_window():
+    waiter = _waiter()
+    waiter.taken([10_000_000])  # the next one is expected at 12.0 ms
+    assert waiter.deadline_ns(11_000_000) is None          # not due: 1 ms early
+    assert waiter.deadline_ns(11_600_000) is None          # due only after the budget
+    assert waiter.deadline_ns(11_800_000) == 12_100_000    # due within the budget
+    assert waiter.deadline_ns(12_150_000) == 12_450_000    # due, a little late
+    assert waiter.deadline_ns(13_100_000) is None          # over a tick late: stalled
+
+
+def test_the_newest_stamp_moves_the_expectation_on():
+    waiter = _waiter()
+    waiter.taken([10_000_000, 10_000_400])
+    waiter.taken([9_000_000])  # an older estimate taken late changes nothing
+    assert waiter.last_stamp_ns == 10_000_400
+    waiter.waited(120_000, caught=True)
+    waiter.waited(300_000, caught=False)
+    waiter.waited(-5, caught=False)
+    assert (waiter.waits, waiter.caught, waiter.waited_ns) == (3, 1, 420_000)
+
+
+def test_a_wait_longer_than_half_a_tick_is_refused():
+    with pytest.raises(ConfigError, match="within half the tick period"):
+        EstimateWait(2_000_000, 1_000_000, 600_000)
