@@ -4,7 +4,9 @@ The very same cores the processes run — gait source, phase estimator, torque
 controller, MIT codec, motor emulator — are stepped in one loop at 1 kHz, with the
 CAN round trip modelled as a reply that is available one control tick later (as
 in the distributed stack). No sockets, no sleeps: a 20 s walk takes a few seconds,
-so it serves tuning, training-data generation and fast tests.
+so it serves tuning, training-data generation and fast tests. It imports cores only:
+it runs where neither zenoh nor python-can is installed
+(tests/unit/test_lockstep_legs.py).
 """
 
 from __future__ import annotations
@@ -18,11 +20,10 @@ from exolink.config import ExoConfig
 from exolink.firmware import ranges_for_firmware
 from exolink.messages import GaitState, PhaseEstimate
 from exolink.scenario import Scenario, load_scenario
-from services.imu_bridge.node import build_source
+from services.imu_bridge.sources import open_source
 from services.motor_emul.core import MotorEmulatorCore
 from services.phase.estimators import create_estimator
-from services.torque.controller import LegController, LegInputs
-from services.torque.node import controller_params, frame_for
+from services.torque.controller import ControllerParams, LegController, LegInputs, frame_for
 
 
 @dataclass
@@ -120,8 +121,8 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     duration = duration_s or scenario.duration_s
     ranges = ranges_for_firmware(config.can.firmware)
-    source = build_source(config, scenario)
-    params = controller_params(config)
+    source = open_source(config, scenario)
+    params = ControllerParams.from_config(config.torque)
     legs = [_Leg(side, LegController(side, params),
                  TruthPhase() if oracle_phase else create_estimator(
                      config.phase.estimator, config.phase.model_path,

@@ -32,8 +32,13 @@ from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.characterise import BandwidthResult, bandwidth_from_chirp
 from services.motor_emul.core import MotorEmulatorCore
 from services.motor_emul.torque_sensor import TorqueSensorSpec
-from services.torque.controller import BusAction, LegController, LegInputs
-from services.torque.node import controller_params, frame_for
+from services.torque.controller import (
+    BusAction,
+    ControllerParams,
+    LegController,
+    LegInputs,
+    frame_for,
+)
 
 BENCH_MAX_TORQUE_NM = 20.0
 BENCH_MAX_RATE_NM_PER_S = 20_000.0
@@ -82,7 +87,7 @@ def closed_loop_bandwidth(
 ) -> ClosedLoopBandwidth:
     config = config or load_config()
     params = dataclasses.replace(
-        controller_params(config), max_torque_nm=BENCH_MAX_TORQUE_NM,
+        ControllerParams.from_config(config.torque), max_torque_nm=BENCH_MAX_TORQUE_NM,
         max_rate_nm_per_s=max_rate_nm_per_s,
         peak_assist_nm=min(config.torque.peak_assist_nm, BENCH_MAX_TORQUE_NM))
     actuator = (ActuatorParams.from_json(config.motor_emul.actuator_file)

@@ -33,11 +33,6 @@ log = logging.getLogger("exo.imu_bridge")
 IMU_CHANNELS = IMU_SENSORS
 
 
-def build_source(config: ExoConfig, scenario: Scenario | None) -> ImuSource:
-    """The configured source from the registry, with the scenario's sensor faults."""
-    return open_source(config, scenario)
-
-
 def _percentiles_us(samples_ns: list[int]) -> dict[str, float] | None:
     if not samples_ns:
         return None
@@ -50,7 +45,7 @@ def main(config: ExoConfig) -> int:
     bridge = config.imu_bridge
     scenario = load_scenario(bridge.scenario) if bridge.scenario else None
     duration_s = bridge.duration_s or (scenario.duration_s if scenario else math.inf)
-    source = build_source(config, scenario)
+    source = open_source(config, scenario)
     try:
         return _stream(config, scenario, source, duration_s)
     finally:

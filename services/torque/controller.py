@@ -11,8 +11,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
+from typing import TYPE_CHECKING
 
-from exolink.can_codec import MitError, MitReply
+from exolink.can_codec import (
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    SET_ZERO,
+    MitCommand,
+    MitError,
+    MitRanges,
+    MitReply,
+    encode_command,
+)
 from exolink.errors import ConfigError
 from exolink.messages import AssistState, GaitState, PhaseEstimate
 from services.torque.command_limits import CommandLimiter
@@ -21,6 +31,9 @@ from services.torque.knee_moment_profile import reference_torque
 from services.torque.phase_extrapolation import PhaseExtrapolator
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine
+
+if TYPE_CHECKING:
+    from exolink.config import TorqueConfig
 
 S = AssistState
 
@@ -33,6 +46,20 @@ class BusAction(Enum):
     SET_ZERO = "zero"
     COMMAND = "command"
     EXIT_MOTOR_MODE = "exit"
+
+
+def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
+    """The data of the frame ``action`` sends (a torque-only MIT command for COMMAND),
+    or None for NONE."""
+    if action == BusAction.COMMAND:
+        return encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, torque_nm), ranges)
+    if action == BusAction.ENTER_MOTOR_MODE:
+        return ENTER_MOTOR_MODE
+    if action == BusAction.SET_ZERO:
+        return SET_ZERO
+    if action == BusAction.EXIT_MOTOR_MODE:
+        return EXIT_MOTOR_MODE
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +94,20 @@ class ControllerParams:
     # Advance the phase estimate by its age at the wearer's cadence before Eq. 13
     # (services/torque/phase_extrapolation); never by more than phase_timeout_s.
     phase_extrapolation: bool = True
+
+    @classmethod
+    def from_config(cls, t: TorqueConfig) -> ControllerParams:
+        """The controller's share of the torque service's config."""
+        return cls(
+            peak_assist_nm=t.peak_assist_nm, max_torque_nm=t.max_torque_nm,
+            max_rate_nm_per_s=t.max_rate_nm_per_s, phase_timeout_s=t.phase_timeout_s,
+            reply_timeout_s=t.can_reply_timeout_s, reply_fault_timeout_s=t.can_fault_timeout_s,
+            fade_time_s=t.fade_time_s, kp=t.kp, ki=t.ki, kd=t.kd,
+            velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad, inertia_ff_kgm2=t.inertia_ff_kgm2,
+            velocity_ff_cutoff_hz=t.velocity_ff_cutoff_hz,
+            coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
+            knee_min_rad=t.knee_min_rad, knee_max_rad=t.knee_max_rad,
+            phase_extrapolation=t.phase_extrapolation)
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:

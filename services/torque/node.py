@@ -33,12 +33,10 @@ from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     EXIT_MOTOR_MODE,
     SET_ZERO,
-    MitCommand,
     MitRanges,
     MitReply,
     TorqueSensorReading,
     classify_frame,
-    encode_command,
 )
 from exolink.can_loopback import ERROR, EXTENDED, REMOTE, RawFrame, message_of
 from exolink.clock import PacedLoop
@@ -59,6 +57,7 @@ from services.torque.controller import (
     ControllerParams,
     LegController,
     LegInputs,
+    frame_for,
 )
 from services.torque.safety import SafetyEvent
 from services.torque.tick_alignment import EstimateWait, TickAligner
@@ -177,30 +176,6 @@ class PeerLiveliness:
         self.seen = self.seen or alive
 
 
-def controller_params(config: ExoConfig) -> ControllerParams:
-    t = config.torque
-    return ControllerParams(
-        peak_assist_nm=t.peak_assist_nm,
-        max_torque_nm=t.max_torque_nm,
-        max_rate_nm_per_s=t.max_rate_nm_per_s,
-        phase_timeout_s=t.phase_timeout_s,
-        reply_timeout_s=t.can_reply_timeout_s,
-        reply_fault_timeout_s=t.can_fault_timeout_s,
-        fade_time_s=t.fade_time_s,
-        kp=t.kp,
-        ki=t.ki,
-        kd=t.kd,
-        velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad,
-        inertia_ff_kgm2=t.inertia_ff_kgm2,
-        velocity_ff_cutoff_hz=t.velocity_ff_cutoff_hz,
-        coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
-        knee_min_rad=t.knee_min_rad,
-        knee_max_rad=t.knee_max_rad,
-        phase_extrapolation=t.phase_extrapolation,
-    )
-
-
-
 ESTIMATE_POLL_S = 40e-6
 
 
@@ -216,9 +191,10 @@ def _wait_for_estimates(feed: PolledSubscription[PhaseEstimate],
         time.sleep(min(ESTIMATE_POLL_S, (deadline_ns - now_ns) * 1e-9))
         feed.drain(on_phase)
 
+
 def main(config: ExoConfig) -> int:
     ranges = ranges_for_firmware(config.can.firmware)
-    params = controller_params(config)
+    params = ControllerParams.from_config(config.torque)
     sides = list(config.torque.sides)
     links = {
         config.torque.motor_ids[side]: MotorLink(config.torque.motor_ids[side]) for side in sides
@@ -463,18 +439,6 @@ def describe_command(data: bytes) -> str:
     if special is not None:
         return special
     return "a command" if len(data) == 8 else f"a {len(data)}-byte frame"
-
-
-def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes | None:
-    if action == BusAction.COMMAND:
-        return encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, torque_nm), ranges)
-    if action == BusAction.ENTER_MOTOR_MODE:
-        return ENTER_MOTOR_MODE
-    if action == BusAction.SET_ZERO:
-        return SET_ZERO
-    if action == BusAction.EXIT_MOTOR_MODE:
-        return EXIT_MOTOR_MODE
-    return None
 
 
 def _record_metrics(

@@ -22,8 +22,13 @@ from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore
 from services.motor_emul.faults import CanFault, FaultInjector, ScenarioFaultSchedule
 from services.motor_emul.torque_sensor import TorqueSensorSpec
-from services.torque.controller import BusAction, LegController, LegInputs
-from services.torque.node import controller_params, frame_for
+from services.torque.controller import (
+    BusAction,
+    ControllerParams,
+    LegController,
+    LegInputs,
+    frame_for,
+)
 
 R = cc.AK80_9_V1
 NOMINAL = ActuatorParams.from_table3()
@@ -76,7 +81,7 @@ class LoopRun:
 def _closed_loop(core: MotorEmulatorCore, duration_s: float,
                  hook: dict[float, object] | None = None) -> LoopRun:
     """LegController ↔ emulator core; replies are visible to the controller one tick later."""
-    controller = LegController("right", controller_params(CONFIG))
+    controller = LegController("right", ControllerParams.from_config(CONFIG.torque))
     controller.enable(0.0)
     core.set_human_knee(1, 0.0, 0.0)
     reply = reply_t = sensor = sensor_t = None

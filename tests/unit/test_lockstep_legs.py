@@ -1,6 +1,10 @@
 """The lock-step simulator drives both legs through one emulator and one bus, as the
 stack does (deploy.lockstep.simulate_legs)."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 
 from deploy.lockstep import simulate, simulate_legs
@@ -24,3 +28,20 @@ def test_both_legs_walk_assisted_and_one_leg_alone_is_the_same_leg():
                      oracle_phase=True, seed=2)
     np.testing.assert_array_equal(alone.command_nm, legs["right"].command_nm)
     assert alone.states == legs["right"].states
+
+
+def test_the_simulator_runs_without_zenoh_python_can_or_rerun():
+    # A module set to None in sys.modules makes every import of it fail.
+    code = """
+import sys
+for name in ("zenoh", "can", "can_remote", "rerun"):
+    sys.modules[name] = None
+from exolink.config import load_config
+from deploy.lockstep import simulate_legs
+legs = simulate_legs(load_config(None), "walk-1.0", duration_s=0.5)
+print(sorted((side, len(result.t_s)) for side, result in legs.items()))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=False, cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[('left', 500), ('right', 500)]"

@@ -233,14 +233,13 @@ def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
 
 def test_every_torque_setting_reaches_the_controller():
     from exolink.config import load_config
-    from services.torque.node import controller_params
 
     overrides = {"peak_assist_nm": 6.0, "max_torque_nm": 11.0, "max_rate_nm_per_s": 900.0,
                  "phase_timeout_s": 0.02, "can_reply_timeout_s": 0.012,
                  "can_fault_timeout_s": 0.3, "fade_time_s": 0.4, "kp": 0.7, "ki": 150.0,
                  "kd": 0.001}
-    params = controller_params(load_config(overrides=[f"torque.{k}={v}"
-                                                      for k, v in overrides.items()]))
+    params = ControllerParams.from_config(load_config(
+        overrides=[f"torque.{k}={v}" for k, v in overrides.items()]).torque)
     assert (params.peak_assist_nm, params.max_torque_nm, params.max_rate_nm_per_s) == (6, 11, 900)
     assert (params.phase_timeout_s, params.reply_timeout_s) == (0.02, 0.012)
     assert params.reply_fault_timeout_s == 0.3 and params.fade_time_s == 0.4
