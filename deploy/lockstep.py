@@ -11,7 +11,9 @@ it runs where neither zenoh nor python-can is installed
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -138,7 +140,8 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
     pending: list[tuple[int, int, bytes]] = []  # (due tick, id, data): one bus, in order
     rng = np.random.default_rng(seed)
     tick = 0
-    sample = source.step()
+    samples = _samples(source)
+    sample = next(samples)
     for leg in legs:
         leg.controller.enable(0.0)
     t = 0.0
@@ -159,7 +162,7 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
             elif isinstance(frame, TorqueSensorReading) and frame.sensor_id in by_sensor:
                 by_sensor[frame.sensor_id].sensor = (frame, t)
         while sample.t_s + imu_dt <= t:
-            sample = source.step()
+            sample = next(samples)
             for leg in legs:
                 _take_sample(leg, sample, emulator, t)
         emulator.advance_to(t)
@@ -204,6 +207,20 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
                 pending.extend((due, arb_id, frame_data)
                                for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
     return {leg.side: leg.result() for leg in legs}
+
+
+SAMPLE_BLOCK = 100
+
+
+def _samples(source: object) -> Iterator[Any]:
+    """The source's samples; in blocks where it can make them at once (the synthetic
+    gait's ``step_block``: the same samples at a quarter of the cost)."""
+    block = getattr(source, "step_block", None)
+    while True:
+        if block is not None:
+            yield from block(SAMPLE_BLOCK)
+        else:
+            yield source.step()  # type: ignore[attr-defined]
 
 
 def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: float) -> None:

@@ -155,6 +155,10 @@ class SyntheticImuSource:
     def step(self) -> GaitSample:
         return self.inner.step()
 
+    def step_block(self, n: int) -> list[GaitSample]:
+        """The next n samples at once (offline users: the lock-step simulator)."""
+        return self.inner.step_block(n)
+
 
 class FaultInjectingSource:
     """Any source, with a :class:`SensorFaultInjector` applied to every sample."""

@@ -315,6 +315,25 @@ class SyntheticGaitSource:
         return out
 
 
+    def step_block(self, n: int) -> list[GaitSample]:
+        """The next n samples as ``step()`` gives them, computed at once by ``step_many``
+        (a quarter of the cost per sample; equal to step() to rounding)."""
+        a = self.step_many(n)
+        imu_rows = {key: (a[f"{key[0]}_{key[1]}_gyro"].tolist(),
+                          a[f"{key[0]}_{key[1]}_accel"].tolist()) for key in SENSORS}
+        legs = {side: [a[f"{side}_{name}"].tolist() for name in (
+            "phase_pct", "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad",
+            "walking", "stride_index", "heel_strike")] for side in SIDES}
+        index, t, speed = a["index"].tolist(), a["t_s"].tolist(), a["speed_mps"].tolist()
+        return [GaitSample(
+            index[j], t[j],
+            {key: SegmentImu(tuple(gyro[j]), tuple(accel[j]))
+             for key, (gyro, accel) in imu_rows.items()},
+            {side: LegTruth(c[0][j], c[1][j], c[2][j], c[3][j], c[4][j], c[5][j], c[6][j])
+             for side, c in legs.items()},
+            speed[j]) for j in range(n)]
+
+
 def _stack3(v: tuple[Num, Num, Num], n: int) -> np.ndarray:
     return np.stack([np.broadcast_to(np.asarray(c, dtype=float), (n,)) for c in v], axis=1)
 

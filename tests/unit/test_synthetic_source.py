@@ -405,3 +405,22 @@ def test_step_is_cheap_enough_for_500_hz() -> None:
             src.step()
         best = min(best, (time.process_time() - start) / 500)
     assert best < 400e-6, f"step() costs {best * 1e6:.0f} µs"
+
+
+def test_step_block_gives_exactly_the_samples_of_step() -> None:
+    params = GaitParams(speed_mps=1.2)
+    streamed = SyntheticGaitSource(params, 500.0, seed=4, timeline=STOP_AND_SPEED)
+    blocks = SyntheticGaitSource(params, 500.0, seed=4, timeline=STOP_AND_SPEED)
+    one = [streamed.step() for _ in range(1500)]
+    other = blocks.step_block(700) + [blocks.step()] + blocks.step_block(799)
+    for a, b in zip(one, other, strict=True):
+        assert (a.index, a.t_s, a.speed_mps) == (b.index, b.t_s, b.speed_mps)
+        assert a.imu == b.imu
+        for side in a.truth:
+            x, y = a.truth[side], b.truth[side]
+            assert (x.walking, x.stride_index, x.heel_strike) == (y.walking, y.stride_index,
+                                                                  y.heel_strike)
+            assert (x.knee_angle_rad, x.knee_velocity_rad_s, x.thigh_angle_rad) == (
+                y.knee_angle_rad, y.knee_velocity_rad_s, y.thigh_angle_rad)
+            assert x.phase_pct == y.phase_pct or (x.phase_pct != x.phase_pct
+                                                  and y.phase_pct != y.phase_pct)
