@@ -247,7 +247,12 @@ class NodeRuntime:
                                         None if only_keys is None else frozenset(only_keys))
         subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._declared.append(subscriber)
-        return PolledSubscription(subscriber, handler)
+        wake_key = next(iter(only_keys)) if only_keys else key
+
+        def wake() -> None:
+            self.session.put(wake_key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+        return PolledSubscription(subscriber, handler, wake)
 
     def subscribe_columns(self, key: str, msg_type: type[M],
                           only_keys: Iterable[str] | None = None,

@@ -291,9 +291,28 @@ class RateLimitedLog:
 class PolledSubscription(Generic[M]):
     """A Zenoh subscription read by its owner's loop; see ``NodeRuntime.subscribe_polled``."""
 
-    def __init__(self, subscriber: Any, handler: Callable[..., M | None]) -> None:
+    def __init__(self, subscriber: Any, handler: Callable[..., M | None],
+                 wake: Callable[[], None] | None = None) -> None:
         self._subscriber = subscriber
         self._decode = handler
+        self._wake = wake
+
+    def receive(self, callback: Callable[[M], None], stop: threading.Event) -> bool:
+        """Block until a sample arrives (Zenoh waits without the GIL), then hand on what
+        it holds, as ``drain`` does. False, with nothing handed on, once ``stop`` is
+        set: a thread that reads this way is stopped by setting ``stop`` and calling
+        ``wake`` (a subscription cannot be undeclared while a thread waits on it)."""
+        sample = self._subscriber.recv()
+        if stop.is_set():
+            return False
+        for message in self._decode(sample):
+            callback(message)
+        return True
+
+    def wake(self) -> None:
+        """Give a thread blocked in ``receive`` a sample (empty, this session only)."""
+        if self._wake is not None:
+            self._wake()
 
     def drain(self, callback: Callable[[M], None], limit: int = 256) -> int:
         """Decode, validate and count what arrived, oldest first; hand each valid

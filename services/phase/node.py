@@ -1,8 +1,13 @@
 """Phase service node: IMU frames in, one PhaseEstimate per leg per frame out.
 
-One subscription takes the whole IMU frame (every sensor of one instant), so one
-callback thread wakes once per sample for both legs; each leg's estimator takes its
-segments of the frame in a fixed order, and both legs' estimates leave back to back.
+One subscription takes the whole IMU frame (every sensor of one instant); each leg's
+estimator takes its segments of the frame in a fixed order, and both legs' estimates
+leave back to back. The estimators run on a thread of their own, not on Zenoh's
+callback thread (a callback must not block the session's receive path): Zenoh hands
+the frames over in a ring of ``phase.frame_queue`` slots (1: only the newest waits),
+so a worker that falls behind skips to the newest frame instead of working through
+stale ones. Skipped frames show as sequence gaps on ``exo/imu``
+(``superseded_or_lost_frames`` in the report).
 """
 
 from __future__ import annotations
@@ -66,18 +71,35 @@ def main(config: ExoConfig) -> int:
                                          config.phase.model_members)
             pipelines.append(LegPipeline(side, estimator,
                                          rt.publisher(keys.phase(side), PhaseEstimate)))
-        lock = threading.Lock()
-
         def on_frame(frame: ImuFrame) -> None:
-            with lock:  # one subscription, but the estimators' state is never shared
-                for pipeline in pipelines:
-                    pipeline.on_frame(frame)
+            for pipeline in pipelines:
+                pipeline.on_frame(frame)
 
-        rt.subscribe(keys.IMU_FRAME, ImuFrame, on_frame)
+        feed = rt.subscribe_polled(keys.IMU_FRAME, ImuFrame, capacity=config.phase.frame_queue)
+        stop = threading.Event()
+        failed: list[BaseException] = []
+
+        def estimate() -> None:
+            try:
+                while feed.receive(on_frame, stop):
+                    pass
+            except BaseException as exc:  # the service must not run on without estimates
+                failed.append(exc)
+                log.exception("phase estimation failed")
+                rt.stop_event.set()
+
+        worker = threading.Thread(target=estimate, name="phase-estimation", daemon=True)
+        worker.start()
         rt.ready()
         log.info("phase estimator %s running for %s", config.phase.estimator, config.phase.sides)
         rt.wait_for_stop()
+        stop.set()
+        feed.wake()
+        worker.join(timeout=5.0)
+        if worker.is_alive():
+            log.warning("the estimation thread did not stop within 5 s")
         rt.metrics["estimator"] = config.phase.estimator
+        rt.metrics["superseded_or_lost_frames"] = rt.counters.gaps.get(keys.IMU_FRAME, 0)
         rt.metrics["missing_readings"] = {p.side: p.missing_readings for p in pipelines}
         compute = sorted(ns for p in pipelines for ns in p.compute_ns)
         if compute:
@@ -85,4 +107,4 @@ def main(config: ExoConfig) -> int:
                 "p50": compute[len(compute) // 2] / 1e3,
                 "p99": compute[min(len(compute) - 1, int(len(compute) * 0.99))] / 1e3,
             }
-    return 0
+    return 1 if failed else 0

@@ -163,3 +163,37 @@ def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     assert [float(r["phase_pct"][0]) for r in rows] == [20.0]
     assert b.counters.snapshot()["malformed"][keys.truth("right")] == 4
     raw.undeclare()
+
+
+def test_a_one_slot_handoff_keeps_the_newest_and_a_wake_stops_its_reader(two_peers):
+    a, b = two_peers
+    feed = b.subscribe_polled(keys.phase("left"), PhaseEstimate, capacity=1)
+    b.ready()
+    assert not a.wait_for_peers(["sub"], timeout_s=10)
+    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    got: list[int] = []
+    busy = threading.Event()
+    stop = threading.Event()
+
+    def take(message: PhaseEstimate) -> None:
+        got.append(message.seq)
+        if message.seq == 1:
+            busy.wait(5.0)  # a reader that falls behind while more frames arrive
+
+    reader = threading.Thread(target=lambda: [None for _ in iter(
+        lambda: feed.receive(take, stop), False)], daemon=True)
+    reader.start()
+    pub.put(PhaseEstimate(side="left", phase_pct=1.0))
+    assert wait_until(lambda: got == [1], 10)
+    for i in range(2, 11):
+        pub.put(PhaseEstimate(side="left", phase_pct=float(i)))
+    time.sleep(0.5)  # all of them are in, one slot holds the newest
+    busy.set()
+    assert wait_until(lambda: got == [1, 10], 10), got
+    # What was skipped is a sequence gap, as any loss is.
+    assert b.counters.gaps.get(keys.phase("left"), 0) == 8  # seq 2-9
+    stop.set()
+    feed.wake()
+    reader.join(5.0)
+    assert not reader.is_alive()
+    assert got == [1, 10]
