@@ -184,9 +184,10 @@ class PhaseConfig(StrictModel):
     # An ensemble bundle (several networks averaged): run only its first N members (best
     # validation loss first; 1 = the single best network, cheapest). None = all of them.
     model_members: int | None = Field(default=None, ge=1)
-    # IMU frames waiting for the estimation thread (services/phase/node.py): 1 keeps only
-    # the newest, so a thread that fell behind never works through stale frames.
-    frame_queue: int = Field(default=1, ge=1, le=64)
+    # IMU frames waiting for the estimation thread (services/phase/node.py); when it is
+    # full the oldest gives way. 4096 is 8 s at 500 Hz: a hiccup or a fast replay loses
+    # nothing. 1 keeps only the newest frame (docs/phase.md says what that costs).
+    frame_queue: int = Field(default=4096, ge=1, le=65536)
 
 
 def _check_motor_ids(section: str, motor_ids: dict[str, int]) -> None:

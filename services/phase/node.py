@@ -4,10 +4,9 @@ One subscription takes the whole IMU frame (every sensor of one instant); each l
 estimator takes its segments of the frame in a fixed order, and both legs' estimates
 leave back to back. The estimators run on a thread of their own, not on Zenoh's
 callback thread (a callback must not block the session's receive path): Zenoh hands
-the frames over in a ring of ``phase.frame_queue`` slots (1: only the newest waits),
-so a worker that falls behind skips to the newest frame instead of working through
-stale ones. Skipped frames show as sequence gaps on ``exo/imu``
-(``superseded_or_lost_frames`` in the report).
+the frames over in a bounded ring of ``phase.frame_queue`` slots, where the oldest
+gives way when it is full (1: only the newest waits). Skipped frames show as sequence
+gaps on ``exo/imu`` (``superseded_or_lost_frames`` in the metrics).
 """
 
 from __future__ import annotations

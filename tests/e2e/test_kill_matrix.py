@@ -185,12 +185,16 @@ def test_when_the_can_bus_server_dies_the_drivers_watchdogs_zero_the_current(tmp
         assert tripped[0] - signalled <= ZERO_BY_WATCHDOG_S
     assert report["can"]["emulator"]["bus_lost_wall_s"] is not None
     assert report["can"]["server"] == {"exit_code": -signal.SIGKILL, "killed_by_scenario": True}
-    # Both legs were assisting, and fault on the replies that stopped.
+    # Both legs were assisting, and fault on the bus frames that stopped: the driver's
+    # replies, or the torque sensor's frames when the server died between a reply and
+    # the sensor frame that follows it (both streams stop; the first one overdue names
+    # the fault).
     transitions = [(e["side"], e["to_state"], e["reason"])
                    for e in report["torque"]["safety_events"]]
     for side in ("left", "right"):
         assert (side, "ASSIST", "fresh walking phase") in transitions, transitions
-        assert (side, "FAULT", "CAN replies stale") in transitions, transitions
+        assert {(side, "FAULT", "CAN replies stale"),
+                (side, "FAULT", "torque sensor stale")} & set(transitions), transitions
     for name, entry in report["services"].items():
         assert entry["exit_code"] == 0, (name, entry)
     assert report["aborted"] is None
