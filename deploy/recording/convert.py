@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from deploy.recording.dashboard import DashboardSink, can_name_table
-from deploy.recording.reading import iter_messages
 from exolink.errors import DecodeError
 from exolink.messages import StatusReport
+from exolink.recording.reading import iter_messages
 
 
 def to_rrd(path: Path, out: Path) -> dict[str, Any]:

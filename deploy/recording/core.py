@@ -16,7 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from deploy.recording.schemas import (
+from exolink.errors import DecodeError
+from exolink.messages import is_batch, split_batch
+from exolink.recording.schemas import (
     CAN_SCHEMA,
     CAN_TOPIC,
     RAW_SCHEMA,
@@ -26,8 +28,6 @@ from deploy.recording.schemas import (
     classify_payload,
     raw_message,
 )
-from exolink.errors import DecodeError
-from exolink.messages import is_batch, split_batch
 
 
 class McapSink(Protocol):

@@ -3,7 +3,7 @@
 The recorder finishes a chunk every flush period, so a killed recorder leaves a
 file that is valid up to its last whole chunk but lacks the summary, the chunk
 index and the footer. Recovery reads it as far as it is valid (tolerant
-:func:`~deploy.recording.reading.iter_records`) and writes every schema, channel,
+:func:`~exolink.recording.reading.iter_records`) and writes every schema, channel,
 message and metadata record into a new, fully indexed file.
 """
 
@@ -17,8 +17,8 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from deploy.recording.core import SequenceBook
-from deploy.recording.reading import ReadState, iter_records
-from deploy.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
+from exolink.recording.reading import ReadState, iter_records
+from exolink.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """``exo replay``: republish a recording onto Zenoh and its CAN frames onto a bus.
 
 Payloads go out unchanged on their original keys (the recording stores them
-bit-exactly, see :mod:`deploy.recording.schemas`), at 1x (or ``speed``x) the
+bit-exactly, see :mod:`exolink.recording.schemas`), at 1x (or ``speed``x) the
 recorded receive timing, or as fast as the subscribers take them. Its publishers
 BLOCK rather than drop (unlike the services', which must never wait on a reader),
 so a fast replay is lossless.
@@ -22,11 +22,11 @@ from typing import Any
 import can
 import zenoh
 
-from deploy.recording.reading import RecordedMessage, iter_messages
 from exolink.can_bus import BUS_IO_ERRORS, CanBusError, open_bus
 from exolink.config import ExoConfig
 from exolink.errors import ExoError
 from exolink.node import NodeRuntime
+from exolink.recording.reading import RecordedMessage, iter_messages
 
 log = logging.getLogger("exo.replay")
 

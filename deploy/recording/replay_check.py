@@ -16,10 +16,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from deploy.recording.reading import iter_messages
 from exolink import keys
 from exolink.config import ExoConfig
 from exolink.messages import HEADER_SIZE, ImuFrame, PhaseEstimate
+from exolink.recording.reading import iter_messages
 
 
 def phase_signature(message: PhaseEstimate) -> bytes:

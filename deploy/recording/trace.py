@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 from rich.table import Table
 
-from deploy.recording.reading import iter_messages
 from exolink.can_codec import REPLY_ARBITRATION_ID, parse_special
 from exolink.messages import (
     AssistState,
@@ -33,6 +32,7 @@ from exolink.messages import (
     TorqueRef,
     TorqueState,
 )
+from exolink.recording.reading import iter_messages
 
 HOPS = ("imu_to_phase", "phase_to_torque", "imu_to_can", "can_command_to_reply",
         "imu_publish_to_recorder")

@@ -14,11 +14,11 @@ from typing import Any
 from mcap.reader import make_reader
 
 from deploy.recording.core import SequenceBook
-from deploy.recording.reading import TRUNCATION_ERRORS, ReadState, iter_messages
-from deploy.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
 from exolink.errors import DecodeError
 from exolink.messages import GaitTruth
 from exolink.metrics import StandingTracker, json_safe
+from exolink.recording.reading import TRUNCATION_ERRORS, ReadState, iter_messages
+from exolink.recording.schemas import CAN_FRAME_SCHEMA_NAME, RAW_SCHEMA_NAME, classify_payload
 
 TRUTH_PREFIX = "exo/sim/truth/"
 

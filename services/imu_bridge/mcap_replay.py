@@ -37,7 +37,7 @@ class _Slot:
 
 def load_samples(path: Path) -> list[tuple[float, _Slot]]:
     """(recorded sim time, sensors and truth of that sample), sorted by time."""
-    from deploy.recording.reading import iter_messages
+    from exolink.recording.reading import iter_messages
 
     slots: dict[float, _Slot] = {}
     for msg in iter_messages(path, tolerant=True):

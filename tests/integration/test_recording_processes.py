@@ -20,12 +20,12 @@ import can
 import pytest
 import zenoh
 
-from deploy.recording.reading import iter_messages
 from deploy.recording.replay_check import offline_phase, phase_signature
 from exolink import keys
 from exolink.can_bus import remote_channel_url, remote_server_command
 from exolink.config import ExoConfig, ZenohConfig, dump_config
 from exolink.messages import PhaseEstimate
+from exolink.recording.reading import iter_messages
 from exolink.zenoh_session import open_session
 from tests.conftest import connect_remote_bus, free_port, wait_until
 

@@ -117,7 +117,7 @@ def test_recover_keeps_what_precedes_a_message_on_an_undefined_channel(tmp_path:
     result = recover(source, tmp_path / "out.mcap")
     assert result.stopped_at is not None and "never defined" in result.stopped_at
     # Nothing came before it here; what recover wrote is a complete, finished file.
-    from deploy.recording.reading import ReadState, iter_records
+    from exolink.recording.reading import ReadState, iter_records
 
     state = ReadState()
     list(iter_records(tmp_path / "out.mcap", state=state))

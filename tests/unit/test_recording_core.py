@@ -13,13 +13,7 @@ from mcap.writer import CompressionType, Writer
 
 from deploy.recording.core import CanFrameIn, KeySequence, RecordingCore
 from deploy.recording.mcap_writer import FastMcapWriter
-from deploy.recording.reading import iter_messages
 from deploy.recording.recovery import recover
-from deploy.recording.schemas import (
-    RAW_SCHEMA_NAME,
-    STRUCT_SCHEMAS,
-    original_payload,
-)
 from deploy.recording.trace import HopTracer
 from deploy.recording.validate import validate
 from exolink import keys
@@ -31,6 +25,12 @@ from exolink.messages import (
     PhaseEstimate,
     TorqueRef,
     decode_any,
+)
+from exolink.recording.reading import iter_messages
+from exolink.recording.schemas import (
+    RAW_SCHEMA_NAME,
+    STRUCT_SCHEMAS,
+    original_payload,
 )
 
 ROS1_SIZES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "uint32": 4, "int32": 4,
@@ -151,7 +151,7 @@ def test_trace_takes_the_first_command_from_each_estimate() -> None:
 
 
 def test_raw_payload_schema_round_trips() -> None:
-    from deploy.recording.schemas import raw_message
+    from exolink.recording.schemas import raw_message
 
     assert original_payload(RAW_SCHEMA_NAME, raw_message(b"\x00\xffabc")) == b"\x00\xffabc"
 

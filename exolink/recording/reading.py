@@ -20,14 +20,14 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from deploy.recording.schemas import (
+from exolink.messages import Message as ExoMessage
+from exolink.messages import decode_any
+from exolink.recording.schemas import (
     CAN_FRAME_SCHEMA_NAME,
     JSON,
     MESSAGE_TYPE_BY_SCHEMA,
     original_payload,
 )
-from exolink.messages import Message as ExoMessage
-from exolink.messages import decode_any
 
 try:
     from zstandard import ZstdError

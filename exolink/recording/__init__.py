@@ -1,0 +1,1 @@
+"""The recording format the stack writes and reads: MCAP schemas, reading back."""
