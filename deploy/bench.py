@@ -29,15 +29,20 @@ def time_calls(fn: Callable[[], object], iterations: int, warmup: int = 200) -> 
         fn()
         samples[i] = time.perf_counter_ns() - start
     us = samples / 1e3
-    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
-            "mean_us": float(us.mean()), "iterations": iterations}
+    return {
+        "p50_us": float(np.percentile(us, 50)),
+        "p99_us": float(np.percentile(us, 99)),
+        "mean_us": float(us.mean()),
+        "iterations": iterations,
+    }
 
 
 def bench_messages(n: int) -> dict[str, Any]:
     from exolink.messages import IMU_SENSORS, ImuFrame, PhaseEstimate
 
-    imu = ImuFrame.from_sensors(1.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1))
-                                      for ch in IMU_SENSORS}).with_header(seq=1, stamp_ns=1)
+    imu = ImuFrame.from_sensors(
+        1.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1)) for ch in IMU_SENSORS}
+    ).with_header(seq=1, stamp_ns=1)
     phase = PhaseEstimate(side="left", phase_pct=42.0, seq=1, stamp_ns=1)
     imu_bytes, phase_bytes = imu.encode(), phase.encode()
     return {
@@ -146,8 +151,9 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
     duration = 4.0 if quick else 8.0
     closed = closed_loop_bandwidth(config, duration_s=duration)
     jittered = closed_loop_bandwidth(config, duration_s=duration, reply_delay_ticks=(1, 3))
-    wearing = closed_loop_bandwidth(config, duration_s=duration,
-                                    max_rate_nm_per_s=config.torque.max_rate_nm_per_s)
+    wearing = closed_loop_bandwidth(
+        config, duration_s=duration, max_rate_nm_per_s=config.torque.max_rate_nm_per_s
+    )
     backdrive = backdrive_rms(strides=5 if quick else 10)
     return {
         "closed_loop_16nm": {k: v for k, v in closed.to_dict().items() if k != "gain_curve"},
@@ -156,7 +162,8 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
         "closed_loop_16nm_wearing_rate_limit_hz": wearing.result.bandwidth_hz,
         "slew_limit_16nm_hz": slew_limited_bandwidth_hz(16.0, config.torque.max_rate_nm_per_s),
         "open_loop_torque_mode_16nm_hz": torque_chirp_bandwidth(
-            duration_s=4.0 if quick else 6.0).bandwidth_hz,
+            duration_s=4.0 if quick else 6.0
+        ).bandwidth_hz,
         "backdrive_rms_nm_at_1mps": backdrive.rms_nm,
     }
 
@@ -186,12 +193,14 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
         TorqueState,
     )
 
-    frame = ImuFrame.from_sensors(0.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1))
-                                        for ch in IMU_SENSORS})
-    per_imu_tick = [(keys.IMU_FRAME, frame),
-                    *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
-                    *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0))
-                      for s in ("left", "right"))]
+    frame = ImuFrame.from_sensors(
+        0.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1)) for ch in IMU_SENSORS}
+    )
+    per_imu_tick = [
+        (keys.IMU_FRAME, frame),
+        *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
+        *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0)) for s in ("left", "right")),
+    ]
     per_torque_tick = [(keys.torque_state(s), TorqueState(side=s)) for s in ("left", "right")]
     command = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
     reply = encode_reply(MitReply(1, 0.3, 1.2, 3.0, 30, 0), AK80_9_V1)
@@ -211,8 +220,11 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
             traffic += [(k, payload(k, m, now)) for k, m in per_imu_tick]
         traffic += [(k, payload(k, m, now)) for k, m in per_torque_tick]
         for motor in (1, 2):
-            traffic += [CanFrameIn(now, motor, command), CanFrameIn(now + 300_000, 0, reply),
-                        CanFrameIn(now + 310_000, 0x100 + motor, sensor)]
+            traffic += [
+                CanFrameIn(now, motor, command),
+                CanFrameIn(now + 300_000, 0, reply),
+                CanFrameIn(now + 310_000, 0x100 + motor, sensor),
+            ]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
         with path.open("wb") as stream:
@@ -234,36 +246,48 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
     messages = len(traffic)
     needed = STACK_ZENOH_MSGS_PER_S + STACK_CAN_FRAMES_PER_S
     capacity = messages / cpu
-    return {"messages": messages, "seconds_of_traffic": seconds_of_traffic,
-            "cpu_us_per_message": 1e6 * cpu / messages, "wall_s": wall,
-            "capacity_msgs_per_s_of_cpu": capacity, "stack_rate_msgs_per_s": needed,
-            "core_share_at_stack_rate": needed / capacity,
-            "mb_per_s_of_traffic": size / 1e6 / seconds_of_traffic,
-            "gaps": core.sequences.total_gaps}
+    return {
+        "messages": messages,
+        "seconds_of_traffic": seconds_of_traffic,
+        "cpu_us_per_message": 1e6 * cpu / messages,
+        "wall_s": wall,
+        "capacity_msgs_per_s_of_cpu": capacity,
+        "stack_rate_msgs_per_s": needed,
+        "core_share_at_stack_rate": needed / capacity,
+        "mb_per_s_of_traffic": size / 1e6 / seconds_of_traffic,
+        "gaps": core.sequences.total_gaps,
+    }
 
 
-def bench_full_chain(duration_s: float, estimator: str = "oscillator",
-                     rt_throttling: str = "keep") -> dict[str, Any]:
+def bench_full_chain(
+    duration_s: float, estimator: str = "oscillator", rt_throttling: str = "keep"
+) -> dict[str, Any]:
     from deploy.launcher import UpOptions, up
 
     with tempfile.TemporaryDirectory() as tmp:
-        report, code = up(UpOptions(scenario="walk-1.0", duration_s=duration_s,
-                                    run_dir=Path(tmp) / "run",
-                                    overrides=[f"can.channel=bench-{os.getpid()}",
-                                               f"phase.estimator={estimator}"],
-                                    rt_throttling=rt_throttling))
+        report, code = up(
+            UpOptions(
+                scenario="walk-1.0",
+                duration_s=duration_s,
+                run_dir=Path(tmp) / "run",
+                overrides=[f"can.channel=bench-{os.getpid()}", f"phase.estimator={estimator}"],
+                rt_throttling=rt_throttling,
+            )
+        )
     timing = report.get("timing", {})
-    return {"exit_code": code, "imu_to_can_ms": report["latency_ms"],
-            "can": {k: report["can"].get(k) for k in ("commands_sent", "replies_received",
-                                                      "timeouts")},
-            "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"],
-            "estimator": estimator,
-            "imu_overruns": timing.get("imu_overruns"),
-            "torque_loop": timing.get("torque_loop"),
-            "rt_throttling": timing.get("rt_throttling"),
-            "cpu_s": timing.get("cpu_s"),
-            "stack_cpu_cores": timing.get("stack_cpu_cores"),
-            "cpu_per_unit": cpu_per_unit(report)}
+    return {
+        "exit_code": code,
+        "imu_to_can_ms": report["latency_ms"],
+        "can": {k: report["can"].get(k) for k in ("commands_sent", "replies_received", "timeouts")},
+        "tracking_error_pct": report["torque"]["rms_error_pct_of_peak"],
+        "estimator": estimator,
+        "imu_overruns": timing.get("imu_overruns"),
+        "torque_loop": timing.get("torque_loop"),
+        "rt_throttling": timing.get("rt_throttling"),
+        "cpu_s": timing.get("cpu_s"),
+        "stack_cpu_cores": timing.get("stack_cpu_cores"),
+        "cpu_per_unit": cpu_per_unit(report),
+    }
 
 
 def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
@@ -284,8 +308,7 @@ def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
 
     return {
         "torque_us_per_tick_per_leg": per("torque", ticks * legs if ticks and legs else None),
-        "emulator_us_per_tick_per_leg": per("motor_emul",
-                                            ticks * legs if ticks and legs else None),
+        "emulator_us_per_tick_per_leg": per("motor_emul", ticks * legs if ticks and legs else None),
         "imu_bridge_us_per_imu_frame": per("imu_bridge", frames),
         "phase_us_per_imu_frame": per("phase", frames),
         "bus_server_us_per_can_frame": per("can_bus", can_frames) if "can_bus" in cpu else 0.0,
@@ -312,13 +335,18 @@ def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
     return {"zenoh_3hop": guarded, "zenoh_3hop_open": open_, "access_control_cost": cost}
 
 
-def run_benchmarks(*, quick: bool = False, console: Console | None = None,
-                   rt_throttling: str = "keep") -> dict[str, Any]:
+def run_benchmarks(
+    *, quick: bool = False, console: Console | None = None, rt_throttling: str = "keep"
+) -> dict[str, Any]:
     console = console or Console()
     n = 2_000 if quick else 20_000
-    results: dict[str, Any] = {"machine": {"python": platform.python_version(),
-                                           "processor": platform.processor(),
-                                           "quick": quick}}
+    results: dict[str, Any] = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor(),
+            "quick": quick,
+        }
+    }
     steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
         ("messages", lambda: bench_messages(n)),
         ("can_codec", lambda: bench_can_codec(n)),
@@ -331,8 +359,7 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None,
         # The bare relay right before the chain, in the same invocation, so their ratio
         # compares two measurements of the same hour on the same machine.
         ("baseline", lambda: bench_zenoh_baseline(5.0 if quick else 15.0)),
-        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm",
-                                                rt_throttling)),
+        ("full_chain", lambda: bench_full_chain(5.0 if quick else 20.0, "lstm", rt_throttling)),
     ]
     for name, step in steps:
         console.print(f"[bold]bench[/] {name} …")
@@ -346,36 +373,47 @@ def run_benchmarks(*, quick: bool = False, console: Console | None = None,
             continue
         for label, value in entries.items():
             if isinstance(value, dict) and "p50_us" in value:
-                table.add_row(f"{group}.{label}", f"{value['p50_us']:.1f}",
-                              f"{value['p99_us']:.1f}")
+                table.add_row(
+                    f"{group}.{label}", f"{value['p50_us']:.1f}", f"{value['p99_us']:.1f}"
+                )
     sweep = results["optimizer"].get("sweep_10_100_step1_s")
     if sweep:
         table.add_row("optimizer.sweep_10_100_kg_step_1 [s]", f"{sweep['median']:.3f}", "")
     loop = results["torque_loop"]
-    table.add_row("torque_loop.closed_loop_bandwidth_16nm [Hz]",
-                  f"{loop['closed_loop_16nm_bandwidth_hz']:.1f}", "")
-    table.add_row("torque_loop.backdrive_rms_1mps [N m]",
-                  f"{loop['backdrive_rms_nm_at_1mps']:.2f}", "")
+    table.add_row(
+        "torque_loop.closed_loop_bandwidth_16nm [Hz]",
+        f"{loop['closed_loop_16nm_bandwidth_hz']:.1f}",
+        "",
+    )
+    table.add_row(
+        "torque_loop.backdrive_rms_1mps [N m]", f"{loop['backdrive_rms_nm_at_1mps']:.2f}", ""
+    )
     rec = results["recorder"]
     table.add_row("recorder.cpu_per_message [µs]", f"{rec['cpu_us_per_message']:.1f}", "")
-    table.add_row("recorder.core_share_at_stack_rate [%]",
-                  f"{100 * rec['core_share_at_stack_rate']:.1f}", "")
+    table.add_row(
+        "recorder.core_share_at_stack_rate [%]", f"{100 * rec['core_share_at_stack_rate']:.1f}", ""
+    )
     latency = results["full_chain"].get("imu_to_can_ms", {})
     if latency.get("imu_to_can_p50") is not None:
-        table.add_row("full_chain.imu_to_can", f"{latency['imu_to_can_p50'] * 1e3:.0f}",
-                      f"{latency['imu_to_can_p99'] * 1e3:.0f}")
+        table.add_row(
+            "full_chain.imu_to_can",
+            f"{latency['imu_to_can_p50'] * 1e3:.0f}",
+            f"{latency['imu_to_can_p99'] * 1e3:.0f}",
+        )
     base = results["baseline"]["zenoh_3hop"]
     # The baseline's own row comes from the loop above.
     if base.get("p50_us") is not None and latency.get("imu_to_can_p50") is not None:
-        ratios = {"p50": latency["imu_to_can_p50"] * 1e3 / base["p50_us"],
-                  "p99": latency["imu_to_can_p99"] * 1e3 / base["p99_us"]}
+        ratios = {
+            "p50": latency["imu_to_can_p50"] * 1e3 / base["p50_us"],
+            "p99": latency["imu_to_can_p99"] * 1e3 / base["p99_us"],
+        }
         results["full_chain"]["ratio_to_baseline"] = ratios
-        table.add_row("full_chain / baseline [×]", f"{ratios['p50']:.2f}",
-                      f"{ratios['p99']:.2f}")
+        table.add_row("full_chain / baseline [×]", f"{ratios['p50']:.2f}", f"{ratios['p99']:.2f}")
     cost = results["baseline"].get("access_control_cost", {})
     if cost.get("cpu_us_per_sample") is not None:
-        table.add_row("access_control.cpu_per_sample_3_hops [µs]",
-                      f"{cost['cpu_us_per_sample']:.1f}", "")
+        table.add_row(
+            "access_control.cpu_per_sample_3_hops [µs]", f"{cost['cpu_us_per_sample']:.1f}", ""
+        )
     for label, value in results["full_chain"].get("cpu_per_unit", {}).items():
         if value is not None:
             table.add_row(f"cpu.{label} [µs]", f"{value:.1f}", "")

@@ -41,10 +41,8 @@ def _actuator(channel: str, stop: threading.Event) -> None:
         while not stop.is_set():
             msg = bus.recv(0.2)
             if msg is not None and msg.arbitration_id == COMMAND_ID:
-                bus.send(can.Message(arbitration_id=REPLY_ID, data=bytes(6),
-                                     is_extended_id=False))
-                bus.send(can.Message(arbitration_id=SENSOR_ID, data=bytes(8),
-                                     is_extended_id=False))
+                bus.send(can.Message(arbitration_id=REPLY_ID, data=bytes(6), is_extended_id=False))
+                bus.send(can.Message(arbitration_id=SENSOR_ID, data=bytes(8), is_extended_id=False))
     finally:
         bus.shutdown()
 
@@ -61,8 +59,12 @@ def _listener(channel: str, stop: threading.Event, counts: list[int]) -> None:
 
 def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int) -> dict[str, Any]:
     [port] = free_ports(1)
-    proc = subprocess.Popen(remote_server_command(port, "bench", server), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        remote_server_command(port, "bench", server),
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     stop = threading.Event()
     threads: list[threading.Thread] = []
     heard = [0]
@@ -71,8 +73,10 @@ def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int)
             raise RuntimeError(f"{server} did not open port {port}")
         channel = remote_channel_url(port)
         threads.append(threading.Thread(target=_actuator, args=(channel, stop), daemon=True))
-        threads += [threading.Thread(target=_listener, args=(channel, stop, heard), daemon=True)
-                    for _ in range(listeners)]
+        threads += [
+            threading.Thread(target=_listener, args=(channel, stop, heard), daemon=True)
+            for _ in range(listeners)
+        ]
         for t in threads:
             t.start()
         controller = can.Bus(interface="remote", channel=channel)
@@ -88,8 +92,9 @@ def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int)
             while time.perf_counter() - start < duration_s:
                 n += 1
                 sent = time.perf_counter()
-                controller.send(can.Message(arbitration_id=COMMAND_ID, data=bytes(8),
-                                            is_extended_id=False))
+                controller.send(
+                    can.Message(arbitration_id=COMMAND_ID, data=bytes(8), is_extended_id=False)
+                )
                 got = 0
                 while got < 2:
                     msg = controller.recv(0.05)
@@ -109,15 +114,25 @@ def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int)
         cpu_s = (after.user - before.user) + (after.system - before.system)
         frames = n * 3
         rt = np.asarray(round_trips)
-        return {"server": server, "duration_s": round(elapsed, 2), "commands": n,
-                "frames": frames, "listeners": listeners, "listener_frames": heard[0],
-                "missed_answers": missed,
-                "server_cpu_s": round(cpu_s, 2),
-                "server_cpu_pct_of_one_cpu": round(100 * cpu_s / elapsed, 1),
-                "server_cpu_ms_per_1000_frames": round(1e3 * cpu_s / frames * 1000, 2),
-                "round_trip_ms": {"p50": round(float(np.percentile(rt, 50)), 3),
-                                  "p99": round(float(np.percentile(rt, 99)), 3),
-                                  "max": round(float(rt.max()), 3)} if rt.size else None}
+        return {
+            "server": server,
+            "duration_s": round(elapsed, 2),
+            "commands": n,
+            "frames": frames,
+            "listeners": listeners,
+            "listener_frames": heard[0],
+            "missed_answers": missed,
+            "server_cpu_s": round(cpu_s, 2),
+            "server_cpu_pct_of_one_cpu": round(100 * cpu_s / elapsed, 1),
+            "server_cpu_ms_per_1000_frames": round(1e3 * cpu_s / frames * 1000, 2),
+            "round_trip_ms": {
+                "p50": round(float(np.percentile(rt, 50)), 3),
+                "p99": round(float(np.percentile(rt, 99)), 3),
+                "max": round(float(rt.max()), 3),
+            }
+            if rt.size
+            else None,
+        }
     finally:
         stop.set()
         for t in threads:
@@ -131,8 +146,11 @@ def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser("python -m deploy.can_server_bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        "python -m deploy.can_server_bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--server", choices=[*CAN_SERVERS, "both"], default="both")
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--rate", type=float, default=1000.0)

@@ -76,9 +76,16 @@ class BusMonitor:
         except KeyError:
             return "UNKNOWN"
 
-    def observe(self, t_s: float, arbitration_id: int, data: bytes, *,
-                is_extended_id: bool = False, is_remote_frame: bool = False,
-                is_error_frame: bool = False) -> None:
+    def observe(
+        self,
+        t_s: float,
+        arbitration_id: int,
+        data: bytes,
+        *,
+        is_extended_id: bool = False,
+        is_remote_frame: bool = False,
+        is_error_frame: bool = False,
+    ) -> None:
         self.total += 1
         if is_error_frame:
             self.error_frames += 1
@@ -104,8 +111,9 @@ class BusMonitor:
             stats.last_signals = {"special": special.name}
             return
         try:
-            decoded = self.database.decode_message(arbitration_id, bytes(data),
-                                                   decode_choices=False)
+            decoded = self.database.decode_message(
+                arbitration_id, bytes(data), decode_choices=False
+            )
         except (cantools.database.DecodeError, ValueError, KeyError) as exc:
             stats.decode_errors += 1
             stats.last_signals = {"error": str(exc)}
@@ -119,16 +127,27 @@ class BusMonitor:
             s = self.ids[arbitration_id]
             signals = " ".join(
                 f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
-                for k, v in s.last_signals.items())
-            out.append((f"0x{arbitration_id:03X}", s.name, s.count, s.rate_hz(now_s), signals,
-                        s.decode_errors))
+                for k, v in s.last_signals.items()
+            )
+            out.append(
+                (
+                    f"0x{arbitration_id:03X}",
+                    s.name,
+                    s.count,
+                    s.rate_hz(now_s),
+                    signals,
+                    s.decode_errors,
+                )
+            )
         return out
 
     def counters(self) -> str:
-        return (f"frames {self.total}  error frames {self.error_frames}  remote "
-                f"{self.remote_frames}  extended {self.extended_frames}  unknown id "
-                f"{self.unknown_frames}  decode errors "
-                f"{sum(s.decode_errors for s in self.ids.values())}")
+        return (
+            f"frames {self.total}  error frames {self.error_frames}  remote "
+            f"{self.remote_frames}  extended {self.extended_frames}  unknown id "
+            f"{self.unknown_frames}  decode errors "
+            f"{sum(s.decode_errors for s in self.ids.values())}"
+        )
 
     def table(self, now_s: float) -> Table:
         table = Table(title="CAN bus", caption=self.counters())
@@ -139,8 +158,10 @@ class BusMonitor:
         return table
 
     def text(self, now_s: float) -> str:
-        lines = [f"{ident} {name:<18} count={count} rate={rate:.0f}Hz errors={errors} {signals}"
-                 for ident, name, count, rate, signals, errors in self.rows(now_s)]
+        lines = [
+            f"{ident} {name:<18} count={count} rate={rate:.0f}Hz errors={errors} {signals}"
+            for ident, name, count, rate, signals, errors in self.rows(now_s)
+        ]
         return "\n".join([*lines, self.counters()])
 
 
@@ -150,8 +171,14 @@ def _bus_config(config: Path | None, interface: str | None, channel: str | None)
     return CanConfig.model_validate({**can_config.model_dump(), **updates})
 
 
-def run_monitor(can_config: CanConfig, duration_s: float | None, text: bool, once: bool,
-                period_s: float = 1.0, console: Console | None = None) -> BusMonitor:
+def run_monitor(
+    can_config: CanConfig,
+    duration_s: float | None,
+    text: bool,
+    once: bool,
+    period_s: float = 1.0,
+    console: Console | None = None,
+) -> BusMonitor:
     """Read the bus until ``duration_s`` (None: until Ctrl-C) and render as asked."""
     from exolink.can_bus import BUS_IO_ERRORS, CanBusError, open_bus
 
@@ -159,8 +186,9 @@ def run_monitor(can_config: CanConfig, duration_s: float | None, text: bool, onc
     monitor = BusMonitor()
     start = time.monotonic()
     deadline = None if duration_s is None else start + duration_s
-    live = None if (text or once) else Live(monitor.table(0.0), console=console,
-                                              refresh_per_second=4)
+    live = (
+        None if (text or once) else Live(monitor.table(0.0), console=console, refresh_per_second=4)
+    )
     next_print = start + period_s
     with open_bus(can_config) as bus:
         if live is not None:
@@ -173,10 +201,14 @@ def run_monitor(can_config: CanConfig, duration_s: float | None, text: bool, onc
                     raise CanBusError(f"CAN receive failed: {exc!r}") from exc
                 now = time.monotonic()
                 if msg is not None:
-                    monitor.observe(now - start, msg.arbitration_id, bytes(msg.data),
-                                    is_extended_id=msg.is_extended_id,
-                                    is_remote_frame=msg.is_remote_frame,
-                                    is_error_frame=msg.is_error_frame)
+                    monitor.observe(
+                        now - start,
+                        msg.arbitration_id,
+                        bytes(msg.data),
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                    )
                 if live is not None:
                     live.update(monitor.table(now - start))
                 elif text and not once and now >= next_print:
@@ -195,16 +227,26 @@ def run_monitor(can_config: CanConfig, duration_s: float | None, text: bool, onc
 @can_app.command("monitor")
 def monitor_command(
     config: Annotated[Path | None, typer.Option("--config", help="YAML config file.")] = None,
-    interface: Annotated[str | None, typer.Option(
-        help="python-can interface (default: can.interface of the config).")] = None,
-    channel: Annotated[str | None, typer.Option(
-        help="python-can channel (default: can.channel of the config).")] = None,
-    duration: Annotated[float | None, typer.Option(
-        help="Stop after this many seconds (default: until Ctrl-C).")] = None,
-    once: Annotated[bool, typer.Option(
-        help="Collect for --duration (default 1 s), print one text snapshot, exit.")] = False,
-    text: Annotated[bool, typer.Option(
-        help="Plain text snapshots instead of the live table (default when not a TTY).")] = False,
+    interface: Annotated[
+        str | None,
+        typer.Option(help="python-can interface (default: can.interface of the config)."),
+    ] = None,
+    channel: Annotated[
+        str | None, typer.Option(help="python-can channel (default: can.channel of the config).")
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: until Ctrl-C).")
+    ] = None,
+    once: Annotated[
+        bool,
+        typer.Option(help="Collect for --duration (default 1 s), print one text snapshot, exit."),
+    ] = False,
+    text: Annotated[
+        bool,
+        typer.Option(
+            help="Plain text snapshots instead of the live table (default when not a TTY)."
+        ),
+    ] = False,
 ) -> None:
     """Live decoded view of the bus: per id the DBC message, rate, last signals, errors."""
     try:

@@ -20,8 +20,11 @@ from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
 from exolink.scenario import list_builtin
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Control middleware for a pediatric knee exoskeleton.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Control middleware for a pediatric knee exoskeleton.",
+)
 scenario_app = typer.Typer(no_args_is_help=True, help="Built-in and custom scenarios.")
 app.add_typer(scenario_app, name="scenario")
 console = Console()
@@ -38,14 +41,20 @@ SERVICES: dict[str, str] = {
     "optimizer": "services.optimizer.node",
 }
 
-RtThrottlingOption = Annotated[RtThrottlingMode, typer.Option(
-    "--rt-throttling",
-    help="'off' lifts the kernel's real-time runtime limit (needs root) for the run and "
-    "restores it after; where the real-time chain reaches the limit, the kernel freezes "
-    "every real-time thread for up to 50 ms (docs/torque.md, 'Host setup').")]
+RtThrottlingOption = Annotated[
+    RtThrottlingMode,
+    typer.Option(
+        "--rt-throttling",
+        help="'off' lifts the kernel's real-time runtime limit (needs root) for the run and "
+        "restores it after; where the real-time chain reaches the limit, the kernel freezes "
+        "every real-time thread for up to 50 ms (docs/torque.md, 'Host setup').",
+    ),
+]
 ConfigOption = Annotated[Path | None, typer.Option("--config", help="YAML config file.")]
-SetOption = Annotated[list[str] | None, typer.Option(
-    "--set", help="Override a config value, e.g. --set torque.kp=0.8 (repeatable).")]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config value, e.g. --set torque.kp=0.8 (repeatable)."),
+]
 
 
 def _fail(message: str, code: int = 2) -> typer.Exit:
@@ -101,31 +110,52 @@ def up(
     scenario: Annotated[str, typer.Option(help="Scenario name or YAML path.")] = "walk-1.0",
     duration: Annotated[float | None, typer.Option(help="Seconds of IMU stream.")] = None,
     report: Annotated[Path | None, typer.Option(help="Where to write the report JSON.")] = None,
-    rerun_save: Annotated[Path | None, typer.Option(
-        "--rerun-save", help="Save a rerun recording (.rrd).")] = None,
+    rerun_save: Annotated[
+        Path | None, typer.Option("--rerun-save", help="Save a rerun recording (.rrd).")
+    ] = None,
     config: ConfigOption = None,
     set_: SetOption = None,
     run_dir: Annotated[Path | None, typer.Option(help="Directory for logs and stats.")] = None,
-    record: Annotated[Path | None, typer.Option(
-        "--record", help="Record every topic and CAN frame into this MCAP file.")] = None,
-    rerun: Annotated[bool, typer.Option(
-        "--rerun", help="Stream the dashboard live to a rerun viewer on 127.0.0.1 "
-        "(start it with `rerun --bind 127.0.0.1`).")] = False,
+    record: Annotated[
+        Path | None,
+        typer.Option("--record", help="Record every topic and CAN frame into this MCAP file."),
+    ] = None,
+    rerun: Annotated[
+        bool,
+        typer.Option(
+            "--rerun",
+            help="Stream the dashboard live to a rerun viewer on 127.0.0.1 "
+            "(start it with `rerun --bind 127.0.0.1`).",
+        ),
+    ] = False,
     rt_throttling: RtThrottlingOption = RtThrottlingMode.KEEP,
-    pin_cpus: Annotated[bool, typer.Option(
-        "--pin-cpus/--no-pin-cpus",
-        help="Pin each process to the CPUs topology.yaml gives it (where the host has "
-        "them); --no-pin-cpus lets the OS place them.")] = True,
+    pin_cpus: Annotated[
+        bool,
+        typer.Option(
+            "--pin-cpus/--no-pin-cpus",
+            help="Pin each process to the CPUs topology.yaml gives it (where the host has "
+            "them); --no-pin-cpus lets the OS place them.",
+        ),
+    ] = True,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
     from deploy.launcher import UpOptions
     from deploy.launcher import up as bring_up
 
     configure_logging("launcher")
-    options = UpOptions(scenario=scenario, duration_s=duration, report=report,
-                        rerun_save=rerun_save, config=config, overrides=set_ or [],
-                        run_dir=run_dir, record=record, rerun=rerun,
-                        rt_throttling=rt_throttling.value, pin_cpus=pin_cpus)
+    options = UpOptions(
+        scenario=scenario,
+        duration_s=duration,
+        report=report,
+        rerun_save=rerun_save,
+        config=config,
+        overrides=set_ or [],
+        run_dir=run_dir,
+        record=record,
+        rerun=rerun,
+        rt_throttling=rt_throttling.value,
+        pin_cpus=pin_cpus,
+    )
     try:
         result, code = bring_up(options)
     except ExoError as exc:
@@ -149,17 +179,25 @@ def _print_summary(report: dict) -> None:
         ("phase Pearson r", _fmt(report["phase"]["pearson_r"])),
         ("phase circular RMSE [%]", _fmt(report["phase"]["rmse_pct"], ".2f")),
         ("stop detection latency [ms]", _fmt(report["phase"]["stop_detect_latency_ms"], ".0f")),
-        ("torque tracking error [% of peak]",
-         _fmt(report["torque"]["rms_error_pct_of_peak"], ".2f")),
+        (
+            "torque tracking error [% of peak]",
+            _fmt(report["torque"]["rms_error_pct_of_peak"], ".2f"),
+        ),
         ("peak desired torque [N m]", _fmt(report["torque"]["peak_desired_nm"], ".2f")),
-        ("IMU→CAN latency p50 / p99 [ms]",
-         f"{_fmt(report['latency_ms']['imu_to_can_p50'], '.2f')} / "
-         f"{_fmt(report['latency_ms']['imu_to_can_p99'], '.2f')}"),
-        ("CAN commands / replies / timeouts",
-         f"{report['can']['commands_sent']} / {report['can']['replies_received']} / "
-         f"{report['can']['timeouts']}"),
-        ("messages dropped / malformed",
-         f"{report['messages']['dropped']} / {report['messages']['malformed']}"),
+        (
+            "IMU→CAN latency p50 / p99 [ms]",
+            f"{_fmt(report['latency_ms']['imu_to_can_p50'], '.2f')} / "
+            f"{_fmt(report['latency_ms']['imu_to_can_p99'], '.2f')}",
+        ),
+        (
+            "CAN commands / replies / timeouts",
+            f"{report['can']['commands_sent']} / {report['can']['replies_received']} / "
+            f"{report['can']['timeouts']}",
+        ),
+        (
+            "messages dropped / malformed",
+            f"{report['messages']['dropped']} / {report['messages']['malformed']}",
+        ),
     ]
     for name, value in rows:
         table.add_row(name, value)
@@ -169,9 +207,12 @@ def _print_summary(report: dict) -> None:
     console.print(f"report: {report['paths']['report']}", soft_wrap=True)
     if report["paths"].get("recording"):
         rec = report.get("recording") or {}
-        console.print(f"recording: {report['paths']['recording']} "
-                      f"({rec.get('messages')} messages, {rec.get('sequence_gaps')} sequence "
-                      "gaps)", soft_wrap=True)
+        console.print(
+            f"recording: {report['paths']['recording']} "
+            f"({rec.get('messages')} messages, {rec.get('sequence_gaps')} sequence "
+            "gaps)",
+            soft_wrap=True,
+        )
     if report["paths"].get("rerun"):
         console.print(f"rerun recording: {report['paths']['rerun']}", soft_wrap=True)
     console.print(f"logs: {report['paths']['logs']}", soft_wrap=True)
@@ -194,26 +235,48 @@ def optimize(
     mass: Annotated[str, typer.Option(help="Body mass in kg: 45, or a sweep A:B:STEP.")],
     out: Annotated[Path | None, typer.Option(help="Write the results JSON here.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a figure (PNG) here.")] = None,
-    emit_actuator: Annotated[Path | None, typer.Option(
-        "--emit-actuator", help="Write the optimal design as an actuator file.")] = None,
-    objective: Annotated[str, typer.Option(
-        help="mass (the paper's) or energy (copper loss per gait cycle).")] = "mass",
-    max_actuator_mass: Annotated[float | None, typer.Option(
-        "--max-actuator-mass", help="Actuator mass budget in kg (needed to make "
-        "--objective energy useful).")] = None,
-    sensitivity: Annotated[bool, typer.Option(
-        "--sensitivity", help="Also vary k_c, knee amplitude and V_max by ±20 %.")] = False,
-    emit_k_c: Annotated[str, typer.Option(
-        "--emit-k-c", help="k_c in the actuator file: emulator (172, default) or "
-        "optimizer (the Eq. 8 calibration).")] = "emulator",
+    emit_actuator: Annotated[
+        Path | None,
+        typer.Option("--emit-actuator", help="Write the optimal design as an actuator file."),
+    ] = None,
+    objective: Annotated[
+        str, typer.Option(help="mass (the paper's) or energy (copper loss per gait cycle).")
+    ] = "mass",
+    max_actuator_mass: Annotated[
+        float | None,
+        typer.Option(
+            "--max-actuator-mass",
+            help="Actuator mass budget in kg (needed to make --objective energy useful).",
+        ),
+    ] = None,
+    sensitivity: Annotated[
+        bool,
+        typer.Option("--sensitivity", help="Also vary k_c, knee amplitude and V_max by ±20 %."),
+    ] = False,
+    emit_k_c: Annotated[
+        str,
+        typer.Option(
+            "--emit-k-c",
+            help="k_c in the actuator file: emulator (172, default) or "
+            "optimizer (the Eq. 8 calibration).",
+        ),
+    ] = "emulator",
 ) -> None:
     """Actuator optimisation: lightest motor and gear ratio meeting Eq. 1's constraints."""
     from services.optimizer.cli import optimize_command
 
-    raise typer.Exit(optimize_command(
-        mass, out, plot, emit_actuator, objective=objective,
-        max_actuator_mass_kg=max_actuator_mass, sensitivity_table_wanted=sensitivity,
-        emit_coupling=emit_k_c))
+    raise typer.Exit(
+        optimize_command(
+            mass,
+            out,
+            plot,
+            emit_actuator,
+            objective=objective,
+            max_actuator_mass_kg=max_actuator_mass,
+            sensitivity_table_wanted=sensitivity,
+            emit_coupling=emit_k_c,
+        )
+    )
 
 
 @app.command()
@@ -233,8 +296,10 @@ def bench(
 @app.command()
 def fuzz(
     cases: Annotated[int, typer.Option(min=1, help="Inputs per target.")] = 10_000,
-    target: Annotated[list[str] | None, typer.Option(
-        "--target", help="Only this target (repeatable); default: every one.")] = None,
+    target: Annotated[
+        list[str] | None,
+        typer.Option("--target", help="Only this target (repeatable); default: every one."),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Random seed: the same seed, the same inputs.")] = 0,
     out: Annotated[Path | None, typer.Option(help="Write the results JSON here.")] = None,
 ) -> None:
@@ -258,25 +323,49 @@ def fuzz(
     with Progress(console=console, transient=True) as progress:
         for name in names:
             task = progress.add_task(name, total=cases)
-            results.append(run_target(TARGETS[name], cases, seed,
-                                      lambda n, task=task: progress.advance(task, n)))
+            results.append(
+                run_target(
+                    TARGETS[name], cases, seed, lambda n, task=task: progress.advance(task, n)
+                )
+            )
     logging.disable(logging.NOTSET)
     table = Table(title=f"exo fuzz — {cases} inputs per target, seed {seed}")
     for column in ("target", "inputs", "refused", "crashes", "hangs", "slowest ms", "s"):
         table.add_column(column, justify="left" if column == "target" else "right")
     for r in results:
         style = None if r.ok else "bold red"
-        table.add_row(r.name, str(r.cases), str(r.rejected), str(r.crashes), str(r.hangs),
-                      f"{r.slowest_ms:.1f}", f"{r.seconds:.1f}", style=style)
+        table.add_row(
+            r.name,
+            str(r.cases),
+            str(r.rejected),
+            str(r.crashes),
+            str(r.hangs),
+            f"{r.slowest_ms:.1f}",
+            f"{r.seconds:.1f}",
+            style=style,
+        )
     console.print(table)
     console.print("; ".join(f"{r.name}: {r.what}" for r in results), soft_wrap=True)
     for r in results:
         for finding in r.findings:
-            console.print(f"[red]{r.name}[/]: {finding['kind']}: {finding['message']}\n"
-                          f"  input: {finding['input_hex'][:400]}", soft_wrap=True)
+            console.print(
+                f"[red]{r.name}[/]: {finding['kind']}: {finding['message']}\n"
+                f"  input: {finding['input_hex'][:400]}",
+                soft_wrap=True,
+            )
     if out is not None:
-        out.write_text(json.dumps({"cases": cases, "seed": seed, "targets": [
-            {**{k: v for k, v in vars(r).items()}, "ok": r.ok} for r in results]}, indent=2))
+        out.write_text(
+            json.dumps(
+                {
+                    "cases": cases,
+                    "seed": seed,
+                    "targets": [
+                        {**{k: v for k, v in vars(r).items()}, "ok": r.ok} for r in results
+                    ],
+                },
+                indent=2,
+            )
+        )
         console.print(f"results written to {out}")
     raise typer.Exit(0 if all(r.ok for r in results) else 1)
 

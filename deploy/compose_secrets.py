@@ -90,8 +90,9 @@ def _write_private(path: Path, data: bytes | str) -> Path:
 
 
 def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _alt_names(hosts: list[str]) -> list[x509.GeneralName]:
@@ -101,8 +102,9 @@ def _alt_names(hosts: list[str]) -> list[x509.GeneralName]:
             entry: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(host))
         except ValueError:
             if not host or any(c.isspace() for c in host) or "/" in host:
-                raise ConfigError(f"--host {host!r} is neither a host name nor an IP "
-                                  "address") from None
+                raise ConfigError(
+                    f"--host {host!r} is neither a host name nor an IP address"
+                ) from None
             entry = x509.DNSName(host)
         if entry not in names:
             names.append(entry)
@@ -114,31 +116,51 @@ def make_certificates(hosts: list[str]) -> dict[str, bytes]:
     now = datetime.datetime.now(datetime.UTC)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "exo compose CA")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(now - datetime.timedelta(minutes=5))
-          .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                       content_commitment=False, key_encipherment=False,
-                                       data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
     router_key = ec.generate_private_key(ec.SECP256R1())
-    router = (x509.CertificateBuilder()
-              .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "zenoh-router")]))
-              .issuer_name(ca_name).public_key(router_key.public_key())
-              .serial_number(x509.random_serial_number())
-              .not_valid_before(now - datetime.timedelta(minutes=5))
-              .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
-              .add_extension(x509.SubjectAlternativeName(_alt_names(hosts)), critical=False)
-              .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-              .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]),
-                             critical=False)
-              .sign(ca_key, hashes.SHA256()))
-    return {CA_CERT: ca.public_bytes(serialization.Encoding.PEM), CA_KEY: _pem_key(ca_key),
-            ROUTER_CERT: router.public_bytes(serialization.Encoding.PEM),
-            ROUTER_KEY: _pem_key(router_key)}
+    router = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "zenoh-router")]))
+        .issuer_name(ca_name)
+        .public_key(router_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
+        .add_extension(x509.SubjectAlternativeName(_alt_names(hosts)), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    return {
+        CA_CERT: ca.public_bytes(serialization.Encoding.PEM),
+        CA_KEY: _pem_key(ca_key),
+        ROUTER_CERT: router.public_bytes(serialization.Encoding.PEM),
+        ROUTER_KEY: _pem_key(router_key),
+    }
 
 
 def router_config(endpoint: str, mount: str) -> dict[str, object]:
@@ -151,8 +173,12 @@ def router_config(endpoint: str, mount: str) -> dict[str, object]:
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "auth": {"usrpwd": {"dictionary_file": f"{mount}/{CREDENTIALS_FILE}"}},
-            "link": {"tls": {"listen_certificate": f"{mount}/{ROUTER_CERT}",
-                             "listen_private_key": f"{mount}/{ROUTER_KEY}"}},
+            "link": {
+                "tls": {
+                    "listen_certificate": f"{mount}/{ROUTER_CERT}",
+                    "listen_private_key": f"{mount}/{ROUTER_KEY}",
+                }
+            },
         },
         "access_control": router_acl(),
     }
@@ -160,15 +186,21 @@ def router_config(endpoint: str, mount: str) -> dict[str, object]:
 
 def _check_endpoint(endpoint: str) -> None:
     if not endpoint.startswith("tls/") or ":" not in endpoint[4:]:
-        raise ConfigError(f"router endpoint {endpoint!r} must be tls/HOST:PORT, e.g. "
-                          f"{DEFAULT_ROUTER_ENDPOINT}")
+        raise ConfigError(
+            f"router endpoint {endpoint!r} must be tls/HOST:PORT, e.g. {DEFAULT_ROUTER_ENDPOINT}"
+        )
 
 
-def write_compose_secrets(out: Path = DEFAULT_OUT, *, hosts: list[str] | None = None,
-                          mount: str = DEFAULT_MOUNT,
-                          router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
-                          can_port: int = DEFAULT_CAN_PORT, force: bool = False,
-                          base_config: Path = BASE_CONFIG) -> ComposeSecrets:
+def write_compose_secrets(
+    out: Path = DEFAULT_OUT,
+    *,
+    hosts: list[str] | None = None,
+    mount: str = DEFAULT_MOUNT,
+    router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
+    can_port: int = DEFAULT_CAN_PORT,
+    force: bool = False,
+    base_config: Path = BASE_CONFIG,
+) -> ComposeSecrets:
     """Write every file the module docstring lists into ``out``."""
     _check_endpoint(router_endpoint)
     if not mount.startswith("/"):
@@ -176,8 +208,10 @@ def write_compose_secrets(out: Path = DEFAULT_OUT, *, hosts: list[str] | None = 
     if not 0 < can_port < 65536:
         raise ConfigError(f"CAN bus port {can_port} is not a TCP port")
     if (out / CREDENTIALS_FILE).exists() and not force:
-        raise ConfigError(f"{out} already holds compose secrets; --force replaces every one "
-                          "of them (each container then needs its new config)")
+        raise ConfigError(
+            f"{out} already holds compose secrets; --force replaces every one "
+            "of them (each container then needs its new config)"
+        )
     out.mkdir(mode=0o700, parents=True, exist_ok=True)
     out.chmod(0o700)
     files: list[Path] = []
@@ -185,10 +219,14 @@ def write_compose_secrets(out: Path = DEFAULT_OUT, *, hosts: list[str] | None = 
     for name, pem in certificates.items():
         files.append(_write_private(out / name, pem))
     passwords = {name: secrets.token_urlsafe(18) for name in IDENTITIES}
-    files.append(_write_private(out / CREDENTIALS_FILE,
-                                "".join(f"{n}:{p}\n" for n, p in passwords.items())))
-    files.append(_write_private(out / ROUTER_CONFIG,
-                                json.dumps(router_config(router_endpoint, mount), indent=1)))
+    files.append(
+        _write_private(out / CREDENTIALS_FILE, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
+    )
+    files.append(
+        _write_private(
+            out / ROUTER_CONFIG, json.dumps(router_config(router_endpoint, mount), indent=1)
+        )
+    )
     can_secret = secrets.token_urlsafe(24)
     files.append(_write_private(out / CAN_ENV, f"{CAN_SECRET_ENV}={can_secret}\n"))
     try:
@@ -197,14 +235,23 @@ def write_compose_secrets(out: Path = DEFAULT_OUT, *, hosts: list[str] | None = 
         raise ConfigError(f"cannot read the compose base config {base_config}: {exc}") from exc
     for service in SERVICE_TOPICS:
         tree = json.loads(json.dumps(base))
-        tree["zenoh"] = {**(tree.get("zenoh") or {}), "mode": "client",
-                         "connect": [router_endpoint], "listen": [], "identity": service,
-                         "password": passwords[service],
-                         "tls_root_ca": f"{mount}/{CA_CERT}"}
-        tree["can"] = {**(tree.get("can") or {}), "interface": "remote",
-                       "channel": f"ws://127.0.0.1:{can_port}/{can_secret}"}
-        path = _write_private(out / service_config_name(service),
-                              yaml.safe_dump(tree, sort_keys=False))
+        tree["zenoh"] = {
+            **(tree.get("zenoh") or {}),
+            "mode": "client",
+            "connect": [router_endpoint],
+            "listen": [],
+            "identity": service,
+            "password": passwords[service],
+            "tls_root_ca": f"{mount}/{CA_CERT}",
+        }
+        tree["can"] = {
+            **(tree.get("can") or {}),
+            "interface": "remote",
+            "channel": f"ws://127.0.0.1:{can_port}/{can_secret}",
+        }
+        path = _write_private(
+            out / service_config_name(service), yaml.safe_dump(tree, sort_keys=False)
+        )
         load_config(path)  # the services must be able to load what was written
         files.append(path)
     return ComposeSecrets(out, files)
@@ -215,29 +262,49 @@ compose_app = typer.Typer(no_args_is_help=True)
 
 @compose_app.command("secrets")
 def secrets_command(
-    out: Annotated[Path, typer.Option("--out", help="Where to write them (made mode 0700).")]
-    = DEFAULT_OUT,
-    host: Annotated[list[str] | None, typer.Option(
-        "--host", help="Another name or IP address clients reach the router by (the "
-        "multi-host profile); localhost and 127.0.0.1 are always in its certificate. "
-        "Repeatable.")] = None,
-    router_endpoint: Annotated[str, typer.Option(
-        "--router-endpoint", help="The router's TLS listener, as every client names it.")]
-    = DEFAULT_ROUTER_ENDPOINT,
-    mount: Annotated[str, typer.Option(
-        "--mount", help="Where the containers see these files.")] = DEFAULT_MOUNT,
-    can_port: Annotated[int, typer.Option(
-        "--can-port", help="The CAN bus server's port on 127.0.0.1.")] = DEFAULT_CAN_PORT,
-    force: Annotated[bool, typer.Option(
-        "--force", help="Replace existing secrets (rotates every credential).")] = False,
+    out: Annotated[
+        Path, typer.Option("--out", help="Where to write them (made mode 0700).")
+    ] = DEFAULT_OUT,
+    host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--host",
+            help="Another name or IP address clients reach the router by (the "
+            "multi-host profile); localhost and 127.0.0.1 are always in its certificate. "
+            "Repeatable.",
+        ),
+    ] = None,
+    router_endpoint: Annotated[
+        str,
+        typer.Option(
+            "--router-endpoint", help="The router's TLS listener, as every client names it."
+        ),
+    ] = DEFAULT_ROUTER_ENDPOINT,
+    mount: Annotated[
+        str, typer.Option("--mount", help="Where the containers see these files.")
+    ] = DEFAULT_MOUNT,
+    can_port: Annotated[
+        int, typer.Option("--can-port", help="The CAN bus server's port on 127.0.0.1.")
+    ] = DEFAULT_CAN_PORT,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace existing secrets (rotates every credential).")
+    ] = False,
 ) -> None:
     """Identities, TLS certificates and per-service configs for docker-compose."""
-    made = write_compose_secrets(out, hosts=list(host or []), mount=mount,
-                                 router_endpoint=router_endpoint, can_port=can_port,
-                                 force=force)
+    made = write_compose_secrets(
+        out,
+        hosts=list(host or []),
+        mount=mount,
+        router_endpoint=router_endpoint,
+        can_port=can_port,
+        force=force,
+    )
     console = Console(soft_wrap=True)
-    console.print(f"wrote {len(made.files)} files to {made.out} (mode 0600; the CA's key "
-                  f"{made.out / CA_KEY} stays on this machine: no container mounts it)")
-    console.print("start: EXO_UID=$(id -u) EXO_GID=$(id -g) docker compose -f "
-                  "deploy/docker-compose.yml up")
+    console.print(
+        f"wrote {len(made.files)} files to {made.out} (mode 0600; the CA's key "
+        f"{made.out / CA_KEY} stays on this machine: no container mounts it)"
+    )
+    console.print(
+        "start: EXO_UID=$(id -u) EXO_GID=$(id -g) docker compose -f deploy/docker-compose.yml up"
+    )
     console.print(f"operator: exo torque enable --connect {router_endpoint} --run-dir {made.out}")

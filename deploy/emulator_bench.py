@@ -74,8 +74,12 @@ def _stop(proc: subprocess.Popen[bytes] | None, timeout_s: float = 10.0) -> None
 
 def write_config(directory: Path, can_url: str, zenoh_port: int) -> Path:
     config = {
-        "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"], "connect": [],
-                  "multicast_scouting": False},
+        "zenoh": {
+            "mode": "peer",
+            "listen": [f"tcp/127.0.0.1:{zenoh_port}"],
+            "connect": [],
+            "multicast_scouting": False,
+        },
         "can": {"interface": "remote", "channel": can_url},
         "run": {"stats_dir": str(directory)},
     }
@@ -88,12 +92,17 @@ def _percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
     if not latencies_s:
         return {"p50_ms": math.nan, "p99_ms": math.nan, "p999_ms": math.nan, "max_ms": math.nan}
     ms = np.array(latencies_s) * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max())}
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "p999_ms": float(np.percentile(ms, 99.9)),
+        "max_ms": float(ms.max()),
+    }
 
 
-def drive(bus: can.BusABC, duration_s: float, rate_hz: float, motor_id: int = 1,
-          miss_after_s: float = 0.1) -> dict[str, Any]:
+def drive(
+    bus: can.BusABC, duration_s: float, rate_hz: float, motor_id: int = 1, miss_after_s: float = 0.1
+) -> dict[str, Any]:
     """Send MIT commands at ``rate_hz`` for ``duration_s`` and time the MIT replies."""
     ranges = cc.AK80_9_V1
     period = 1.0 / rate_hz
@@ -114,8 +123,13 @@ def drive(bus: can.BusABC, duration_s: float, rate_hz: float, motor_id: int = 1,
                 next_send = now  # resynchronise instead of bursting to catch up
             t = now - start
             torque = 2.0 * math.sin(2 * math.pi * 1.0 * t)
-            bus.send(can.Message(arbitration_id=motor_id, is_extended_id=False,
-                                 data=cc.encode_command(cc.MitCommand(0, 0, 0, 0, torque), ranges)))
+            bus.send(
+                can.Message(
+                    arbitration_id=motor_id,
+                    is_extended_id=False,
+                    data=cc.encode_command(cc.MitCommand(0, 0, 0, 0, torque), ranges),
+                )
+            )
             outstanding.append(time.monotonic())
             sent += 1
             tick += 1
@@ -142,14 +156,23 @@ def drive(bus: can.BusABC, duration_s: float, rate_hz: float, motor_id: int = 1,
             latencies.append(time.monotonic() - outstanding.popleft())
     missed += len(outstanding)
     elapsed = time.monotonic() - start
-    return {"duration_s": elapsed, "rate_hz": rate_hz, "commands_sent": sent,
-            "achieved_rate_hz": sent / elapsed, "replies": replies, "sensor_frames": sensors,
-            "missed_replies": missed, "missed_fraction": missed / max(sent, 1),
-            "late_ticks": late_ticks, "latency": _percentiles_ms(latencies)}
+    return {
+        "duration_s": elapsed,
+        "rate_hz": rate_hz,
+        "commands_sent": sent,
+        "achieved_rate_hz": sent / elapsed,
+        "replies": replies,
+        "sensor_frames": sensors,
+        "missed_replies": missed,
+        "missed_fraction": missed / max(sent, 1),
+        "late_ticks": late_ticks,
+        "latency": _percentiles_ms(latencies),
+    }
 
 
-def run_bench(duration_s: float, rate_hz: float = 1000.0,
-              miss_after_s: float = 0.1) -> dict[str, Any]:
+def run_bench(
+    duration_s: float, rate_hz: float = 1000.0, miss_after_s: float = 0.1
+) -> dict[str, Any]:
     server = emulator = None
     with tempfile.TemporaryDirectory(prefix="exo-emulator-bench-") as tmp:
         directory = Path(tmp)
@@ -158,27 +181,51 @@ def run_bench(duration_s: float, rate_hz: float = 1000.0,
         config = write_config(directory, url, free_port())
         log = (directory / "emulator.log").open("wb")
         try:
-            server = subprocess.Popen(remote_server_command(can_port),
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            server = subprocess.Popen(
+                remote_server_command(can_port),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
             deadline = time.monotonic() + STARTUP_TIMEOUT_S
             bus = _connect(url, deadline)
             try:
                 emulator = subprocess.Popen(
-                    [sys.executable, "-m", "deploy.cli", "run", "motor_emul",
-                     "--config", str(config)], cwd=ROOT, stdout=log, stderr=log)
+                    [
+                        sys.executable,
+                        "-m",
+                        "deploy.cli",
+                        "run",
+                        "motor_emul",
+                        "--config",
+                        str(config),
+                    ],
+                    cwd=ROOT,
+                    stdout=log,
+                    stderr=log,
+                )
                 _wait_for_emulator(bus, emulator, deadline)
                 result = drive(bus, duration_s, rate_hz, miss_after_s=miss_after_s)
-                bus.send(can.Message(arbitration_id=1, data=cc.EXIT_MOTOR_MODE,
-                                     is_extended_id=False))
+                bus.send(
+                    can.Message(arbitration_id=1, data=cc.EXIT_MOTOR_MODE, is_extended_id=False)
+                )
             finally:
                 bus.shutdown()
             _stop(emulator)
             stats_file = directory / "motor_emul.json"
             if stats_file.exists():
                 metrics = json.loads(stats_file.read_text()).get("metrics", {})
-                result["emulator"] = {k: metrics.get(k) for k in (
-                    "frames_received", "frames_sent", "handled", "malformed",
-                    "max_frame_processing_ms", "watchdog_trips", "send_errors")}
+                result["emulator"] = {
+                    k: metrics.get(k)
+                    for k in (
+                        "frames_received",
+                        "frames_sent",
+                        "handled",
+                        "malformed",
+                        "max_frame_processing_ms",
+                        "watchdog_trips",
+                        "send_errors",
+                    )
+                }
             result["emulator_exit_code"] = emulator.returncode
             return result
         except BaseException:
@@ -191,8 +238,7 @@ def run_bench(duration_s: float, rate_hz: float = 1000.0,
             log.close()
 
 
-def _wait_for_emulator(bus: can.BusABC, emulator: subprocess.Popen[bytes],
-                       deadline: float) -> None:
+def _wait_for_emulator(bus: can.BusABC, emulator: subprocess.Popen[bytes], deadline: float) -> None:
     """Send ENTER_MOTOR_MODE until the emulator replies (it then is in motor mode)."""
     while time.monotonic() < deadline:
         if emulator.poll() is not None:
@@ -213,8 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of commands")
     parser.add_argument("--rate", type=float, default=1000.0, help="command rate, Hz")
-    parser.add_argument("--miss-after", type=float, default=0.1,
-                        help="a reply later than this (s) counts as missed")
+    parser.add_argument(
+        "--miss-after", type=float, default=0.1, help="a reply later than this (s) counts as missed"
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
     if not (0 < args.duration <= 24 * 3600 and 0 < args.rate <= 5000):

@@ -135,10 +135,13 @@ def _mit_codec(data: bytes) -> None:
 
 def _mit_seeds() -> list[bytes]:
     ranges = _RANGES[0]
-    frames = [encode_command(MitCommand(0.1, 0.2, 5.0, 1.0, 3.0), ranges),
-              encode_reply(MitReply(1, 0.5, -1.0, 2.0, 31, 0), ranges),
-              encode_reply(MitReply(2, 0.5, -1.0, 2.0, None, None), ranges),
-              encode_torque_sensor(TorqueSensorReading(0x11, 4.5)), ENTER_MOTOR_MODE]
+    frames = [
+        encode_command(MitCommand(0.1, 0.2, 5.0, 1.0, 3.0), ranges),
+        encode_reply(MitReply(1, 0.5, -1.0, 2.0, 31, 0), ranges),
+        encode_reply(MitReply(2, 0.5, -1.0, 2.0, None, None), ranges),
+        encode_torque_sensor(TorqueSensorReading(0x11, 4.5)),
+        ENTER_MOTOR_MODE,
+    ]
     return [(k + 1).to_bytes(2, "little") + f for k, f in enumerate(frames)]
 
 
@@ -148,10 +151,13 @@ def _messages(data: bytes) -> None:
 
 def _message_seeds() -> list[bytes]:
     items = [TorqueState(side="left", ref_nm=2.0).encode_with(k, 10 + k, 5) for k in range(1, 4)]
-    return [ImuFrame(sim_time_s=1.0, present=31).encode_with(1, 2, 3),
-            PhaseEstimate(phase_pct=42.0).encode_with(4, 5, 6),
-            GaitTruth(side="left", phase_pct=3.0).encode_with(7, 8, 9),
-            items[0], encode_batch(items, 99)]
+    return [
+        ImuFrame(sim_time_s=1.0, present=31).encode_with(1, 2, 3),
+        PhaseEstimate(phase_pct=42.0).encode_with(4, 5, 6),
+        GaitTruth(side="left", phase_pct=3.0).encode_with(7, 8, 9),
+        items[0],
+        encode_batch(items, 99),
+    ]
 
 
 def _status(data: bytes) -> None:
@@ -159,8 +165,11 @@ def _status(data: bytes) -> None:
 
 
 def _status_seeds() -> list[bytes]:
-    return [StatusReport("torque", "ASSIST/ASSIST", 3, 4, {"ticks": 5},
-                         [{"kind": "safety", "t_s": 1.0}]).encode()]
+    return [
+        StatusReport(
+            "torque", "ASSIST/ASSIST", 3, 4, {"ticks": 5}, [{"kind": "safety", "t_s": 1.0}]
+        ).encode()
+    ]
 
 
 def _loopback(data: bytes) -> None:
@@ -168,10 +177,14 @@ def _loopback(data: bytes) -> None:
 
 
 def _loopback_seeds() -> list[bytes]:
-    frame = encode_frame(can.Message(arbitration_id=0x01, data=bytes(range(8)),
-                                     is_extended_id=False), 1, 1.5)
-    fd = encode_frame(can.Message(arbitration_id=0x1ABCDE, data=bytes(12), is_fd=True,
-                                  is_extended_id=True), 2, 1.5)
+    frame = encode_frame(
+        can.Message(arbitration_id=0x01, data=bytes(range(8)), is_extended_id=False), 1, 1.5
+    )
+    fd = encode_frame(
+        can.Message(arbitration_id=0x1ABCDE, data=bytes(12), is_fd=True, is_extended_id=True),
+        2,
+        1.5,
+    )
     hello = HEADER.pack(MAGIC, 0, 1.0, 0, CONTROL, 0)
     return [frame, frame * 3, fd, hello]
 
@@ -191,30 +204,41 @@ def _relay(data: bytes) -> None:
     if core.client_errors:
         raise AssertionError(f"{core.client_errors} clients hit the relay's internal-error path")
     a, b = _open_relay_client(core), _open_relay_client(core)
-    core.receive(a, encode_ws_frame(OP_BINARY, encode_can_binary(
-        CanFrame(0.0, 0x01, 8, 0, bytes(8))), b"\x11\x22\x33\x44"))
+    core.receive(
+        a,
+        encode_ws_frame(
+            OP_BINARY, encode_can_binary(CanFrame(0.0, 0x01, 8, 0, bytes(8))), b"\x11\x22\x33\x44"
+        ),
+    )
     if not core.take_output(b):
         raise AssertionError("the bus stopped relaying after this input")
 
 
-_UPGRADE = (b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-            b"Sec-WebSocket-Protocol: can.binary+json.v1\r\n\r\n")
+_UPGRADE = (
+    b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+    b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+    b"Sec-WebSocket-Protocol: can.binary+json.v1\r\n\r\n"
+)
 
 
 def _open_relay_client(core: RelayCore) -> int:
     cid = core.connect()
     core.receive(cid, _UPGRADE)
-    core.receive(cid, encode_ws_frame(OP_TEXT, b'{"type": "bus_request", "payload": {}}',
-                                      b"\x11\x22\x33\x44"))
+    core.receive(
+        cid,
+        encode_ws_frame(OP_TEXT, b'{"type": "bus_request", "payload": {}}', b"\x11\x22\x33\x44"),
+    )
     core.sent(cid, len(core.take_output(cid)))
     return cid
 
 
 def _relay_seeds() -> list[bytes]:
-    return [_UPGRADE, b'{"type": "message", "payload": {"arbitration_id": 1, "data": [1, 2]}}',
-            b'{"type": "bus_request", "payload": {"config": {"receive_own_messages": true}}}',
-            encode_can_binary(CanFrame(1.0, 0x01, 8, 0, bytes(8)))]
+    return [
+        _UPGRADE,
+        b'{"type": "message", "payload": {"arbitration_id": 1, "data": [1, 2]}}',
+        b'{"type": "bus_request", "payload": {"config": {"receive_own_messages": true}}}',
+        encode_can_binary(CanFrame(1.0, 0x01, 8, 0, bytes(8))),
+    ]
 
 
 def _torque_control(data: bytes) -> None:
@@ -227,8 +251,13 @@ def _torque_control(data: bytes) -> None:
 
 
 def _torque_control_seeds() -> list[bytes]:
-    return [b"action=enable", b"action=disable&side=left", b"action=reset&side=right",
-            b"action=status", b"action=enable&side=left&side=right"]
+    return [
+        b"action=enable",
+        b"action=disable&side=left",
+        b"action=reset&side=right",
+        b"action=status",
+        b"action=enable&side=left&side=right",
+    ]
 
 
 def _from_file(data: bytes, name: str, load: Callable[[Path], object]) -> None:
@@ -244,9 +273,11 @@ def _config(data: bytes) -> None:
 
 
 def _config_seeds() -> list[bytes]:
-    return [b"torque:\n  sides: [left, right]\n  kp: 0.8\n  phase_timeout_s: 0.03\n",
-            b"zenoh:\n  listen: [tcp/127.0.0.1:7447]\ncan:\n  interface: exo-loopback\n",
-            b"motor_emul:\n  faults:\n    - {kind: drop, at_s: 1.0, duration_s: 0.5}\n"]
+    return [
+        b"torque:\n  sides: [left, right]\n  kp: 0.8\n  phase_timeout_s: 0.03\n",
+        b"zenoh:\n  listen: [tcp/127.0.0.1:7447]\ncan:\n  interface: exo-loopback\n",
+        b"motor_emul:\n  faults:\n    - {kind: drop, at_s: 1.0, duration_s: 0.5}\n",
+    ]
 
 
 def _scenario(data: bytes) -> None:
@@ -254,9 +285,11 @@ def _scenario(data: bytes) -> None:
 
 
 def _scenario_seeds() -> list[bytes]:
-    return [b"name: s\nduration_s: 10\ngait: {speed_mps: 1.0}\nevents:\n"
-            b"  - {t: 2.0, action: stop, duration_s: 1.0}\n"
-            b"  - {t: 5.0, action: kill, service: phase}\n"]
+    return [
+        b"name: s\nduration_s: 10\ngait: {speed_mps: 1.0}\nevents:\n"
+        b"  - {t: 2.0, action: stop, duration_s: 1.0}\n"
+        b"  - {t: 5.0, action: kill, service: phase}\n"
+    ]
 
 
 def _mcap(data: bytes) -> None:
@@ -290,13 +323,25 @@ def _mcap_seeds() -> list[bytes]:
             def register_schema(self, name: str, encoding: str, data: bytes) -> int:
                 return self._writer.register_schema(name, encoding, data)
 
-            def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                                 metadata: dict[str, str] | None = None) -> int:
-                return self._writer.register_channel(topic, message_encoding, schema_id,
-                                                     metadata or {})
+            def register_channel(
+                self,
+                topic: str,
+                message_encoding: str,
+                schema_id: int,
+                metadata: dict[str, str] | None = None,
+            ) -> int:
+                return self._writer.register_channel(
+                    topic, message_encoding, schema_id, metadata or {}
+                )
 
-            def add_message(self, channel_id: int, log_time: int, data: bytes,
-                            publish_time: int, sequence: int = 0) -> None:
+            def add_message(
+                self,
+                channel_id: int,
+                log_time: int,
+                data: bytes,
+                publish_time: int,
+                sequence: int = 0,
+            ) -> None:
                 self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
 
         stream = io.BytesIO()
@@ -321,7 +366,7 @@ def _controller(data: bytes) -> None:
     now, previous = 0.0, 0.0
     ranges = _RANGES[0]
     for k in range(0, len(data) - 11, 12):
-        chunk = data[k:k + 12]
+        chunk = data[k : k + 12]
         dt = 0.001 * (1 + chunk[0] % 4)
         now += dt
         flags = chunk[1]
@@ -335,16 +380,26 @@ def _controller(data: bytes) -> None:
         if flags & 8:
             with contextlib.suppress(DecodeError):
                 phase = PhaseEstimate(
-                    phase_pct=chunk[2] * 100.0 / 256, confidence=chunk[3] / 255,
-                    state=GaitState(chunk[4] % 3))
+                    phase_pct=chunk[2] * 100.0 / 256,
+                    confidence=chunk[3] / 255,
+                    state=GaitState(chunk[4] % 3),
+                )
                 phase.validate()
-        out = leg.step(now, dt, LegInputs(
-            phase=phase, phase_received_s=now if phase is not None else None,
-            sensor_torque_nm=sensor, sensor_received_s=now if sensor is not None else None,
-            reply=reply, reply_received_s=now if reply is not None else None,
-            output_velocity_rad_s=reply.velocity if reply else None,
-            knee_flexion_rad=reply.position if reply else None,
-            phase_source_alive=bool(flags & 16)))
+        out = leg.step(
+            now,
+            dt,
+            LegInputs(
+                phase=phase,
+                phase_received_s=now if phase is not None else None,
+                sensor_torque_nm=sensor,
+                sensor_received_s=now if sensor is not None else None,
+                reply=reply,
+                reply_received_s=now if reply is not None else None,
+                output_velocity_rad_s=reply.velocity if reply else None,
+                knee_flexion_rad=reply.position if reply else None,
+                phase_source_alive=bool(flags & 16),
+            ),
+        )
         command = out.command_nm if out.action == BusAction.COMMAND else 0.0
         if not math.isfinite(command) or abs(command) > params.max_torque_nm + 1e-9:
             raise AssertionError(f"command {command} beyond ±{params.max_torque_nm} N·m")
@@ -352,8 +407,10 @@ def _controller(data: bytes) -> None:
             raise AssertionError(f"command {command} N·m in {out.state.name}")
         # Dropping to zero is immediate by design (stale phase, faults); rising is not.
         if command != 0.0 and abs(command - previous) > params.max_rate_nm_per_s * dt + 1e-6:
-            raise AssertionError(f"torque step {command - previous:+.3f} N·m in {dt * 1e3:.0f}"
-                                 " ms, beyond the rate limit")
+            raise AssertionError(
+                f"torque step {command - previous:+.3f} N·m in {dt * 1e3:.0f}"
+                " ms, beyond the rate limit"
+            )
         previous = command
 
 
@@ -364,25 +421,59 @@ def _controller_seeds() -> list[bytes]:
     return [healthy * 200, (healthy * 50 + walking * 10) * 3]
 
 
-TARGETS: dict[str, Target] = {t.name: t for t in (
-    Target("mit_codec", "MIT-mode CAN codec (classify_frame: any id, dlc 0-8)", _mit_codec,
-           (CanProtocolError,), _mit_seeds),
-    Target("messages", "Zenoh message decoders and batches (decode_all)", _messages,
-           (DecodeError,), _message_seeds),
-    Target("status", "status JSON (StatusReport.decode)", _status, (DecodeError,),
-           _status_seeds),
-    Target("can_loopback", "exo-loopback datagrams", _loopback, (MalformedDatagram,),
-           _loopback_seeds),
-    Target("can_relay", "bus server: HTTP, WebSocket, JSON and binary paths", _relay, (),
-           _relay_seeds),
-    Target("torque_control", "exo/torque/control query parameters", _torque_control, (),
-           _torque_control_seeds),
-    Target("config", "config files (YAML/JSON)", _config, (ConfigError,), _config_seeds),
-    Target("scenario", "scenario files", _scenario, (ConfigError,), _scenario_seeds),
-    Target("mcap", "recordings given to exo check / exo recover", _mcap, (), _mcap_seeds),
-    Target("controller", "torque controller fed arbitrary bus and phase input", _controller,
-           (), _controller_seeds),
-)}
+TARGETS: dict[str, Target] = {
+    t.name: t
+    for t in (
+        Target(
+            "mit_codec",
+            "MIT-mode CAN codec (classify_frame: any id, dlc 0-8)",
+            _mit_codec,
+            (CanProtocolError,),
+            _mit_seeds,
+        ),
+        Target(
+            "messages",
+            "Zenoh message decoders and batches (decode_all)",
+            _messages,
+            (DecodeError,),
+            _message_seeds,
+        ),
+        Target(
+            "status", "status JSON (StatusReport.decode)", _status, (DecodeError,), _status_seeds
+        ),
+        Target(
+            "can_loopback",
+            "exo-loopback datagrams",
+            _loopback,
+            (MalformedDatagram,),
+            _loopback_seeds,
+        ),
+        Target(
+            "can_relay",
+            "bus server: HTTP, WebSocket, JSON and binary paths",
+            _relay,
+            (),
+            _relay_seeds,
+        ),
+        Target(
+            "torque_control",
+            "exo/torque/control query parameters",
+            _torque_control,
+            (),
+            _torque_control_seeds,
+        ),
+        Target("config", "config files (YAML/JSON)", _config, (ConfigError,), _config_seeds),
+        Target("scenario", "scenario files", _scenario, (ConfigError,), _scenario_seeds),
+        Target("mcap", "recordings given to exo check / exo recover", _mcap, (), _mcap_seeds),
+        Target(
+            "controller",
+            "torque controller fed arbitrary bus and phase input",
+            _controller,
+            (),
+            _controller_seeds,
+        ),
+    )
+}
 
 
 # --- the engine -------------------------------------------------------------------------
@@ -401,13 +492,13 @@ def mutate(rng: random.Random, seed: bytes, others: list[bytes]) -> bytes:
             data[i:i] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 8)))
         elif choice < 0.75 and data:
             i = rng.randrange(len(data))
-            del data[i:i + rng.randint(1, 8)]
+            del data[i : i + rng.randint(1, 8)]
         elif choice < 0.85 and data:
-            data = data[:rng.randrange(len(data) + 1)]
+            data = data[: rng.randrange(len(data) + 1)]
         elif others:
             other = rng.choice(others)
             cut = rng.randrange(len(other) + 1)
-            data = data[:rng.randrange(len(data) + 1)] + bytearray(other[cut:])
+            data = data[: rng.randrange(len(data) + 1)] + bytearray(other[cut:])
     return bytes(data)
 
 
@@ -422,8 +513,9 @@ def inputs(target: Target, cases: int, seed: int) -> Iterator[bytes]:
             yield mutate(rng, rng.choice(seeds), seeds)
 
 
-def run_target(target: Target, cases: int, seed: int = 0,
-               progress: Callable[[int], None] | None = None) -> TargetResult:
+def run_target(
+    target: Target, cases: int, seed: int = 0, progress: Callable[[int], None] | None = None
+) -> TargetResult:
     result = TargetResult(target.name, target.what)
     started = time.perf_counter()
     previous = _arm_hang_alarm()
@@ -458,6 +550,7 @@ def run_target(target: Target, cases: int, seed: int = 0,
 
 def _arm_hang_alarm() -> Any:
     """SIGALRM interrupts a hanging case (main thread only; elsewhere hangs go unseen)."""
+
     def on_alarm(_signum: int, _frame: FrameType | None) -> None:
         raise Hang
 

@@ -67,8 +67,7 @@ def parse_process_stat(text: str, ticks_per_s: float) -> tuple[int, float, int, 
         start = int(fields[19])
     except (IndexError, ValueError):
         return None
-    return start, (utime + stime + cutime + cstime) / ticks_per_s, ppid, bool(
-        flags & _PF_KTHREAD)
+    return start, (utime + stime + cutime + cstime) / ticks_per_s, ppid, bool(flags & _PF_KTHREAD)
 
 
 def read_process_times() -> ProcessTimes:
@@ -110,8 +109,13 @@ def outside_cpu_s(before: ProcessTimes, after: ProcessTimes, stack_root: int) ->
     return max(0.0, total)
 
 
-def foreign_load(before: CpuTimes | None, after: CpuTimes | None, stack_cpu_s: float | None,
-                 wall_s: float, outside_s: float | None = None) -> dict[str, float | None]:
+def foreign_load(
+    before: CpuTimes | None,
+    after: CpuTimes | None,
+    stack_cpu_s: float | None,
+    wall_s: float,
+    outside_s: float | None = None,
+) -> dict[str, float | None]:
     """CPU cores used by processes that are not the stack's (``outside_s`` over the
     run, from :func:`outside_cpu_s`), the steal share (%), and the machine's busy cores
     (``/proc/stat``, for information only)."""
@@ -121,5 +125,4 @@ def foreign_load(before: CpuTimes | None, after: CpuTimes | None, stack_cpu_s: f
     total = after.total_s - before.total_s
     steal_pct = 100.0 * (after.steal_s - before.steal_s) / total if total > 0 else None
     foreign = None if stack_cpu_s is None or outside_s is None else outside_s / wall_s
-    return {"foreign_cpu_cores": foreign, "steal_pct": steal_pct,
-            "host_busy_cores": busy / wall_s}
+    return {"foreign_cpu_cores": foreign, "steal_pct": steal_pct, "host_busy_cores": busy / wall_s}

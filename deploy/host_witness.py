@@ -50,8 +50,14 @@ def cpu_steal_ticks(cpu: int, text: str | None = None) -> int | None:
     return None
 
 
-def watch_cpu(cpu: int, duration_s: float, period_s: float, threshold_s: float,
-              priority: int, stopped: list[bool] | None = None) -> dict[str, Any]:
+def watch_cpu(
+    cpu: int,
+    duration_s: float,
+    period_s: float,
+    threshold_s: float,
+    priority: int,
+    stopped: list[bool] | None = None,
+) -> dict[str, Any]:
     """Run on ``cpu`` for ``duration_s`` (or until ``stopped[0]`` is set); returns the
     figures and the late wake-ups."""
     stopped = [False] if stopped is None else stopped
@@ -86,30 +92,41 @@ def watch_cpu(cpu: int, duration_s: float, period_s: float, threshold_s: float,
             steal = cpu_steal_ticks(cpu)
             if len(events) < MAX_EVENTS:
                 before_t, before_steal = steal_at
-                events.append({
-                    "wall_s": round(next_wake + wall_offset, 4),
-                    "after_s": round(next_wake - start, 4),
-                    "late_ms": round(lateness * 1e3, 3),
-                    # Steal over the window since the last sample (≤ 0.1 s + the stall).
-                    "steal_ms": (None if steal is None or before_steal is None
-                                 else round((steal - before_steal) * tick_s * 1e3, 1)),
-                    "steal_window_ms": round((now - before_t) * 1e3, 1),
-                })
+                events.append(
+                    {
+                        "wall_s": round(next_wake + wall_offset, 4),
+                        "after_s": round(next_wake - start, 4),
+                        "late_ms": round(lateness * 1e3, 3),
+                        # Steal over the window since the last sample (≤ 0.1 s + the stall).
+                        "steal_ms": (
+                            None
+                            if steal is None or before_steal is None
+                            else round((steal - before_steal) * tick_s * 1e3, 1)
+                        ),
+                        "steal_window_ms": round((now - before_t) * 1e3, 1),
+                    }
+                )
             steal_at = (now, steal)
         elif now - steal_at[0] >= STEAL_SAMPLE_S:
             steal_at = (now, cpu_steal_ticks(cpu))
         # Skip the boundaries a stall swallowed rather than waking for each of them.
         next_wake += period_s * max(1, int((now - next_wake) / period_s) + 1)
     return {
-        "cpu": cpu, "scheduling": scheduling, "period_ms": period_s * 1e3,
-        "threshold_ms": threshold_s * 1e3, "wakes": wakes, "late_wakes": late,
+        "cpu": cpu,
+        "scheduling": scheduling,
+        "period_ms": period_s * 1e3,
+        "threshold_ms": threshold_s * 1e3,
+        "wakes": wakes,
+        "late_wakes": late,
         "mean_lateness_ms": lateness_sum / wakes * 1e3 if wakes else None,
-        "worst_lateness_ms": worst * 1e3, "events": events,
+        "worst_lateness_ms": worst * 1e3,
+        "events": events,
     }
 
 
-def matching_events(witness: dict[str, Any], wall_s: float,
-                    window_s: float = 0.05) -> list[dict[str, float]]:
+def matching_events(
+    witness: dict[str, Any], wall_s: float, window_s: float = 0.05
+) -> list[dict[str, float]]:
     """Witness events (any CPU) whose late wake-up overlaps ``wall_s`` ± ``window_s``:
     an event at wall time w that was l late covers [w, w + l]."""
     found = []
@@ -125,14 +142,28 @@ def matching_events(witness: dict[str, Any], wall_s: float,
 class WitnessRun:
     """The witnesses as child processes (one per CPU) for a bounded run."""
 
-    def __init__(self, duration_s: float, out: Path, period_ms: float = 2.0,
-                 threshold_ms: float = 3.0) -> None:
+    def __init__(
+        self, duration_s: float, out: Path, period_ms: float = 2.0, threshold_ms: float = 3.0
+    ) -> None:
         self.out = out
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.host_witness", "--duration", str(duration_s),
-             "--out", str(out), "--period-ms", str(period_ms),
-             "--threshold-ms", str(threshold_ms)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            [
+                sys.executable,
+                "-m",
+                "deploy.host_witness",
+                "--duration",
+                str(duration_s),
+                "--out",
+                str(out),
+                "--period-ms",
+                str(period_ms),
+                "--threshold-ms",
+                str(threshold_ms),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     def result(self, timeout_s: float = 30.0) -> dict[str, Any]:
         try:
@@ -158,8 +189,14 @@ def _child(cpu: int, args: argparse.Namespace, out: Path) -> int:
         signal.signal(signal.SIGTERM, lambda *_: stopped.__setitem__(0, True))
         code = 1
         try:
-            result = watch_cpu(cpu, args.duration, args.period_ms / 1e3,
-                               args.threshold_ms / 1e3, args.priority, stopped)
+            result = watch_cpu(
+                cpu,
+                args.duration,
+                args.period_ms / 1e3,
+                args.threshold_ms / 1e3,
+                args.priority,
+                stopped,
+            )
             out.write_text(json.dumps(result))
             code = 0
         finally:
@@ -169,8 +206,12 @@ def _child(cpu: int, args: argparse.Namespace, out: Path) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, required=True,
-                        help="seconds to watch (the witness always stops by itself)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        required=True,
+        help="seconds to watch (the witness always stops by itself)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--period-ms", type=float, default=2.0)
     parser.add_argument("--threshold-ms", type=float, default=3.0)

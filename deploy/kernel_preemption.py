@@ -26,23 +26,30 @@ from pathlib import Path
 
 # Models under which a waking real-time thread may wait for another task's kernel work.
 NOT_PREEMPTIBLE = ("none", "voluntary")
-_CONFIG_MODELS = (("CONFIG_PREEMPT_RT", "rt"), ("CONFIG_PREEMPT_LAZY", "lazy"),
-                  ("CONFIG_PREEMPT", "full"), ("CONFIG_PREEMPT_VOLUNTARY", "voluntary"),
-                  ("CONFIG_PREEMPT_NONE", "none"))
+_CONFIG_MODELS = (
+    ("CONFIG_PREEMPT_RT", "rt"),
+    ("CONFIG_PREEMPT_LAZY", "lazy"),
+    ("CONFIG_PREEMPT", "full"),
+    ("CONFIG_PREEMPT_VOLUNTARY", "voluntary"),
+    ("CONFIG_PREEMPT_NONE", "none"),
+)
 
 
 @dataclass(frozen=True)
 class KernelPreemption:
     model: str | None  # none, voluntary, full, lazy, rt; None if nothing says
-    source: str        # where it was read
+    source: str  # where it was read
 
     @property
     def preempts_for_realtime(self) -> bool | None:
         return None if self.model is None else self.model not in NOT_PREEMPTIBLE
 
     def as_report(self) -> dict[str, object]:
-        return {"model": self.model, "source": self.source,
-                "preempts_for_realtime": self.preempts_for_realtime}
+        return {
+            "model": self.model,
+            "source": self.source,
+            "preempts_for_realtime": self.preempts_for_realtime,
+        }
 
 
 def parse_debugfs(text: str) -> str | None:

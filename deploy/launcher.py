@@ -58,8 +58,12 @@ class LaunchError(ExoError):
     """The stack could not be brought up or did not shut down cleanly."""
 
 
-def wait_for_stream(seen: threading.Event, bridge_exit_code: Callable[[], int | None],
-                    timeout_s: float, poll_s: float = 0.2) -> str | None:
+def wait_for_stream(
+    seen: threading.Event,
+    bridge_exit_code: Callable[[], int | None],
+    timeout_s: float,
+    poll_s: float = 0.2,
+) -> str | None:
     """Wait until the monitor has seen the stream's first sample; the abort reason if not.
 
     The monitor is the stack's lowest-priority consumer, and on a starved host it can
@@ -75,8 +79,10 @@ def wait_for_stream(seen: threading.Event, bridge_exit_code: Callable[[], int | 
             if seen.is_set():
                 return None
             if code == 0:
-                return ("imu_bridge streamed and exited before the monitor saw a sample "
-                        "(a starved host)")
+                return (
+                    "imu_bridge streamed and exited before the monitor saw a sample "
+                    "(a starved host)"
+                )
             return f"imu_bridge exited with {code} before streaming"
         if time.monotonic() > deadline:
             return "imu_bridge never started streaming"
@@ -114,8 +120,11 @@ class Topology:
         stop_order = list(tree.get("stop_order", list(reversed(services))))
         if sorted(stop_order) != sorted(services):
             raise ConfigError(f"{path}: stop_order must list every service exactly once")
-        realtime = {entry["name"]: int(entry["realtime"]) for entry in tree["services"]
-                    if entry.get("realtime")}
+        realtime = {
+            entry["name"]: int(entry["realtime"])
+            for entry in tree["services"]
+            if entry.get("realtime")
+        }
         if tree["can_bus"].get("realtime"):
             realtime["can_bus"] = int(tree["can_bus"]["realtime"])
         # The recorder (exo up --record) is not a service of the topology, but it is
@@ -124,17 +133,29 @@ class Topology:
             realtime["recorder"] = int(tree["recorder"]["realtime"])
         monitor = tree.get("monitor") or {}
         recorder = tree.get("recorder") or {}
-        cpus = {entry["name"]: _cpu_list(path, entry["name"], entry["cpus"])
-                for entry in tree["services"] if entry.get("cpus") is not None}
-        for name, section in (("can_bus", tree["can_bus"]), (MONITOR, monitor),
-                              (RECORDER, recorder)):
+        cpus = {
+            entry["name"]: _cpu_list(path, entry["name"], entry["cpus"])
+            for entry in tree["services"]
+            if entry.get("cpus") is not None
+        }
+        for name, section in (
+            ("can_bus", tree["can_bus"]),
+            (MONITOR, monitor),
+            (RECORDER, recorder),
+        ):
             if section.get("cpus") is not None:
                 cpus[name] = _cpu_list(path, name, section["cpus"])
-        return cls(services, stop_order, tree["can_bus"]["channel"], realtime,
-                   int(monitor["realtime"]) if monitor.get("realtime") else None,
-                   int(monitor["nice"]) if monitor.get("nice") is not None else None,
-                   int(recorder["nice"]) if recorder.get("nice") is not None else None,
-                   str(tree["can_bus"].get("server", "exo-relay")), cpus)
+        return cls(
+            services,
+            stop_order,
+            tree["can_bus"]["channel"],
+            realtime,
+            int(monitor["realtime"]) if monitor.get("realtime") else None,
+            int(monitor["nice"]) if monitor.get("nice") is not None else None,
+            int(recorder["nice"]) if recorder.get("nice") is not None else None,
+            str(tree["can_bus"].get("server", "exo-relay")),
+            cpus,
+        )
 
     def cpu_layout(self, available: set[int]) -> dict[str, tuple[int, ...]]:
         """The layout to apply on a host whose usable CPUs are ``available``: all of
@@ -145,11 +166,14 @@ class Topology:
 
 
 def _cpu_list(path: Path, name: str, value: Any) -> tuple[int, ...]:
-    if (not isinstance(value, list) or not value
-            or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
-                       for c in value)):
-        raise ConfigError(f"{path}: {name}.cpus must be a non-empty list of CPU numbers, "
-                          f"got {value!r}")
+    if (
+        not isinstance(value, list)
+        or not value
+        or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in value)
+    ):
+        raise ConfigError(
+            f"{path}: {name}.cpus must be a non-empty list of CPU numbers, got {value!r}"
+        )
     return tuple(sorted(set(value)))
 
 
@@ -181,8 +205,7 @@ def _thread_name(pid: int, tid: int) -> str:
         return ""
 
 
-def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | None = None
-                     ) -> str:
+def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | None = None) -> str:
     """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal").
 
     Linux schedules threads, not processes: every existing thread (Zenoh's, the CAN
@@ -203,8 +226,9 @@ def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | N
         return "normal"
 
 
-def _renice(pid: int, nice: int, only_prefixes: tuple[str, ...],
-            also: tuple[int | None, ...] = ()) -> str:
+def _renice(
+    pid: int, nice: int, only_prefixes: tuple[str, ...], also: tuple[int | None, ...] = ()
+) -> str:
     """Threads of ``pid`` named ``only_prefixes…``, and the ``also`` thread ids, at
     ``nice`` (Linux keeps a nice value per thread; others in the process, such as an
     embedding program's worker pools, keep theirs)."""
@@ -247,10 +271,15 @@ def _check_channel_is_ours(channel: str) -> None:
         raise LaunchError(
             f"CAN channel {channel!r} ({LOOPBACK_INTERFACE}) is in use by the services of "
             f"another stack (pid {', '.join(map(str, stacks))}); pick another with "
-            "--set can.channel=NAME")
+            "--set can.channel=NAME"
+        )
     if watchers:
-        log.info("CAN channel %r: %d client(s) already listening (pid %s)", channel,
-                 len(watchers), ", ".join(map(str, watchers)))
+        log.info(
+            "CAN channel %r: %d client(s) already listening (pid %s)",
+            channel,
+            len(watchers),
+            ", ".join(map(str, watchers)),
+        )
 
 
 @dataclass
@@ -312,9 +341,14 @@ class ManagedProcess:
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         logfile = self.log_path.open("wb")
-        self.popen = subprocess.Popen(self.argv, stdout=logfile, stderr=subprocess.STDOUT,
-                                      env=env, start_new_session=True,
-                                      preexec_fn=_hang_up_when_the_launcher_dies)
+        self.popen = subprocess.Popen(
+            self.argv,
+            stdout=logfile,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_hang_up_when_the_launcher_dies,
+        )
         logfile.close()
         self.started_s = time.monotonic()
 
@@ -362,15 +396,18 @@ class ManagedProcess:
             self._sample_usage()
             self.popen.send_signal(signum)
             if not self._wait(timeout_s):
-                log.error("%s ignored %s for %.0f s; killing it", self.name,
-                          signal.Signals(signum).name, timeout_s)
+                log.error(
+                    "%s ignored %s for %.0f s; killing it",
+                    self.name,
+                    signal.Signals(signum).name,
+                    timeout_s,
+                )
                 self.forced = True
                 self.popen.kill()
                 self._wait(10.0)
                 if self.popen.returncode is None:
                     self.popen.wait()
         return self.popen.returncode
-
 
     def _sample_usage(self) -> None:
         """CPU seconds used so far: tells a user which service loads the machine."""
@@ -432,12 +469,18 @@ def mesh(endpoints: dict[str, str], me: str, credentials: Path | None = None) ->
     peers = [name for name in endpoints if name != me]
     settings: dict[str, Any] = {}
     if credentials is not None:
-        settings = {"identity": me, "password": read_password(credentials.parent, me),
-                    "dictionary_file": str(credentials),
-                    "access_control": me in GUARDED or me in OBSERVERS}
-    return ZenohConfig(mode="peer", listen=[endpoints[me]],
-                       connect=[endpoints[name] for name in connects_to(me, peers)],
-                       **settings)
+        settings = {
+            "identity": me,
+            "password": read_password(credentials.parent, me),
+            "dictionary_file": str(credentials),
+            "access_control": me in GUARDED or me in OBSERVERS,
+        }
+    return ZenohConfig(
+        mode="peer",
+        listen=[endpoints[me]],
+        connect=[endpoints[name] for name in connects_to(me, peers)],
+        **settings,
+    )
 
 
 def _default_run_dir(scenario: str) -> Path:
@@ -493,10 +536,10 @@ class Stack:
         recording = self.options.record is not None
         names = [*self.services, "monitor", *([RECORDER] if recording else [])]
         ports = free_ports(len(names) + 1)
-        endpoints = {name: f"tcp/127.0.0.1:{port}"
-                     for name, port in zip(names, ports, strict=False)}
-        self.credentials = (write_credentials(self.run_dir) if self.base.run.access_control
-                            else None)
+        endpoints = {
+            name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports, strict=False)
+        }
+        self.credentials = write_credentials(self.run_dir) if self.base.run.access_control else None
         can = self.base.can.model_copy()
         if can.interface == LOOPBACK_INTERFACE:
             _check_channel_is_ours(can.channel)
@@ -509,7 +552,8 @@ class Stack:
             elif not port_is_free(port):
                 raise LaunchError(
                     f"CAN server port {port} is in use (another exo up?); set "
-                    "--set can.channel=ws://127.0.0.1:0/ to pick a free port")
+                    "--set can.channel=ws://127.0.0.1:0/ to pick a free port"
+                )
             if self.topology.can_server == "exo-relay":
                 # A per-run secret, as the channel URL's path: only the processes this
                 # launcher configures may use the bus (deploy/can_relay).
@@ -532,14 +576,18 @@ class Stack:
             if name == "imu_bridge":
                 config.imu_bridge.duration_s = duration
                 config.imu_bridge.wait_for = [
-                    *(s for s in self.services if s != "imu_bridge"), "monitor",
-                    *([RECORDER] if recording else [])]
+                    *(s for s in self.services if s != "imu_bridge"),
+                    "monitor",
+                    *([RECORDER] if recording else []),
+                ]
             path = self.run_dir / f"config-{name}.json"
             _dump_private(config, path)
             self.configs[name] = config
             self.processes[name] = ManagedProcess(
-                name, [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
-                self.run_dir / "logs" / f"{name}.log")
+                name,
+                [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
+                self.run_dir / "logs" / f"{name}.log",
+            )
         self.monitor_zenoh = mesh(endpoints, "monitor", self.credentials)
         if recording:
             self._prepare_recorder(mesh(endpoints, RECORDER, self.credentials), can)
@@ -548,14 +596,16 @@ class Stack:
         for event in self.scenario.launcher_events():
             # A misspelled target would leave the fault it stands for untested.
             if event.service not in self.processes and not (
-                    event.service == CAN_BUS and self.starts_can_server):
+                event.service == CAN_BUS and self.starts_can_server
+            ):
                 raise LaunchError(
                     f"scenario {self.scenario.name!r}: {event.action} at t = {event.t} s names "
                     f"{event.service!r}, which this run does not start (it starts "
                     f"{', '.join(self.processes)}"
                     f"{'; the recorder only with --record' if not recording else ''}"
                     f"{'' if self.starts_can_server else '; can_bus only with a CAN server'}"
-                    ")")
+                    ")"
+                )
 
     def _prepare_recorder(self, zenoh_config: ZenohConfig, can: Any) -> None:
         assert self.options.record is not None
@@ -568,17 +618,28 @@ class Stack:
         self.configs[RECORDER] = config
         self.record_path = self.options.record.resolve()
         self.processes[RECORDER] = ManagedProcess(
-            RECORDER, [sys.executable, "-m", "deploy.cli", "record", "--config", str(path),
-                       "--out", str(self.record_path)],
-            self.run_dir / "logs" / f"{RECORDER}.log")
+            RECORDER,
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "record",
+                "--config",
+                str(path),
+                "--out",
+                str(self.record_path),
+            ],
+            self.run_dir / "logs" / f"{RECORDER}.log",
+        )
 
     def _starts_can_server(self, interface: str, channel: str) -> bool:
         if interface != "remote":
             return False
         host = urlparse(channel if "://" in channel else f"ws://{channel}").hostname
         if host not in ("127.0.0.1", "localhost"):
-            raise ConfigError("the launcher only starts a CAN server on loopback; "
-                              f"got channel {channel!r}")
+            raise ConfigError(
+                f"the launcher only starts a CAN server on loopback; got channel {channel!r}"
+            )
         return True
 
     def _env(self) -> dict[str, str]:
@@ -593,37 +654,51 @@ class Stack:
         if self.options.rt_throttling == "off" and self.topology.realtime:
             self.rt_throttling.lift()
         self.rt_throttling_state = self.rt_throttling.snapshot()
-        if self.topology.realtime and self.rt_throttling_state["enabled"] \
-                and (os.cpu_count() or 1) <= 2:
-            log.warning("the kernel throttles real-time threads (sched_rt_runtime_us %s) and "
-                        "this host has %s CPUs: if the chain reaches the limit (with --record "
-                        "it can), every real-time thread freezes for up to 50 ms; "
-                        "--rt-throttling off lifts the limit for the run",
-                        self.rt_throttling_state["runtime_us"], os.cpu_count())
+        if (
+            self.topology.realtime
+            and self.rt_throttling_state["enabled"]
+            and (os.cpu_count() or 1) <= 2
+        ):
+            log.warning(
+                "the kernel throttles real-time threads (sched_rt_runtime_us %s) and "
+                "this host has %s CPUs: if the chain reaches the limit (with --record "
+                "it can), every real-time thread freezes for up to 50 ms; "
+                "--rt-throttling off lifts the limit for the run",
+                self.rt_throttling_state["runtime_us"],
+                os.cpu_count(),
+            )
         if self.topology.realtime and self.kernel_preemption.preempts_for_realtime is False:
-            log.warning("this kernel does not preempt its own code (preemption %s, from %s): "
-                        "a real-time loop may wait several ms for another process's system "
-                        "call or page fault on its CPU; boot with preempt=full or run a "
-                        "PREEMPT_RT kernel (docs/torque.md, 'Host setup')",
-                        self.kernel_preemption.model, self.kernel_preemption.source)
+            log.warning(
+                "this kernel does not preempt its own code (preemption %s, from %s): "
+                "a real-time loop may wait several ms for another process's system "
+                "call or page fault on its CPU; boot with preempt=full or run a "
+                "PREEMPT_RT kernel (docs/torque.md, 'Host setup')",
+                self.kernel_preemption.model,
+                self.kernel_preemption.source,
+            )
         env = self._env()
         if self.can_interface == "remote":
             port = urlparse(self.can_channel).port
             assert port is not None
             self.can_server = ManagedProcess(
-                CAN_BUS, remote_server_command(port, self.topology.can_channel,
-                                                 self.topology.can_server),
-                self.run_dir / "logs" / "can_bus.log")
+                CAN_BUS,
+                remote_server_command(port, self.topology.can_channel, self.topology.can_server),
+                self.run_dir / "logs" / "can_bus.log",
+            )
             server_env = dict(env)
             if self.can_secret is not None:
                 server_env[CAN_SECRET_ENV] = self.can_secret
             self.can_server.start(server_env)
             self._maybe_realtime(self.can_server)
             if not wait_for_port(port, 15.0):
-                raise LaunchError(f"CAN server did not open port {port}; "
-                                  f"see {self.can_server.log_path}")
-        self.monitor = Monitor(self.monitor_zenoh, self.options.rerun_save,
-                               rerun_url=self.options.rerun_url if self.options.rerun else None)
+                raise LaunchError(
+                    f"CAN server did not open port {port}; see {self.can_server.log_path}"
+                )
+        self.monitor = Monitor(
+            self.monitor_zenoh,
+            self.options.rerun_save,
+            rerun_url=self.options.rerun_url if self.options.rerun else None,
+        )
         if RECORDER in self.processes:
             # First, so that it is subscribed before anything is published.
             self.processes[RECORDER].start(env)
@@ -639,12 +714,17 @@ class Stack:
             available = set()
         layout = self.topology.cpu_layout(available) if self.options.pin_cpus else {}
         if self.options.pin_cpus and self.topology.cpus and not layout:
-            log.warning("not pinning processes to CPUs: topology.yaml's layout names CPUs "
-                        "%s, this process may use %s",
-                        sorted({c for cpus in self.topology.cpus.values() for c in cpus}),
-                        sorted(available))
-        targets = [(name, proc.popen.pid) for name, proc in self.processes.items()
-                   if proc.popen is not None]
+            log.warning(
+                "not pinning processes to CPUs: topology.yaml's layout names CPUs "
+                "%s, this process may use %s",
+                sorted({c for cpus in self.topology.cpus.values() for c in cpus}),
+                sorted(available),
+            )
+        targets = [
+            (name, proc.popen.pid)
+            for name, proc in self.processes.items()
+            if proc.popen is not None
+        ]
         if self.can_server is not None and self.can_server.popen is not None:
             targets.append((self.can_server.name, self.can_server.popen.pid))
         targets.append((MONITOR, os.getpid()))
@@ -689,8 +769,11 @@ class Stack:
             return
         proc.scheduling = request_realtime(proc.popen.pid, self.topology.realtime[proc.name])
         if proc.scheduling != "fifo":
-            log.warning("%s runs with %s scheduling (no SCHED_FIFO privilege); expect "
-                        "more timing jitter", proc.name, proc.scheduling)
+            log.warning(
+                "%s runs with %s scheduling (no SCHED_FIFO privilege); expect more timing jitter",
+                proc.name,
+                proc.scheduling,
+            )
 
     def run_scenario(self) -> None:
         assert self.monitor is not None
@@ -722,21 +805,24 @@ class Stack:
             # (the monitor's included).
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
         elif recorder is not None and recorder.popen and self.topology.recorder_nice is not None:
-            recorder.scheduling = _renice(recorder.popen.pid, self.topology.recorder_nice,
-                                          ("",), ())
+            recorder.scheduling = _renice(
+                recorder.popen.pid, self.topology.recorder_nice, ("",), ()
+            )
         self._raise_supervising_thread()
         # The monitor (this process) stays off the real-time levels, niced (the default)
         # or with only its Zenoh I/O threads raised: as a whole real-time process it
         # took the chain past the kernel's RT limit. topology.yaml has the figures.
         if self.topology.monitor_realtime is not None:
-            got = request_realtime(os.getpid(), self.topology.monitor_realtime,
-                                   only_prefixes=ZENOH_IO_THREADS)
+            got = request_realtime(
+                os.getpid(), self.topology.monitor_realtime, only_prefixes=ZENOH_IO_THREADS
+            )
             self.launcher_scheduling = "fifo-io" if got == "fifo" else got
         elif self.topology.monitor_nice is not None:
             # Its Zenoh I/O threads (which drain the chain's links to it) and its
             # consumer; the rest of this process (e.g. `exo bench`'s own) is left alone.
-            self.launcher_scheduling = _renice(os.getpid(), self.topology.monitor_nice,
-                                               ZENOH_IO_THREADS, (self.monitor.drain_tid,))
+            self.launcher_scheduling = _renice(
+                os.getpid(), self.topology.monitor_nice, ZENOH_IO_THREADS, (self.monitor.drain_tid,)
+            )
         # imu_bridge waits for the monitor too, so the report sees every sample.
         self.monitor.announce()
         duration = self.options.duration_s or self.scenario.duration_s
@@ -744,8 +830,9 @@ class Stack:
             time.sleep(duration)
             return
         bridge = self.processes["imu_bridge"]
-        reason = wait_for_stream(self.monitor.stream_started, lambda: bridge.returncode,
-                                 STARTUP_TIMEOUT_S + duration)
+        reason = wait_for_stream(
+            self.monitor.stream_started, lambda: bridge.returncode, STARTUP_TIMEOUT_S + duration
+        )
         if reason is not None:
             self.aborted = reason
             return
@@ -757,8 +844,11 @@ class Stack:
                 stream_start -= behind_s
                 started_wall_s = self.monitor.stream_start_wall_s
             if behind_s > 0.5:
-                log.warning("the monitor saw the stream %.1f s after it began; scenario "
-                            "events are timed from the stream's own start", behind_s)
+                log.warning(
+                    "the monitor saw the stream %.1f s after it began; scenario "
+                    "events are timed from the stream's own start",
+                    behind_s,
+                )
         # Stamped with the stream's own start (the bridge's clock), not the moment this
         # consumer got to it, so the report's windows line up with the bus.
         self._event("stream started", "imu_bridge", started_wall_s)
@@ -774,8 +864,11 @@ class Stack:
                     self._kill(event.service or "")
             self._resume_due(now)
             for name, proc in self.processes.items():
-                if name != "imu_bridge" and proc.returncode is not None \
-                        and not proc.killed_by_scenario:
+                if (
+                    name != "imu_bridge"
+                    and proc.returncode is not None
+                    and not proc.killed_by_scenario
+                ):
                     self.aborted = f"{name} exited unexpectedly with {proc.returncode}"
                     return
             if now > deadline:
@@ -826,10 +919,15 @@ class Stack:
         # for the CPU in between; docs/safety.md, the kill matrix).
         self._event("killed by scenario", service, killed_at, signalled_wall_s=time.time())
 
-    def _event(self, what: str, service: str, t_wall_s: float | None = None,
-               **extra: float) -> None:
-        entry = {"t_wall_s": time.time() if t_wall_s is None else t_wall_s, "event": what,
-                 "service": service, **extra}
+    def _event(
+        self, what: str, service: str, t_wall_s: float | None = None, **extra: float
+    ) -> None:
+        entry = {
+            "t_wall_s": time.time() if t_wall_s is None else t_wall_s,
+            "event": what,
+            "service": service,
+            **extra,
+        }
         self.events.append(entry)
         if self.monitor is not None:
             self.monitor.log_event(f"{service}: {what}")
@@ -897,9 +995,11 @@ def _save_signals(stack: Stack) -> Path:
     """The monitor's per-leg series (truth, phase, torque), for plots and evaluations:
     ``{side}/{name}`` arrays, e.g. ``right/torque_ref`` (deploy/torque_eval.py reads it)."""
     assert stack.monitor is not None
-    arrays = {f"{side}/{name}": values
-              for side in keys.LEG_SIDES
-              for name, values in stack.monitor.arrays(side).items()}
+    arrays = {
+        f"{side}/{name}": values
+        for side in keys.LEG_SIDES
+        for name, values in stack.monitor.arrays(side).items()
+    }
     path = stack.run_dir / SIGNALS_FILE
     np.savez_compressed(path, **arrays)
     return path
@@ -935,8 +1035,9 @@ def up(options: UpOptions) -> tuple[dict[str, Any], int]:
 def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
     with Stack(options) as stack:
         print(f"run directory: {stack.run_dir}")
-        print(f"CAN bus: interface={stack.can_interface} "
-              f"channel={public_channel(stack.can_channel)}")
+        print(
+            f"CAN bus: interface={stack.can_interface} channel={public_channel(stack.can_channel)}"
+        )
         print(f"zenoh monitor endpoint: {stack.monitor_zenoh.listen[0]}", flush=True)
         try:
             stack.start()
@@ -954,5 +1055,6 @@ def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
     report_path.write_text(json.dumps(report, indent=2))
     report.setdefault("paths", {})["report"] = str(report_path)
     clean = stack.aborted is None and all(
-        code == 0 or stack.processes[name].killed_by_scenario for name, code in codes.items())
+        code == 0 or stack.processes[name].killed_by_scenario for name, code in codes.items()
+    )
     return report, 0 if clean else 1

@@ -85,24 +85,39 @@ class _Leg:
 
     def result(self) -> LockstepResult:
         arr = np.array(self.rows)
-        return LockstepResult(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4] > 0.5,
-                              arr[:, 5], arr[:, 6], self.states)
+        return LockstepResult(
+            arr[:, 0],
+            arr[:, 1],
+            arr[:, 2],
+            arr[:, 3],
+            arr[:, 4] > 0.5,
+            arr[:, 5],
+            arr[:, 6],
+            self.states,
+        )
 
 
-def simulate(config: ExoConfig, scenario: Scenario | str, *, side: str = "right",
-             **options: object) -> LockstepResult:
+def simulate(
+    config: ExoConfig, scenario: Scenario | str, *, side: str = "right", **options: object
+) -> LockstepResult:
     """One leg of :func:`simulate_legs` (the chain as the single-leg stack ran it)."""
     return simulate_legs(config, scenario, sides=(side,), **options)[side]  # type: ignore[arg-type]
 
 
-def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
-                  sides: tuple[str, ...] = ("left", "right"),
-                  duration_s: float | None = None, reply_delay_ticks: tuple[int, int] = (1, 1),
-                  seed: int = 0, oracle_phase: bool = False,
-                  stall_probability: float = 0.0, stall_ticks: tuple[int, int] = (5, 20),
-                  late_reply_probability: float = 0.0,
-                  late_reply_ticks: tuple[int, int] = (10, 40),
-                  ) -> dict[str, LockstepResult]:
+def simulate_legs(
+    config: ExoConfig,
+    scenario: Scenario | str,
+    *,
+    sides: tuple[str, ...] = ("left", "right"),
+    duration_s: float | None = None,
+    reply_delay_ticks: tuple[int, int] = (1, 1),
+    seed: int = 0,
+    oracle_phase: bool = False,
+    stall_probability: float = 0.0,
+    stall_ticks: tuple[int, int] = (5, 20),
+    late_reply_probability: float = 0.0,
+    late_reply_ticks: tuple[int, int] = (10, 40),
+) -> dict[str, LockstepResult]:
     """Run the chain for ``sides`` (both legs by default, one emulator and one bus for
     them, as the stack runs); each reply becomes visible after a delay drawn uniformly
     from ``reply_delay_ticks`` (inclusive), modelling the jitter of a distributed loop.
@@ -125,11 +140,19 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
     ranges = ranges_for_firmware(config.can.firmware)
     source = open_source(config, scenario)
     params = ControllerParams.from_config(config.torque)
-    legs = [_Leg(side, LegController(side, params),
-                 TruthPhase() if oracle_phase else create_estimator(
-                     config.phase.estimator, config.phase.model_path,
-                     config.phase.model_members),
-                 config.torque.motor_ids[side]) for side in sides]
+    legs = [
+        _Leg(
+            side,
+            LegController(side, params),
+            TruthPhase()
+            if oracle_phase
+            else create_estimator(
+                config.phase.estimator, config.phase.model_path, config.phase.model_members
+            ),
+            config.torque.motor_ids[side],
+        )
+        for side in sides
+    ]
     by_motor = {leg.motor_id: leg for leg in legs}
     by_sensor = {leg.motor_id: leg for leg in legs}
     emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
@@ -172,20 +195,26 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
         commands: list[tuple[int, bytes]] = []
         for leg in legs:
             if tick > stalled_until + 1:  # the receive threads ran since the last tick
-                leg.seen_phase = _read(leg.seen_phase, (leg.phase, leg.phase_t), t,  # type: ignore[assignment]
-                                       resumed)
+                leg.seen_phase = _read(
+                    leg.seen_phase,
+                    (leg.phase, leg.phase_t),
+                    t,  # type: ignore[assignment]
+                    resumed,
+                )
                 leg.seen_reply = _read(leg.seen_reply, leg.reply, t, resumed)
                 leg.seen_sensor = _read(leg.seen_sensor, leg.sensor, t, resumed)
             phase_view, phase_seen_t = leg.seen_phase
             reply_view, sensor_view = leg.seen_reply, leg.seen_sensor
             inputs = LegInputs(
-                phase=phase_view, phase_received_s=phase_seen_t,
+                phase=phase_view,
+                phase_received_s=phase_seen_t,
                 sensor_torque_nm=sign * sensor_view[0].torque_nm if sensor_view else None,
                 sensor_received_s=sensor_view[1] if sensor_view else None,
                 reply=reply_view[0] if reply_view else None,
                 reply_received_s=reply_view[1] if reply_view else None,
                 output_velocity_rad_s=sign * reply_view[0].velocity if reply_view else None,
-                knee_flexion_rad=-sign * reply_view[0].position if reply_view else None)
+                knee_flexion_rad=-sign * reply_view[0].position if reply_view else None,
+            )
             out = leg.controller.step(t, t - last_step_t, inputs)
             data = frame_for(out.action, sign * out.command_nm, ranges)
             if data is not None:
@@ -193,8 +222,17 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
             truth = sample.truth[leg.side]
             leg.states.append(out.state.name)
             measured = sign * leg.sensor[0].torque_nm if leg.sensor else 0.0
-            leg.rows.append((t, out.ref_nm, measured, out.command_nm, float(truth.walking),
-                             truth.phase_pct, leg.phase.phase_pct if leg.phase else np.nan))
+            leg.rows.append(
+                (
+                    t,
+                    out.ref_nm,
+                    measured,
+                    out.command_nm,
+                    float(truth.walking),
+                    truth.phase_pct,
+                    leg.phase.phase_pct if leg.phase else np.nan,
+                )
+            )
         last_step_t = t
         if commands:
             # The legs' commands leave together; their replies share one delay.
@@ -204,8 +242,10 @@ def simulate_legs(config: ExoConfig, scenario: Scenario | str, *,
             if pending:
                 due = max(due, max(p[0] for p in pending))  # one bus: frames stay in order
             for motor_id, data in commands:
-                pending.extend((due, arb_id, frame_data)
-                               for arb_id, frame_data in emulator.handle_frame(t, motor_id, data))
+                pending.extend(
+                    (due, arb_id, frame_data)
+                    for arb_id, frame_data in emulator.handle_frame(t, motor_id, data)
+                )
     return {leg.side: leg.result() for leg in legs}
 
 
@@ -231,23 +271,33 @@ def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: floa
     if isinstance(estimator, TruthPhase):
         walking = truth.walking and truth.phase_pct == truth.phase_pct
         leg.phase = PhaseEstimate(
-            side=leg.side, phase_pct=truth.phase_pct if walking else 0.0, confidence=1.0,
+            side=leg.side,
+            phase_pct=truth.phase_pct if walking else 0.0,
+            confidence=1.0,
             state=GaitState.WALKING if walking else GaitState.STANDING,
-            sim_time_s=sample.t_s)  # type: ignore[attr-defined]
+            sim_time_s=sample.t_s,
+        )  # type: ignore[attr-defined]
         leg.phase_t = t
     imus = sample.imu  # type: ignore[attr-defined]
-    readings = {segment: (imus[(leg.side, segment)].gyro, imus[(leg.side, segment)].accel)
-                for segment in estimator.required_segments}  # type: ignore[attr-defined]
+    readings = {
+        segment: (imus[(leg.side, segment)].gyro, imus[(leg.side, segment)].accel)
+        for segment in estimator.required_segments
+    }  # type: ignore[attr-defined]
     whole = getattr(estimator, "update_frame", None)
     if whole is not None and readings:
         outputs = [whole(sample.t_s, readings)]  # type: ignore[attr-defined]
     else:
-        outputs = [estimator.update(sample.t_s, segment, *reading)  # type: ignore[attr-defined]
-                   for segment, reading in readings.items()]
+        outputs = [
+            estimator.update(sample.t_s, segment, *reading)  # type: ignore[attr-defined]
+            for segment, reading in readings.items()
+        ]
     for out in outputs:
         if out is not None:
             leg.phase = PhaseEstimate(
-                side=leg.side, phase_pct=out.phase_pct, confidence=out.confidence,
+                side=leg.side,
+                phase_pct=out.phase_pct,
+                confidence=out.confidence,
                 state=GaitState.STANDING if out.standing else GaitState.WALKING,
-                sim_time_s=sample.t_s)  # type: ignore[attr-defined]
+                sim_time_s=sample.t_s,
+            )  # type: ignore[attr-defined]
             leg.phase_t = t

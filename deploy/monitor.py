@@ -90,8 +90,13 @@ class LegSeries:
 
 
 class Monitor:
-    def __init__(self, zenoh_settings: ZenohConfig, rerun_path: Path | None = None, *,
-                 rerun_url: str | None = None) -> None:
+    def __init__(
+        self,
+        zenoh_settings: ZenohConfig,
+        rerun_path: Path | None = None,
+        *,
+        rerun_url: str | None = None,
+    ) -> None:
         self.counters = TopicCounters()
         self.legs: dict[str, LegSeries] = {side: LegSeries() for side in keys.LEG_SIDES}
         self.status: dict[str, StatusReport] = {}
@@ -109,27 +114,32 @@ class Monitor:
             # No CAN reader here: a python-can client costs the launcher ~10 % of a
             # core at the stack's frame rate, so the CAN panels count the commands
             # the torque service reports (one TorqueState per command frame).
-            self._dashboard = DashboardSink(save=rerun_path, connect_url=None if rerun_path
-                                            else rerun_url, can_from_torque=True,
-                                            decimation={"imu": 1})
+            self._dashboard = DashboardSink(
+                save=rerun_path,
+                connect_url=None if rerun_path else rerun_url,
+                can_from_torque=True,
+                decimation={"imu": 1},
+            )
         self._session = open_session(zenoh_settings)
         # Samples queue up in Zenoh's own FIFO (no GIL needed) and a drain thread
         # handles them: a busy launcher then never back-pressures the control chain.
         watched = WATCHED_KEYS + (DASHBOARD_KEYS if self._dashboard is not None else ())
         self._watched = [zenoh.KeyExpr(k) for k in watched]
-        self._data = [self._session.declare_subscriber(k, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
-                      for k in watched]
+        self._data = [
+            self._session.declare_subscriber(k, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
+            for k in watched
+        ]
 
         self._draining = True
         # The launcher runs this consumer one real-time level below the process's
         # Zenoh threads, so a backlog never keeps them from draining the sockets.
         self.drain_tid: int | None = None
-        self._drain_thread = threading.Thread(target=self._drain, name="monitor-drain",
-                                              daemon=True)
+        self._drain_thread = threading.Thread(target=self._drain, name="monitor-drain", daemon=True)
         self._drain_thread.start()
         self._handles: list[Any] = [
-            self._session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_alive,
-                                                          history=True),
+            self._session.liveliness().declare_subscriber(
+                keys.ALL_ALIVE, self._on_alive, history=True
+            ),
         ]
 
     def announce(self) -> None:
@@ -149,8 +159,9 @@ class Monitor:
 
     def wait_alive(self, services: list[str], timeout_s: float) -> list[str]:
         with self.alive_changed:
-            self.alive_changed.wait_for(lambda: all(s in self.alive for s in services),
-                                        timeout=timeout_s)
+            self.alive_changed.wait_for(
+                lambda: all(s in self.alive for s in services), timeout=timeout_s
+            )
             return [s for s in services if s not in self.alive]
 
     # --- data ---------------------------------------------------------------
@@ -216,8 +227,7 @@ class Monitor:
                 report = StatusReport.decode(payload)
             except DecodeError as exc:
                 self.counters.count_malformed(key)
-                self._malformed_log.warning("monitor dropped malformed status on %s: %s",
-                                            key, exc)
+                self._malformed_log.warning("monitor dropped malformed status on %s: %s", key, exc)
                 return
             self.status[report.service] = report
             if self._dashboard is not None:
@@ -267,8 +277,9 @@ class Monitor:
                 bad = int((~valid).sum())
                 if bad:
                     self.counters.count_malformed(key, bad)
-                    self._malformed_log.warning("monitor dropped %d malformed %s on %s",
-                                                bad, cls.__name__, key)
+                    self._malformed_log.warning(
+                        "monitor dropped %d malformed %s on %s", bad, cls.__name__, key
+                    )
                 rows = rows[valid]
                 self.counters.count_received_many(key, rows["seq"])
                 self._take_rows(cls, rows)
@@ -294,8 +305,7 @@ class Monitor:
                 leg.torque_measured.extend(mine["measured_nm"].astype(float).tolist())
                 leg.torque_command.extend(mine["command_nm"].astype(float).tolist())
                 leg.torque_stamp_s.extend((mine["stamp_ns"] * 1e-9).tolist())
-                leg.torque_assisting.extend(
-                    (mine["assist_state"] == AssistState.ASSIST).tolist())
+                leg.torque_assisting.extend((mine["assist_state"] == AssistState.ASSIST).tolist())
 
     def log_event(self, text: str) -> None:
         if self._dashboard is not None:
@@ -309,8 +319,11 @@ class Monitor:
         started = time.monotonic()
         self._drain_thread.join(timeout=DRAIN_TIMEOUT_S)
         if self._drain_thread.is_alive():
-            log.error("monitor still %s behind after %.0f s; the report misses messages",
-                      "draining", DRAIN_TIMEOUT_S)
+            log.error(
+                "monitor still %s behind after %.0f s; the report misses messages",
+                "draining",
+                DRAIN_TIMEOUT_S,
+            )
         elif time.monotonic() - started > 5:
             log.warning("monitor needed %.1f s to drain its queue", time.monotonic() - started)
         self._columns()
@@ -328,9 +341,20 @@ class Monitor:
         self._columns()
         leg = self.legs[side]
         with self._lock:
-            arrays = {name: np.asarray(getattr(leg, name)) for name in (
-                "truth_t", "truth_phase", "truth_walking", "est_t", "est_phase",
-                "est_standing", "torque_ref", "torque_measured", "torque_command",
-                "torque_assisting")}
+            arrays = {
+                name: np.asarray(getattr(leg, name))
+                for name in (
+                    "truth_t",
+                    "truth_phase",
+                    "truth_walking",
+                    "est_t",
+                    "est_phase",
+                    "est_standing",
+                    "torque_ref",
+                    "torque_measured",
+                    "torque_command",
+                    "torque_assisting",
+                )
+            }
             arrays["torque_walking"] = leg.torque_walking()
             return arrays

@@ -40,19 +40,28 @@ def _phase_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, 
         tru = a["truth_phase"][idx[matched]]
         estimates.append(est)
         truths.append(tru)
-        lat, false_rate = stop_detection(a["truth_t"], ~a["truth_walking"].astype(bool),
-                                         a["est_t"], a["est_standing"].astype(bool))
+        lat, false_rate = stop_detection(
+            a["truth_t"],
+            ~a["truth_walking"].astype(bool),
+            a["est_t"],
+            a["est_standing"].astype(bool),
+        )
         latencies.extend(lat)
         if false_rate is not None:
             false_rates.append(false_rate)
-        per_side[side] = {"pearson_r": pearson_r(est, tru), "rmse_pct": circular_rmse_pct(est, tru),
-                          "stop_detect_latency_ms": lat, "samples": int(matched.sum())}
+        per_side[side] = {
+            "pearson_r": pearson_r(est, tru),
+            "rmse_pct": circular_rmse_pct(est, tru),
+            "stop_detect_latency_ms": lat,
+            "samples": int(matched.sum()),
+        }
     est_all = np.concatenate(estimates) if estimates else np.array([])
     tru_all = np.concatenate(truths) if truths else np.array([])
     detected = [v for v in latencies if v is not None]
     return {
-        "estimator": stats.get("phase", {}).get("metrics", {}).get(
-            "estimator", stack.base.phase.estimator),
+        "estimator": stats.get("phase", {})
+        .get("metrics", {})
+        .get("estimator", stack.base.phase.estimator),
         "pearson_r": pearson_r(est_all, tru_all),
         "rmse_pct": circular_rmse_pct(est_all, tru_all),
         "stop_detect_latency_ms": float(np.mean(detected)) if detected else None,
@@ -112,14 +121,23 @@ def _messages_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[st
     gaps = sum(sum(per_key.values()) for per_key in gaps_seen_by.values())
     # The monitor is up before the first publish and after the last: anything it
     # did not receive was lost on the way.
-    unreceived_per_topic = {key: n - seen["received"].get(key, 0)
-                            for key, n in published.items()
-                            if stack.monitor.watches(key) and n > seen["received"].get(key, 0)}
+    unreceived_per_topic = {
+        key: n - seen["received"].get(key, 0)
+        for key, n in published.items()
+        if stack.monitor.watches(key) and n > seen["received"].get(key, 0)
+    }
     lost = sum(unreceived_per_topic.values())
-    return {"published": published, "received": received,
-            "received_by_monitor": seen["received"], "dropped": gaps + lost,
-            "sequence_gaps": gaps, "unreceived": lost, "malformed": malformed,
-            "gaps_seen_by": gaps_seen_by, "unreceived_per_topic": unreceived_per_topic}
+    return {
+        "published": published,
+        "received": received,
+        "received_by_monitor": seen["received"],
+        "dropped": gaps + lost,
+        "sequence_gaps": gaps,
+        "unreceived": lost,
+        "malformed": malformed,
+        "gaps_seen_by": gaps_seen_by,
+        "unreceived_per_topic": unreceived_per_topic,
+    }
 
 
 def _recording_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
@@ -132,8 +150,9 @@ def _recording_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[s
     topics = recording.pop("topics", {})
     recording["messages_per_topic"] = {key: t["messages"] for key, t in topics.items()}
     recording["gaps_per_topic"] = {key: t["gaps"] for key, t in topics.items() if t["gaps"]}
-    recording["first_seq_per_topic"] = {key: t["first_seq"] for key, t in topics.items()
-                                        if t["first_seq"] != 1}
+    recording["first_seq_per_topic"] = {
+        key: t["first_seq"] for key, t in topics.items() if t["first_seq"] != 1
+    }
     return recording
 
 
@@ -141,23 +160,33 @@ def _cpu_section(stack: Stack) -> dict[str, Any]:
     """CPU of the whole process tree: every service, the recorder, the CAN server and the
     launcher with its monitor, over the run's wall time (start-up included)."""
     per_process: dict[str, float | None] = {
-        name: proc.cpu_s for name, proc in stack.processes.items()}
+        name: proc.cpu_s for name, proc in stack.processes.items()
+    }
     if stack.can_server is not None:
         per_process["can_bus"] = stack.can_server.cpu_s
     per_process["launcher"] = stack.launcher_cpu_s()
     wall_s = time.monotonic() - stack.started_monotonic_s
     known = [v for v in per_process.values() if v is not None]
     total = sum(known) if len(known) == len(per_process) else None
-    return {"cpu_s": per_process, "stack_cpu_s": total, "wall_s": wall_s,
-            "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None,
-            # Load from outside the stack over the same span (deploy/host_load.py).
-            "host": foreign_load(stack.host_cpu_at_start, read_cpu_times(), total, wall_s,
-                                 outside_cpu_s(stack.processes_at_start, read_process_times(),
-                                               os.getpid()))}
+    return {
+        "cpu_s": per_process,
+        "stack_cpu_s": total,
+        "wall_s": wall_s,
+        "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None,
+        # Load from outside the stack over the same span (deploy/host_load.py).
+        "host": foreign_load(
+            stack.host_cpu_at_start,
+            read_cpu_times(),
+            total,
+            wall_s,
+            outside_cpu_s(stack.processes_at_start, read_process_times(), os.getpid()),
+        ),
+    }
 
 
-def build_report(stack: Stack, codes: dict[str, int | None],
-                 stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def build_report(
+    stack: Stack, codes: dict[str, int | None], stats: dict[str, dict[str, Any]]
+) -> dict[str, Any]:
     torque_stats = stats.get("torque", {})
     torque_metrics = torque_stats.get("metrics", {})
     can = dict(torque_metrics.get("can", {}))
@@ -175,38 +204,59 @@ def build_report(stack: Stack, codes: dict[str, int | None],
         "duration_s": bridge.get("sim_s", stack.options.duration_s or stack.scenario.duration_s),
         "seed": stack.scenario.seed,
         "services": {
-            name: {"exit_code": codes.get(name), "restarts": 0,
-                   "killed_by_scenario": stack.processes[name].killed_by_scenario,
-                   "forced_kill": stack.processes[name].forced,
-                   "cpu_s": stack.processes[name].cpu_s, "wall_s": stack.processes[name].wall_s,
-                   "scheduling": stack.processes[name].scheduling}
+            name: {
+                "exit_code": codes.get(name),
+                "restarts": 0,
+                "killed_by_scenario": stack.processes[name].killed_by_scenario,
+                "forced_kill": stack.processes[name].forced,
+                "cpu_s": stack.processes[name].cpu_s,
+                "wall_s": stack.processes[name].wall_s,
+                "scheduling": stack.processes[name].scheduling,
+            }
             for name in stack.processes
         },
         "phase": _phase_section(stack, stats),
         "torque": _torque_section(stack, torque_stats),
-        "latency_ms": {"imu_to_can_p50": latency.get("p50"), "imu_to_can_p99": latency.get("p99"),
-                       "imu_to_can_max": latency.get("max"), "samples": latency.get("count", 0),
-                       "superseded_samples": latency.get("superseded", 0)},
+        "latency_ms": {
+            "imu_to_can_p50": latency.get("p50"),
+            "imu_to_can_p99": latency.get("p99"),
+            "imu_to_can_max": latency.get("max"),
+            "samples": latency.get("count", 0),
+            "superseded_samples": latency.get("superseded", 0),
+        },
         "messages": _messages_section(stack, stats),
-        "can": {**can, **({"server": {
-            "exit_code": stack.can_server_code,
-            "killed_by_scenario": stack.can_server.killed_by_scenario}}
-            if stack.can_server is not None else {})},
+        "can": {
+            **can,
+            **(
+                {
+                    "server": {
+                        "exit_code": stack.can_server_code,
+                        "killed_by_scenario": stack.can_server.killed_by_scenario,
+                    }
+                }
+                if stack.can_server is not None
+                else {}
+            ),
+        },
         "truth": {"standing_intervals_s": bridge.get("standing_intervals_s", {})},
-        "timing": {**_cpu_section(stack),
-                   "imu_overruns": bridge.get("overruns"),
-                   "can_bus_cpu_s": stack.can_server.cpu_s if stack.can_server else None,
-                   "launcher_scheduling": stack.launcher_scheduling,
-                   "rt_throttling": stack.rt_throttling_state,
-                   "kernel_preemption": stack.kernel_preemption.as_report(),
-                   "cpu_affinity": stack.cpu_affinity,
-                   "torque_loop": torque_metrics.get("loop")},
+        "timing": {
+            **_cpu_section(stack),
+            "imu_overruns": bridge.get("overruns"),
+            "can_bus_cpu_s": stack.can_server.cpu_s if stack.can_server else None,
+            "launcher_scheduling": stack.launcher_scheduling,
+            "rt_throttling": stack.rt_throttling_state,
+            "kernel_preemption": stack.kernel_preemption.as_report(),
+            "cpu_affinity": stack.cpu_affinity,
+            "torque_loop": torque_metrics.get("loop"),
+        },
         "recording": _recording_section(stack, stats),
         "events": stack.events,
         "aborted": stack.aborted,
-        "paths": {"run_dir": str(stack.run_dir),
-                  "rerun": str(stack.options.rerun_save) if stack.options.rerun_save else None,
-                  "recording": str(stack.record_path) if stack.record_path else None,
-                  "logs": str(stack.run_dir / "logs")},
+        "paths": {
+            "run_dir": str(stack.run_dir),
+            "rerun": str(stack.options.rerun_save) if stack.options.rerun_save else None,
+            "recording": str(stack.record_path) if stack.record_path else None,
+            "logs": str(stack.run_dir / "logs"),
+        },
     }
     return json_safe(report)  # type: ignore[return-value]

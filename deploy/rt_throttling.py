@@ -49,10 +49,13 @@ class RtThrottling:
 
     def snapshot(self) -> dict[str, object]:
         runtime = _read_int(self.runtime_path)
-        return {"runtime_us": runtime, "period_us": _read_int(self.period_path),
-                "enabled": None if runtime is None else runtime != UNLIMITED,
-                "lifted_for_run": self._restore_to is not None,
-                "lift_error": self.lift_error}
+        return {
+            "runtime_us": runtime,
+            "period_us": _read_int(self.period_path),
+            "enabled": None if runtime is None else runtime != UNLIMITED,
+            "lifted_for_run": self._restore_to is not None,
+            "lift_error": self.lift_error,
+        }
 
     def lift(self) -> bool:
         """Set the runtime to unlimited until :meth:`restore`; False (and why, in
@@ -69,11 +72,13 @@ class RtThrottling:
                 self.lift_error = f"cannot write {self.runtime_path}: {exc.strerror or exc}"
             else:
                 self._restore_to = current
-                log.warning("real-time throttling lifted for this run (%s was %d)",
-                            self.runtime_path, current)
+                log.warning(
+                    "real-time throttling lifted for this run (%s was %d)",
+                    self.runtime_path,
+                    current,
+                )
                 return True
-        log.warning("--rt-throttling off: %s; the run keeps the kernel's limit",
-                    self.lift_error)
+        log.warning("--rt-throttling off: %s; the run keeps the kernel's limit", self.lift_error)
         return False
 
     def restore(self) -> None:
@@ -82,9 +87,7 @@ class RtThrottling:
         try:
             self.runtime_path.write_text(f"{self._restore_to}\n")
         except OSError as exc:
-            log.error("could not restore %s to %d: %s", self.runtime_path, self._restore_to,
-                      exc)
+            log.error("could not restore %s to %d: %s", self.runtime_path, self._restore_to, exc)
             return
-        log.info("real-time throttling restored (%s = %d)", self.runtime_path,
-                 self._restore_to)
+        log.info("real-time throttling restored (%s = %d)", self.runtime_path, self._restore_to)
         self._restore_to = None

@@ -52,8 +52,8 @@ def thread_times() -> dict[tuple[str, str], int]:
                 stat = (entry / "task" / tid / "stat").read_text()
             except OSError:
                 continue
-            comm = stat[stat.index("(") + 1:stat.rindex(")")]
-            fields = stat[stat.rindex(")") + 2:].split()
+            comm = stat[stat.index("(") + 1 : stat.rindex(")")]
+            fields = stat[stat.rindex(")") + 2 :].split()
             ticks[(name, f"{comm}:{tid}")] = int(fields[11]) + int(fields[12])
     return ticks
 

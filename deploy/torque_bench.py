@@ -63,8 +63,10 @@ class ClosedLoopBandwidth:
             "max_rate_nm_per_s": self.max_rate_nm_per_s,
             "current_limit_a": self.current_limit_a,
             "rms_error_below_10hz_nm": self.rms_error_below_10hz_nm,
-            "gain_curve": {"frequency_hz": self.result.frequencies_hz.round(3).tolist(),
-                           "gain": self.result.gain.round(4).tolist()},
+            "gain_curve": {
+                "frequency_hz": self.result.frequencies_hz.round(3).tolist(),
+                "gain": self.result.gain.round(4).tolist(),
+            },
             "method": "chirp reference, output locked, lock-step controller core + emulator",
         }
 
@@ -87,18 +89,28 @@ def closed_loop_bandwidth(
 ) -> ClosedLoopBandwidth:
     config = config or load_config()
     params = dataclasses.replace(
-        ControllerParams.from_config(config.torque), max_torque_nm=BENCH_MAX_TORQUE_NM,
+        ControllerParams.from_config(config.torque),
+        max_torque_nm=BENCH_MAX_TORQUE_NM,
         max_rate_nm_per_s=max_rate_nm_per_s,
-        peak_assist_nm=min(config.torque.peak_assist_nm, BENCH_MAX_TORQUE_NM))
-    actuator = (ActuatorParams.from_json(config.motor_emul.actuator_file)
-                if config.motor_emul.actuator_file else ActuatorParams.from_table3())
-    actuator = actuator.with_coupling(config.motor_emul.k_c_nm_per_rad,
-                                      config.motor_emul.b_c_nms_per_rad)
+        peak_assist_nm=min(config.torque.peak_assist_nm, BENCH_MAX_TORQUE_NM),
+    )
+    actuator = (
+        ActuatorParams.from_json(config.motor_emul.actuator_file)
+        if config.motor_emul.actuator_file
+        else ActuatorParams.from_table3()
+    )
+    actuator = actuator.with_coupling(
+        config.motor_emul.k_c_nm_per_rad, config.motor_emul.b_c_nms_per_rad
+    )
     actuator = dataclasses.replace(actuator, i_max_a=actuator.tau_m_max_nm / actuator.k_t)
     ranges = ranges_for_firmware(config.can.firmware)
     emulator = MotorEmulatorCore(
-        {"right": 1}, actuator, ranges=ranges, seed=seed,
-        sensor_spec=TorqueSensorSpec(noise_std_nm=config.motor_emul.torque_noise_std_nm))
+        {"right": 1},
+        actuator,
+        ranges=ranges,
+        seed=seed,
+        sensor_spec=TorqueSensorSpec(noise_std_nm=config.motor_emul.torque_noise_std_nm),
+    )
     emulator.set_human_knee("right", 0.0, 0.0)
     controller = LegController("right", params)
     sign = config.torque.mounting_sign
@@ -131,13 +143,18 @@ def closed_loop_bandwidth(
         if chirp_start is None and controller.state.name == "STANDBY":
             chirp_start = tick
         i = -1 if chirp_start is None else tick - chirp_start
-        ref = 0.0 if i < 0 else amplitude_nm * math.sin(
-            2 * math.pi * f0_hz * (math.exp(k * i * dt) - 1.0) / k)
+        ref = (
+            0.0
+            if i < 0
+            else amplitude_nm * math.sin(2 * math.pi * f0_hz * (math.exp(k * i * dt) - 1.0) / k)
+        )
         inputs = LegInputs(
             sensor_torque_nm=sign * sensor[0].torque_nm if sensor else None,
             sensor_received_s=sensor[1] if sensor else None,
-            reply=reply[0] if reply else None, reply_received_s=reply[1] if reply else None,
-            output_velocity_rad_s=sign * reply[0].velocity if reply else None)
+            reply=reply[0] if reply else None,
+            reply_received_s=reply[1] if reply else None,
+            output_velocity_rad_s=sign * reply[0].velocity if reply else None,
+        )
         out = controller.track_reference(t, dt, ref, inputs)
         if out.action == BusAction.NONE and controller.state.name == "FAULT":
             raise RuntimeError(f"the loop faulted: {controller.safety.events[-1].reason}")
@@ -155,5 +172,6 @@ def closed_loop_bandwidth(
     result = bandwidth_from_chirp(refs, measured, rate, f0_hz, f1_hz, peak)
     low = f0_hz * np.exp(k * np.arange(n) * dt) < 10.0  # the chirp's frequency below 10 Hz
     error = float(np.sqrt(np.mean((measured[low] - refs[low]) ** 2)))
-    return ClosedLoopBandwidth(result, rate, reply_delay_ticks, max_rate_nm_per_s,
-                               actuator.i_max_a, error)
+    return ClosedLoopBandwidth(
+        result, rate, reply_delay_ticks, max_rate_nm_per_s, actuator.i_max_a, error
+    )

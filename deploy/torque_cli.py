@@ -43,8 +43,13 @@ def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
     ca = tls_root_ca(run_dir, endpoint)
     if run_dir is None or not (run_dir / CREDENTIALS_FILE).exists():
         return ZenohConfig(mode="client", connect=[endpoint], tls_root_ca=ca)
-    return ZenohConfig(mode="client", connect=[endpoint], identity=OPERATOR,
-                       password=read_password(run_dir, OPERATOR), tls_root_ca=ca)
+    return ZenohConfig(
+        mode="client",
+        connect=[endpoint],
+        identity=OPERATOR,
+        password=read_password(run_dir, OPERATOR),
+        tls_root_ca=ca,
+    )
 
 
 def _query(action: str, side: str, connect: str | None, run_dir: Path | None) -> None:
@@ -55,8 +60,14 @@ def _query(action: str, side: str, connect: str | None, run_dir: Path | None) ->
         err_console.print(f"[bold red]error:[/] {exc}")
         raise typer.Exit(2) from exc
     except zenoh.ZError as exc:
-        hint = "" if run_dir else (" (a stack with access control takes commands only "
-                                   "from its operator: give --run-dir)")
+        hint = (
+            ""
+            if run_dir
+            else (
+                " (a stack with access control takes commands only "
+                "from its operator: give --run-dir)"
+            )
+        )
         err_console.print(f"[bold red]error:[/] cannot reach {endpoint}: {exc}{hint}")
         raise typer.Exit(1) from exc
     try:
@@ -65,8 +76,9 @@ def _query(action: str, side: str, connect: str | None, run_dir: Path | None) ->
         deadline = time.monotonic() + 3.0
         replies: list[zenoh.Reply] = []
         while not replies and time.monotonic() < deadline:
-            replies = list(session.get(f"{keys.TORQUE_CONTROL}?action={action}&side={side}",
-                                       timeout=1.0))
+            replies = list(
+                session.get(f"{keys.TORQUE_CONTROL}?action={action}&side={side}", timeout=1.0)
+            )
             if not replies:
                 time.sleep(0.05)
     finally:
@@ -84,37 +96,46 @@ def _query(action: str, side: str, connect: str | None, run_dir: Path | None) ->
             raise typer.Exit(1)
 
 
-ConnectOption = Annotated[str | None, typer.Option(
-    help="Zenoh endpoint of the torque service, e.g. tcp/127.0.0.1:7447.")]
-RunDirOption = Annotated[Path | None, typer.Option(
-    help="Run dir of an exo up: its config-torque.json gives the endpoint, its "
-         "credentials the operator identity.")]
+ConnectOption = Annotated[
+    str | None, typer.Option(help="Zenoh endpoint of the torque service, e.g. tcp/127.0.0.1:7447.")
+]
+RunDirOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="Run dir of an exo up: its config-torque.json gives the endpoint, its "
+        "credentials the operator identity."
+    ),
+]
 SideOption = Annotated[str, typer.Option(help="left, right or all.")]
 
 
 @torque_app.command()
-def enable(side: SideOption = "all", connect: ConnectOption = None,
-           run_dir: RunDirOption = None) -> None:
+def enable(
+    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+) -> None:
     """Enter motor mode again after a disable (a FAULT needs `reset` first)."""
     _query("enable", side, connect, run_dir)
 
 
 @torque_app.command()
-def disable(side: SideOption = "all", connect: ConnectOption = None,
-            run_dir: RunDirOption = None) -> None:
+def disable(
+    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+) -> None:
     """Fade assistance out and leave motor mode."""
     _query("disable", side, connect, run_dir)
 
 
 @torque_app.command()
-def reset(side: SideOption = "all", connect: ConnectOption = None,
-          run_dir: RunDirOption = None) -> None:
+def reset(
+    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+) -> None:
     """Clear a latched FAULT (to DISABLED; then `enable`)."""
     _query("reset", side, connect, run_dir)
 
 
 @torque_app.command()
-def status(side: SideOption = "all", connect: ConnectOption = None,
-           run_dir: RunDirOption = None) -> None:
+def status(
+    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+) -> None:
     """Each leg's safety state."""
     _query("status", side, connect, run_dir)

@@ -58,8 +58,9 @@ class SpeedResult:
             "imu_overruns": self.report.get("timing", {}).get("imu_overruns"),
             "torque_loop": self.report.get("timing", {}).get("torque_loop"),
             "rt_throttling": self.report.get("timing", {}).get("rt_throttling"),
-            "all_services_exit_0": all(s["exit_code"] == 0
-                                       for s in self.report["services"].values()),
+            "all_services_exit_0": all(
+                s["exit_code"] == 0 for s in self.report["services"].values()
+            ),
             "report": self.report["paths"]["report"],
         }
 
@@ -72,29 +73,48 @@ def _load_signals(run_dir: Path) -> dict[str, np.ndarray]:
         return {name: data[name] for name in data.files}
 
 
-def run_speed(speed: float, out_dir: Path, *, estimator: str, duration_s: float,
-              overrides: Sequence[str], rt_throttling: str = "keep") -> SpeedResult:
+def run_speed(
+    speed: float,
+    out_dir: Path,
+    *,
+    estimator: str,
+    duration_s: float,
+    overrides: Sequence[str],
+    rt_throttling: str = "keep",
+) -> SpeedResult:
     name = f"walk-{speed:.1f}"
     run_dir = out_dir / name
     # A bus of the run's own, so that another stack on this machine never shares it:
     # a fresh exo-loopback channel, or any free port for a bus server (`remote`).
     interface = load_config(overrides=list(overrides)).can.interface
-    channel = (f"eval-{os.getpid()}-{speed:.1f}" if interface == LOOPBACK_INTERFACE
-               else "ws://127.0.0.1:0/")
-    options = UpOptions(scenario=name, duration_s=duration_s, report=out_dir / f"{name}.json",
-                        run_dir=run_dir,
-                        overrides=[f"phase.estimator={estimator}", f"can.channel={channel}",
-                                   *overrides],
-                        rt_throttling=rt_throttling)
+    channel = (
+        f"eval-{os.getpid()}-{speed:.1f}"
+        if interface == LOOPBACK_INTERFACE
+        else "ws://127.0.0.1:0/"
+    )
+    options = UpOptions(
+        scenario=name,
+        duration_s=duration_s,
+        report=out_dir / f"{name}.json",
+        run_dir=run_dir,
+        overrides=[f"phase.estimator={estimator}", f"can.channel={channel}", *overrides],
+        rt_throttling=rt_throttling,
+    )
     report, _ = up(options)
     return SpeedResult(speed, report, _load_signals(run_dir))
 
 
-def evaluate(out_dir: Path, *, speeds: Sequence[float] = (0.5, 1.0, 1.5, 2.0),
-             estimator: str = "lstm", duration_s: float = 20.0,
-             overrides: Sequence[str] = (), bench: bool = True,
-             progress: Callable[[str], None] = log.info,
-             rt_throttling: str = "keep") -> dict[str, Any]:
+def evaluate(
+    out_dir: Path,
+    *,
+    speeds: Sequence[float] = (0.5, 1.0, 1.5, 2.0),
+    estimator: str = "lstm",
+    duration_s: float = 20.0,
+    overrides: Sequence[str] = (),
+    bench: bool = True,
+    progress: Callable[[str], None] = log.info,
+    rt_throttling: str = "keep",
+) -> dict[str, Any]:
     unknown = [s for s in speeds if s not in PAPER_TRACKING_PCT]
     if unknown:
         raise ConfigError(f"speeds must be among {sorted(PAPER_TRACKING_PCT)}, got {unknown}")
@@ -103,8 +123,14 @@ def evaluate(out_dir: Path, *, speeds: Sequence[float] = (0.5, 1.0, 1.5, 2.0),
     results = []
     for speed in speeds:
         progress(f"walk-{speed:.1f}: {duration_s:g} s with the {estimator} estimator …")
-        result = run_speed(speed, out_dir, estimator=estimator, duration_s=duration_s,
-                           overrides=overrides, rt_throttling=rt_throttling)
+        result = run_speed(
+            speed,
+            out_dir,
+            estimator=estimator,
+            duration_s=duration_s,
+            overrides=overrides,
+            rt_throttling=rt_throttling,
+        )
         progress(f"walk-{speed:.1f}: tracking {result.tracking_pct} % of peak")
         results.append(result)
     table: dict[str, Any] = {
@@ -143,8 +169,9 @@ def _bench(overrides: Sequence[str]) -> dict[str, Any]:
     }
 
 
-def plot(results: Sequence[SpeedResult], path: Path,
-         bandwidth: dict[str, Any] | None = None) -> None:
+def plot(
+    results: Sequence[SpeedResult], path: Path, bandwidth: dict[str, Any] | None = None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,8 +197,10 @@ def plot(results: Sequence[SpeedResult], path: Path,
         gain.semilogx(curve["frequency_hz"], 20 * np.log10(np.maximum(curve["gain"], 1e-6)))
         gain.axhline(-3, color="k", ls="--", lw=0.8)
         gain.axvline(bandwidth["bandwidth_hz"], color="r", lw=0.8)
-        gain.set_title(f"Closed-loop torque, 16 N m, output locked: "
-                       f"−3 dB at {bandwidth['bandwidth_hz']:.1f} Hz")
+        gain.set_title(
+            f"Closed-loop torque, 16 N m, output locked: "
+            f"−3 dB at {bandwidth['bandwidth_hz']:.1f} Hz"
+        )
         gain.set_xlabel("frequency [Hz]")
         gain.set_ylabel("|τ_a / τ_ref| [dB]")
         gain.grid(True, which="both", alpha=0.3)
@@ -185,9 +214,9 @@ def plot(results: Sequence[SpeedResult], path: Path,
             ref = sig[f"{side}/torque_ref"]
             measured = sig[f"{side}/torque_measured"]
             start = max(0, ref.size // 2 - 1500)
-            t = np.arange(ref.size)[start:start + 3000] / 1000.0
-            ax.plot(t, ref[start:start + 3000], label="τ_d (reference)", lw=1.2)
-            ax.plot(t, measured[start:start + 3000], label="τ_a (torque sensor)", lw=0.9)
+            t = np.arange(ref.size)[start : start + 3000] / 1000.0
+            ax.plot(t, ref[start : start + 3000], label="τ_d (reference)", lw=1.2)
+            ax.plot(t, measured[start : start + 3000], label="τ_a (torque sensor)", lw=0.9)
             ax.set_xlabel("control tick / 1000 [s]")
         ax.set_ylabel("torque [N m]")
         ax.set_title(f"{result.speed_mps:.1f} m/s: {ours[i]:.2f} % of peak")

@@ -40,8 +40,9 @@ IDENTITY_OF = {KEYS[0]: "imu_bridge", KEYS[1]: "phase", KEYS[2]: "torque", "sink
 CREDENTIALS_ENV = "EXO_BASELINE_CREDENTIALS"
 
 
-def _session(listen: list[str], connect: list[str], identity: str,
-             credentials: str | None = None) -> Any:
+def _session(
+    listen: list[str], connect: list[str], identity: str, credentials: str | None = None
+) -> Any:
     """A session as the stack's; with ``credentials`` (the relay processes get them in
     CREDENTIALS_ENV), authenticated as ``identity`` and applying its rules."""
     from exolink.access import read_password
@@ -50,30 +51,38 @@ def _session(listen: list[str], connect: list[str], identity: str,
 
     if not credentials:
         return open_session(ZenohConfig(listen=listen, connect=connect))
-    return open_session(ZenohConfig(
-        listen=listen, connect=connect, identity=identity,
-        password=read_password(Path(credentials).parent, identity),
-        dictionary_file=credentials, access_control=True))
+    return open_session(
+        ZenohConfig(
+            listen=listen,
+            connect=connect,
+            identity=identity,
+            password=read_password(Path(credentials).parent, identity),
+            dictionary_file=credentials,
+            access_control=True,
+        )
+    )
 
 
 def _publisher(session: Any, key: str) -> Any:
     import zenoh
 
     # As TypedPublisher declares the stack's publishers.
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                     express=False)
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, express=False
+    )
 
 
-def run_relay(listen: str, connect: str, source_key: str, out_key: str,
-              ready_file: str) -> None:
+def run_relay(listen: str, connect: str, source_key: str, out_key: str, ready_file: str) -> None:
     """Take every sample on ``source_key`` and republish it unchanged on ``out_key``."""
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    with _session([listen], [connect], IDENTITY_OF[out_key],
-                  os.environ.get(CREDENTIALS_ENV)) as session:
+    with _session(
+        [listen], [connect], IDENTITY_OF[out_key], os.environ.get(CREDENTIALS_ENV)
+    ) as session:
         publisher = _publisher(session, out_key)
         subscriber = session.declare_subscriber(
-            source_key, lambda sample: publisher.put(sample.payload.to_bytes()))
+            source_key, lambda sample: publisher.put(sample.payload.to_bytes())
+        )
         Path(ready_file).write_text("ready")
         done.wait(300.0)
         subscriber.undeclare()
@@ -95,8 +104,13 @@ def run_sink(listen: str, source_key: str, ready_file: str, out_file: str) -> No
     Path(out_file).write_text(json.dumps(latencies))
 
 
-def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 58,
-            warmup_s: float = 1.0, access_control: bool = False) -> dict[str, Any]:
+def measure(
+    seconds: float = 10.0,
+    rate_hz: float = 500.0,
+    payload_bytes: int = 58,
+    warmup_s: float = 1.0,
+    access_control: bool = False,
+) -> dict[str, Any]:
     """Run the four processes and return the latency percentiles (µs), counts and the
     CPU the relays and the sink took per sample. ``access_control``: every session
     authenticates with a fresh credential and applies its identity's rules."""
@@ -105,8 +119,7 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
     from deploy.launcher import free_ports
     from exolink.access import write_credentials
 
-    if not (0 < seconds <= 600 and 0 < rate_hz <= 10_000 and STAMP.size <= payload_bytes
-            <= 65_000):
+    if not (0 < seconds <= 600 and 0 < rate_hz <= 10_000 and STAMP.size <= payload_bytes <= 65_000):
         raise ValueError("seconds in (0, 600], rate in (0, 10 kHz], payload 8 B-65 kB")
     ports = free_ports(3)
     endpoint = [f"tcp/127.0.0.1:{port}" for port in ports]
@@ -123,20 +136,30 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
         try:
             # Sink first (it listens), then the relays, each connecting downstream (the
             # direction in which the stack's publishers open their links).
-            procs.append(subprocess.Popen([*python, "--sink", endpoint[2], KEYS[2],
-                                           str(ready[2]), str(out)], env=env))
-            procs.append(subprocess.Popen([*python, "--relay", endpoint[1], endpoint[2],
-                                           KEYS[1], KEYS[2], str(ready[1])], env=env))
-            procs.append(subprocess.Popen([*python, "--relay", endpoint[0], endpoint[1],
-                                           KEYS[0], KEYS[1], str(ready[0])], env=env))
+            procs.append(
+                subprocess.Popen(
+                    [*python, "--sink", endpoint[2], KEYS[2], str(ready[2]), str(out)], env=env
+                )
+            )
+            procs.append(
+                subprocess.Popen(
+                    [*python, "--relay", endpoint[1], endpoint[2], KEYS[1], KEYS[2], str(ready[1])],
+                    env=env,
+                )
+            )
+            procs.append(
+                subprocess.Popen(
+                    [*python, "--relay", endpoint[0], endpoint[1], KEYS[0], KEYS[1], str(ready[0])],
+                    env=env,
+                )
+            )
             deadline = time.monotonic() + 60.0
             while not all(r.exists() for r in ready):
                 if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
                     raise RuntimeError("the baseline relays did not come up")
                 time.sleep(0.05)
             before = _cpu_s(procs, psutil)
-            sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes,
-                           credentials)
+            sent = _source(endpoint[0], seconds + warmup_s, rate_hz, payload_bytes, credentials)
             time.sleep(0.5)
             cpu_s = _cpu_s(procs, psutil) - before
         finally:
@@ -152,17 +175,23 @@ def measure(seconds: float = 10.0, rate_hz: float = 500.0, payload_bytes: int = 
         latencies = np.asarray(json.loads(out.read_text()) if out.exists() else [], float)
     skip = int(warmup_s * rate_hz)  # connection set-up and first batches
     steady = latencies[skip:] / 1e3
-    result: dict[str, Any] = {"hops": 3, "rate_hz": rate_hz, "payload_bytes": payload_bytes,
-                              "seconds": seconds, "sent": sent,
-                              "received": int(latencies.size),
-                              "access_control": access_control,
-                              # Both relays and the sink, start-up excluded.
-                              "cpu_us_per_sample": cpu_s / latencies.size * 1e6
-                              if latencies.size else None}
+    result: dict[str, Any] = {
+        "hops": 3,
+        "rate_hz": rate_hz,
+        "payload_bytes": payload_bytes,
+        "seconds": seconds,
+        "sent": sent,
+        "received": int(latencies.size),
+        "access_control": access_control,
+        # Both relays and the sink, start-up excluded.
+        "cpu_us_per_sample": cpu_s / latencies.size * 1e6 if latencies.size else None,
+    }
     if steady.size:
-        result.update(p50_us=float(np.percentile(steady, 50)),
-                      p99_us=float(np.percentile(steady, 99)),
-                      max_us=float(steady.max()))
+        result.update(
+            p50_us=float(np.percentile(steady, 50)),
+            p99_us=float(np.percentile(steady, 99)),
+            max_us=float(steady.max()),
+        )
     return result
 
 
@@ -174,8 +203,9 @@ def _cpu_s(procs: list[subprocess.Popen[bytes]], psutil: Any) -> float:
     return total
 
 
-def _source(connect: str, seconds: float, rate_hz: float, payload_bytes: int,
-            credentials: str | None) -> int:
+def _source(
+    connect: str, seconds: float, rate_hz: float, payload_bytes: int, credentials: str | None
+) -> int:
     padding = bytes(payload_bytes - STAMP.size)
     with _session([], [connect], IDENTITY_OF[KEYS[0]], credentials) as session:
         publisher = _publisher(session, KEYS[0])
@@ -207,12 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=500.0)
     parser.add_argument("--payload", type=int, default=58, help="bytes (an ImuFrame is 153)")
-    parser.add_argument("--access-control", action="store_true",
-                        help="every session authenticates and applies the stack's rules")
+    parser.add_argument(
+        "--access-control",
+        action="store_true",
+        help="every session authenticates and applies the stack's rules",
+    )
     args = parser.parse_args(argv)
     try:
-        result = measure(args.seconds, args.rate, args.payload,
-                         access_control=args.access_control)
+        result = measure(args.seconds, args.rate, args.payload, access_control=args.access_control)
     except ValueError as exc:
         parser.error(str(exc))
     print(json.dumps(result, indent=2))

@@ -57,8 +57,16 @@ OPERATOR = "operator"
 IDENTITIES = (*SERVICE_TOPICS, *OBSERVERS, OPERATOR)
 # Who opens the link to whom (a session connects to every one after it): publishers
 # before their consumers, so each consumer accepts, and so authenticates, its sources.
-CONNECT_ORDER = ("imu_bridge", "phase", "motor_emul", "torque", "optimizer", "monitor",
-                 "recorder", "dashboard")
+CONNECT_ORDER = (
+    "imu_bridge",
+    "phase",
+    "motor_emul",
+    "torque",
+    "optimizer",
+    "monitor",
+    "recorder",
+    "dashboard",
+)
 
 # In a run directory: every identity's ``user:password``, the listeners' dictionary
 # (zenoh's format), readable by the run's user only.
@@ -67,8 +75,12 @@ CREDENTIALS_FILE = "zenoh-credentials.txt"
 # signed its router's TLS certificate.
 CA_CERTIFICATE_FILE = "tls/ca.pem"
 
-_DECLARATIONS = ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber",
-                 "liveliness_query"]
+_DECLARATIONS = [
+    "declare_subscriber",
+    "declare_queryable",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
 # Queries anyone on the stack may send: a subscriber's flush check and a design query.
 _OPEN_QUERIES = [f"{keys.ROOT}/flush/**", keys.OPTIMIZER_DESIGN]
 
@@ -76,11 +88,13 @@ _OPEN_QUERIES = [f"{keys.ROOT}/flush/**", keys.OPTIMIZER_DESIGN]
 def connects_to(me: str, peers: list[str]) -> list[str]:
     """The peers ``me`` opens links to: those after it in CONNECT_ORDER (names not in
     it come last, in the order given)."""
-    order = [*(name for name in CONNECT_ORDER if name in peers or name == me),
-             *(name for name in peers if name not in CONNECT_ORDER)]
+    order = [
+        *(name for name in CONNECT_ORDER if name in peers or name == me),
+        *(name for name in peers if name not in CONNECT_ORDER),
+    ]
     if me not in order:
         order.append(me)
-    return [name for name in order[order.index(me) + 1:] if name in peers]
+    return [name for name in order[order.index(me) + 1 :] if name in peers]
 
 
 def acl_for(identity: str) -> dict[str, Any]:
@@ -93,25 +107,48 @@ def acl_for(identity: str) -> dict[str, Any]:
     # session opened goes to an endpoint the launcher named.
     subjects: list[dict[str, Any]] = [{"id": "stack", "link_protocols": ["tcp"]}]
 
-    def allow(rule_id: str, subject: str, flows: list[str], messages: list[str],
-              key_exprs: list[str]) -> None:
-        rules.append({"id": rule_id, "permission": "allow", "flows": flows,
-                      "messages": messages, "key_exprs": key_exprs})
+    def allow(
+        rule_id: str, subject: str, flows: list[str], messages: list[str], key_exprs: list[str]
+    ) -> None:
+        rules.append(
+            {
+                "id": rule_id,
+                "permission": "allow",
+                "flows": flows,
+                "messages": messages,
+                "key_exprs": key_exprs,
+            }
+        )
         policies.append({"rules": [rule_id], "subjects": [subject]})
 
     root = f"{keys.ROOT}/**"
-    allow("declarations", "stack", ["ingress", "egress"],
-          [*_DECLARATIONS, "liveliness_token", "reply"], [root])
+    allow(
+        "declarations",
+        "stack",
+        ["ingress", "egress"],
+        [*_DECLARATIONS, "liveliness_token", "reply"],
+        [root],
+    )
     allow("open-queries", "stack", ["ingress"], ["query"], _OPEN_QUERIES)
     allow("send-anything", "stack", ["egress"], ["put", "delete", "query"], [root])
     for name in (*SERVICE_TOPICS, *OBSERVERS):
         subjects.append({"id": name, "usernames": [name]})
-        allow(f"{name}-publishes", name, ["ingress"], ["put"],
-              [*SERVICE_TOPICS.get(name, ()), keys.status(name)])
+        allow(
+            f"{name}-publishes",
+            name,
+            ["ingress"],
+            ["put"],
+            [*SERVICE_TOPICS.get(name, ()), keys.status(name)],
+        )
     subjects.append({"id": OPERATOR, "usernames": [OPERATOR]})
     allow("operator-commands", OPERATOR, ["ingress"], ["query"], [keys.TORQUE_CONTROL])
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def observer_acl() -> dict[str, Any]:
@@ -124,19 +161,33 @@ def observer_acl() -> dict[str, Any]:
     observers too, the chain lost its phase more often while a recorder was stopped
     and resumed (docs/performance.md, change 21), and an observer acts on nothing.
     """
-    owned = {name: [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
-             for name in (*SERVICE_TOPICS, *OBSERVERS)}
+    owned = {
+        name: [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
+        for name in (*SERVICE_TOPICS, *OBSERVERS)
+    }
     subjects: list[dict[str, Any]] = []
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for name in (*SERVICE_TOPICS, *OBSERVERS, OPERATOR):
         foreign = [key for other, topics in owned.items() if other != name for key in topics]
         subjects.append({"id": name, "usernames": [name]})
-        rules.append({"id": f"{name}-not-others", "permission": "deny", "flows": ["ingress"],
-                      "messages": ["put", "delete"], "key_exprs": foreign})
+        rules.append(
+            {
+                "id": f"{name}-not-others",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete"],
+                "key_exprs": foreign,
+            }
+        )
         policies.append({"rules": [f"{name}-not-others"], "subjects": [name]})
-    return {"enabled": True, "default_permission": "allow", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def router_acl() -> dict[str, Any]:
@@ -154,24 +205,41 @@ def router_acl() -> dict[str, Any]:
     subjects: list[dict[str, Any]] = [{"id": name, "usernames": [name]} for name in IDENTITIES]
     everyone = list(IDENTITIES)
 
-    def allow(rule_id: str, who: list[str], flows: list[str], messages: list[str],
-              key_exprs: list[str]) -> None:
-        rules.append({"id": rule_id, "permission": "allow", "flows": flows,
-                      "messages": messages, "key_exprs": key_exprs})
+    def allow(
+        rule_id: str, who: list[str], flows: list[str], messages: list[str], key_exprs: list[str]
+    ) -> None:
+        rules.append(
+            {
+                "id": rule_id,
+                "permission": "allow",
+                "flows": flows,
+                "messages": messages,
+                "key_exprs": key_exprs,
+            }
+        )
         policies.append({"rules": [rule_id], "subjects": who})
 
     root = f"{keys.ROOT}/**"
     allow("declarations", everyone, ["ingress", "egress"], [*_DECLARATIONS, "reply"], [root])
     allow("open-queries", everyone, ["ingress"], ["query"], _OPEN_QUERIES)
-    allow("deliver", everyone, ["egress"], ["put", "delete", "query", "liveliness_token"],
-          [root])
+    allow("deliver", everyone, ["egress"], ["put", "delete", "query", "liveliness_token"], [root])
     for name in (*SERVICE_TOPICS, *OBSERVERS):
-        allow(f"{name}-publishes", [name], ["ingress"], ["put"],
-              [*SERVICE_TOPICS.get(name, ()), keys.status(name)])
+        allow(
+            f"{name}-publishes",
+            [name],
+            ["ingress"],
+            ["put"],
+            [*SERVICE_TOPICS.get(name, ()), keys.status(name)],
+        )
         allow(f"{name}-is-alive", [name], ["ingress"], ["liveliness_token"], [keys.alive(name)])
     allow("operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL])
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def write_credentials(run_dir: Path) -> Path:
@@ -191,8 +259,10 @@ def tls_root_ca(run_dir: Path | None, endpoint: str) -> str | None:
         return None
     path = run_dir / CA_CERTIFICATE_FILE
     if not path.exists():
-        raise ConfigError(f"{endpoint} is TLS, and {run_dir} holds no {CA_CERTIFICATE_FILE} "
-                          "(exo compose secrets writes it)")
+        raise ConfigError(
+            f"{endpoint} is TLS, and {run_dir} holds no {CA_CERTIFICATE_FILE} "
+            "(exo compose secrets writes it)"
+        )
     return str(path)
 
 

@@ -56,9 +56,7 @@ def open_bus(can_config: CanConfig) -> can.BusABC:
             f"CAN interface {interface!r} is not available on this machine: {exc}"
         ) from exc
     except (can.CanError, OSError) as exc:
-        raise CanBusError(
-            f"cannot open CAN bus {interface}:{can_config.channel}: {exc}"
-        ) from exc
+        raise CanBusError(f"cannot open CAN bus {interface}:{can_config.channel}: {exc}") from exc
     except ValueError as exc:
         raise ConfigError(
             f"invalid CAN settings for {interface}:{can_config.channel}: {exc}"
@@ -78,8 +76,11 @@ def bus_of(can_config: CanConfig) -> Iterator[can.BusABC]:
             bus.shutdown()
         except (*BUS_IO_ERRORS, OSError) as exc:
             logging.getLogger(__name__).warning(
-                "CAN bus %s:%s was already gone at shutdown: %r", can_config.interface,
-                public_channel(can_config.channel), exc)
+                "CAN bus %s:%s was already gone at shutdown: %r",
+                can_config.interface,
+                public_channel(can_config.channel),
+                exc,
+            )
             can.BusABC.shutdown(bus)  # marks it shut down (no second try at exit)
 
 
@@ -101,8 +102,13 @@ def send_raw(bus: can.BusABC, frames: list[tuple[int, bytes]]) -> None:
     if native is not None:
         native(frames)
         return
-    send_together(bus, [can.Message(arbitration_id=arbitration_id, data=data,
-                                    is_extended_id=False) for arbitration_id, data in frames])
+    send_together(
+        bus,
+        [
+            can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+            for arbitration_id, data in frames
+        ],
+    )
 
 
 def recv_raw(bus: can.BusABC, limit: int, timeout: float = 0.0) -> list[RawFrame]:
@@ -159,8 +165,7 @@ def public_channel(channel: str) -> str:
     return parsed._replace(path="/***").geturl()
 
 
-def remote_server_command(port: int, channel: str = "exo",
-                          server: str = "exo-relay") -> list[str]:
+def remote_server_command(port: int, channel: str = "exo", server: str = "exo-relay") -> list[str]:
     """argv that starts a ``remote``-interface CAN server on loopback serving a virtual bus."""
     if not (isinstance(port, int) and 0 < port < 65536):
         raise ConfigError(f"CAN server port must be 1..65535, got {port!r}")

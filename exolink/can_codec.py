@@ -304,9 +304,7 @@ def decode_reply(data: bytes | bytearray, ranges: MitRanges) -> MitReply:
     _check_motor_id(motor_id)
     if size == DLC:
         if data[7] >= len(_ERRORS_BY_CODE):
-            raise CanProtocolError(
-                f"MIT reply from motor {motor_id}: unknown error code {data[7]}"
-            )
+            raise CanProtocolError(f"MIT reply from motor {motor_id}: unknown error code {data[7]}")
         error: MitError | None = _ERRORS_BY_CODE[data[7]]
         temperature_c: float | None = float(data[6])
     else:

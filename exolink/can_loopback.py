@@ -82,10 +82,14 @@ def channel_directory(channel: str, base: str | os.PathLike[str] | None = None) 
     """Where the clients of ``channel`` register; per network namespace, because
     127.0.0.1 in one namespace is not 127.0.0.1 in another."""
     if not isinstance(channel, str) or not _CHANNEL_NAME.fullmatch(channel):
-        raise ValueError(f"exo-loopback channel must be 1-64 characters of A-Z a-z 0-9 _ . -, "
-                         f"got {channel!r}")
-    root = Path(base or os.environ.get("EXO_CAN_DIR")
-                or Path(tempfile.gettempdir()) / f"exo-can-{os.getuid()}")
+        raise ValueError(
+            f"exo-loopback channel must be 1-64 characters of A-Z a-z 0-9 _ . -, got {channel!r}"
+        )
+    root = Path(
+        base
+        or os.environ.get("EXO_CAN_DIR")
+        or Path(tempfile.gettempdir()) / f"exo-can-{os.getuid()}"
+    )
     try:
         namespace = str(os.stat("/proc/self/ns/net").st_ino)
     except OSError:
@@ -130,9 +134,14 @@ def _pid_alive(pid: int) -> bool:
 
 
 def encode_frame(msg: Message, seq: int, timestamp: float) -> bytes:
-    flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
-             | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
-             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    flags = (
+        (EXTENDED if msg.is_extended_id else 0)
+        | (REMOTE if msg.is_remote_frame else 0)
+        | (ERROR if msg.is_error_frame else 0)
+        | (FD if msg.is_fd else 0)
+        | (BRS if msg.bitrate_switch else 0)
+        | (ESI if msg.error_state_indicator else 0)
+    )
     data = bytes(msg.data or b"")
     dlc = msg.dlc if msg.is_remote_frame else len(data)
     if not (msg.is_fd and dlc in _FD_LENGTHS or dlc <= 8):
@@ -141,8 +150,7 @@ def encode_frame(msg: Message, seq: int, timestamp: float) -> bytes:
     if not 0 <= msg.arbitration_id <= limit:
         raise ValueError(f"arbitration id {msg.arbitration_id:#x} out of range")
     payload = b"" if msg.is_remote_frame else data
-    return HEADER.pack(MAGIC, seq & 0xFFFFFFFF, timestamp, msg.arbitration_id, flags,
-                       dlc) + payload
+    return HEADER.pack(MAGIC, seq & 0xFFFFFFFF, timestamp, msg.arbitration_id, flags, dlc) + payload
 
 
 class MalformedDatagram(ValueError):
@@ -157,13 +165,15 @@ def decode_frame(datagram: bytes, channel: str) -> tuple[int, Message | None, in
     return records[0]
 
 
-def _decode_classic8(datagram: bytes, channel: str
-                     ) -> list[tuple[int, Message | None, int]] | None:
+def _decode_classic8(datagram: bytes, channel: str) -> list[tuple[int, Message | None, int]] | None:
     """The stack's own traffic (classic 8-byte data frames, standard ids) in one pass, or
     None when any record is something else (then the general decoder judges it)."""
     records = _decode_classic8_raw(datagram)
-    return None if records is None else [(seq, message_of(frame, channel), 0)
-                                         for seq, frame in records]
+    return (
+        None
+        if records is None
+        else [(seq, message_of(frame, channel), 0) for seq, frame in records]
+    )
 
 
 _INF = float("inf")
@@ -178,9 +188,14 @@ RawFrame = tuple[int, int, bytes, float]
 
 def raw_of(msg: Message) -> RawFrame:
     """The RawFrame of a python-can Message."""
-    flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
-             | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
-             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    flags = (
+        (EXTENDED if msg.is_extended_id else 0)
+        | (REMOTE if msg.is_remote_frame else 0)
+        | (ERROR if msg.is_error_frame else 0)
+        | (FD if msg.is_fd else 0)
+        | (BRS if msg.bitrate_switch else 0)
+        | (ESI if msg.error_state_indicator else 0)
+    )
     if msg.is_remote_frame:
         return (msg.arbitration_id, flags | msg.dlc << 8, b"", msg.timestamp)
     return (msg.arbitration_id, flags, bytes(msg.data or b""), msg.timestamp)
@@ -189,16 +204,26 @@ def raw_of(msg: Message) -> RawFrame:
 def message_of(frame: RawFrame, channel: str | None = None) -> Message:
     """The python-can Message of a RawFrame."""
     arbitration_id, flags, data, timestamp = frame
-    return Message(timestamp=timestamp, arbitration_id=arbitration_id,
-                   is_extended_id=bool(flags & EXTENDED), is_remote_frame=bool(flags & REMOTE),
-                   is_error_frame=bool(flags & ERROR), is_fd=bool(flags & FD),
-                   bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI),
-                   dlc=flags >> 8 if flags & REMOTE else len(data), data=data,
-                   channel=channel, is_rx=True, check=False)
+    return Message(
+        timestamp=timestamp,
+        arbitration_id=arbitration_id,
+        is_extended_id=bool(flags & EXTENDED),
+        is_remote_frame=bool(flags & REMOTE),
+        is_error_frame=bool(flags & ERROR),
+        is_fd=bool(flags & FD),
+        bitrate_switch=bool(flags & BRS),
+        error_state_indicator=bool(flags & ESI),
+        dlc=flags >> 8 if flags & REMOTE else len(data),
+        data=data,
+        channel=channel,
+        is_rx=True,
+        check=False,
+    )
 
 
-def recv_raw_via_messages(bus: BusABC, limit: int, timeout: float,
-                          pending: Callable[[int], list[Message]]) -> list[RawFrame]:
+def recv_raw_via_messages(
+    bus: BusABC, limit: int, timeout: float, pending: Callable[[int], list[Message]]
+) -> list[RawFrame]:
     """``recv_raw`` through python-can Messages, for a bus (or filters) without a raw
     path: the first frame by ``bus.recv`` within ``timeout``, the rest by ``pending``."""
     first = bus.recv(timeout=timeout) if timeout > 0 else None
@@ -215,10 +240,14 @@ def _decode_classic8_raw(datagram: bytes) -> list[tuple[int, RawFrame]] | None:
     if not size or size % _CLASSIC8.size or size > MAX_FRAMES_PER_DATAGRAM * _CLASSIC8.size:
         return None
     records: list[tuple[int, RawFrame]] = []
-    for magic, seq, timestamp, arbitration_id, flags, dlc, body in _CLASSIC8.iter_unpack(
-            datagram):
-        if (magic != MAGIC or flags or dlc != 8 or arbitration_id > 0x7FF
-                or not -_INF < timestamp < _INF):
+    for magic, seq, timestamp, arbitration_id, flags, dlc, body in _CLASSIC8.iter_unpack(datagram):
+        if (
+            magic != MAGIC
+            or flags
+            or dlc != 8
+            or arbitration_id > 0x7FF
+            or not -_INF < timestamp < _INF
+        ):
             return None
         records.append((seq, (arbitration_id, 0, body, timestamp)))
     return records
@@ -257,19 +286,34 @@ def decode_datagram(datagram: bytes, channel: str) -> list[tuple[int, Message | 
         length = 0 if remote else dlc
         if size - offset < length:
             raise MalformedDatagram(f"dlc {dlc} but {size - offset} data bytes")
-        body = datagram[offset:offset + length]
+        body = datagram[offset : offset + length]
         offset += length
         extended = bool(flags & EXTENDED)
         if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
             raise MalformedDatagram(f"arbitration id {arbitration_id:#x} out of range")
         if not timestamp == timestamp or timestamp in (float("inf"), float("-inf")):
             raise MalformedDatagram("timestamp is not finite")
-        records.append((seq, Message(timestamp=timestamp, arbitration_id=arbitration_id,
-                                     is_extended_id=extended, is_remote_frame=remote,
-                                     is_error_frame=bool(flags & ERROR), is_fd=is_fd,
-                                     bitrate_switch=bool(flags & BRS),
-                                     error_state_indicator=bool(flags & ESI), dlc=dlc,
-                                     data=body, channel=channel, is_rx=True, check=False), 0))
+        records.append(
+            (
+                seq,
+                Message(
+                    timestamp=timestamp,
+                    arbitration_id=arbitration_id,
+                    is_extended_id=extended,
+                    is_remote_frame=remote,
+                    is_error_frame=bool(flags & ERROR),
+                    is_fd=is_fd,
+                    bitrate_switch=bool(flags & BRS),
+                    error_state_indicator=bool(flags & ESI),
+                    dlc=dlc,
+                    data=body,
+                    channel=channel,
+                    is_rx=True,
+                    check=False,
+                ),
+                0,
+            )
+        )
     if len(records) > 1 and any(message is None for _, message, _ in records):
         raise MalformedDatagram("a control record shares a datagram with frames")
     return records
@@ -278,8 +322,13 @@ def decode_datagram(datagram: bytes, channel: str) -> list[tuple[int, Message | 
 class LoopbackBus(BusABC):
     """One client of an ``exo-loopback`` channel (see the module docstring)."""
 
-    def __init__(self, channel: Any = "exo", receive_own_messages: bool = False,
-                 directory: str | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        channel: Any = "exo",
+        receive_own_messages: bool = False,
+        directory: str | None = None,
+        **kwargs: Any,
+    ) -> None:
         channel = str(channel)
         self._directory = channel_directory(channel, directory)
         self._directory_str = str(self._directory)
@@ -385,8 +434,11 @@ class LoopbackBus(BusABC):
                 self._dir_mtime = mtime
                 self._dirty = True
             reading = now - self._last_read_s < READING_WINDOW_S
-            self._next_dir_check = now if recent else now + (
-                READING_CHECK_PERIOD_S if reading else DIRECTORY_CHECK_PERIOD_S)
+            self._next_dir_check = (
+                now
+                if recent
+                else now + (READING_CHECK_PERIOD_S if reading else DIRECTORY_CHECK_PERIOD_S)
+            )
         if now >= self._next_rescan:
             self._next_rescan = now + RESCAN_PERIOD_S
             self._dirty = True
@@ -412,12 +464,20 @@ class LoopbackBus(BusABC):
         for msg in messages:
             seq += 1
             data = msg.data
-            if (len(data) == 8 and not msg.is_extended_id and not msg.is_fd
-                    and not msg.is_remote_frame and not msg.is_error_frame
-                    and 0 <= msg.arbitration_id <= 0x7FF):
+            if (
+                len(data) == 8
+                and not msg.is_extended_id
+                and not msg.is_fd
+                and not msg.is_remote_frame
+                and not msg.is_error_frame
+                and 0 <= msg.arbitration_id <= 0x7FF
+            ):
                 # The stack's own traffic: classic 8-byte frames, packed in one call.
-                parts.append(_CLASSIC8.pack(MAGIC, seq & 0xFFFFFFFF, stamp,
-                                            msg.arbitration_id, 0, 8, bytes(data)))
+                parts.append(
+                    _CLASSIC8.pack(
+                        MAGIC, seq & 0xFFFFFFFF, stamp, msg.arbitration_id, 0, 8, bytes(data)
+                    )
+                )
             else:
                 try:
                     parts.append(encode_frame(msg, seq, stamp))
@@ -436,13 +496,17 @@ class LoopbackBus(BusABC):
             if not 0 <= arbitration_id <= 0x7FF or len(data) > 8:
                 raise can.CanOperationError(
                     f"send_raw: frame {arbitration_id:#x} of {len(data)} bytes is not a classic "
-                    "frame with a standard id")
+                    "frame with a standard id"
+                )
             if len(data) == 8:
-                parts.append(_CLASSIC8.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0,
-                                            8, data))
+                parts.append(
+                    _CLASSIC8.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0, 8, data)
+                )
             else:
-                parts.append(HEADER.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0,
-                                         len(data)) + bytes(data))
+                parts.append(
+                    HEADER.pack(MAGIC, seq & 0xFFFFFFFF, stamp, arbitration_id, 0, len(data))
+                    + bytes(data)
+                )
         self._seq = seq
         self._send_datagram(parts[0] if len(parts) == 1 else b"".join(parts), len(frames))
 
@@ -452,7 +516,8 @@ class LoopbackBus(BusABC):
             raise can.CanOperationError("exo-loopback bus is shut down")
         if not 0 < count <= MAX_FRAMES_PER_DATAGRAM:
             raise can.CanOperationError(
-                f"{what} takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {count}")
+                f"{what} takes 1-{MAX_FRAMES_PER_DATAGRAM} frames, got {count}"
+            )
         self._refresh_peers()
         return time.time()
 
@@ -573,8 +638,9 @@ class LoopbackBus(BusABC):
     def _accept(self, datagram: bytes, sender: tuple[str, int]) -> None:
         self._pending.extend(self._accept_records(datagram, sender, raw=False))  # type: ignore[arg-type]
 
-    def _accept_records(self, datagram: bytes, sender: tuple[str, int], raw: bool
-                        ) -> list[Message] | list[RawFrame]:
+    def _accept_records(
+        self, datagram: bytes, sender: tuple[str, int], raw: bool
+    ) -> list[Message] | list[RawFrame]:
         """The frames of one datagram (Messages, or RawFrames if ``raw``), after its
         checks and the loss count; none for a control, foreign or malformed datagram."""
         host, port = sender[0], sender[1]
@@ -582,15 +648,21 @@ class LoopbackBus(BusABC):
             self.foreign += 1
             return []
         records: list[tuple[int, Any, int]] | list[tuple[int, RawFrame]] | None = (
-            _decode_classic8_raw(datagram) if raw else None)
+            _decode_classic8_raw(datagram) if raw else None
+        )
         if records is None:
             try:
                 records = decode_datagram(datagram, self._channel)
             except MalformedDatagram as exc:
                 self.malformed += 1
                 if self.malformed <= 5 or self.malformed % 1000 == 0:
-                    log.warning("exo-loopback %s: dropped malformed datagram from port %d: %s "
-                                "(%d so far)", self._channel, port, exc, self.malformed)
+                    log.warning(
+                        "exo-loopback %s: dropped malformed datagram from port %d: %s (%d so far)",
+                        self._channel,
+                        port,
+                        exc,
+                        self.malformed,
+                    )
                 return []
             if records[0][1] is None:
                 self._dirty = True  # HELLO or BYE: the set of clients changed
@@ -641,10 +713,15 @@ class LoopbackBus(BusABC):
         """What this client lost or dropped, for reports."""
         if self._sock is not None:
             self.rx_queue_drops = self._kernel_drops()
-        return {"peers": len(self._peers), "frames_lost": self.frames_lost,
-                "rx_queue_drops": self.rx_queue_drops, "send_drops": self.send_drops,
-                "malformed": self.malformed, "foreign": self.foreign,
-                "receive_buffer_bytes": self.receive_buffer_bytes}
+        return {
+            "peers": len(self._peers),
+            "frames_lost": self.frames_lost,
+            "rx_queue_drops": self.rx_queue_drops,
+            "send_drops": self.send_drops,
+            "malformed": self.malformed,
+            "foreign": self.foreign,
+            "receive_buffer_bytes": self.receive_buffer_bytes,
+        }
 
     # ------------------------------------------------------------------ lifecycle
     def _close_socket(self) -> None:

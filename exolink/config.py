@@ -68,21 +68,27 @@ class ZenohConfig(StrictModel):
     @model_validator(mode="after")
     def _credentials_complete(self) -> ZenohConfig:
         if self.identity is not None and self.identity not in IDENTITIES:
-            raise ValueError(f"zenoh identity {self.identity!r} is not one of "
-                             f"{', '.join(IDENTITIES)}")
+            raise ValueError(
+                f"zenoh identity {self.identity!r} is not one of {', '.join(IDENTITIES)}"
+            )
         if (self.identity is None) != (self.password is None):
             raise ValueError("zenoh identity and password go together")
         if self.access_control and (self.identity is None or self.dictionary_file is None):
-            raise ValueError("zenoh access_control needs an identity, its password and a "
-                             "dictionary_file")
+            raise ValueError(
+                "zenoh access_control needs an identity, its password and a dictionary_file"
+            )
         if any(e.startswith("tls/") for e in self.listen):
-            raise ValueError("zenoh listen: the stack's sessions do not listen on TLS; the "
-                             "compose bring-up's router does (exo compose secrets)")
+            raise ValueError(
+                "zenoh listen: the stack's sessions do not listen on TLS; the "
+                "compose bring-up's router does (exo compose secrets)"
+            )
         tls = [e for e in self.connect if e.startswith("tls/")]
         if tls and self.tls_root_ca is None:
-            raise ValueError(f"zenoh endpoint {tls[0]!r} is TLS: set zenoh.tls_root_ca to the "
-                             "CA certificate that signed its router's (exo compose secrets "
-                             "writes both)")
+            raise ValueError(
+                f"zenoh endpoint {tls[0]!r} is TLS: set zenoh.tls_root_ca to the "
+                "CA certificate that signed its router's (exo compose secrets "
+                "writes both)"
+            )
         return self
 
 
@@ -109,8 +115,9 @@ class CanConfig(StrictModel):
     @classmethod
     def _stays_on_loopback(cls, interface: str) -> str:
         if leaves_loopback(interface):
-            raise ValueError(f"CAN interface {interface!r} is forbidden: it multicasts on the "
-                             "network")
+            raise ValueError(
+                f"CAN interface {interface!r} is forbidden: it multicasts on the network"
+            )
         return interface
 
 
@@ -193,11 +200,15 @@ class PhaseConfig(StrictModel):
 def _check_motor_ids(section: str, motor_ids: dict[str, int]) -> None:
     for side, motor_id in motor_ids.items():
         if not 1 <= motor_id <= MAX_MOTOR_ID:
-            raise ValueError(f"{section}.motor_ids.{side} is {motor_id}: an MIT-mode motor id "
-                             f"is 1-{MAX_MOTOR_ID}")
+            raise ValueError(
+                f"{section}.motor_ids.{side} is {motor_id}: an MIT-mode motor id "
+                f"is 1-{MAX_MOTOR_ID}"
+            )
     if len(set(motor_ids.values())) != len(motor_ids):
-        raise ValueError(f"{section}.motor_ids {motor_ids}: each leg needs its own motor id "
-                         "(two legs on one id would both obey either leg's commands)")
+        raise ValueError(
+            f"{section}.motor_ids {motor_ids}: each leg needs its own motor id "
+            "(two legs on one id would both obey either leg's commands)"
+        )
 
 
 class TorqueConfig(StrictModel):
@@ -268,26 +279,38 @@ class TorqueConfig(StrictModel):
         _check_motor_ids("torque", self.motor_ids)
         missing = [side for side in self.sides if side not in self.motor_ids]
         if missing:
-            raise ValueError(f"torque.sides {self.sides} but torque.motor_ids has no id for "
-                             f"{', '.join(missing)}")
+            raise ValueError(
+                f"torque.sides {self.sides} but torque.motor_ids has no id for {', '.join(missing)}"
+            )
         if len(set(self.sides)) != len(self.sides):
             raise ValueError(f"torque.sides {self.sides} names a leg twice")
         if self.peak_assist_nm > self.max_torque_nm:
-            raise ValueError(f"torque.peak_assist_nm {self.peak_assist_nm} is above "
-                             f"torque.max_torque_nm {self.max_torque_nm}")
+            raise ValueError(
+                f"torque.peak_assist_nm {self.peak_assist_nm} is above "
+                f"torque.max_torque_nm {self.max_torque_nm}"
+            )
         if self.can_reply_timeout_s > self.can_fault_timeout_s:
-            raise ValueError(f"torque.can_reply_timeout_s {self.can_reply_timeout_s} is above "
-                             f"torque.can_fault_timeout_s {self.can_fault_timeout_s}: a late "
-                             "reply must zero the torque before silence latches FAULT")
+            raise ValueError(
+                f"torque.can_reply_timeout_s {self.can_reply_timeout_s} is above "
+                f"torque.can_fault_timeout_s {self.can_fault_timeout_s}: a late "
+                "reply must zero the torque before silence latches FAULT"
+            )
         if self.knee_min_rad >= self.knee_max_rad:
             raise ValueError("torque.knee_min_rad must be below torque.knee_max_rad")
         return self
 
 
-CanFaultKind = Literal["drop", "delay", "silence", "encoder_stuck", "current_bias",
-                      "over_temperature"]
-CAN_FAULT_KINDS: tuple[str, ...] = ("drop", "delay", "silence", "encoder_stuck", "current_bias",
-                                    "over_temperature")
+CanFaultKind = Literal[
+    "drop", "delay", "silence", "encoder_stuck", "current_bias", "over_temperature"
+]
+CAN_FAULT_KINDS: tuple[str, ...] = (
+    "drop",
+    "delay",
+    "silence",
+    "encoder_stuck",
+    "current_bias",
+    "over_temperature",
+)
 
 
 def check_can_fault(kind: str, value: float | None, duration_s: float | None) -> None:
@@ -396,7 +419,8 @@ class ExoConfig(StrictModel):
                 raise ValueError(
                     f"the {side} leg is motor {self.torque.motor_ids[side]} for torque but "
                     f"{emulated} for motor_emul: torque.motor_ids and motor_emul.motor_ids "
-                    "must agree")
+                    "must agree"
+                )
         return self
 
     @model_validator(mode="after")
@@ -409,7 +433,8 @@ class ExoConfig(StrictModel):
                 f"imu_bridge.truth_batch_s spans {batch_s * 1e3:.0f} ms of wall time, not "
                 f"less than motor_emul.knee_playback_delay_s "
                 f"({self.motor_emul.knee_playback_delay_s * 1e3:.0f} ms): lower the batch or "
-                "raise the delay")
+                "raise the delay"
+            )
         return self
 
 

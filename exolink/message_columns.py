@@ -50,15 +50,22 @@ def _codes(layout: struct.Struct) -> list[str]:
 
 def column_dtype(cls: type[Message]) -> np.dtype:
     """The packed little-endian row of ``cls``: the header, then its body fields by name."""
-    body_names = [f.name for f in fields(cls) if f.name not in ("seq", "stamp_ns",
-                                                                  "origin_ns", "flags")]
+    body_names = [
+        f.name for f in fields(cls) if f.name not in ("seq", "stamp_ns", "origin_ns", "flags")
+    ]
     body_codes = _codes(cls._BODY)
     if len(body_names) != len(body_codes):
-        raise TypeError(f"{cls.__name__}: {len(body_codes)} body fields on the wire, "
-                        f"{len(body_names)} in the class")
+        raise TypeError(
+            f"{cls.__name__}: {len(body_codes)} body fields on the wire, "
+            f"{len(body_names)} in the class"
+        )
     names = [*_HEADER_NAMES, *body_names]
-    dtype = np.dtype([(name, "<" + code) for name, code in
-                      zip(names, [*_codes(HEADER), *body_codes], strict=True)])
+    dtype = np.dtype(
+        [
+            (name, "<" + code)
+            for name, code in zip(names, [*_codes(HEADER), *body_codes], strict=True)
+        ]
+    )
     assert dtype.itemsize == HEADER_SIZE + cls._BODY.size
     return dtype
 
@@ -73,26 +80,36 @@ def _finite(rows: np.ndarray, *names: str) -> np.ndarray:
 def _phase_valid(rows: np.ndarray) -> np.ndarray:
     phase, confidence = rows["phase_pct"], rows["confidence"]
     with np.errstate(invalid="ignore"):
-        return (np.isin(rows["state"], [int(s) for s in GaitState])
-                & (rows["side"] < _CENTER)
-                & np.isfinite(phase) & (phase >= 0.0) & (phase < 100.0)
-                & np.isfinite(confidence) & (confidence >= 0.0) & (confidence <= 1.0))
+        return (
+            np.isin(rows["state"], [int(s) for s in GaitState])
+            & (rows["side"] < _CENTER)
+            & np.isfinite(phase)
+            & (phase >= 0.0)
+            & (phase < 100.0)
+            & np.isfinite(confidence)
+            & (confidence >= 0.0)
+            & (confidence <= 1.0)
+        )
 
 
 def _truth_valid(rows: np.ndarray) -> np.ndarray:
     phase = rows["phase_pct"]
     with np.errstate(invalid="ignore"):
         phase_ok = (rows["walking"] == 0) | ((phase >= 0.0) & (phase < 100.0))
-    return ((rows["side"] < len(SIDES)) & phase_ok
-            & _finite(rows, "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad",
-                      "sim_time_s"))
+    return (
+        (rows["side"] < len(SIDES))
+        & phase_ok
+        & _finite(rows, "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad", "sim_time_s")
+    )
 
 
 def _torque_valid(rows: np.ndarray) -> np.ndarray:
-    return (np.isin(rows["assist_state"], [int(s) for s in AssistState])
-            & (rows["side"] < _CENTER)
-            & (rows["inputs"] <= int(TorqueInputs.REPLY | TorqueInputs.SENSOR))
-            & _finite(rows, "command_nm", "ref_nm", "assist_scale", "sim_time_s"))
+    return (
+        np.isin(rows["assist_state"], [int(s) for s in AssistState])
+        & (rows["side"] < _CENTER)
+        & (rows["inputs"] <= int(TorqueInputs.REPLY | TorqueInputs.SENSOR))
+        & _finite(rows, "command_nm", "ref_nm", "assist_scale", "sim_time_s")
+    )
 
 
 _VALIDATORS: dict[type[Message], Callable[[np.ndarray], np.ndarray]] = {
@@ -113,11 +130,15 @@ def decode_columns(cls: type[Message], items: bytes) -> tuple[np.ndarray, np.nda
     """
     dtype = _DTYPES[cls]
     if len(items) % dtype.itemsize:
-        raise DecodeError(f"{len(items)} bytes are not whole {cls.__name__} payloads "
-                          f"of {dtype.itemsize}")
+        raise DecodeError(
+            f"{len(items)} bytes are not whole {cls.__name__} payloads of {dtype.itemsize}"
+        )
     rows = np.frombuffer(items, dtype=dtype)
-    valid = ((rows["schema_id"] == cls.SCHEMA_ID) & (rows["version"] == cls.VERSION)
-             & _VALIDATORS[cls](rows))
+    valid = (
+        (rows["schema_id"] == cls.SCHEMA_ID)
+        & (rows["version"] == cls.VERSION)
+        & _VALIDATORS[cls](rows)
+    )
     return rows, valid
 
 
@@ -128,8 +149,9 @@ def batch_items(payload: bytes, cls: type[Message]) -> bytes:
     broken frame."""
     if not is_batch(payload):
         if len(payload) != _DTYPES[cls].itemsize:
-            raise DecodeError(f"{cls.__name__}: payload is {len(payload)} bytes, "
-                              f"expected {_DTYPES[cls].itemsize}")
+            raise DecodeError(
+                f"{cls.__name__}: payload is {len(payload)} bytes, expected {_DTYPES[cls].itemsize}"
+            )
         return payload
     items = split_batch(payload)
     if HEADER.unpack_from(items[0])[0] != cls.SCHEMA_ID:

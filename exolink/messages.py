@@ -101,7 +101,12 @@ class Message:
     def encode_with(self, seq: int, stamp_ns: int, origin_ns: int) -> bytes:
         """Encode with a publisher's header values, without building a new message."""
         return HEADER.pack(
-            self.SCHEMA_ID, self.VERSION, self.flags, seq & 0xFFFFFFFF, stamp_ns, origin_ns,
+            self.SCHEMA_ID,
+            self.VERSION,
+            self.flags,
+            seq & 0xFFFFFFFF,
+            stamp_ns,
+            origin_ns,
         ) + self._BODY.pack(*self._body_values())
 
     @classmethod
@@ -126,8 +131,9 @@ class Message:
 
     def with_header(self: M, *, seq: int, stamp_ns: int, origin_ns: int | None = None) -> M:
         values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values.update(seq=seq, stamp_ns=stamp_ns,
-                      origin_ns=stamp_ns if origin_ns is None else origin_ns)
+        values.update(
+            seq=seq, stamp_ns=stamp_ns, origin_ns=stamp_ns if origin_ns is None else origin_ns
+        )
         return type(self)(**values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -151,15 +157,26 @@ class ImuSample(Message):
     accel: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), SEGMENTS.index(self.segment), self.sim_time_s,
-                *self.gyro, *self.accel)
+        return (
+            _side_code(self.side),
+            SEGMENTS.index(self.segment),
+            self.sim_time_s,
+            *self.gyro,
+            *self.accel,
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> ImuSample:
         if v[1] >= len(SEGMENTS):
             raise DecodeError(f"segment code {v[1]} out of range")
-        return cls(side=_side_name(v[0]), segment=SEGMENTS[v[1]], sim_time_s=v[2],
-                   gyro=(v[3], v[4], v[5]), accel=(v[6], v[7], v[8]), **header)
+        return cls(
+            side=_side_name(v[0]),
+            segment=SEGMENTS[v[1]],
+            sim_time_s=v[2],
+            gyro=(v[3], v[4], v[5]),
+            accel=(v[6], v[7], v[8]),
+            **header,
+        )
 
     def validate(self) -> None:
         _require_finite("sim_time_s", self.sim_time_s)
@@ -167,7 +184,10 @@ class ImuSample(Message):
 
 # The sensors of one IMU frame, in their order on the wire (ImuFrame).
 IMU_SENSORS: tuple[tuple[str, str], ...] = (
-    ("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
+    ("left", "thigh"),
+    ("left", "shank"),
+    ("right", "thigh"),
+    ("right", "shank"),
     ("center", "pelvis"),
 )
 _NAN6 = (math.nan,) * 6
@@ -193,8 +213,9 @@ class ImuFrame(Message):
     readings: tuple[tuple[float, ...], ...] = (_NAN6,) * 5
 
     @classmethod
-    def from_sensors(cls, sim_time_s: float,
-                     sensors: dict[tuple[str, str], tuple[Any, Any]]) -> ImuFrame:
+    def from_sensors(
+        cls, sim_time_s: float, sensors: dict[tuple[str, str], tuple[Any, Any]]
+    ) -> ImuFrame:
         """Build from ``{(side, segment): (gyro, accel)}``; sensors not given are absent."""
         present = 0
         readings = []
@@ -208,8 +229,9 @@ class ImuFrame(Message):
                 readings.append((*gyro, *accel))
         return cls(sim_time_s=sim_time_s, present=present, readings=tuple(readings))
 
-    def reading(self, side: str, segment: str
-                ) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+    def reading(
+        self, side: str, segment: str
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
         """(gyro, accel) of one sensor, or None when it delivered nothing at this instant."""
         k = IMU_SENSORS.index((side, segment))
         if not self.present >> k & 1:
@@ -219,9 +241,14 @@ class ImuFrame(Message):
 
     def to_dict(self) -> dict[str, Any]:
         """Named columns per sensor (``right_thigh_gyro`` …), NaN where absent."""
-        tree: dict[str, Any] = {"seq": self.seq, "stamp_ns": self.stamp_ns,
-                                "origin_ns": self.origin_ns, "flags": self.flags,
-                                "sim_time_s": self.sim_time_s, "present": self.present}
+        tree: dict[str, Any] = {
+            "seq": self.seq,
+            "stamp_ns": self.stamp_ns,
+            "origin_ns": self.origin_ns,
+            "flags": self.flags,
+            "sim_time_s": self.sim_time_s,
+            "present": self.present,
+        }
         for (side, segment), r in zip(IMU_SENSORS, self.readings, strict=True):
             tree[f"{side}_{segment}_gyro"] = list(r[:3])
             tree[f"{side}_{segment}_accel"] = list(r[3:])
@@ -233,8 +260,12 @@ class ImuFrame(Message):
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> ImuFrame:
-        return cls(sim_time_s=v[0], present=v[1],
-                   readings=tuple(v[2 + 6 * k:8 + 6 * k] for k in range(5)), **header)
+        return cls(
+            sim_time_s=v[0],
+            present=v[1],
+            readings=tuple(v[2 + 6 * k : 8 + 6 * k] for k in range(5)),
+            **header,
+        )
 
     def validate(self) -> None:
         _require_finite("sim_time_s", self.sim_time_s)
@@ -259,13 +290,26 @@ class PhaseEstimate(Message):
     imu_seq: int = 0
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), int(self.state), self.phase_pct, self.confidence,
-                self.sim_time_s, self.imu_seq & 0xFFFFFFFF)
+        return (
+            _side_code(self.side),
+            int(self.state),
+            self.phase_pct,
+            self.confidence,
+            self.sim_time_s,
+            self.imu_seq & 0xFFFFFFFF,
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> PhaseEstimate:
-        return cls(side=_side_name(v[0]), state=GaitState(v[1]), phase_pct=v[2],
-                   confidence=v[3], sim_time_s=v[4], imu_seq=v[5], **header)
+        return cls(
+            side=_side_name(v[0]),
+            state=GaitState(v[1]),
+            phase_pct=v[2],
+            confidence=v[3],
+            sim_time_s=v[4],
+            imu_seq=v[5],
+            **header,
+        )
 
     def validate(self) -> None:
         _require_finite("phase_pct", self.phase_pct)
@@ -296,15 +340,32 @@ class GaitTruth(Message):
     heel_strike: bool = False
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), int(self.walking), self.phase_pct, self.knee_angle_rad,
-                self.knee_velocity_rad_s, self.thigh_angle_rad, self.sim_time_s,
-                self.stride_index, int(self.heel_strike))
+        return (
+            _side_code(self.side),
+            int(self.walking),
+            self.phase_pct,
+            self.knee_angle_rad,
+            self.knee_velocity_rad_s,
+            self.thigh_angle_rad,
+            self.sim_time_s,
+            self.stride_index,
+            int(self.heel_strike),
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> GaitTruth:
-        return cls(side=_side_name(v[0]), walking=bool(v[1]), phase_pct=v[2],
-                   knee_angle_rad=v[3], knee_velocity_rad_s=v[4], thigh_angle_rad=v[5],
-                   sim_time_s=v[6], stride_index=v[7], heel_strike=bool(v[8]), **header)
+        return cls(
+            side=_side_name(v[0]),
+            walking=bool(v[1]),
+            phase_pct=v[2],
+            knee_angle_rad=v[3],
+            knee_velocity_rad_s=v[4],
+            thigh_angle_rad=v[5],
+            sim_time_s=v[6],
+            stride_index=v[7],
+            heel_strike=bool(v[8]),
+            **header,
+        )
 
     def validate(self) -> None:
         for name in ("knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad", "sim_time_s"):
@@ -328,13 +389,26 @@ class TorqueRef(Message):
     sim_time_s: float = 0.0
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), int(self.assist_state), self.ref_nm, self.assist_scale,
-                self.phase_pct, self.sim_time_s)
+        return (
+            _side_code(self.side),
+            int(self.assist_state),
+            self.ref_nm,
+            self.assist_scale,
+            self.phase_pct,
+            self.sim_time_s,
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueRef:
-        return cls(side=_side_name(v[0]), assist_state=AssistState(v[1]), ref_nm=v[2],
-                   assist_scale=v[3], phase_pct=v[4], sim_time_s=v[5], **header)
+        return cls(
+            side=_side_name(v[0]),
+            assist_state=AssistState(v[1]),
+            ref_nm=v[2],
+            assist_scale=v[3],
+            phase_pct=v[4],
+            sim_time_s=v[5],
+            **header,
+        )
 
     def validate(self) -> None:
         _require_finite("ref_nm", self.ref_nm)
@@ -361,16 +435,36 @@ class TorqueMeasured(Message):
     temperature_c: float = 0.0
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), self.motor_id, self.error_code, int(self.assist_state),
-                self.measured_nm, self.command_nm, self.ref_nm, self.motor_position_rad,
-                self.motor_velocity_rad_s, self.motor_torque_nm, self.temperature_c)
+        return (
+            _side_code(self.side),
+            self.motor_id,
+            self.error_code,
+            int(self.assist_state),
+            self.measured_nm,
+            self.command_nm,
+            self.ref_nm,
+            self.motor_position_rad,
+            self.motor_velocity_rad_s,
+            self.motor_torque_nm,
+            self.temperature_c,
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueMeasured:
-        return cls(side=_side_name(v[0]), motor_id=v[1], error_code=v[2],
-                   assist_state=AssistState(v[3]), measured_nm=v[4], command_nm=v[5],
-                   ref_nm=v[6], motor_position_rad=v[7], motor_velocity_rad_s=v[8],
-                   motor_torque_nm=v[9], temperature_c=v[10], **header)
+        return cls(
+            side=_side_name(v[0]),
+            motor_id=v[1],
+            error_code=v[2],
+            assist_state=AssistState(v[3]),
+            measured_nm=v[4],
+            command_nm=v[5],
+            ref_nm=v[6],
+            motor_position_rad=v[7],
+            motor_velocity_rad_s=v[8],
+            motor_torque_nm=v[9],
+            temperature_c=v[10],
+            **header,
+        )
 
     def validate(self) -> None:
         _require_finite("command_nm", self.command_nm)
@@ -414,18 +508,44 @@ class TorqueState(Message):
     temperature_c: float = 0.0
 
     def _body_values(self) -> tuple[Any, ...]:
-        return (_side_code(self.side), self.motor_id, int(self.assist_state), self.error_code,
-                self.inputs, self.sim_time_s, self.ref_nm, self.assist_scale, self.phase_pct,
-                self.command_nm, self.measured_nm, self.motor_position_rad,
-                self.motor_velocity_rad_s, self.motor_torque_nm, self.temperature_c)
+        return (
+            _side_code(self.side),
+            self.motor_id,
+            int(self.assist_state),
+            self.error_code,
+            self.inputs,
+            self.sim_time_s,
+            self.ref_nm,
+            self.assist_scale,
+            self.phase_pct,
+            self.command_nm,
+            self.measured_nm,
+            self.motor_position_rad,
+            self.motor_velocity_rad_s,
+            self.motor_torque_nm,
+            self.temperature_c,
+        )
 
     @classmethod
     def _from_body(cls, v: tuple[Any, ...], header: dict[str, int]) -> TorqueState:
-        return cls(side=_side_name(v[0]), motor_id=v[1], assist_state=AssistState(v[2]),
-                   error_code=v[3], inputs=v[4], sim_time_s=v[5], ref_nm=v[6],
-                   assist_scale=v[7], phase_pct=v[8], command_nm=v[9], measured_nm=v[10],
-                   motor_position_rad=v[11], motor_velocity_rad_s=v[12],
-                   motor_torque_nm=v[13], temperature_c=v[14], **header)
+        return cls(
+            side=_side_name(v[0]),
+            motor_id=v[1],
+            assist_state=AssistState(v[2]),
+            error_code=v[3],
+            inputs=v[4],
+            sim_time_s=v[5],
+            ref_nm=v[6],
+            assist_scale=v[7],
+            phase_pct=v[8],
+            command_nm=v[9],
+            measured_nm=v[10],
+            motor_position_rad=v[11],
+            motor_velocity_rad_s=v[12],
+            motor_torque_nm=v[13],
+            temperature_c=v[14],
+            **header,
+        )
 
     def validate(self) -> None:
         for name in ("command_nm", "ref_nm", "assist_scale", "sim_time_s"):
@@ -437,26 +557,49 @@ class TorqueState(Message):
 
     def as_ref(self) -> TorqueRef:
         """The TorqueRef view (what recordings made before TorqueState carried)."""
-        return TorqueRef(side=self.side, assist_state=self.assist_state, ref_nm=self.ref_nm,
-                         assist_scale=self.assist_scale, phase_pct=self.phase_pct,
-                         sim_time_s=self.sim_time_s, seq=self.seq, stamp_ns=self.stamp_ns,
-                         origin_ns=self.origin_ns)
+        return TorqueRef(
+            side=self.side,
+            assist_state=self.assist_state,
+            ref_nm=self.ref_nm,
+            assist_scale=self.assist_scale,
+            phase_pct=self.phase_pct,
+            sim_time_s=self.sim_time_s,
+            seq=self.seq,
+            stamp_ns=self.stamp_ns,
+            origin_ns=self.origin_ns,
+        )
 
     def as_measured(self) -> TorqueMeasured:
         """The TorqueMeasured view (what recordings made before TorqueState carried)."""
-        return TorqueMeasured(side=self.side, motor_id=self.motor_id,
-                              error_code=self.error_code, assist_state=self.assist_state,
-                              measured_nm=self.measured_nm, command_nm=self.command_nm,
-                              ref_nm=self.ref_nm, motor_position_rad=self.motor_position_rad,
-                              motor_velocity_rad_s=self.motor_velocity_rad_s,
-                              motor_torque_nm=self.motor_torque_nm,
-                              temperature_c=self.temperature_c, seq=self.seq,
-                              stamp_ns=self.stamp_ns, origin_ns=self.origin_ns)
+        return TorqueMeasured(
+            side=self.side,
+            motor_id=self.motor_id,
+            error_code=self.error_code,
+            assist_state=self.assist_state,
+            measured_nm=self.measured_nm,
+            command_nm=self.command_nm,
+            ref_nm=self.ref_nm,
+            motor_position_rad=self.motor_position_rad,
+            motor_velocity_rad_s=self.motor_velocity_rad_s,
+            motor_torque_nm=self.motor_torque_nm,
+            temperature_c=self.temperature_c,
+            seq=self.seq,
+            stamp_ns=self.stamp_ns,
+            origin_ns=self.origin_ns,
+        )
 
 
 MESSAGE_TYPES: dict[int, type[Message]] = {
-    cls.SCHEMA_ID: cls for cls in (ImuSample, PhaseEstimate, GaitTruth, TorqueRef, TorqueMeasured,
-                                    ImuFrame, TorqueState)
+    cls.SCHEMA_ID: cls
+    for cls in (
+        ImuSample,
+        PhaseEstimate,
+        GaitTruth,
+        TorqueRef,
+        TorqueMeasured,
+        ImuFrame,
+        TorqueState,
+    )
 }
 
 
@@ -499,8 +642,13 @@ def encode_batch(items: list[bytes], stamp_ns: int) -> bytes:
     if not 1 <= len(items) <= MAX_BATCH_ITEMS:
         raise ValueError(f"a batch holds 1-{MAX_BATCH_ITEMS} messages, got {len(items)}")
     schema_id, _, _, first_seq = HEADER.unpack_from(items[0])[:4]
-    return b"".join((HEADER.pack(BATCH_SCHEMA_ID, BATCH_VERSION, 0, first_seq, stamp_ns, 0),
-                     _BATCH_INFO.pack(schema_id, len(items)), *items))
+    return b"".join(
+        (
+            HEADER.pack(BATCH_SCHEMA_ID, BATCH_VERSION, 0, first_seq, stamp_ns, 0),
+            _BATCH_INFO.pack(schema_id, len(items)),
+            *items,
+        )
+    )
 
 
 def is_batch(payload: bytes) -> bool:
@@ -524,9 +672,11 @@ def split_batch(payload: bytes) -> list[bytes]:
         raise DecodeError(f"batch count {count} outside 1-{MAX_BATCH_ITEMS}")
     size = HEADER_SIZE + cls._BODY.size
     if len(payload) != _BATCH_PREFIX + count * size:
-        raise DecodeError(f"batch of {count} {cls.__name__} is {len(payload)} bytes, "
-                          f"expected {_BATCH_PREFIX + count * size}")
-    items = [payload[k:k + size] for k in range(_BATCH_PREFIX, len(payload), size)]
+        raise DecodeError(
+            f"batch of {count} {cls.__name__} is {len(payload)} bytes, "
+            f"expected {_BATCH_PREFIX + count * size}"
+        )
+    items = [payload[k : k + size] for k in range(_BATCH_PREFIX, len(payload), size)]
     for item in items:
         if _SCHEMA_ID.unpack_from(item)[0] != item_schema:
             raise DecodeError(f"batch of {cls.__name__} holds another schema")
@@ -565,8 +715,9 @@ class StatusReport:
     events: list[dict[str, Any]] = field(default_factory=list)
 
     def encode(self) -> bytes:
-        return json.dumps({"schema": STATUS_SCHEMA, "version": STATUS_VERSION,
-                           **asdict(self)}).encode()
+        return json.dumps(
+            {"schema": STATUS_SCHEMA, "version": STATUS_VERSION, **asdict(self)}
+        ).encode()
 
     @classmethod
     def decode(cls, payload: bytes) -> StatusReport:
@@ -579,9 +730,13 @@ class StatusReport:
         if tree.get("version") != STATUS_VERSION:
             raise DecodeError(f"unsupported status version {tree.get('version')}")
         try:
-            return cls(service=str(tree["service"]), state=str(tree["state"]),
-                       seq=int(tree["seq"]), stamp_ns=int(tree["stamp_ns"]),
-                       counters=dict(tree.get("counters", {})),
-                       events=[dict(e) for e in tree.get("events", [])])
+            return cls(
+                service=str(tree["service"]),
+                state=str(tree["state"]),
+                seq=int(tree["seq"]),
+                stamp_ns=int(tree["stamp_ns"]),
+                counters=dict(tree.get("counters", {})),
+                events=[dict(e) for e in tree.get("events", [])],
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise DecodeError(f"status payload is incomplete: {exc}") from exc

@@ -35,8 +35,12 @@ def onsets(flag: np.ndarray) -> np.ndarray:
 
 
 def stop_detection(
-    t_s: np.ndarray, true_standing: np.ndarray, est_t_s: np.ndarray, est_standing: np.ndarray,
-    *, max_latency_s: float = 3.0,
+    t_s: np.ndarray,
+    true_standing: np.ndarray,
+    est_t_s: np.ndarray,
+    est_standing: np.ndarray,
+    *,
+    max_latency_s: float = 3.0,
 ) -> tuple[list[float | None], float | None]:
     """Latency per true stop [ms] and false stops per minute of walking.
 
@@ -52,7 +56,8 @@ def stop_detection(
         latencies.append(float((est_t_s[after[0]] - t0) * 1e3) if after.size else None)
     est_onsets = est_t_s[onsets(est_standing)]
     walking_s = float(np.sum(~true_standing.astype(bool))) * (
-        float(np.median(np.diff(t_s))) if t_s.size > 1 else 0.0)
+        float(np.median(np.diff(t_s))) if t_s.size > 1 else 0.0
+    )
     false_stops = 0
     for te in est_onsets:
         window = (true_onset_times <= te) & (true_onset_times >= te - max_latency_s)

@@ -106,16 +106,23 @@ class NodeRuntime:
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
                 self._previous_handlers[signum] = signal.signal(signum, self._on_signal)
-        self._status_thread = threading.Thread(target=self._status_loop, name="status",
-                                               daemon=True)
+        self._status_thread = threading.Thread(target=self._status_loop, name="status", daemon=True)
         self._status_thread.start()
         self.state = "running"
-        log.info("%s up (zenoh listen=%s connect=%s)", self.service,
-                 self.config.zenoh.listen, self.config.zenoh.connect)
+        log.info(
+            "%s up (zenoh listen=%s connect=%s)",
+            self.service,
+            self.config.zenoh.listen,
+            self.config.zenoh.connect,
+        )
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         if exc is not None:
             self.metrics.setdefault("error", repr(exc))
         self.close()
@@ -151,11 +158,16 @@ class NodeRuntime:
         except Exception as exc:  # noqa: BLE001 - the stats must be written regardless
             log.warning("%s could not flush its subscribers: %s", self.service, exc)
             return
-        self.metrics["flush"] = {"answered": result.answered,
-                                 "waited_ms": round(result.waited_s * 1e3, 1)}
+        self.metrics["flush"] = {
+            "answered": result.answered,
+            "waited_ms": round(result.waited_s * 1e3, 1),
+        }
         if result.waited_s > 0.5:
-            log.warning("%s waited %.2f s for its subscribers to take in its last messages",
-                        self.service, result.waited_s)
+            log.warning(
+                "%s waited %.2f s for its subscribers to take in its last messages",
+                self.service,
+                result.waited_s,
+            )
 
     def wait_for_stop(self) -> None:
         """Block until the service is asked to stop (SIGTERM, SIGINT, SIGHUP).
@@ -196,9 +208,11 @@ class NodeRuntime:
         deadline = time.monotonic() + timeout_s
         missing = list(services)
         while missing and time.monotonic() < deadline and not self.stop_event.is_set():
-            alive = {str(reply.ok.key_expr).rsplit("/", 1)[-1]
-                     for reply in self.session.liveliness().get(keys.ALL_ALIVE, timeout=0.5)
-                     if reply.ok is not None}
+            alive = {
+                str(reply.ok.key_expr).rsplit("/", 1)[-1]
+                for reply in self.session.liveliness().get(keys.ALL_ALIVE, timeout=0.5)
+                if reply.ok is not None
+            }
             missing = [name for name in services if name not in alive]
             if missing:
                 self.stop_event.wait(0.05)
@@ -221,21 +235,31 @@ class NodeRuntime:
         self._declared.append(pub)
         return pub
 
-    def subscribe(self, key: str, msg_type: type[M], callback: Any,
-                  only_keys: Iterable[str] | None = None) -> None:
+    def subscribe(
+        self, key: str, msg_type: type[M], callback: Any, only_keys: Iterable[str] | None = None
+    ) -> None:
         """Decode, validate and count every sample; ``callback`` sees valid messages only.
 
         The callback runs on the subscription's own thread and must not block. One
         wildcard subscription for several topics (``only_keys`` names them) wakes one
         thread where one per topic would wake each.
         """
-        handler = make_decoding_handler(msg_type, self.counters, callback, self._malformed_log,
-                                        None if only_keys is None else frozenset(only_keys))
+        handler = make_decoding_handler(
+            msg_type,
+            self.counters,
+            callback,
+            self._malformed_log,
+            None if only_keys is None else frozenset(only_keys),
+        )
         self._declared.append(self.session.declare_subscriber(key, handler))
 
-    def subscribe_polled(self, key: str, msg_type: type[M],
-                         only_keys: Iterable[str] | None = None,
-                         capacity: int = 4096) -> PolledSubscription[M]:
+    def subscribe_polled(
+        self,
+        key: str,
+        msg_type: type[M],
+        only_keys: Iterable[str] | None = None,
+        capacity: int = 4096,
+    ) -> PolledSubscription[M]:
         """A subscription that a loop drains itself (``drain(callback)`` each turn).
 
         Zenoh queues the samples without Python; no callback thread wakes, and the
@@ -243,8 +267,13 @@ class NodeRuntime:
         the right moment to take in what came (docs/performance.md). A full queue
         drops the oldest, counted as sequence gaps like any loss.
         """
-        handler = make_decoding_handler(msg_type, self.counters, None, self._malformed_log,
-                                        None if only_keys is None else frozenset(only_keys))
+        handler = make_decoding_handler(
+            msg_type,
+            self.counters,
+            None,
+            self._malformed_log,
+            None if only_keys is None else frozenset(only_keys),
+        )
         subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._declared.append(subscriber)
         wake_key = next(iter(only_keys)) if only_keys else key
@@ -254,15 +283,24 @@ class NodeRuntime:
 
         return PolledSubscription(subscriber, handler, wake)
 
-    def subscribe_columns(self, key: str, msg_type: type[M],
-                          only_keys: Iterable[str] | None = None,
-                          capacity: int = 4096) -> PolledColumns:
+    def subscribe_columns(
+        self,
+        key: str,
+        msg_type: type[M],
+        only_keys: Iterable[str] | None = None,
+        capacity: int = 4096,
+    ) -> PolledColumns:
         """``subscribe_polled`` for a stream a loop takes in bulk, as numpy rows
         (``PolledColumns``; the types of ``message_columns.COLUMN_TYPES``)."""
         subscriber = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._declared.append(subscriber)
-        return PolledColumns(subscriber, msg_type, self.counters, self._malformed_log,
-                             None if only_keys is None else frozenset(only_keys))
+        return PolledColumns(
+            subscriber,
+            msg_type,
+            self.counters,
+            self._malformed_log,
+            None if only_keys is None else frozenset(only_keys),
+        )
 
     def subscribe_latest(self, key: str, msg_type: type[M]) -> LatestValue[M]:
         latest: LatestValue[M] = LatestValue()
@@ -288,7 +326,9 @@ class NodeRuntime:
             seq = self._status_seq
         snapshot = self.counters.snapshot()
         report = StatusReport(
-            service=self.service, state=self.state, seq=seq,
+            service=self.service,
+            state=self.state,
+            seq=seq,
             stamp_ns=time.time_ns(),
             counters={
                 "published": sum(snapshot["published"].values()),

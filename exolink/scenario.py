@@ -47,8 +47,13 @@ CAN_ACTIONS = ("can_fault",)
 IMU_FAULTS = ("dropout", "stuck", "spike", "nan")
 LAUNCHER_ACTIONS = ("kill", "pause")
 # The sensors a fault can hit: (side, segment) as in docs/frames.md.
-IMU_SENSORS = (("left", "thigh"), ("left", "shank"), ("right", "thigh"), ("right", "shank"),
-               ("center", "pelvis"))
+IMU_SENSORS = (
+    ("left", "thigh"),
+    ("left", "shank"),
+    ("right", "thigh"),
+    ("right", "shank"),
+    ("center", "pelvis"),
+)
 
 
 class GaitSettings(BaseModel):
@@ -69,8 +74,21 @@ class ScenarioEvent(BaseModel):
     side: Literal["left", "right", "center"] | None = None
     segment: Literal["thigh", "shank", "pelvis"] | None = None
     # imu_fault: dropout/stuck/spike/nan; can_fault: a kind of exolink.config.CAN_FAULT_KINDS.
-    fault: Literal["dropout", "stuck", "spike", "nan", "drop", "delay", "silence",
-                   "encoder_stuck", "current_bias", "over_temperature"] | None = None
+    fault: (
+        Literal[
+            "dropout",
+            "stuck",
+            "spike",
+            "nan",
+            "drop",
+            "delay",
+            "silence",
+            "encoder_stuck",
+            "current_bias",
+            "over_temperature",
+        ]
+        | None
+    ) = None
 
     @model_validator(mode="after")
     def _fields_for_action(self) -> ScenarioEvent:
@@ -118,8 +136,7 @@ class Scenario(BaseModel):
         return sorted((e for e in self.events if e.action in CAN_ACTIONS), key=lambda e: e.t)
 
     def launcher_events(self) -> list[ScenarioEvent]:
-        return sorted((e for e in self.events if e.action in LAUNCHER_ACTIONS),
-                      key=lambda e: e.t)
+        return sorted((e for e in self.events if e.action in LAUNCHER_ACTIONS), key=lambda e: e.t)
 
     def stop_intervals(self) -> list[tuple[float, float]]:
         """Commanded stops as (start, end) in scenario time; the true intervals come from truth."""

@@ -36,13 +36,16 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
     conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     # Services start in any order; retry quickly so a late peer is found within ~100 ms.
-    conf.insert_json5("connect/retry", json.dumps(
-        {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
+    conf.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}),
+    )
     # Data is published with CongestionControl.DROP (TypedPublisher): a full link queue
     # drops for that link alone. Zenoh waits this long (µs) for room once before it
     # drops; its default, 1 ms, would hold every put of a publisher to a stalled reader.
-    conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-                      str(DROP_WAIT_US))
+    conf.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US)
+    )
     # Room for a reader's hiccup before anything is dropped: batches of up to 64 KiB,
     # several seconds of the stack's whole data stream.
     conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
@@ -52,12 +55,12 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
             usrpwd["dictionary_file"] = settings.dictionary_file
         conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     if settings.tls_root_ca is not None:
-        conf.insert_json5("transport/link/tls/root_ca_certificate",
-                          json.dumps(settings.tls_root_ca))
+        conf.insert_json5(
+            "transport/link/tls/root_ca_certificate", json.dumps(settings.tls_root_ca)
+        )
     if settings.access_control:
         assert settings.identity is not None
-        rules = (observer_acl() if settings.identity in OBSERVERS
-                 else acl_for(settings.identity))
+        rules = observer_acl() if settings.identity in OBSERVERS else acl_for(settings.identity)
         conf.insert_json5("access_control", json.dumps(rules))
         # Links go only where the config says (exolink/access.py: their direction
         # decides who is authenticated); gossip would open others.
@@ -92,10 +95,14 @@ def flush_to_subscribers(session: zenoh.Session, timeout_s: float) -> FlushResul
     """
     started = time.monotonic()
     answered = []
-    for reply in session.get(keys.ALL_FLUSH, target=zenoh.QueryTarget.ALL,
-                             consolidation=zenoh.ConsolidationMode.NONE,
-                             congestion_control=zenoh.CongestionControl.BLOCK,
-                             allowed_destination=zenoh.Locality.REMOTE, timeout=timeout_s):
+    for reply in session.get(
+        keys.ALL_FLUSH,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        allowed_destination=zenoh.Locality.REMOTE,
+        timeout=timeout_s,
+    ):
         if reply.ok is not None:
             answered.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return FlushResult(sorted(answered), time.monotonic() - started)
@@ -135,8 +142,7 @@ class TopicCounters:
             last = self._last_seq.get(key)
             seq_from = seq if last is None else np.concatenate([[last], seq])
             missing = (seq_from[1:] - seq_from[:-1] - 1) & 0xFFFFFFFF
-            lost = int(missing[(missing > 0) & (missing < 0x7FFFFFFF)
-                               & (seq_from[1:] != 1)].sum())
+            lost = int(missing[(missing > 0) & (missing < 0x7FFFFFFF) & (seq_from[1:] != 1)].sum())
             self.received[key] = self.received.get(key, 0) + int(seq.size)
             if lost:
                 self.gaps[key] = self.gaps.get(key, 0) + lost
@@ -148,15 +154,20 @@ class TopicCounters:
 
     def snapshot(self) -> dict[str, dict[str, int]]:
         with self._lock:
-            return {"published": dict(self.published), "received": dict(self.received),
-                    "malformed": dict(self.malformed), "gaps": dict(self.gaps)}
+            return {
+                "published": dict(self.published),
+                "received": dict(self.received),
+                "malformed": dict(self.malformed),
+                "gaps": dict(self.gaps),
+            }
 
 
 class TypedPublisher(Generic[M]):
     """Publishes one message type on one key, stamping sequence number and send time."""
 
-    def __init__(self, session: zenoh.Session, key: str, msg_type: type[M],
-                 counters: TopicCounters) -> None:
+    def __init__(
+        self, session: zenoh.Session, key: str, msg_type: type[M], counters: TopicCounters
+    ) -> None:
         self.key = key
         self.msg_type = msg_type
         self._counters = counters
@@ -168,22 +179,24 @@ class TypedPublisher(Generic[M]):
         # that reader's counters, `exo check` and the report. Not express: batching on
         # the link costs far less CPU per sample at 500-1000 Hz than one socket write.
         self._publisher = session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.DROP, express=False)
+            key, congestion_control=zenoh.CongestionControl.DROP, express=False
+        )
 
-    def put(self, message: M, origin_ns: int | None = None,
-            stamp_ns: int | None = None) -> int:
+    def put(self, message: M, origin_ns: int | None = None, stamp_ns: int | None = None) -> int:
         """Publish with the next sequence number; return that sequence number.
 
         ``stamp_ns`` defaults to now; a node may pass the time of the event the message
         reports (the torque service stamps a TorqueRef with its CAN command's send time).
         """
         if type(message) is not self.msg_type:
-            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
-                            f"not {type(message).__name__}")
+            raise TypeError(
+                f"{self.key} carries {self.msg_type.__name__}, not {type(message).__name__}"
+            )
         self._seq += 1
         stamp_ns = time.time_ns() if stamp_ns is None else stamp_ns
-        self._publisher.put(message.encode_with(
-            self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns))
+        self._publisher.put(
+            message.encode_with(self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns)
+        )
         self._counters.count_published(self.key)
         return self._seq
 
@@ -200,16 +213,21 @@ class TypedPublisher(Generic[M]):
         encoded = []
         for message, origin_ns, stamp_ns in entries:
             if type(message) is not self.msg_type:
-                raise TypeError(f"{self.key} carries {self.msg_type.__name__}, "
-                                f"not {type(message).__name__}")
+                raise TypeError(
+                    f"{self.key} carries {self.msg_type.__name__}, not {type(message).__name__}"
+                )
             self._seq += 1
             stamp_ns = time.time_ns() if stamp_ns is None else stamp_ns
-            encoded.append(message.encode_with(
-                self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns))
+            encoded.append(
+                message.encode_with(
+                    self._seq, stamp_ns, stamp_ns if origin_ns is None else origin_ns
+                )
+            )
         for start in range(0, len(encoded), MAX_BATCH_ITEMS):
-            chunk = encoded[start:start + MAX_BATCH_ITEMS]
-            self._publisher.put(chunk[0] if len(chunk) == 1
-                                else encode_batch(chunk, time.time_ns()))
+            chunk = encoded[start : start + MAX_BATCH_ITEMS]
+            self._publisher.put(
+                chunk[0] if len(chunk) == 1 else encode_batch(chunk, time.time_ns())
+            )
         published = self._counters.published
         published[self.key] = published.get(self.key, 0) + len(encoded)
 
@@ -235,8 +253,13 @@ class TelemetryBatch:
         self._count = 0
         self._pending: dict[TypedPublisher[Any], list[tuple[Message, int | None, int]]] = {}
 
-    def add(self, publisher: TypedPublisher[Any], message: Message,
-            origin_ns: int | None = None, stamp_ns: int | None = None) -> None:
+    def add(
+        self,
+        publisher: TypedPublisher[Any],
+        message: Message,
+        origin_ns: int | None = None,
+        stamp_ns: int | None = None,
+    ) -> None:
         if stamp_ns is None:
             stamp_ns = time.time_ns()
         entries = self._pending.get(publisher)
@@ -291,8 +314,12 @@ class RateLimitedLog:
 class PolledSubscription(Generic[M]):
     """A Zenoh subscription read by its owner's loop; see ``NodeRuntime.subscribe_polled``."""
 
-    def __init__(self, subscriber: Any, handler: Callable[..., M | None],
-                 wake: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        subscriber: Any,
+        handler: Callable[..., M | None],
+        wake: Callable[[], None] | None = None,
+    ) -> None:
         self._subscriber = subscriber
         self._decode = handler
         self._wake = wake
@@ -336,8 +363,14 @@ class PolledColumns:
     judged as ``make_decoding_handler`` judges it (a batch with a bad item is dropped
     whole, counted once) at a fraction of the cost of a dataclass per message."""
 
-    def __init__(self, subscriber: Any, msg_type: type[Message], counters: TopicCounters,
-                 malformed_log: RateLimitedLog, only_keys: frozenset[str] | None) -> None:
+    def __init__(
+        self,
+        subscriber: Any,
+        msg_type: type[Message],
+        counters: TopicCounters,
+        malformed_log: RateLimitedLog,
+        only_keys: frozenset[str] | None,
+    ) -> None:
         self._subscriber = subscriber
         self._type = msg_type
         self._counters = counters
@@ -357,14 +390,16 @@ class PolledColumns:
             if self._only_keys is not None and key not in self._only_keys:
                 continue
             try:
-                rows, valid = decode_columns(self._type,
-                                             batch_items(sample.payload.to_bytes(), self._type))
+                rows, valid = decode_columns(
+                    self._type, batch_items(sample.payload.to_bytes(), self._type)
+                )
                 if not valid.all():
                     raise DecodeError(f"{int((~valid).sum())} of {len(valid)} items invalid")
             except DecodeError as exc:
                 self._counters.count_malformed(key)
-                self._malformed_log.warning("dropped malformed %s on %s: %s",
-                                            self._type.__name__, key, exc)
+                self._malformed_log.warning(
+                    "dropped malformed %s on %s: %s", self._type.__name__, key, exc
+                )
                 continue
             self._counters.count_received_many(key, rows["seq"])
             out.append(rows)
@@ -372,8 +407,11 @@ class PolledColumns:
 
 
 def make_decoding_handler(
-    msg_type: type[M], counters: TopicCounters, callback: Callable[[M], None] | None,
-    malformed_log: RateLimitedLog, only_keys: frozenset[str] | None = None,
+    msg_type: type[M],
+    counters: TopicCounters,
+    callback: Callable[[M], None] | None,
+    malformed_log: RateLimitedLog,
+    only_keys: frozenset[str] | None = None,
 ) -> Callable[[zenoh.Sample], list[M]]:
     """Wrap a message callback so that only validated messages ever reach it; the
     handler also returns the messages (one, every item of a batch, or none if dropped),

@@ -45,7 +45,13 @@ CAN_HEADER = struct.Struct(">dIBB")  # timestamp, arbitration id, dlc, flags
 CAN_HEADER_SIZE = 1 + CAN_HEADER.size
 MAX_CAN_DATA = 64  # CAN FD
 IS_EXTENDED_ID, IS_REMOTE_FRAME, IS_ERROR_FRAME, IS_FD, IS_BRS, IS_ESI = (
-    0x1, 0x2, 0x4, 0x8, 0x10, 0x20)
+    0x1,
+    0x2,
+    0x4,
+    0x8,
+    0x10,
+    0x20,
+)
 
 OP_CONTINUATION, OP_TEXT, OP_BINARY, OP_CLOSE, OP_PING, OP_PONG = 0x0, 0x1, 0x2, 0x8, 0x9, 0xA
 MAX_HTTP_REQUEST = 16 * 1024
@@ -159,8 +165,8 @@ def parse_ws_frames(buffer: bytearray) -> list[tuple[int, bytes]]:
             end = offset + head + 4 + length
             if end > len(buffer):
                 break
-            mask = bytes(view[offset + head:offset + head + 4])
-            frames.append((opcode, unmask(view[offset + head + 4:end], mask)))
+            mask = bytes(view[offset + head : offset + head + 4])
+            frames.append((opcode, unmask(view[offset + head + 4 : end], mask)))
             offset = end
     finally:
         view.release()
@@ -179,9 +185,11 @@ def decode_can_binary(payload: bytes) -> CanFrame:
 
 
 def encode_can_binary(frame: CanFrame) -> bytes:
-    return (bytes((BINARY_MESSAGE_TYPE,))
-            + CAN_HEADER.pack(frame.timestamp, frame.arbitration_id, frame.dlc, frame.flags)
-            + frame.data)
+    return (
+        bytes((BINARY_MESSAGE_TYPE,))
+        + CAN_HEADER.pack(frame.timestamp, frame.arbitration_id, frame.dlc, frame.flags)
+        + frame.data
+    )
 
 
 def _is_int(value: object) -> bool:
@@ -200,37 +208,52 @@ def frame_from_json(payload: object) -> CanFrame:
     if not _is_int(arbitration_id) or not 0 <= arbitration_id <= 0x1FFFFFFF:
         raise CanProtocolError(f"arbitration_id {arbitration_id!r} is not a CAN id")
     raw = payload.get("data", [])
-    if (not isinstance(raw, list) or len(raw) > MAX_CAN_DATA
-            or not all(_is_int(b) and 0 <= b <= 255 for b in raw)):
+    if (
+        not isinstance(raw, list)
+        or len(raw) > MAX_CAN_DATA
+        or not all(_is_int(b) and 0 <= b <= 255 for b in raw)
+    ):
         raise CanProtocolError(f"data must be a list of at most {MAX_CAN_DATA} bytes")
     data = bytes(raw)
     dlc = payload.get("dlc", len(data))
     if not _is_int(dlc) or not 0 <= dlc <= MAX_CAN_DATA:
         raise CanProtocolError(f"dlc {dlc!r} is not a CAN length")
     timestamp = payload.get("timestamp", 0.0)
-    if not isinstance(timestamp, int | float) or isinstance(timestamp, bool) \
-            or not math.isfinite(timestamp):
+    if (
+        not isinstance(timestamp, int | float)
+        or isinstance(timestamp, bool)
+        or not math.isfinite(timestamp)
+    ):
         raise CanProtocolError(f"timestamp {timestamp!r} is not a finite number")
-    flags = ((IS_EXTENDED_ID if payload.get("is_extended_id", True) else 0)
-             | (IS_REMOTE_FRAME if payload.get("is_remote_frame") else 0)
-             | (IS_ERROR_FRAME if payload.get("is_error_frame") else 0)
-             | (IS_FD if payload.get("is_fd") else 0)
-             | (IS_BRS if payload.get("bitrate_switch") else 0)
-             | (IS_ESI if payload.get("error_state_indicator") else 0))
+    flags = (
+        (IS_EXTENDED_ID if payload.get("is_extended_id", True) else 0)
+        | (IS_REMOTE_FRAME if payload.get("is_remote_frame") else 0)
+        | (IS_ERROR_FRAME if payload.get("is_error_frame") else 0)
+        | (IS_FD if payload.get("is_fd") else 0)
+        | (IS_BRS if payload.get("bitrate_switch") else 0)
+        | (IS_ESI if payload.get("error_state_indicator") else 0)
+    )
     if not flags & IS_EXTENDED_ID and arbitration_id > 0x7FF:
         raise CanProtocolError(f"standard id {arbitration_id:#x} is over 11 bits")
     return CanFrame(float(timestamp), arbitration_id, dlc, flags, data)
 
 
 def frame_to_json(frame: CanFrame) -> dict:
-    payload = {"timestamp": frame.timestamp, "arbitration_id": frame.arbitration_id,
-               "is_extended_id": bool(frame.flags & IS_EXTENDED_ID),
-               "is_remote_frame": bool(frame.flags & IS_REMOTE_FRAME),
-               "is_error_frame": bool(frame.flags & IS_ERROR_FRAME),
-               "dlc": frame.dlc, "data": list(frame.data)}
+    payload = {
+        "timestamp": frame.timestamp,
+        "arbitration_id": frame.arbitration_id,
+        "is_extended_id": bool(frame.flags & IS_EXTENDED_ID),
+        "is_remote_frame": bool(frame.flags & IS_REMOTE_FRAME),
+        "is_error_frame": bool(frame.flags & IS_ERROR_FRAME),
+        "dlc": frame.dlc,
+        "data": list(frame.data),
+    }
     if frame.flags & IS_FD:
-        payload.update(is_fd=True, bitrate_switch=bool(frame.flags & IS_BRS),
-                       error_state_indicator=bool(frame.flags & IS_ESI))
+        payload.update(
+            is_fd=True,
+            bitrate_switch=bool(frame.flags & IS_BRS),
+            error_state_indicator=bool(frame.flags & IS_ESI),
+        )
     return payload
 
 
@@ -241,8 +264,13 @@ def _event(event_type: str, payload: object) -> bytes:
 class RelayCore:
     """All clients of one relayed channel; feed it bytes, take each client's output."""
 
-    def __init__(self, channel: str, clock: Callable[[], float],
-                 max_pending: int = DEFAULT_MAX_PENDING, secret: str | None = None) -> None:
+    def __init__(
+        self,
+        channel: str,
+        clock: Callable[[], float],
+        max_pending: int = DEFAULT_MAX_PENDING,
+        secret: str | None = None,
+    ) -> None:
         self.channel = channel
         self._clock = clock
         self.max_pending = max_pending
@@ -314,7 +342,8 @@ class RelayCore:
         if client.phase is not Phase.CLOSED:
             return False
         return not client.outbound or (
-            client.closed_at is not None and self._clock() - client.closed_at > CLOSE_GRACE_S)
+            client.closed_at is not None and self._clock() - client.closed_at > CLOSE_GRACE_S
+        )
 
     # --- protocol -------------------------------------------------------------
     def _handshake(self, client: Client) -> None:
@@ -324,16 +353,19 @@ class RelayCore:
                 raise ProtocolError("HTTP request headers too long")
             return
         request = bytes(client.inbound[:end]).decode("latin-1")
-        del client.inbound[:end + 4]
+        del client.inbound[: end + 4]
         lines = request.split("\r\n")
         headers = {}
         for line in lines[1:]:
             name, _, value = line.partition(":")
             headers[name.strip().lower()] = value.strip()
         request_line = lines[0].split(" ")
-        if request_line[0] != "GET" or len(request_line) != 3 \
-                or headers.get("upgrade", "").lower() != "websocket" \
-                or "sec-websocket-key" not in headers:
+        if (
+            request_line[0] != "GET"
+            or len(request_line) != 3
+            or headers.get("upgrade", "").lower() != "websocket"
+            or "sec-websocket-key" not in headers
+        ):
             self._refuse(client, b"404 Not Found", "not a WebSocket upgrade")
             return
         if "origin" in headers:
@@ -350,19 +382,22 @@ class RelayCore:
         except ProtocolError as exc:
             self._refuse(client, b"400 Bad Request", str(exc))
             return
-        offered = [p.strip() for p in headers.get("sec-websocket-protocol", JSON_PROTOCOL)
-                   .split(",")]
+        offered = [
+            p.strip() for p in headers.get("sec-websocket-protocol", JSON_PROTOCOL).split(",")
+        ]
         client.protocol = BINARY_PROTOCOL if BINARY_PROTOCOL in offered else JSON_PROTOCOL
         client.outbound += (
             "HTTP/1.1 101 Switching Protocols\r\nUpgrade: WebSocket\r\nConnection: Upgrade\r\n"
             f"Sec-WebSocket-Accept: {accept}\r\n"
-            f"Sec-WebSocket-Protocol: {client.protocol}\r\n\r\n").encode("latin-1")
+            f"Sec-WebSocket-Protocol: {client.protocol}\r\n\r\n"
+        ).encode("latin-1")
         client.phase = Phase.HANDSHAKEN
 
     def _refuse(self, client: Client, status: bytes, reason: str) -> None:
         self.refused += 1
-        client.outbound += (b"HTTP/1.1 " + status + b"\r\nContent-Length: 0\r\n"
-                            b"Connection: close\r\n\r\n")
+        client.outbound += (
+            b"HTTP/1.1 " + status + b"\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+        )
         client.phase = Phase.CLOSED
         client.closed_at = self._clock()
         client.close_reason = reason
@@ -377,8 +412,12 @@ class RelayCore:
             except CanProtocolError as exc:
                 client.malformed += 1
                 if client.malformed <= 5 or client.malformed % 1000 == 0:  # a flood stays quiet
-                    log.warning("client %d: dropped malformed frame (%d so far): %s",
-                                client.cid, client.malformed, exc)
+                    log.warning(
+                        "client %d: dropped malformed frame (%d so far): %s",
+                        client.cid,
+                        client.malformed,
+                        exc,
+                    )
                 return
             self._relay(client, frame)
         elif opcode == OP_TEXT:
@@ -428,17 +467,18 @@ class RelayCore:
     def _relay(self, sender: Client, frame: CanFrame) -> None:
         sender.frames_in += 1
         self.frames_relayed += 1
-        stamped = CanFrame(self._clock(), frame.arbitration_id, frame.dlc, frame.flags,
-                           frame.data)
+        stamped = CanFrame(self._clock(), frame.arbitration_id, frame.dlc, frame.flags, frame.data)
         encoded: dict[str, bytes] = {}
         for client in self.clients.values():
             if client.phase is not Phase.OPEN or (client is sender and not client.receive_own):
                 continue
             wire = encoded.get(client.protocol)
             if wire is None:
-                wire = (encode_ws_frame(OP_BINARY, encode_can_binary(stamped))
-                        if client.protocol == BINARY_PROTOCOL
-                        else _event("message", frame_to_json(stamped)))
+                wire = (
+                    encode_ws_frame(OP_BINARY, encode_can_binary(stamped))
+                    if client.protocol == BINARY_PROTOCOL
+                    else _event("message", frame_to_json(stamped))
+                )
                 encoded[client.protocol] = wire
             if len(client.outbound) + len(wire) > self.max_pending:
                 client.dropped += 1
@@ -449,8 +489,9 @@ class RelayCore:
     def _close(self, client: Client, status: int, reason: str) -> None:
         if client.phase is Phase.CLOSED:
             return
-        client.outbound += encode_ws_frame(OP_CLOSE, struct.pack(">H", status)
-                                           + reason.encode()[:120])
+        client.outbound += encode_ws_frame(
+            OP_CLOSE, struct.pack(">H", status) + reason.encode()[:120]
+        )
         client.phase = Phase.CLOSED
         client.closed_at = self._clock()
         client.close_reason = reason

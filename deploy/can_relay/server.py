@@ -33,10 +33,15 @@ MAX_CLIENTS = 64
 
 
 class RelayServer:
-    def __init__(self, host: str, port: int, channel: str,
-                 max_pending: int | None = None, secret: str | None = None) -> None:
-        self.core = RelayCore(channel, time.time, max_pending or DEFAULT_MAX_PENDING,
-                              secret=secret)
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        channel: str,
+        max_pending: int | None = None,
+        secret: str | None = None,
+    ) -> None:
+        self.core = RelayCore(channel, time.time, max_pending or DEFAULT_MAX_PENDING, secret=secret)
         self.clients_refused = 0
         self._listener = socket.create_server((host, port), backlog=16, reuse_port=False)
         self._listener.setblocking(False)
@@ -50,8 +55,7 @@ class RelayServer:
         self._running = False
 
     def serve(self) -> None:
-        log.info("CAN relay listening on %s:%d, channel %r", *self.address[:2],
-                 self.core.channel)
+        log.info("CAN relay listening on %s:%d, channel %r", *self.address[:2], self.core.channel)
         try:
             while self._running:
                 for key, events in self._selector.select(timeout=0.5):
@@ -85,8 +89,12 @@ class RelayServer:
         if len(self._sockets) >= MAX_CLIENTS:
             self.clients_refused += 1
             if self.clients_refused <= 5 or self.clients_refused % 1000 == 0:
-                log.warning("refused a client from %s:%d: %d clients already (%d refused)",
-                            *peer[:2], MAX_CLIENTS, self.clients_refused)
+                log.warning(
+                    "refused a client from %s:%d: %d clients already (%d refused)",
+                    *peer[:2],
+                    MAX_CLIENTS,
+                    self.clients_refused,
+                )
             sock.close()
             return
         sock.setblocking(False)
@@ -144,17 +152,23 @@ class RelayServer:
             self._selector.unregister(sock)
         sock.close()
         if client is not None:
-            log.info("client %d gone (%s): %d frames in, %d out, %d dropped, %d malformed",
-                     cid, reason or "closed", client.frames_in, client.frames_out,
-                     client.dropped, client.malformed)
+            log.info(
+                "client %d gone (%s): %d frames in, %d out, %d dropped, %d malformed",
+                cid,
+                reason or "closed",
+                client.frames_in,
+                client.frames_out,
+                client.dropped,
+                client.malformed,
+            )
 
 
-def run(host: str, port: int, channel: str, max_pending: int | None = None,
-        secret: str | None = None) -> int:
+def run(
+    host: str, port: int, channel: str, max_pending: int | None = None, secret: str | None = None
+) -> int:
     server = RelayServer(host, port, channel, max_pending, secret)
     if secret is None:
-        log.warning("no bus secret (%s): any process on this machine may use the bus",
-                    SECRET_ENV)
+        log.warning("no bus secret (%s): any process on this machine may use the bus", SECRET_ENV)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("received %s, stopping", signal.Signals(signum).name)

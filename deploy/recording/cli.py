@@ -25,12 +25,24 @@ console = Console()
 err_console = Console(stderr=True, soft_wrap=True)
 
 ConfigOption = Annotated[Path | None, typer.Option("--config", help="YAML config file.")]
-SetOption = Annotated[list[str] | None, typer.Option(
-    "--set", help="Override a config value, e.g. --set can.channel=ws://127.0.0.1:54701/.")]
-ConnectOption = Annotated[list[str] | None, typer.Option(
-    "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")]
-ListenOption = Annotated[list[str] | None, typer.Option(
-    "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable).")]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", help="Override a config value, e.g. --set can.channel=ws://127.0.0.1:54701/."
+    ),
+]
+ConnectOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)."
+    ),
+]
+ListenOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable)."
+    ),
+]
 
 
 def _fail(message: str, code: int = 2) -> typer.Exit:
@@ -38,14 +50,24 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
-RunDirOption = Annotated[Path | None, typer.Option(
-    "--run-dir", help="Run dir of the exo up to join: its credentials give this command "
-                      "its read-only identity (needed when the run has access control).")]
+RunDirOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--run-dir",
+        help="Run dir of the exo up to join: its credentials give this command "
+        "its read-only identity (needed when the run has access control).",
+    ),
+]
 
 
-def build_config(config: Path | None, overrides: list[str] | None, connect: list[str] | None,
-                 listen: list[str] | None, run_dir: Path | None = None,
-                 identity: str | None = None) -> ExoConfig:
+def build_config(
+    config: Path | None,
+    overrides: list[str] | None,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    run_dir: Path | None = None,
+    identity: str | None = None,
+) -> ExoConfig:
     """The command's config; ``--connect``/``--listen`` replace its Zenoh endpoints. With
     the ``run_dir`` of an access-controlled run, the session presents ``identity``, as a
     client of the endpoint it connects to (the monitor authenticates it and forwards it
@@ -53,23 +75,31 @@ def build_config(config: Path | None, overrides: list[str] | None, connect: list
     cfg = load_config(config, overrides or [])
     credentials = None if run_dir is None else run_dir / CREDENTIALS_FILE
     if credentials is not None and not credentials.exists():
-        raise ConfigError(f"{run_dir} holds no {CREDENTIALS_FILE}: not the run dir of an "
-                          "exo up with access control")
+        raise ConfigError(
+            f"{run_dir} holds no {CREDENTIALS_FILE}: not the run dir of an "
+            "exo up with access control"
+        )
     if credentials is not None and (listen or not connect):
-        raise ConfigError("--run-dir joins as a client: give --connect (the monitor endpoint "
-                          "exo up prints) and no --listen")
+        raise ConfigError(
+            "--run-dir joins as a client: give --connect (the monitor endpoint "
+            "exo up prints) and no --listen"
+        )
     if connect or listen:
         try:
             if credentials is not None:
                 assert identity is not None
                 endpoints = list(connect or [])
                 cfg.zenoh = ZenohConfig(
-                    mode="client", connect=endpoints, identity=identity,
+                    mode="client",
+                    connect=endpoints,
+                    identity=identity,
                     password=read_password(credentials.parent, identity),
-                    tls_root_ca=tls_root_ca(credentials.parent, endpoints[0]))
+                    tls_root_ca=tls_root_ca(credentials.parent, endpoints[0]),
+                )
             else:
-                cfg.zenoh = ZenohConfig(mode="peer", listen=list(listen or []),
-                                        connect=list(connect or []))
+                cfg.zenoh = ZenohConfig(
+                    mode="peer", listen=list(listen or []), connect=list(connect or [])
+                )
         except ValueError as exc:
             raise ConfigError(f"invalid Zenoh settings: {exc}") from exc
     return cfg
@@ -82,13 +112,19 @@ def record(
     connect: ConnectOption = None,
     listen: ListenOption = None,
     can: Annotated[bool, typer.Option("--can/--no-can", help="Record the CAN bus too.")] = True,
-    decode_can: Annotated[bool, typer.Option(
-        "--decode-can", help="Store DBC-decoded signals with every CAN frame (costs CPU).")
+    decode_can: Annotated[
+        bool,
+        typer.Option(
+            "--decode-can", help="Store DBC-decoded signals with every CAN frame (costs CPU)."
+        ),
     ] = False,
-    flush_period: Annotated[float, typer.Option(
-        help="Seconds between chunk flushes (bounds what a crash loses).")] = 0.05,
-    duration: Annotated[float | None, typer.Option(
-        help="Stop after this many seconds (default: until SIGTERM/Ctrl-C).")] = None,
+    flush_period: Annotated[
+        float, typer.Option(help="Seconds between chunk flushes (bounds what a crash loses).")
+    ] = 0.05,
+    duration: Annotated[
+        float | None,
+        typer.Option(help="Stop after this many seconds (default: until SIGTERM/Ctrl-C)."),
+    ] = None,
     key_expr: Annotated[str, typer.Option("--keys", help="Zenoh key expression.")] = "exo/**",
     run_dir: RunDirOption = None,
 ) -> None:
@@ -98,8 +134,14 @@ def record(
     configure_logging("recorder")
     try:
         cfg = build_config(config, set_, connect, listen, run_dir, "recorder")
-        options = RecorderOptions(out=out, flush_period_s=flush_period, record_can=can,
-                                  decode_can=decode_can, duration_s=duration, key_expr=key_expr)
+        options = RecorderOptions(
+            out=out,
+            flush_period_s=flush_period,
+            record_can=can,
+            decode_can=decode_can,
+            duration_s=duration,
+            key_expr=key_expr,
+        )
         from deploy.cli import _run_profiled
 
         code = _run_profiled("recorder", lambda c: run_recorder(c, options), cfg)
@@ -110,8 +152,12 @@ def record(
 
 def recover_command(
     source: Annotated[Path, typer.Argument(help="A recording cut off by a crash.")],
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="Where to write the repaired file (default: NAME.recovered.mcap).")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Where to write the repaired file (default: NAME.recovered.mcap)."
+        ),
+    ] = None,
 ) -> None:
     """Rebuild a complete, indexed MCAP from a truncated recording (after a crash/SIGKILL)."""
     from deploy.recording.recovery import recover
@@ -143,13 +189,17 @@ def check_command(
 
 
 def _check_lines(result: dict) -> list[str]:
-    lines = [f"{result['path']}: {'OK' if result['ok'] else 'INVALID'} "
-             f"({result['messages']} messages, {result['sequence_gaps']} sequence gaps, "
-             f"{result['can_frames']} CAN frames)"]
+    lines = [
+        f"{result['path']}: {'OK' if result['ok'] else 'INVALID'} "
+        f"({result['messages']} messages, {result['sequence_gaps']} sequence gaps, "
+        f"{result['can_frames']} CAN frames)"
+    ]
     lines += [f"  problem: {p}" for p in result["problems"]]
     for topic, entry in result["topics"].items():
-        lines.append(f"  {topic}: {entry['messages']} msgs seq {entry['first_seq']}.."
-                     f"{entry['last_seq']} gaps {entry['gaps']}")
+        lines.append(
+            f"  {topic}: {entry['messages']} msgs seq {entry['first_seq']}.."
+            f"{entry['last_seq']} gaps {entry['gaps']}"
+        )
     truth = result.get("truth")
     if truth is not None:
         for side, intervals in truth["standing_intervals_s"].items():
@@ -165,18 +215,22 @@ def _interval(start: float, end: float | None) -> str:
 def replay_command(
     path: Annotated[Path, typer.Argument(help="An MCAP recording made by exo record.")],
     speed: Annotated[float, typer.Option(help="1.0 = real time, 2.0 twice as fast.")] = 1.0,
-    fast: Annotated[bool, typer.Option(
-        "--fast", help="As fast as possible (no pacing).")] = False,
-    topics: Annotated[list[str] | None, typer.Option(
-        "--topic", help="Only keys matching this Zenoh key expression (repeatable).")] = None,
-    can: Annotated[bool, typer.Option(
-        "--can/--no-can", help="Put the recorded CAN frames on the bus too.")] = True,
+    fast: Annotated[bool, typer.Option("--fast", help="As fast as possible (no pacing).")] = False,
+    topics: Annotated[
+        list[str] | None,
+        typer.Option("--topic", help="Only keys matching this Zenoh key expression (repeatable)."),
+    ] = None,
+    can: Annotated[
+        bool, typer.Option("--can/--no-can", help="Put the recorded CAN frames on the bus too.")
+    ] = True,
     config: ConfigOption = None,
     set_: SetOption = None,
     connect: ConnectOption = None,
     listen: ListenOption = None,
-    wait_for: Annotated[list[str] | None, typer.Option(
-        "--wait-for", help="Start only when this service's liveliness token exists.")] = None,
+    wait_for: Annotated[
+        list[str] | None,
+        typer.Option("--wait-for", help="Start only when this service's liveliness token exists."),
+    ] = None,
 ) -> None:
     """Republish a recording onto Zenoh (original keys, bit-identical payloads) and CAN."""
     from deploy.recording.replay import ReplayOptions, replay
@@ -184,9 +238,17 @@ def replay_command(
     configure_logging("replay")
     try:
         cfg = build_config(config, set_, connect, listen)
-        stats = replay(cfg, ReplayOptions(path=path, speed=speed, as_fast_as_possible=fast,
-                                          key_exprs=list(topics or []), replay_can=can,
-                                          wait_for=list(wait_for or [])))
+        stats = replay(
+            cfg,
+            ReplayOptions(
+                path=path,
+                speed=speed,
+                as_fast_as_possible=fast,
+                key_exprs=list(topics or []),
+                replay_can=can,
+                wait_for=list(wait_for or []),
+            ),
+        )
     except (ExoError, ValueError, OSError) as exc:
         raise _fail(str(exc), 1) from exc
     console.print_json(json.dumps(stats))
@@ -209,8 +271,9 @@ def trace_command(
 def convert_command(
     path: Annotated[Path, typer.Argument(help="An MCAP recording.")],
     to: Annotated[str, typer.Option("--to", help="rrd (rerun) or csv (one file per topic).")],
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="Output file (rrd) or directory (csv).")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Output file (rrd) or directory (csv).")
+    ] = None,
 ) -> None:
     """Convert a recording: --to rrd for the rerun viewer, --to csv for spreadsheets/MATLAB."""
     from deploy.recording.convert import to_csv, to_rrd
@@ -231,15 +294,19 @@ def dashboard_command(
     listen: ListenOption = None,
     config: ConfigOption = None,
     set_: SetOption = None,
-    save: Annotated[Path | None, typer.Option(
-        "--save", help="Write an .rrd instead of streaming to a viewer (headless).")] = None,
-    viewer: Annotated[str, typer.Option(
-        help="rerun viewer gRPC URL (start one with `rerun --bind 127.0.0.1`).")
+    save: Annotated[
+        Path | None,
+        typer.Option("--save", help="Write an .rrd instead of streaming to a viewer (headless)."),
+    ] = None,
+    viewer: Annotated[
+        str, typer.Option(help="rerun viewer gRPC URL (start one with `rerun --bind 127.0.0.1`).")
     ] = "rerun+http://127.0.0.1:9876/proxy",
-    duration: Annotated[float | None, typer.Option(
-        help="Stop after this many seconds (default: Ctrl-C).")] = None,
-    can: Annotated[bool, typer.Option(
-        "--can/--no-can", help="Also read the CAN bus (frame rates, errors).")] = True,
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: Ctrl-C).")
+    ] = None,
+    can: Annotated[
+        bool, typer.Option("--can/--no-can", help="Also read the CAN bus (frame rates, errors).")
+    ] = True,
     run_dir: RunDirOption = None,
 ) -> None:
     """Live rerun dashboard of a running stack (default blueprint: docs/recording.md)."""
@@ -248,8 +315,9 @@ def dashboard_command(
     configure_logging("dashboard")
     try:
         cfg = build_config(config, set_, connect, listen, run_dir, "dashboard")
-        run_dashboard(cfg, save=save, viewer_url=None if save else viewer,
-                      duration_s=duration, read_can=can)
+        run_dashboard(
+            cfg, save=save, viewer_url=None if save else viewer, duration_s=duration, read_can=can
+        )
     except (ExoError, ValueError) as exc:
         raise _fail(str(exc), 1) from exc
 

@@ -22,8 +22,9 @@ from exolink.recording.reading import iter_messages
 
 def to_rrd(path: Path, out: Path) -> dict[str, Any]:
     """Every recorded message into the dashboard blueprint (no decimation)."""
-    sink = DashboardSink(save=out, decimation=dict.fromkeys(
-        ("imu", "phase", "truth", "torque", "latency"), 1))
+    sink = DashboardSink(
+        save=out, decimation=dict.fromkeys(("imu", "phase", "truth", "torque", "latency"), 1)
+    )
     names = can_name_table()
     count = 0
     try:
@@ -31,9 +32,12 @@ def to_rrd(path: Path, out: Path) -> dict[str, Any]:
             count += 1
             if msg.is_can:
                 frame = msg.json()
-                sink.on_can(frame["timestamp_ns"] / 1e9,
-                            names.get(frame["arbitration_id"], "UNKNOWN"),
-                            error=frame["is_error_frame"], stamp_ns=frame["timestamp_ns"])
+                sink.on_can(
+                    frame["timestamp_ns"] / 1e9,
+                    names.get(frame["arbitration_id"], "UNKNOWN"),
+                    error=frame["is_error_frame"],
+                    stamp_ns=frame["timestamp_ns"],
+                )
             elif msg.is_exo_message:
                 try:
                     sink.on_message(msg.message())
@@ -92,15 +96,24 @@ def to_csv(path: Path, out_dir: Path) -> dict[str, Any]:
             times = {"log_time_ns": msg.log_time_ns, "publish_time_ns": msg.publish_time_ns}
             if msg.is_can:
                 frame = msg.json()
-                can_monitor.observe(0.0, frame["arbitration_id"],
-                                    bytes.fromhex(frame["data_hex"]),
-                                    is_extended_id=frame["is_extended_id"],
-                                    is_remote_frame=frame["is_remote_frame"],
-                                    is_error_frame=frame["is_error_frame"])
+                can_monitor.observe(
+                    0.0,
+                    frame["arbitration_id"],
+                    bytes.fromhex(frame["data_hex"]),
+                    is_extended_id=frame["is_extended_id"],
+                    is_remote_frame=frame["is_remote_frame"],
+                    is_error_frame=frame["is_error_frame"],
+                )
                 stats = can_monitor.ids.get(frame["arbitration_id"])
                 signals = json.dumps(stats.last_signals) if stats is not None else ""
-                files.write("can/frames", {**times, **_flatten(
-                    {k: v for k, v in frame.items() if k != "signals"}), "signals": signals})
+                files.write(
+                    "can/frames",
+                    {
+                        **times,
+                        **_flatten({k: v for k, v in frame.items() if k != "signals"}),
+                        "signals": signals,
+                    },
+                )
             elif msg.is_exo_message:
                 try:
                     fields = msg.message().to_dict()

@@ -33,11 +33,13 @@ from exolink.recording.schemas import (
 class McapSink(Protocol):
     def register_schema(self, name: str, encoding: str, data: bytes) -> int: ...
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: dict[str, str] = ...) -> int: ...
+    def register_channel(
+        self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] = ...
+    ) -> int: ...
 
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-                    sequence: int = 0) -> None: ...
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None: ...
 
 
 @dataclass
@@ -85,9 +87,14 @@ class KeySequence:
         return self._closed_missing + self._missing()
 
     def as_dict(self) -> dict[str, Any]:
-        return {"messages": self.count, "first_seq": self.first_seq, "last_seq": self.last_seq,
-                "gaps": self.gaps, "restarts": self.restarts,
-                "out_of_order": self.out_of_order}
+        return {
+            "messages": self.count,
+            "first_seq": self.first_seq,
+            "last_seq": self.last_seq,
+            "gaps": self.gaps,
+            "restarts": self.restarts,
+            "out_of_order": self.out_of_order,
+        }
 
 
 class SequenceBook:
@@ -141,7 +148,8 @@ class RecordingCore:
         sid = self._schemas.get(schema.name)
         if sid is None:
             sid = self._schemas[schema.name] = self.sink.register_schema(
-                schema.name, schema.encoding, schema.data)
+                schema.name, schema.encoding, schema.data
+            )
         return sid
 
     def _channel(self, topic: str, schema: SchemaDef, metadata: dict[str, str]) -> int:
@@ -156,8 +164,9 @@ class RecordingCore:
             entry = self._channels.get(name)
             if entry is not None:
                 return entry[0]
-        cid = self.sink.register_channel(topic, schema.message_encoding,
-                                         self._schema_id(schema), metadata)
+        cid = self.sink.register_channel(
+            topic, schema.message_encoding, self._schema_id(schema), metadata
+        )
         self._channels[name] = (cid, schema)
         return cid
 
@@ -185,8 +194,11 @@ class RecordingCore:
     def _on_message_payload(self, key: str, payload: bytes, receive_ns: int) -> None:
         schema, seq, stamp_ns = classify_payload(key, payload)
         entry = self._channels.get(key)
-        cid = entry[0] if entry is not None and entry[1] is schema else \
-            self._channel(key, schema, {"source": "zenoh"})
+        cid = (
+            entry[0]
+            if entry is not None and entry[1] is schema
+            else self._channel(key, schema, {"source": "zenoh"})
+        )
         data = payload
         if schema is RAW_SCHEMA:
             self.raw_payloads += 1
@@ -206,16 +218,29 @@ class RecordingCore:
             self.can_error_frames += 1
         cid = self._channel(CAN_TOPIC, CAN_SCHEMA, {"source": "can", "channel": self.can_channel})
         data = can_frame_json(
-            self.can_frames, frame.timestamp_ns, self.can_channel, frame.arbitration_id,
-            frame.data, is_extended_id=frame.is_extended_id,
-            is_remote_frame=frame.is_remote_frame, is_error_frame=frame.is_error_frame,
+            self.can_frames,
+            frame.timestamp_ns,
+            self.can_channel,
+            frame.arbitration_id,
+            frame.data,
+            is_extended_id=frame.is_extended_id,
+            is_remote_frame=frame.is_remote_frame,
+            is_error_frame=frame.is_error_frame,
             bus_timestamp_s=frame.bus_timestamp_s,
-            name=self.can_names.get(frame.arbitration_id, "UNKNOWN"), signals=signals)
+            name=self.can_names.get(frame.arbitration_id, "UNKNOWN"),
+            signals=signals,
+        )
         self.bytes_in += len(frame.data)
-        self.sink.add_message(cid, self._log_time(frame.timestamp_ns), data, frame.timestamp_ns,
-                              self.can_frames)
+        self.sink.add_message(
+            cid, self._log_time(frame.timestamp_ns), data, frame.timestamp_ns, self.can_frames
+        )
 
     def summary(self) -> dict[str, Any]:
-        return {"topics": self.sequences.as_dict(), "sequence_gaps": self.sequences.total_gaps,
-                "can_frames": self.can_frames, "can_error_frames": self.can_error_frames,
-                "raw_payloads": self.raw_payloads, "payload_bytes": self.bytes_in}
+        return {
+            "topics": self.sequences.as_dict(),
+            "sequence_gaps": self.sequences.total_gaps,
+            "can_frames": self.can_frames,
+            "can_error_frames": self.can_error_frames,
+            "raw_payloads": self.raw_payloads,
+            "payload_bytes": self.bytes_in,
+        }

@@ -52,20 +52,30 @@ THIGH_M, SHANK_M = 0.38, 0.36  # stick figure segment lengths (a ~1.55 m child)
 
 
 def imu_views(side: str) -> rrb.Container:
-    return rrb.Vertical(*(rrb.TimeSeriesView(
-        origin=f"/{side}/imu/{segment}", name=f"{side} {segment} IMU (gyro rad/s, accel m/s²)")
-        for segment in ("thigh", "shank")), name=f"{side} IMU")
+    return rrb.Vertical(
+        *(
+            rrb.TimeSeriesView(
+                origin=f"/{side}/imu/{segment}",
+                name=f"{side} {segment} IMU (gyro rad/s, accel m/s²)",
+            )
+            for segment in ("thigh", "shank")
+        ),
+        name=f"{side} IMU",
+    )
 
 
 def leg_column(side: str) -> rrb.Container:
     return rrb.Vertical(
         imu_views(side),
         rrb.TimeSeriesView(origin=f"/{side}/phase", name=f"{side}: phase estimated vs true [%]"),
-        rrb.TimeSeriesView(origin=f"/{side}/torque",
-                           name=f"{side}: torque reference vs measured [N m]"),
-        rrb.TimeSeriesView(origin=f"/{side}/motor",
-                           name=f"{side}: motor current [A] and voltage [V] (est.)"),
-        name=side)
+        rrb.TimeSeriesView(
+            origin=f"/{side}/torque", name=f"{side}: torque reference vs measured [N m]"
+        ),
+        rrb.TimeSeriesView(
+            origin=f"/{side}/motor", name=f"{side}: motor current [A] and voltage [V] (est.)"
+        ),
+        name=side,
+    )
 
 
 def system_column() -> rrb.Container:
@@ -74,24 +84,40 @@ def system_column() -> rrb.Container:
         rrb.TimeSeriesView(origin="/can/rate_hz", name="CAN frame rate [Hz]"),
         rrb.TimeSeriesView(origin="/can/errors", name="CAN error counters"),
         rrb.TimeSeriesView(origin="/latency", name="latency per hop [ms]"),
-        rrb.Spatial2DView(origin="/stick", name="leg stick figure",
-                          visual_bounds=rrb.VisualBounds2D(x_range=[-0.6, 0.6],
-                                                           y_range=[-0.05, 0.8])),
-        name="system")
+        rrb.Spatial2DView(
+            origin="/stick",
+            name="leg stick figure",
+            visual_bounds=rrb.VisualBounds2D(x_range=[-0.6, 0.6], y_range=[-0.05, 0.8]),
+        ),
+        name="system",
+    )
 
 
 def build_blueprint(sides: tuple[str, ...] = keys.LEG_SIDES) -> rrb.Blueprint:
     return rrb.Blueprint(
-        rrb.Horizontal(*(leg_column(side) for side in sides), system_column(),
-                       column_shares=[2] * len(sides) + [2]),
-        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed"))
+        rrb.Horizontal(
+            *(leg_column(side) for side in sides),
+            system_column(),
+            column_shares=[2] * len(sides) + [2],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
+    )
 
 
 PANEL_NAMES = (
-    "left IMU", "right IMU", "phase estimated vs true", "torque reference vs measured",
-    "motor current", "state machine", "CAN frame rate", "CAN error counters",
-    "latency per hop", "leg stick figure")
+    "left IMU",
+    "right IMU",
+    "phase estimated vs true",
+    "torque reference vs measured",
+    "motor current",
+    "state machine",
+    "CAN frame rate",
+    "CAN error counters",
+    "latency per hop",
+    "leg stick figure",
+)
 
 
 # --- the sink ---------------------------------------------------------------------------
@@ -107,9 +133,14 @@ def _actuator_constants() -> tuple[float, float, float]:
 class DashboardSink:
     """Logs exo messages into a rerun recording, decimated per signal. Thread-safe."""
 
-    def __init__(self, *, save: Path | None = None, connect_url: str | None = None,
-                 decimation: dict[str, int] | None = None,
-                 can_from_torque: bool = False) -> None:
+    def __init__(
+        self,
+        *,
+        save: Path | None = None,
+        connect_url: str | None = None,
+        decimation: dict[str, int] | None = None,
+        can_from_torque: bool = False,
+    ) -> None:
         if (save is None) == (connect_url is None):
             raise ValueError("give exactly one of save (an .rrd path) or connect_url")
         self._rec = rr.RecordingStream(APP_ID)
@@ -118,8 +149,15 @@ class DashboardSink:
         else:
             # A viewer the user started on loopback (rerun --bind 127.0.0.1); never serve.
             self._rec.connect_grpc(connect_url, default_blueprint=build_blueprint())
-        self._decimation = {"imu": 5, "phase": 5, "truth": 5, "torque": 5, "latency": 5,
-                            "stick": 10, **(decimation or {})}
+        self._decimation = {
+            "imu": 5,
+            "phase": 5,
+            "truth": 5,
+            "torque": 5,
+            "latency": 5,
+            "stick": 10,
+            **(decimation or {}),
+        }
         self._counts: dict[str, int] = {}
         self._lock = threading.Lock()
         self._sim_t = 0.0
@@ -143,15 +181,19 @@ class DashboardSink:
     def _static(self) -> None:
         for side, color in (("left", [80, 160, 255]), ("right", [255, 140, 60])):
             for name, c in (("estimate", color), ("true", [120, 120, 120])):
-                self._rec.log(f"/{side}/phase/{name}", rr.SeriesLines(colors=[c], names=name),
-                              static=True)
+                self._rec.log(
+                    f"/{side}/phase/{name}", rr.SeriesLines(colors=[c], names=name), static=True
+                )
             for name in ("reference", "measured"):
                 self._rec.log(f"/{side}/torque/{name}", rr.SeriesLines(names=name), static=True)
             for segment in ("thigh", "shank"):
                 for kind in ("gyro", "accel"):
                     for axis in "xyz":
-                        self._rec.log(f"/{side}/imu/{segment}/{kind}/{axis}",
-                                      rr.SeriesLines(names=f"{kind} {axis}"), static=True)
+                        self._rec.log(
+                            f"/{side}/imu/{segment}/{kind}/{axis}",
+                            rr.SeriesLines(names=f"{kind} {axis}"),
+                            static=True,
+                        )
 
     def _due(self, kind: str, path: str) -> bool:
         n = self._counts.get(path, 0)
@@ -204,10 +246,15 @@ class DashboardSink:
         for path, (sim_t, stamps, values) in self._series.items():
             if not values:
                 continue
-            rr.send_columns(path, indexes=[
-                rr.TimeColumn(TIMELINE, duration=sim_t),
-                rr.TimeColumn(WALL_TIMELINE, timestamp=[ns * 1e-9 for ns in stamps])],
-                columns=rr.Scalars.columns(scalars=values), recording=self._rec)
+            rr.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn(TIMELINE, duration=sim_t),
+                    rr.TimeColumn(WALL_TIMELINE, timestamp=[ns * 1e-9 for ns in stamps]),
+                ],
+                columns=rr.Scalars.columns(scalars=values),
+                recording=self._rec,
+            )
             sim_t.clear()
             stamps.clear()
             values.clear()
@@ -278,8 +325,9 @@ class DashboardSink:
         ankle = (knee[0] + SHANK_M * math.sin(shank), knee[1] + SHANK_M * math.cos(shank))
         color = [80, 160, 255] if m.side == "left" else [255, 140, 60]
         self._set_time()
-        self._rec.log(f"/stick/{m.side}", rr.LineStrips2D([[hip, knee, ankle]], colors=[color],
-                                                          radii=0.012))
+        self._rec.log(
+            f"/stick/{m.side}", rr.LineStrips2D([[hip, knee, ankle]], colors=[color], radii=0.012)
+        )
 
     def _torque_ref(self, m: TorqueRef) -> None:
         self._transition(f"{m.side} torque", m.assist_state.name, m.sim_time_s)
@@ -290,16 +338,22 @@ class DashboardSink:
                     self._used_origin[m.side] = origin
                     if self._due("latency", f"/latency/imu_to_can/{m.side}"):
                         self._time(None, m.stamp_ns)
-                        self._scalar(f"/latency/phase_to_torque/{m.side}",
-                                     (m.stamp_ns - phase_stamp) / 1e6)
-                        self._scalar(f"/latency/imu_to_can/{m.side}",
-                                     (m.stamp_ns - m.origin_ns) / 1e6)
+                        self._scalar(
+                            f"/latency/phase_to_torque/{m.side}", (m.stamp_ns - phase_stamp) / 1e6
+                        )
+                        self._scalar(
+                            f"/latency/imu_to_can/{m.side}", (m.stamp_ns - m.origin_ns) / 1e6
+                        )
                     break
 
     def _torque_measured(self, m: TorqueMeasured) -> None:
         if self._can_from_torque:
-            self._count_can(m.stamp_ns / 1e9, f"commands_sent_{m.side}", m.stamp_ns,
-                            motor_error=m.error_code != 0)
+            self._count_can(
+                m.stamp_ns / 1e9,
+                f"commands_sent_{m.side}",
+                m.stamp_ns,
+                motor_error=m.error_code != 0,
+            )
         if not self._due("torque", f"/{m.side}/torque"):
             return
         self._time(None, m.stamp_ns)
@@ -307,8 +361,10 @@ class DashboardSink:
         self._scalar(f"/{m.side}/torque/measured", m.measured_nm)
         current = m.motor_torque_nm / self._k_tn
         self._scalar(f"/{m.side}/motor/current_a", current)
-        self._scalar(f"/{m.side}/motor/voltage_v_est",
-                     self._r_ohm * current + self._k_bn * m.motor_velocity_rad_s)
+        self._scalar(
+            f"/{m.side}/motor/voltage_v_est",
+            self._r_ohm * current + self._k_bn * m.motor_velocity_rad_s,
+        )
         self._scalar(f"/{m.side}/motor/temperature_c", m.temperature_c)
 
     def _transition(self, machine: str, state: str, sim_t: float) -> None:
@@ -340,8 +396,9 @@ class DashboardSink:
 
     def _count_can(self, t_s: float, name: str, stamp_ns: int, motor_error: bool = False) -> None:
         if motor_error:
-            self._can_errors["motor_error_replies"] = \
+            self._can_errors["motor_error_replies"] = (
                 self._can_errors.get("motor_error_replies", 0) + 1
+            )
         self._can_counts[name] = self._can_counts.get(name, 0) + 1
         if self._can_window_start is None:
             self._can_window_start = t_s
@@ -368,8 +425,14 @@ def can_name_table() -> dict[int, str]:
     return {m.frame_id: m.name for m in load_dbc().messages}
 
 
-def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
-                  duration_s: float | None, read_can: bool) -> None:
+def run_dashboard(
+    config: Any,
+    *,
+    save: Path | None,
+    viewer_url: str | None,
+    duration_s: float | None,
+    read_can: bool,
+) -> None:
     """``exo dashboard``: a Zenoh peer (and CAN client) feeding the sink until stopped."""
     import zenoh
 
@@ -406,9 +469,12 @@ def run_dashboard(config: Any, *, save: Path | None, viewer_url: str | None,
                     tap.poll()
                 while tap is not None and tap.frames:
                     frame = tap.frames.popleft()
-                    sink.on_can(frame.timestamp_ns / 1e9, names.get(frame.arbitration_id,
-                                                                    "UNKNOWN"),
-                                error=frame.is_error_frame, stamp_ns=frame.timestamp_ns)
+                    sink.on_can(
+                        frame.timestamp_ns / 1e9,
+                        names.get(frame.arbitration_id, "UNKNOWN"),
+                        error=frame.is_error_frame,
+                        stamp_ns=frame.timestamp_ns,
+                    )
                 if not handled:
                     time.sleep(0.005)
             sub.undeclare()

@@ -45,8 +45,9 @@ _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel, byte length of 
 class FastMcapWriter:
     """Chunked, LZ4-compressed MCAP with message and chunk indexes and statistics."""
 
-    def __init__(self, stream: IO[bytes], chunk_size: int = 512 * 1024,
-                 compression: str = "lz4") -> None:
+    def __init__(
+        self, stream: IO[bytes], chunk_size: int = 512 * 1024, compression: str = "lz4"
+    ) -> None:
         if compression not in ("lz4", ""):
             raise ValueError(f"compression must be 'lz4' or '', got {compression!r}")
         self._stream = stream
@@ -91,11 +92,20 @@ class FastMcapWriter:
         self._write_record(schema)
         return schema.id
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: dict[str, str] | None = None) -> int:
-        channel = Channel(id=len(self._channels) + 1, topic=topic,
-                          message_encoding=message_encoding, schema_id=schema_id,
-                          metadata=dict(metadata or {}))
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
         self._channels.append(channel)
         self._write_record(channel)
         return channel.id
@@ -104,12 +114,14 @@ class FastMcapWriter:
         builder = RecordBuilder()
         Metadata(name=name, metadata=data).write(builder)
         record = builder.end()
-        self._metadata_indexes.append(MetadataIndex(offset=self._offset, length=len(record),
-                                                    name=name))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._offset, length=len(record), name=name)
+        )
         self._write(record)
 
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-                    sequence: int = 0) -> None:
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
         chunk = self._chunk
         if not chunk:
             self._chunk_start = log_time
@@ -123,8 +135,14 @@ class FastMcapWriter:
             index = self._index[channel_id] = array("Q")
         index.append(log_time)
         index.append(len(chunk))
-        chunk += _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id,
-                               sequence & 0xFFFFFFFF, log_time, publish_time)
+        chunk += _MESSAGE.pack(
+            Opcode.MESSAGE,
+            _MESSAGE_FIXED + len(data),
+            channel_id,
+            sequence & 0xFFFFFFFF,
+            log_time,
+            publish_time,
+        )
         chunk += data
         self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
         if len(chunk) >= self._chunk_size:
@@ -135,9 +153,14 @@ class FastMcapWriter:
             return
         raw = bytes(self._chunk)
         data = lz4.frame.compress(raw) if self._compression == "lz4" else raw
-        chunk = Chunk(compression=self._compression, data=data,
-                      message_start_time=self._chunk_start, message_end_time=self._chunk_end,
-                      uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
+        chunk = Chunk(
+            compression=self._compression,
+            data=data,
+            message_start_time=self._chunk_start,
+            message_end_time=self._chunk_end,
+            uncompressed_crc=zlib.crc32(raw),
+            uncompressed_size=len(raw),
+        )
         builder = RecordBuilder()
         chunk.write(builder)
         chunk_record = builder.end()
@@ -149,19 +172,24 @@ class FastMcapWriter:
             body = entries.tobytes()
             if array("Q").itemsize != 8 or struct.pack("=H", 1) != struct.pack("<H", 1):
                 raise RuntimeError("the fast MCAP writer needs a little-endian host")
-            head = _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), channel_id,
-                                    len(body))
+            head = _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), channel_id, len(body))
             index_offsets[channel_id] = position
             parts += (head, body)
             position += len(head) + len(body)
         self._write(b"".join(parts))
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
-            chunk_start_offset=chunk_offset, chunk_length=len(chunk_record),
-            message_index_offsets=index_offsets,
-            message_index_length=position - chunk_offset - len(chunk_record),
-            compression=self._compression, compressed_size=len(data),
-            uncompressed_size=len(raw)))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=len(chunk_record),
+                message_index_offsets=index_offsets,
+                message_index_length=position - chunk_offset - len(chunk_record),
+                compression=self._compression,
+                compressed_size=len(data),
+                uncompressed_size=len(raw),
+            )
+        )
         self._message_count += sum(len(e) // 2 for e in self._index.values())
         if self._start_time is None or self._chunk_start < self._start_time:
             self._start_time = self._chunk_start
@@ -190,18 +218,32 @@ class FastMcapWriter:
             for record in records:
                 record.write(builder)
             if records:
-                offsets.append(SummaryOffset(group_opcode=opcode,
-                                             group_start=summary_start + start,
-                                             group_length=builder.count - start))
+                offsets.append(
+                    SummaryOffset(
+                        group_opcode=opcode,
+                        group_start=summary_start + start,
+                        group_length=builder.count - start,
+                    )
+                )
 
         group(Opcode.SCHEMA, self._schemas)
         group(Opcode.CHANNEL, self._channels)
-        group(Opcode.STATISTICS, [Statistics(
-            message_count=self._message_count, schema_count=len(self._schemas),
-            channel_count=len(self._channels), attachment_count=0,
-            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
-            message_start_time=self._start_time or 0, message_end_time=self._end_time,
-            channel_message_counts=dict(self._counts))])
+        group(
+            Opcode.STATISTICS,
+            [
+                Statistics(
+                    message_count=self._message_count,
+                    schema_count=len(self._schemas),
+                    channel_count=len(self._channels),
+                    attachment_count=0,
+                    metadata_count=len(self._metadata_indexes),
+                    chunk_count=len(self._chunk_indexes),
+                    message_start_time=self._start_time or 0,
+                    message_end_time=self._end_time,
+                    channel_message_counts=dict(self._counts),
+                )
+            ],
+        )
         group(Opcode.CHUNK_INDEX, self._chunk_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
         summary_offset_start = summary_start + builder.count
@@ -209,10 +251,16 @@ class FastMcapWriter:
             offset.write(builder)
         summary = builder.end()
         crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
-                                     summary_offset_start), crc)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc
+        )
         self._write(summary)
-        self._write_record(Footer(summary_start=summary_start,
-                                  summary_offset_start=summary_offset_start, summary_crc=crc))
+        self._write_record(
+            Footer(
+                summary_start=summary_start,
+                summary_offset_start=summary_offset_start,
+                summary_crc=crc,
+            )
+        )
         self._write(MCAP0_MAGIC)
         self._stream.flush()

@@ -110,10 +110,17 @@ class CanTap:
             if len(frames) >= self.capacity:
                 self.dropped += 1
                 continue
-            frames.append(CanFrameIn(
-                now_ns, frame.arbitration_id, bytes(frame.data),
-                frame.is_extended_id, frame.is_remote_frame, frame.is_error_frame,
-                float(frame.timestamp or 0.0)))
+            frames.append(
+                CanFrameIn(
+                    now_ns,
+                    frame.arbitration_id,
+                    bytes(frame.data),
+                    frame.is_extended_id,
+                    frame.is_remote_frame,
+                    frame.is_error_frame,
+                    float(frame.timestamp or 0.0),
+                )
+            )
         return len(batch)
 
 
@@ -124,10 +131,14 @@ class _DbcDecoder:
         self.monitor = BusMonitor()
 
     def signals(self, frame: CanFrameIn) -> dict[str, Any] | None:
-        self.monitor.observe(0.0, frame.arbitration_id, frame.data,
-                             is_extended_id=frame.is_extended_id,
-                             is_remote_frame=frame.is_remote_frame,
-                             is_error_frame=frame.is_error_frame)
+        self.monitor.observe(
+            0.0,
+            frame.arbitration_id,
+            frame.data,
+            is_extended_id=frame.is_extended_id,
+            is_remote_frame=frame.is_remote_frame,
+            is_error_frame=frame.is_error_frame,
+        )
         stats = self.monitor.ids.get(frame.arbitration_id)
         return dict(stats.last_signals) if stats is not None else None
 
@@ -143,21 +154,40 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
     options.out.parent.mkdir(parents=True, exist_ok=True)
     with NodeRuntime(SERVICE, config) as rt:
         stream = options.out.open("wb")
-        writer = FastMcapWriter(stream, chunk_size=options.chunk_size,
-                                compression="lz4" if options.compression == "lz4" else "")
+        writer = FastMcapWriter(
+            stream,
+            chunk_size=options.chunk_size,
+            compression="lz4" if options.compression == "lz4" else "",
+        )
         writer.start(profile=PROFILE, library="exo-middleware recorder")
         decoder = _DbcDecoder() if options.decode_can else None
-        core = RecordingCore(writer, can_channel=config.can.channel if options.record_can else "",
-                             can_names=_can_names())
-        subscriber = rt.declare(rt.session.declare_subscriber(
-            options.key_expr, zenoh.handlers.RingChannel(options.queue_capacity)))
+        core = RecordingCore(
+            writer,
+            can_channel=config.can.channel if options.record_can else "",
+            can_names=_can_names(),
+        )
+        subscriber = rt.declare(
+            rt.session.declare_subscriber(
+                options.key_expr, zenoh.handlers.RingChannel(options.queue_capacity)
+            )
+        )
         bus = open_bus(config.can) if options.record_can else None
         tap = CanTap(bus, options.can_queue_capacity) if bus is not None else None
-        writer.add_metadata("exo", {"config": config.model_dump_json(), "key_expr":
-                                    options.key_expr, "can_channel": config.can.channel})
+        writer.add_metadata(
+            "exo",
+            {
+                "config": config.model_dump_json(),
+                "key_expr": options.key_expr,
+                "can_channel": config.can.channel,
+            },
+        )
         rt.ready()
-        log.info("recording %s (and %s) to %s", options.key_expr,
-                 "CAN" if tap is not None else "no CAN", options.out)
+        log.info(
+            "recording %s (and %s) to %s",
+            options.key_expr,
+            "CAN" if tap is not None else "no CAN",
+            options.out,
+        )
         started = time.monotonic()
         counts = _write_loop(rt, subscriber, tap, core, writer, decoder, options, started)
         if tap is not None:
@@ -166,23 +196,37 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
         stream.close()
         elapsed = time.monotonic() - started
         size = options.out.stat().st_size
-        messages = sum(t["messages"] for t in core.sequences.as_dict().values()) \
-            + core.can_frames + core.raw_payloads
+        messages = (
+            sum(t["messages"] for t in core.sequences.as_dict().values())
+            + core.can_frames
+            + core.raw_payloads
+        )
         rt.metrics["recording"] = {
-            "path": str(options.out), "bytes": size, "wall_s": elapsed, "messages": messages,
+            "path": str(options.out),
+            "bytes": size,
+            "wall_s": elapsed,
+            "messages": messages,
             "write_rate_msgs_per_s": messages / elapsed if elapsed > 0 else None,
             "write_rate_mb_per_s": size / 1e6 / elapsed if elapsed > 0 else None,
-            "flush_period_s": options.flush_period_s, "chunk_size": options.chunk_size,
-            "compression": options.compression, "max_batch": counts["max_batch"],
+            "flush_period_s": options.flush_period_s,
+            "chunk_size": options.chunk_size,
+            "compression": options.compression,
+            "max_batch": counts["max_batch"],
             # What the writer could sustain: messages per second of its busy time.
             "writer_busy_s": counts["busy_s"],
-            "writer_capacity_msgs_per_s": messages / counts["busy_s"] if counts["busy_s"]
-            else None,
+            "writer_capacity_msgs_per_s": messages / counts["busy_s"] if counts["busy_s"] else None,
             "can_read_errors": tap.errors if tap is not None else 0,
             "can_frames_dropped": tap.dropped if tap is not None else 0,
-            **core.summary()}
-        log.info("recorded %d messages (%d gaps) into %s: %.1f MB in %.1f s", messages,
-                 core.sequences.total_gaps, options.out, size / 1e6, elapsed)
+            **core.summary(),
+        }
+        log.info(
+            "recorded %d messages (%d gaps) into %s: %.1f MB in %.1f s",
+            messages,
+            core.sequences.total_gaps,
+            options.out,
+            size / 1e6,
+            elapsed,
+        )
     return 0
 
 
@@ -190,9 +234,16 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
 DEADLINE_GRACE_S = 0.2
 
 
-def _write_loop(rt: NodeRuntime, subscriber: Any, tap: CanTap | None, core: RecordingCore,
-                writer: FastMcapWriter, decoder: _DbcDecoder | None, options: RecorderOptions,
-                started: float) -> dict[str, Any]:
+def _write_loop(
+    rt: NodeRuntime,
+    subscriber: Any,
+    tap: CanTap | None,
+    core: RecordingCore,
+    writer: FastMcapWriter,
+    decoder: _DbcDecoder | None,
+    options: RecorderOptions,
+    started: float,
+) -> dict[str, Any]:
     next_flush = time.monotonic() + options.flush_period_s
     deadline = None if options.duration_s is None else started + options.duration_s
     frames = tap.frames if tap is not None else deque()

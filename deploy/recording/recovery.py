@@ -32,11 +32,16 @@ class RecoveryResult:
     last_log_time_ns: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        return {"source": str(self.source), "output": str(self.output),
-                "messages": self.messages, "source_was_complete": self.was_complete,
-                "stopped_at": self.stopped_at, "sequence_gaps": self.sequences.total_gaps,
-                "last_log_time_ns": self.last_log_time_ns,
-                "topics": self.sequences.as_dict()}
+        return {
+            "source": str(self.source),
+            "output": str(self.output),
+            "messages": self.messages,
+            "source_was_complete": self.was_complete,
+            "stopped_at": self.stopped_at,
+            "sequence_gaps": self.sequences.total_gaps,
+            "last_log_time_ns": self.last_log_time_ns,
+            "topics": self.sequences.as_dict(),
+        }
 
 
 def recover(source: Path, output: Path, chunk_size: int = 1024 * 1024) -> RecoveryResult:
@@ -51,12 +56,19 @@ def recover(source: Path, output: Path, chunk_size: int = 1024 * 1024) -> Recove
         writer.start(profile="exo", library="exo-middleware recover")
         for record in iter_records(source, tolerant=True, state=state):
             if isinstance(record, Schema):
-                schema_ids[record.id] = writer.register_schema(record.name, record.encoding,
-                                                               record.data)
+                schema_ids[record.id] = writer.register_schema(
+                    record.name, record.encoding, record.data
+                )
             elif isinstance(record, Channel):
-                channel_ids[record.id] = (writer.register_channel(
-                    record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
-                    dict(record.metadata)), record)
+                channel_ids[record.id] = (
+                    writer.register_channel(
+                        record.topic,
+                        record.message_encoding,
+                        schema_ids.get(record.schema_id, 0),
+                        dict(record.metadata),
+                    ),
+                    record,
+                )
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))
             elif isinstance(record, Message):
@@ -64,17 +76,21 @@ def recover(source: Path, output: Path, chunk_size: int = 1024 * 1024) -> Recove
                 if known is None:
                     # A message on a channel never defined: corruption; what came
                     # before it is kept, as after a cut (exo fuzz found it).
-                    state.error = (f"message on channel {record.channel_id}, which the "
-                                   "recording never defined")
+                    state.error = (
+                        f"message on channel {record.channel_id}, which the recording never defined"
+                    )
                     break
                 new_id, channel = known
-                writer.add_message(new_id, record.log_time, record.data, record.publish_time,
-                                   record.sequence)
+                writer.add_message(
+                    new_id, record.log_time, record.data, record.publish_time, record.sequence
+                )
                 result.messages += 1
                 result.last_log_time_ns = record.log_time
                 schema = state.schemas.get(channel.schema_id)
-                if schema is not None and schema.name not in (RAW_SCHEMA_NAME,
-                                                              CAN_FRAME_SCHEMA_NAME):
+                if schema is not None and schema.name not in (
+                    RAW_SCHEMA_NAME,
+                    CAN_FRAME_SCHEMA_NAME,
+                ):
                     _, seq, _ = classify_payload(channel.topic, record.data)
                     result.sequences.observe(channel.topic, seq)
         writer.finish()

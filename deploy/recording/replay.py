@@ -67,14 +67,16 @@ class TopicFilter:
         wanted = self._cache.get(msg.topic)
         if wanted is None:
             expr = zenoh.KeyExpr(msg.topic)
-            wanted = (not self._include or any(k.intersects(expr) for k in self._include)) \
-                and not any(k.intersects(expr) for k in self._exclude)
+            wanted = (
+                not self._include or any(k.intersects(expr) for k in self._include)
+            ) and not any(k.intersects(expr) for k in self._exclude)
             self._cache[msg.topic] = wanted
         return wanted
 
 
-def schedule(messages: Iterator[RecordedMessage], speed: float | None
-             ) -> Iterator[tuple[float, RecordedMessage]]:
+def schedule(
+    messages: Iterator[RecordedMessage], speed: float | None
+) -> Iterator[tuple[float, RecordedMessage]]:
     """(seconds after the start at which to send, message); pure. None: no pacing."""
     t0: int | None = None
     for msg in messages:
@@ -90,10 +92,12 @@ def can_message(msg: RecordedMessage) -> can.Message | None:
     frame = msg.json()
     if frame.get("is_error_frame"):
         return None  # an error frame is the bus's report, not something to send
-    return can.Message(arbitration_id=int(frame["arbitration_id"]),
-                       data=bytes.fromhex(frame["data_hex"]),
-                       is_extended_id=bool(frame["is_extended_id"]),
-                       is_remote_frame=bool(frame.get("is_remote_frame", False)))
+    return can.Message(
+        arbitration_id=int(frame["arbitration_id"]),
+        data=bytes.fromhex(frame["data_hex"]),
+        is_extended_id=bool(frame["is_extended_id"]),
+        is_remote_frame=bool(frame.get("is_remote_frame", False)),
+    )
 
 
 def replay(config: ExoConfig, options: ReplayOptions) -> dict[str, Any]:
@@ -130,8 +134,11 @@ def replay(config: ExoConfig, options: ReplayOptions) -> dict[str, Any]:
                     if publisher is None:
                         publisher = publishers[msg.topic] = rt.declare(
                             rt.session.declare_publisher(
-                                msg.topic, congestion_control=zenoh.CongestionControl.BLOCK,
-                                express=False))
+                                msg.topic,
+                                congestion_control=zenoh.CongestionControl.BLOCK,
+                                express=False,
+                            )
+                        )
                     publisher.put(msg.payload())
                 counts[msg.topic] = counts.get(msg.topic, 0) + 1
             elapsed = time.monotonic() - started
@@ -139,6 +146,9 @@ def replay(config: ExoConfig, options: ReplayOptions) -> dict[str, Any]:
             if bus is not None:
                 bus.shutdown()
     log.info("replayed %d messages in %.2f s", sum(counts.values()), elapsed)
-    return {"path": str(options.path), "messages": sum(counts.values()), "wall_s": elapsed,
-            "per_topic": counts}
-
+    return {
+        "path": str(options.path),
+        "messages": sum(counts.values()),
+        "wall_s": elapsed,
+        "per_topic": counts,
+    }

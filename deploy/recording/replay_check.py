@@ -47,8 +47,11 @@ def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]
     publishers: dict[str, CollectingPublisher] = {}
     for side in config.phase.sides:
         model_path = getattr(config.phase, "model_path", None)
-        estimator = (create_estimator(config.phase.estimator, model_path) if model_path
-                     else create_estimator(config.phase.estimator))
+        estimator = (
+            create_estimator(config.phase.estimator, model_path)
+            if model_path
+            else create_estimator(config.phase.estimator)
+        )
         publishers[side] = CollectingPublisher()
         pipelines.append(LegPipeline(side, estimator, publishers[side]))  # type: ignore[arg-type]
     for msg in iter_messages(path, tolerant=True):
@@ -57,5 +60,6 @@ def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]
             assert isinstance(frame, ImuFrame)
             for pipeline in pipelines:
                 pipeline.on_frame(frame)
-    return {(m.side, m.imu_seq): phase_signature(m)
-            for pub in publishers.values() for m in pub.messages}
+    return {
+        (m.side, m.imu_seq): phase_signature(m) for pub in publishers.values() for m in pub.messages
+    }

@@ -32,8 +32,9 @@ from deploy.recording.validate import validate
 from deploy.rt_throttling import RtThrottlingMode
 
 
-def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
-        rt_throttling: str = "keep") -> dict[str, Any]:
+def run(
+    duration_s: float, out: Path, scenario: str = "walk-1.0", rt_throttling: str = "keep"
+) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "soak.mcap"
     report_path = out / "report.json"
@@ -42,11 +43,31 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
     witness = WitnessRun(duration_s + 600, out / "witness.json")
     try:
         proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "up", "--scenario", scenario, "--duration",
-         str(duration_s), "--record", str(mcap), "--report", str(report_path), "--run-dir",
-         str(out / "run"), "--set", f"can.channel=soak-{os.getpid()}",
-         "--rt-throttling", rt_throttling],
-            capture_output=True, text=True, check=False, timeout=duration_s + 600)
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "up",
+                "--scenario",
+                scenario,
+                "--duration",
+                str(duration_s),
+                "--record",
+                str(mcap),
+                "--report",
+                str(report_path),
+                "--run-dir",
+                str(out / "run"),
+                "--set",
+                f"can.channel=soak-{os.getpid()}",
+                "--rt-throttling",
+                rt_throttling,
+            ],
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=duration_s + 600,
+        )
     finally:
         witness.stop()
     witnessed = witness.result()
@@ -56,13 +77,17 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
     hops = trace(mcap)["hops_ms"]
     recording = report.get("recording") or {}
     result = {
-        "duration_s": duration_s, "scenario": scenario, "exo_up_exit_code": proc.returncode,
-        "wall_s": wall, "aborted": report.get("aborted"),
+        "duration_s": duration_s,
+        "scenario": scenario,
+        "exo_up_exit_code": proc.returncode,
+        "wall_s": wall,
+        "aborted": report.get("aborted"),
         "recording": {k: v for k, v in recording.items() if k != "messages_per_topic"},
         "messages_per_topic": recording.get("messages_per_topic"),
         "check": {k: v for k, v in check.items() if k != "topics"},
         "recorder_lag_ms": hops["imu_publish_to_recorder"],
-        "latency_ms": report.get("latency_ms"), "timing": report.get("timing"),
+        "latency_ms": report.get("latency_ms"),
+        "timing": report.get("timing"),
         "services_cpu_s": {name: s.get("cpu_s") for name, s in report["services"].items()},
         "messages_dropped": report["messages"]["dropped"],
         "host_witness": _witness_summary(witnessed),
@@ -75,9 +100,13 @@ def run(duration_s: float, out: Path, scenario: str = "walk-1.0",
 def _witness_summary(witnessed: dict[str, Any]) -> dict[str, Any]:
     if "error" in witnessed:
         return witnessed
-    return {f"cpu{c['cpu']}": {k: c[k] for k in ("scheduling", "wakes", "late_wakes",
-                                                  "worst_lateness_ms")}
-            | {"events": c["events"][:50]} for c in witnessed["cpus"]}
+    return {
+        f"cpu{c['cpu']}": {
+            k: c[k] for k in ("scheduling", "wakes", "late_wakes", "worst_lateness_ms")
+        }
+        | {"events": c["events"][:50]}
+        for c in witnessed["cpus"]
+    }
 
 
 def _attribute(report: dict[str, Any], witnessed: dict[str, Any]) -> dict[str, Any]:
@@ -91,10 +120,20 @@ def _attribute(report: dict[str, Any], witnessed: dict[str, Any]) -> dict[str, A
     host_ms = max((e["late_ms"] for e in seen), default=0.0)
     # The loop's wake-up is a stall of at least its lateness; a witness that lost at
     # least half as much at that moment stopped with it.
-    verdict = ("host" if lateness_ms and host_ms >= 0.5 * lateness_ms
-               else "stack" if lateness_ms and lateness_ms > 5.0 else "none")
-    return {"torque_worst_lateness_ms": lateness_ms, "at_wall_s": wall_s,
-            "witness_events": seen, "witness_worst_then_ms": host_ms, "verdict": verdict}
+    verdict = (
+        "host"
+        if lateness_ms and host_ms >= 0.5 * lateness_ms
+        else "stack"
+        if lateness_ms and lateness_ms > 5.0
+        else "none"
+    )
+    return {
+        "torque_worst_lateness_ms": lateness_ms,
+        "at_wall_s": wall_s,
+        "witness_events": seen,
+        "witness_worst_then_ms": host_ms,
+        "verdict": verdict,
+    }
 
 
 def main() -> None:
@@ -102,14 +141,29 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--out", type=Path, default=Path("runs/soak"))
     parser.add_argument("--scenario", default="walk-1.0")
-    parser.add_argument("--rt-throttling", choices=[m.value for m in RtThrottlingMode],
-                        default=RtThrottlingMode.KEEP.value,
-                        help="as exo up --rt-throttling (docs/torque.md, 'Host setup')")
+    parser.add_argument(
+        "--rt-throttling",
+        choices=[m.value for m in RtThrottlingMode],
+        default=RtThrottlingMode.KEEP.value,
+        help="as exo up --rt-throttling (docs/torque.md, 'Host setup')",
+    )
     args = parser.parse_args()
     result = run(args.duration, args.out, args.scenario, args.rt_throttling)
-    print(json.dumps({k: result[k] for k in ("exo_up_exit_code", "recording", "check",
-                                            "messages_dropped", "stall_attribution")},
-                     indent=2))
+    print(
+        json.dumps(
+            {
+                k: result[k]
+                for k in (
+                    "exo_up_exit_code",
+                    "recording",
+                    "check",
+                    "messages_dropped",
+                    "stall_attribution",
+                )
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -34,8 +34,13 @@ from exolink.messages import (
 )
 from exolink.recording.reading import iter_messages
 
-HOPS = ("imu_to_phase", "phase_to_torque", "imu_to_can", "can_command_to_reply",
-        "imu_publish_to_recorder")
+HOPS = (
+    "imu_to_phase",
+    "phase_to_torque",
+    "imu_to_can",
+    "can_command_to_reply",
+    "imu_publish_to_recorder",
+)
 
 
 def percentiles(samples_ms: list[float]) -> dict[str, Any]:
@@ -43,9 +48,13 @@ def percentiles(samples_ms: list[float]) -> dict[str, Any]:
         return {"count": 0, "p50": None, "p90": None, "p99": None, "max": None}
     a = np.asarray(samples_ms, dtype=float)
     # np.percentile with its default (linear) interpolation, as the torque node does.
-    return {"count": int(a.size), "p50": float(np.percentile(a, 50)),
-            "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max())}
+    return {
+        "count": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p90": float(np.percentile(a, 90)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
 
 
 class HopTracer:
@@ -64,13 +73,14 @@ class HopTracer:
 
     def on_message(self, message: Any, receive_ns: int) -> None:
         if isinstance(message, (ImuFrame, ImuSample)):
-            self.samples["imu_publish_to_recorder"].append(
-                (receive_ns - message.stamp_ns) / 1e6)
+            self.samples["imu_publish_to_recorder"].append((receive_ns - message.stamp_ns) / 1e6)
         elif isinstance(message, PhaseEstimate):
             self.samples["imu_to_phase"].append((message.stamp_ns - message.origin_ns) / 1e6)
             self._phase_stamp[(message.side, message.origin_ns)] = message.stamp_ns
-        elif (isinstance(message, TorqueState | TorqueRef)
-              and message.assist_state != AssistState.CALIBRATING):
+        elif (
+            isinstance(message, TorqueState | TorqueRef)
+            and message.assist_state != AssistState.CALIBRATING
+        ):
             # CALIBRATING frames are enter-motor-mode / set-zero, not commands.
             self._refs.append((message.side, message.origin_ns, message.stamp_ns))
 
@@ -111,10 +121,15 @@ def trace(path: Path) -> dict[str, Any]:
         elif msg.is_exo_message:
             tracer.on_message(msg.message(), msg.log_time_ns)
     hops = tracer.result()
-    return {"path": str(path), "hops_ms": hops,
-            "latency_ms": {"imu_to_can_p50": hops["imu_to_can"]["p50"],
-                           "imu_to_can_p99": hops["imu_to_can"]["p99"],
-                           "samples": hops["imu_to_can"]["count"]}}
+    return {
+        "path": str(path),
+        "hops_ms": hops,
+        "latency_ms": {
+            "imu_to_can_p50": hops["imu_to_can"]["p50"],
+            "imu_to_can_p99": hops["imu_to_can"]["p99"],
+            "samples": hops["imu_to_can"]["count"],
+        },
+    }
 
 
 def render_table(result: dict[str, Any]) -> Table:
@@ -122,7 +137,9 @@ def render_table(result: dict[str, Any]) -> Table:
     for column in ("hop", "count", "p50", "p90", "p99", "max"):
         table.add_column(column, justify="left" if column == "hop" else "right")
     for hop, p in result["hops_ms"].items():
-        table.add_row(hop.replace("_", " "), str(p["count"]),
-                      *("—" if p[k] is None else f"{p[k]:.3f}" for k in ("p50", "p90", "p99",
-                                                                         "max")))
+        table.add_row(
+            hop.replace("_", " "),
+            str(p["count"]),
+            *("—" if p[k] is None else f"{p[k]:.3f}" for k in ("p50", "p90", "p99", "max")),
+        )
     return table

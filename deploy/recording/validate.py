@@ -68,17 +68,25 @@ def validate(path: Path) -> dict[str, Any]:
         if summary is None or summary.statistics is None:
             problems.append("no summary statistics")
         elif summary.statistics.message_count != messages:
-            problems.append(f"summary counts {summary.statistics.message_count} messages, "
-                            f"the data section {messages}")
+            problems.append(
+                f"summary counts {summary.statistics.message_count} messages, "
+                f"the data section {messages}"
+            )
         elif not summary.chunk_indexes:
             problems.append("no chunk index")
     gaps = book.total_gaps
     if gaps:
         problems.append(f"{gaps} messages missing (sequence gaps)")
-    return {"path": str(path), "ok": not problems, "problems": problems, "messages": messages,
-            "can_frames": can_frames, "sequence_gaps": gaps,
-            "chunks": len(summary.chunk_indexes) if summary is not None else None,
-            "topics": book.as_dict(),
-            "truth": {"messages": truth_messages,
-                      "standing_intervals_s": json_safe(standing.intervals)}
-            if truth_messages else None}
+    return {
+        "path": str(path),
+        "ok": not problems,
+        "problems": problems,
+        "messages": messages,
+        "can_frames": can_frames,
+        "sequence_gaps": gaps,
+        "chunks": len(summary.chunk_indexes) if summary is not None else None,
+        "topics": book.as_dict(),
+        "truth": {"messages": truth_messages, "standing_intervals_s": json_safe(standing.intervals)}
+        if truth_messages
+        else None,
+    }

@@ -38,8 +38,16 @@ except ImportError:  # zstandard comes with mcap; without it no chunk is zstd-co
 # McapError; lz4 raises RuntimeError on a torn frame, zstandard its own error; struct
 # on short fields). A corrupt length field can ask for more memory than exists: that
 # MemoryError or OverflowError is the file's fault too (exo fuzz found all three).
-TRUNCATION_ERRORS = (McapError, EOFError, ValueError, struct.error, RuntimeError, ZstdError,
-                     MemoryError, OverflowError)
+TRUNCATION_ERRORS = (
+    McapError,
+    EOFError,
+    ValueError,
+    struct.error,
+    RuntimeError,
+    ZstdError,
+    MemoryError,
+    OverflowError,
+)
 
 
 class UndefinedChannel(ValueError):
@@ -86,9 +94,9 @@ class ReadState:
     channels: dict[int, Channel] = field(default_factory=dict)
 
 
-def iter_records(path: Path, *, tolerant: bool = False,
-                 state: ReadState | None = None
-                 ) -> Iterator[Schema | Channel | Message | Metadata]:
+def iter_records(
+    path: Path, *, tolerant: bool = False, state: ReadState | None = None
+) -> Iterator[Schema | Channel | Message | Metadata]:
     """Schema, Channel, Message and Metadata records in file order."""
     state = state if state is not None else ReadState()
     with path.open("rb") as stream:
@@ -112,8 +120,9 @@ def iter_records(path: Path, *, tolerant: bool = False,
             state.error = f"{type(exc).__name__}: {exc}"
 
 
-def iter_messages(path: Path, *, tolerant: bool = False,
-                  state: ReadState | None = None) -> Iterator[RecordedMessage]:
+def iter_messages(
+    path: Path, *, tolerant: bool = False, state: ReadState | None = None
+) -> Iterator[RecordedMessage]:
     state = state if state is not None else ReadState()
     for record in iter_records(path, tolerant=tolerant, state=state):
         if not isinstance(record, Message):
@@ -121,13 +130,20 @@ def iter_messages(path: Path, *, tolerant: bool = False,
         channel = state.channels.get(record.channel_id)
         if channel is None:
             # Only corruption puts a message before (or without) its channel record.
-            error = UndefinedChannel(f"message on channel {record.channel_id}, which the "
-                                     "recording never defined")
+            error = UndefinedChannel(
+                f"message on channel {record.channel_id}, which the recording never defined"
+            )
             if not tolerant:
                 raise error
             state.error = f"{type(error).__name__}: {error}"
             return
         schema = state.schemas.get(channel.schema_id)
-        yield RecordedMessage(channel.topic, schema.name if schema else "",
-                              channel.message_encoding, record.log_time, record.publish_time,
-                              record.sequence, record.data)
+        yield RecordedMessage(
+            channel.topic,
+            schema.name if schema else "",
+            channel.message_encoding,
+            record.log_time,
+            record.publish_time,
+            record.sequence,
+            record.data,
+        )

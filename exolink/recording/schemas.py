@@ -45,9 +45,19 @@ STATUS_SCHEMA_NAME = "exo.StatusReport"
 CAN_FRAME_SCHEMA_NAME = "exo.CanFrame"
 CAN_TOPIC = "can/frames"
 
-_ROS1_TYPES = {"B": "uint8", "b": "int8", "H": "uint16", "h": "int16", "I": "uint32",
-               "i": "int32", "Q": "uint64", "q": "int64", "f": "float32", "d": "float64",
-               "?": "bool"}
+_ROS1_TYPES = {
+    "B": "uint8",
+    "b": "int8",
+    "H": "uint16",
+    "h": "int16",
+    "I": "uint32",
+    "i": "int32",
+    "Q": "uint64",
+    "q": "int64",
+    "f": "float32",
+    "d": "float64",
+    "?": "bool",
+}
 _HEADER_FIELDS = ("schema_id", "version", "flags", "seq", "stamp_ns", "origin_ns")
 # Names of the enumerated uint8 fields, documented as ROS 1 constants in the schema.
 _CONSTANTS: dict[str, dict[str, int]] = {
@@ -70,10 +80,11 @@ def _field_names(msg_type: type[Message]) -> list[str]:
 
 def ros1_schema_text(msg_type: type[Message]) -> str:
     """The ``ros1msg`` definition whose serialisation equals ``msg_type``'s payload."""
-    lines = [f"# exo {msg_type.__name__} v{msg_type.VERSION}: exolink/messages.py, "
-             "docs/recording.md", "# 24-byte header, common to every exo message"]
-    for name, (_count, code) in zip(_HEADER_FIELDS, _format_tokens(HEADER.format),
-                                   strict=True):
+    lines = [
+        f"# exo {msg_type.__name__} v{msg_type.VERSION}: exolink/messages.py, docs/recording.md",
+        "# 24-byte header, common to every exo message",
+    ]
+    for name, (_count, code) in zip(_HEADER_FIELDS, _format_tokens(HEADER.format), strict=True):
         lines.append(f"{_ROS1_TYPES[code]} {name}")
     lines.append("# body")
     names = _field_names(msg_type)
@@ -105,32 +116,49 @@ STRUCT_SCHEMAS: dict[int, SchemaDef] = {
     for sid, cls in MESSAGE_TYPES.items()
 }
 MESSAGE_TYPE_BY_SCHEMA: dict[str, type[Message]] = {
-    schema_name(cls): cls for cls in MESSAGE_TYPES.values()}
+    schema_name(cls): cls for cls in MESSAGE_TYPES.values()
+}
 
-RAW_SCHEMA = SchemaDef(RAW_SCHEMA_NAME, ROS1_SCHEMA,
-                       b"# a payload that matched no exo message, unchanged\nuint8[] data\n",
-                       ROS1)
+RAW_SCHEMA = SchemaDef(
+    RAW_SCHEMA_NAME,
+    ROS1_SCHEMA,
+    b"# a payload that matched no exo message, unchanged\nuint8[] data\n",
+    ROS1,
+)
 
 STATUS_JSON_SCHEMA: dict[str, Any] = {
-    "title": STATUS_SCHEMA_NAME, "type": "object",
+    "title": STATUS_SCHEMA_NAME,
+    "type": "object",
     "description": "exo/status/{service}: the service's own JSON, stored unchanged",
-    "properties": {"schema": {"type": "string"}, "version": {"type": "integer"},
-                   "service": {"type": "string"}, "state": {"type": "string"},
-                   "seq": {"type": "integer"}, "stamp_ns": {"type": "integer"},
-                   "counters": {"type": "object"}},
-    "required": ["service", "state", "seq", "stamp_ns"]}
-STATUS_SCHEMA = SchemaDef(STATUS_SCHEMA_NAME, JSON_SCHEMA,
-                          json.dumps(STATUS_JSON_SCHEMA, sort_keys=True).encode(), JSON)
+    "properties": {
+        "schema": {"type": "string"},
+        "version": {"type": "integer"},
+        "service": {"type": "string"},
+        "state": {"type": "string"},
+        "seq": {"type": "integer"},
+        "stamp_ns": {"type": "integer"},
+        "counters": {"type": "object"},
+    },
+    "required": ["service", "state", "seq", "stamp_ns"],
+}
+STATUS_SCHEMA = SchemaDef(
+    STATUS_SCHEMA_NAME, JSON_SCHEMA, json.dumps(STATUS_JSON_SCHEMA, sort_keys=True).encode(), JSON
+)
 
 CAN_FRAME_SCHEMA: dict[str, Any] = {
-    "title": CAN_FRAME_SCHEMA_NAME, "type": "object",
+    "title": CAN_FRAME_SCHEMA_NAME,
+    "type": "object",
     "description": "One CAN frame as read by the recorder's bus client (docs/recording.md).",
     "properties": {
         "seq": {"type": "integer", "description": "recorder's frame counter, from 1"},
-        "timestamp_ns": {"type": "integer",
-                         "description": "recorder wall clock (time.time_ns) at reading, ns"},
-        "bus_timestamp_s": {"type": "number",
-                            "description": "python-can Message.timestamp (backend's clock)"},
+        "timestamp_ns": {
+            "type": "integer",
+            "description": "recorder wall clock (time.time_ns) at reading, ns",
+        },
+        "bus_timestamp_s": {
+            "type": "number",
+            "description": "python-can Message.timestamp (backend's clock)",
+        },
         "channel": {"type": "string", "description": "the bus the frame was read from"},
         "arbitration_id": {"type": "integer"},
         "is_extended_id": {"type": "boolean"},
@@ -139,13 +167,25 @@ CAN_FRAME_SCHEMA: dict[str, Any] = {
         "dlc": {"type": "integer"},
         "data_hex": {"type": "string", "description": "payload bytes, lowercase hex"},
         "name": {"type": "string", "description": "DBC message name, UNKNOWN if none"},
-        "signals": {"type": "object",
-                    "description": "DBC-decoded signals (only with exo record --decode-can)"},
+        "signals": {
+            "type": "object",
+            "description": "DBC-decoded signals (only with exo record --decode-can)",
+        },
     },
-    "required": ["seq", "timestamp_ns", "arbitration_id", "is_extended_id", "is_remote_frame",
-                 "is_error_frame", "dlc", "data_hex"]}
-CAN_SCHEMA = SchemaDef(CAN_FRAME_SCHEMA_NAME, JSON_SCHEMA,
-                       json.dumps(CAN_FRAME_SCHEMA, sort_keys=True).encode(), JSON)
+    "required": [
+        "seq",
+        "timestamp_ns",
+        "arbitration_id",
+        "is_extended_id",
+        "is_remote_frame",
+        "is_error_frame",
+        "dlc",
+        "data_hex",
+    ],
+}
+CAN_SCHEMA = SchemaDef(
+    CAN_FRAME_SCHEMA_NAME, JSON_SCHEMA, json.dumps(CAN_FRAME_SCHEMA, sort_keys=True).encode(), JSON
+)
 
 _SCHEMA_ID = struct.Struct("<H")
 
@@ -164,8 +204,11 @@ def classify_payload(key: str, payload: bytes) -> tuple[SchemaDef, int, int]:
             return RAW_SCHEMA, 0, 0
     if len(payload) >= HEADER_SIZE:
         schema = STRUCT_SCHEMAS.get(_SCHEMA_ID.unpack_from(payload)[0])
-        if schema is not None and len(payload) == HEADER_SIZE + MESSAGE_TYPES[
-                _SCHEMA_ID.unpack_from(payload)[0]]._BODY.size:
+        if (
+            schema is not None
+            and len(payload)
+            == HEADER_SIZE + MESSAGE_TYPES[_SCHEMA_ID.unpack_from(payload)[0]]._BODY.size
+        ):
             _, _, _, seq, stamp_ns, _ = HEADER.unpack_from(payload)
             return schema, seq, stamp_ns
     return RAW_SCHEMA, 0, 0
@@ -180,25 +223,37 @@ def original_payload(schema: str, data: bytes) -> bytes:
     """The bytes that were published, from a recorded message of ``schema``."""
     if schema == RAW_SCHEMA_NAME:
         (length,) = struct.unpack_from("<I", data)
-        return data[4:4 + length]
+        return data[4 : 4 + length]
     return data
 
 
-def can_frame_json(seq: int, timestamp_ns: int, channel: str, arbitration_id: int,
-                   data: bytes, *, is_extended_id: bool = False, is_remote_frame: bool = False,
-                   is_error_frame: bool = False, bus_timestamp_s: float = 0.0,
-                   name: str | None = None, signals: dict[str, Any] | None = None) -> bytes:
+def can_frame_json(
+    seq: int,
+    timestamp_ns: int,
+    channel: str,
+    arbitration_id: int,
+    data: bytes,
+    *,
+    is_extended_id: bool = False,
+    is_remote_frame: bool = False,
+    is_error_frame: bool = False,
+    bus_timestamp_s: float = 0.0,
+    name: str | None = None,
+    signals: dict[str, Any] | None = None,
+) -> bytes:
     """One ``exo.CanFrame`` JSON object.
 
     Formatted by hand: it runs for every frame (~3 k/s) and is 4x cheaper than
     ``json.dumps``; the strings are JSON-escaped by ``json.dumps`` (cached per value).
     """
-    text = (f'{{"seq":{seq},"timestamp_ns":{timestamp_ns},'
-            f'"bus_timestamp_s":{float(bus_timestamp_s)!r},"channel":{_json_str(channel)},'
-            f'"arbitration_id":{arbitration_id},"is_extended_id":{_BOOL[is_extended_id]},'
-            f'"is_remote_frame":{_BOOL[is_remote_frame]},'
-            f'"is_error_frame":{_BOOL[is_error_frame]},"dlc":{len(data)},'
-            f'"data_hex":"{data.hex()}"')
+    text = (
+        f'{{"seq":{seq},"timestamp_ns":{timestamp_ns},'
+        f'"bus_timestamp_s":{float(bus_timestamp_s)!r},"channel":{_json_str(channel)},'
+        f'"arbitration_id":{arbitration_id},"is_extended_id":{_BOOL[is_extended_id]},'
+        f'"is_remote_frame":{_BOOL[is_remote_frame]},'
+        f'"is_error_frame":{_BOOL[is_error_frame]},"dlc":{len(data)},'
+        f'"data_hex":"{data.hex()}"'
+    )
     if name is not None:
         text += f',"name":{_json_str(name)}'
     if signals:

@@ -32,10 +32,16 @@ from services.imu_bridge.synthetic_source import GaitParams, generate
 
 JOINTS = ("thigh", "shank", "knee")
 LABELS = {"thigh": "thigh pitch", "shank": "shank pitch", "knee": "knee flexion"}
-REAL_COLUMNS = {"thigh": "thigh_pitch_{}_deg", "shank": "shank_pitch_{}_deg",
-                "knee": "knee_flexion_{}_deg"}
-SYNTH_KEYS = {"thigh": "{}_thigh_angle_rad", "shank": "{}_shank_angle_rad",
-              "knee": "{}_knee_angle_rad"}
+REAL_COLUMNS = {
+    "thigh": "thigh_pitch_{}_deg",
+    "shank": "shank_pitch_{}_deg",
+    "knee": "knee_flexion_{}_deg",
+}
+SYNTH_KEYS = {
+    "thigh": "{}_thigh_angle_rad",
+    "shank": "{}_shank_angle_rad",
+    "knee": "{}_knee_angle_rad",
+}
 BINS = 100
 
 
@@ -72,14 +78,20 @@ def stride_bin_means(phase: np.ndarray, stride: np.ndarray, values: np.ndarray) 
     return sums[full] / counts[full]
 
 
-def _curves(name: str, per_joint: dict[str, list[np.ndarray]],
-            toe_off: float | None = None) -> CycleCurves:
+def _curves(
+    name: str, per_joint: dict[str, list[np.ndarray]], toe_off: float | None = None
+) -> CycleCurves:
     stacks = {j: np.concatenate(per_joint[j], axis=0) for j in JOINTS}
     n = len(stacks["thigh"])
     if n < 2:
         raise ConfigError(f"{name}: fewer than two complete strides to average")
-    return CycleCurves(name, {j: s.mean(axis=0) for j, s in stacks.items()},
-                       {j: s.std(axis=0, ddof=1) for j, s in stacks.items()}, n, toe_off)
+    return CycleCurves(
+        name,
+        {j: s.mean(axis=0) for j, s in stacks.items()},
+        {j: s.std(axis=0, ddof=1) for j, s in stacks.items()},
+        n,
+        toe_off,
+    )
 
 
 def real_cycle_curves(path: str | Path) -> CycleCurves:
@@ -95,8 +107,9 @@ def real_cycle_curves(path: str | Path) -> CycleCurves:
         for side in ("lt", "rt"):
             phase, stride = data[f"phase_{side}"], data[f"stride_{side}"]
             for j in JOINTS:
-                per_joint[j].append(stride_bin_means(phase, stride, data[REAL_COLUMNS[j]
-                                                                         .format(side)]))
+                per_joint[j].append(
+                    stride_bin_means(phase, stride, data[REAL_COLUMNS[j].format(side)])
+                )
             contact = data[f"contact_{side}"] >= 500
             falling = np.flatnonzero(contact[:-1] & ~contact[1:]) + 1
             toe_offs.extend(p for p in phase[falling] if not math.isnan(p))
@@ -105,8 +118,9 @@ def real_cycle_curves(path: str | Path) -> CycleCurves:
     return _curves(path.stem, per_joint, float(np.mean(toe_offs)) if toe_offs else None)
 
 
-def synthetic_cycle_curves(name: str, params: GaitParams, duration_s: float = 60.0,
-                           rate_hz: float = 200.0, seed: int = 0) -> CycleCurves:
+def synthetic_cycle_curves(
+    name: str, params: GaitParams, duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 0
+) -> CycleCurves:
     """Curves of the ground-truth angles of a synthetic walk."""
     d = generate(params, duration_s, rate_hz, seed, imu_errors=ImuErrorModel.ideal())
     per_joint: dict[str, list[np.ndarray]] = {j: [] for j in JOINTS}
@@ -114,8 +128,9 @@ def synthetic_cycle_curves(name: str, params: GaitParams, duration_s: float = 60
         phase = d[f"{side}_phase_pct"]
         stride = d[f"{side}_stride_index"]
         for j in JOINTS:
-            per_joint[j].append(stride_bin_means(phase, stride,
-                                                 np.degrees(d[SYNTH_KEYS[j].format(side)])))
+            per_joint[j].append(
+                stride_bin_means(phase, stride, np.degrees(d[SYNTH_KEYS[j].format(side)]))
+            )
     return _curves(name, per_joint)
 
 
@@ -139,24 +154,31 @@ class Comparison:
 
     def table(self) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
         """{model: {real file: {joint: {"r", "rmse_deg"}}}} for both models, every file."""
-        return {m.name: {real.name: {j: {"r": self.r(m, j, i),
-                                         "rmse_deg": rmse(m.mean[j], real.mean[j])}
-                                     for j in JOINTS}
-                         for i, real in enumerate(self.real)}
-                for m in (self.normal, self.crouch)}
+        return {
+            m.name: {
+                real.name: {
+                    j: {"r": self.r(m, j, i), "rmse_deg": rmse(m.mean[j], real.mean[j])}
+                    for j in JOINTS
+                }
+                for i, real in enumerate(self.real)
+            }
+            for m in (self.normal, self.crouch)
+        }
 
 
-def compare(real_paths: list[Path] | None = None, *, duration_s: float = 60.0,
-            seed: int = 0) -> Comparison:
+def compare(
+    real_paths: list[Path] | None = None, *, duration_s: float = 60.0, seed: int = 0
+) -> Comparison:
     """Real curves (default: healthy_young) vs the normal and crouch models."""
     paths = real_paths or [gait_real_dir() / "healthy_young.csv"]
     real = [real_cycle_curves(p) for p in paths]
     normal = GaitParams(speed_mps=round(REFERENCE_SPEED_MPS, 3), height_m=REFERENCE_HEIGHT_M)
     crouch, _ = scenario_gait(load_scenario("cp-crouch"))
-    return Comparison(real,
-                      synthetic_cycle_curves("model normal", normal, duration_s, seed=seed),
-                      synthetic_cycle_curves("model crouch (cp-crouch)", crouch, duration_s,
-                                             seed=seed))
+    return Comparison(
+        real,
+        synthetic_cycle_curves("model normal", normal, duration_s, seed=seed),
+        synthetic_cycle_curves("model crouch (cp-crouch)", crouch, duration_s, seed=seed),
+    )
 
 
 REAL_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd")
@@ -174,8 +196,15 @@ def plot_comparison(cmp: Comparison, out: str | Path) -> Path:
         if toe_off is not None:
             ax.axvspan(0, toe_off, color="0.93", zorder=0)
             ax.axvline(toe_off, color="0.6", lw=0.8, ls=":")
-            ax.text(toe_off / 2, 0.03, f"stance ≈ {toe_off:.0f} %",
-                    transform=ax.get_xaxis_transform(), ha="center", fontsize=8, color="0.35")
+            ax.text(
+                toe_off / 2,
+                0.03,
+                f"stance ≈ {toe_off:.0f} %",
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                fontsize=8,
+                color="0.35",
+            )
         for i, real in enumerate(cmp.real):
             colour = REAL_COLOURS[i % len(REAL_COLOURS)]
             m, s = real.mean[joint], real.sd[joint]
@@ -185,20 +214,32 @@ def plot_comparison(cmp: Comparison, out: str | Path) -> Path:
                 label += f": normal model r = {pearson_r(cmp.normal.mean[joint], m):.3f}"
             ax.plot(x, m, color=colour, lw=3.0 if i == 0 else 1.6, alpha=0.8, label=label)
         first = cmp.real[0].mean[joint]
-        for model, style in ((cmp.normal, {"color": "k", "lw": 1.3}),
-                             (cmp.crouch, {"color": "#d62728", "lw": 1.8, "ls": "--"})):
-            ax.plot(x, model.mean[joint], **style,
-                    label=f"{model.name}: r = {cmp.r(model, joint):.4f}, "
-                          f"RMSE {rmse(model.mean[joint], first):.1f}° vs {cmp.real[0].name}")
-        ax.set_title(f"{LABELS[joint]}: r = {cmp.r(cmp.normal, joint):.4f} "
-                     f"(normal model vs {cmp.real[0].name})", fontsize=10)
+        for model, style in (
+            (cmp.normal, {"color": "k", "lw": 1.3}),
+            (cmp.crouch, {"color": "#d62728", "lw": 1.8, "ls": "--"}),
+        ):
+            ax.plot(
+                x,
+                model.mean[joint],
+                **style,
+                label=f"{model.name}: r = {cmp.r(model, joint):.4f}, "
+                f"RMSE {rmse(model.mean[joint], first):.1f}° vs {cmp.real[0].name}",
+            )
+        ax.set_title(
+            f"{LABELS[joint]}: r = {cmp.r(cmp.normal, joint):.4f} "
+            f"(normal model vs {cmp.real[0].name})",
+            fontsize=10,
+        )
         ax.set_xlabel("gait cycle [%] (0 = heel strike)")
         ax.set_ylabel(f"{LABELS[joint]} [deg]")
         ax.set_xlim(0, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
-    fig.suptitle("Synthetic gait model vs real gait (NONAN GaitPrint via nonanR); "
-                 "r: Pearson correlation of mean curves", fontsize=11)
+    fig.suptitle(
+        "Synthetic gait model vs real gait (NONAN GaitPrint via nonanR); "
+        "r: Pearson correlation of mean curves",
+        fontsize=11,
+    )
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, metadata={"Software": None})

@@ -19,8 +19,11 @@ from rich.table import Table
 
 from exolink.errors import ConfigError
 
-gait_app = typer.Typer(no_args_is_help=True, add_completion=False,
-                       help="Synthetic gait: datasets and calibration against real gait.")
+gait_app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    help="Synthetic gait: datasets and calibration against real gait.",
+)
 console = Console()
 err_console = Console(stderr=True)
 
@@ -51,11 +54,15 @@ def _fail(message: str) -> typer.Exit:
 def generate(
     scenario: Annotated[str, typer.Option(help="Scenario name or YAML path.")],
     out: Annotated[Path, typer.Option(help="Output directory (npz files + manifest.json).")],
-    duration: Annotated[float | None, typer.Option(
-        help="Seconds per seed; beyond the scenario's duration the walk continues steadily.")
+    duration: Annotated[
+        float | None,
+        typer.Option(
+            help="Seconds per seed; beyond the scenario's duration the walk continues steadily."
+        ),
     ] = None,
-    seeds: Annotated[str | None, typer.Option(
-        help="Seeds, e.g. 0,1,2 or 0-9 (default: the scenario's seed).")] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="Seeds, e.g. 0,1,2 or 0-9 (default: the scenario's seed).")
+    ] = None,
     rate: Annotated[float, typer.Option(help="Sample rate [Hz].")] = 500.0,
 ) -> None:
     """Write training/test sets of a scenario as compressed .npz with a JSON manifest."""
@@ -64,9 +71,14 @@ def generate(
     try:
         seed_list = parse_seeds(seeds) if seeds is not None else None
         started = time.perf_counter()
-        with Progress(TextColumn("{task.description}"), BarColumn(),
-                      TextColumn("{task.percentage:>5.1f} %"), TimeRemainingColumn(),
-                      console=console, transient=False) as progress:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f} %"),
+            TimeRemainingColumn(),
+            console=console,
+            transient=False,
+        ) as progress:
             tasks: dict[int, TaskID] = {}
 
             def report(seed: int, done: int, total: int, stage: str) -> None:
@@ -74,15 +86,18 @@ def generate(
                     tasks[seed] = progress.add_task(f"seed {seed}", total=total)
                 progress.update(tasks[seed], completed=done, description=f"seed {seed} {stage}")
 
-            manifest_path = write_dataset(scenario, out, seed_list, duration, rate,
-                                          progress=report, command=sys.argv)
+            manifest_path = write_dataset(
+                scenario, out, seed_list, duration, rate, progress=report, command=sys.argv
+            )
     except ConfigError as exc:
         raise _fail(str(exc)) from exc
     elapsed = time.perf_counter() - started
     manifest = json.loads(manifest_path.read_text())
-    table = Table(title=f"dataset {manifest['scenario']['name']} "
-                        f"({manifest['duration_s']:g} s × {len(manifest['files'])} seeds "
-                        f"at {manifest['rate_hz']:g} Hz)")
+    table = Table(
+        title=f"dataset {manifest['scenario']['name']} "
+        f"({manifest['duration_s']:g} s × {len(manifest['files'])} seeds "
+        f"at {manifest['rate_hz']:g} Hz)"
+    )
     table.add_column("file")
     table.add_column("samples", justify="right")
     table.add_column("MB", justify="right")
@@ -96,11 +111,15 @@ def generate(
 @gait_app.command("compare-real")
 def compare_real(
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("docs/img/gait_vs_real.png"),
-    real: Annotated[list[Path] | None, typer.Option(
-        help="Real gait CSV(s) in the gait-real format (repeatable; default healthy_young).")
+    real: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Real gait CSV(s) in the gait-real format (repeatable; default healthy_young)."
+        ),
     ] = None,
-    all_real: Annotated[bool, typer.Option(
-        "--all", help="Compare with all three gait-real files.")] = False,
+    all_real: Annotated[
+        bool, typer.Option("--all", help="Compare with all three gait-real files.")
+    ] = False,
     duration: Annotated[float, typer.Option(help="Seconds of synthetic walking.")] = 60.0,
 ) -> None:
     """Plot synthetic vs real mean gait curves with Pearson r (and the crouch pattern)."""
@@ -113,8 +132,9 @@ def compare_real(
 
     paths = list(real or [])
     if all_real:
-        paths += [gait_real_dir() / name for name in REAL_FILES if gait_real_dir() / name
-                  not in paths]
+        paths += [
+            gait_real_dir() / name for name in REAL_FILES if gait_real_dir() / name not in paths
+        ]
     for path in paths or [gait_real_dir() / REAL_FILES[0]]:
         if not path.is_file():
             raise _fail(f"real gait file {path} not found (set EXO_SHARED_DIR or use --real)")
@@ -130,8 +150,11 @@ def compare_real(
         table.add_column(joint, justify="right")
     for model, per_real in result.table().items():
         for real_name, per_joint in per_real.items():
-            table.add_row(model, real_name, *(
-                f"{per_joint[j]['r']:.4f} ({per_joint[j]['rmse_deg']:.1f}°)" for j in JOINTS))
+            table.add_row(
+                model,
+                real_name,
+                *(f"{per_joint[j]['r']:.4f} ({per_joint[j]['rmse_deg']:.1f}°)" for j in JOINTS),
+            )
     console.print(table)
     console.print(f"figure: {written}")
 

@@ -114,13 +114,13 @@ class LegColumns:
 class ColumnMap:
     """Which CSV columns hold what. YAML form (all keys but the legs are optional)::
 
-        time: time_s            # seconds, strictly increasing
-        angle_unit: deg         # deg | rad
-        contact_threshold: 500  # contact >= threshold means the heel is down
-        pelvis_pitch: -lumbar_flexion_deg   # optional; "-" negates
-        left:  {thigh_pitch: thigh_pitch_lt_deg, shank_pitch: shank_pitch_lt_deg,
-                knee_flexion: knee_flexion_lt_deg, contact: contact_lt, phase: phase_lt}
-        right: {thigh_pitch: thigh_pitch_rt_deg, shank_pitch: shank_pitch_rt_deg}
+    time: time_s            # seconds, strictly increasing
+    angle_unit: deg         # deg | rad
+    contact_threshold: 500  # contact >= threshold means the heel is down
+    pelvis_pitch: -lumbar_flexion_deg   # optional; "-" negates
+    left:  {thigh_pitch: thigh_pitch_lt_deg, shank_pitch: shank_pitch_lt_deg,
+            knee_flexion: knee_flexion_lt_deg, contact: contact_lt, phase: phase_lt}
+    right: {thigh_pitch: thigh_pitch_rt_deg, shank_pitch: shank_pitch_rt_deg}
     """
 
     left: LegColumns
@@ -152,8 +152,9 @@ class ColumnMap:
                 raise ConfigError(f"column map needs a '{side}' mapping with thigh/shank pitch")
             bad = set(leg) - leg_known
             if bad:
-                raise ConfigError(f"unknown keys {sorted(bad)} in column map '{side}'; "
-                                  f"known: {sorted(leg_known)}")
+                raise ConfigError(
+                    f"unknown keys {sorted(bad)} in column map '{side}'; known: {sorted(leg_known)}"
+                )
             try:
                 values[side] = LegColumns(**leg)
             except TypeError as exc:
@@ -182,10 +183,12 @@ class ColumnMap:
 
 # /work/shared/data/gait-real/*.csv (NONAN GaitPrint via nonanR).
 GAIT_REAL_COLUMNS = ColumnMap(
-    left=LegColumns("thigh_pitch_lt_deg", "shank_pitch_lt_deg", "knee_flexion_lt_deg",
-                    "contact_lt", "phase_lt"),
-    right=LegColumns("thigh_pitch_rt_deg", "shank_pitch_rt_deg", "knee_flexion_rt_deg",
-                     "contact_rt", "phase_rt"),
+    left=LegColumns(
+        "thigh_pitch_lt_deg", "shank_pitch_lt_deg", "knee_flexion_lt_deg", "contact_lt", "phase_lt"
+    ),
+    right=LegColumns(
+        "thigh_pitch_rt_deg", "shank_pitch_rt_deg", "knee_flexion_rt_deg", "contact_rt", "phase_rt"
+    ),
     time="time_s",
     pelvis_pitch="-lumbar_flexion_deg",
     angle_unit="deg",
@@ -225,8 +228,10 @@ def _angle_spline(table: _Table, spec: str, t: np.ndarray, to_rad: float) -> Cub
     values = table.column(spec) * to_rad
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
-        raise ConfigError(f"CSV {table.path}: angle column {spec!r} is not finite at rows "
-                          f"{(bad[:5] + 2).tolist()} (1-based, header = row 1)")
+        raise ConfigError(
+            f"CSV {table.path}: angle column {spec!r} is not finite at rows "
+            f"{(bad[:5] + 2).tolist()} (1-based, header = row 1)"
+        )
     return CubicSpline(t, values)
 
 
@@ -290,8 +295,12 @@ def speed_from_stride_frequency(stride_hz: float, height_m: float) -> float:
     return min(max(v, 0.1), SPEED_RANGE_MPS[1])
 
 
-def thigh_crossings(t: np.ndarray, left: np.ndarray, right: np.ndarray,
-                    hysteresis: float = THIGH_CROSSING_HYSTERESIS_RAD) -> np.ndarray:
+def thigh_crossings(
+    t: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    hysteresis: float = THIGH_CROSSING_HYSTERESIS_RAD,
+) -> np.ndarray:
     """Times where the thighs cross: ``(left − mean) − (right − mean)`` changes sign.
 
     A sign change counts only once the difference has gone ``hysteresis`` past zero; its
@@ -312,8 +321,9 @@ def thigh_crossings(t: np.ndarray, left: np.ndarray, right: np.ndarray,
     return np.asarray(out, dtype=np.float64)
 
 
-def _hip_jets(knots: np.ndarray, t: np.ndarray, body: BodySegments, offset: float = 0.0
-              ) -> tuple[Jet, Jet, np.ndarray]:
+def _hip_jets(
+    knots: np.ndarray, t: np.ndarray, body: BodySegments, offset: float = 0.0
+) -> tuple[Jet, Jet, np.ndarray]:
     """(forward velocity jet, vertical position jet, body speed) of the hip, see step 2.
 
     The step clock is ``k + offset`` at ``knots[k]``.
@@ -327,8 +337,10 @@ def _hip_jets(knots: np.ndarray, t: np.ndarray, body: BodySegments, offset: floa
     clock = (steps(tc), np.where(inside, steps(tc, 1), 0.0), np.where(inside, steps(tc, 2), 0.0))
     mean_step = (knots[-1] - knots[0]) / (len(knots) - 1)
     ramps = []
-    for u, du in (((t - knots[0]) / mean_step, 1.0 / mean_step),
-                  ((knots[-1] - t) / mean_step, -1.0 / mean_step)):
+    for u, du in (
+        ((t - knots[0]) / mean_step, 1.0 / mean_step),
+        ((knots[-1] - t) / mean_step, -1.0 / mean_step),
+    ):
         s, ds, dds = smoothstep5(np.clip(u, 0.0, 1.0))
         ramps.append((s, ds * du, dds * du * du))
     envelope = jet_mul(ramps[0], ramps[1])
@@ -387,9 +399,15 @@ class CsvReplaySource:
         reject_gait_events("csv", scenario)
         if not bridge.csv_path:
             raise ConfigError("imu_bridge.csv_path is required for the 'csv' IMU source")
-        return cls(bridge.csv_path, bridge.csv_columns, bridge.rate_hz,
-                   resolve_seed(config, scenario), loop=bridge.loop, height_m=bridge.height_m,
-                   hip_clock=bridge.csv_hip_clock)
+        return cls(
+            bridge.csv_path,
+            bridge.csv_columns,
+            bridge.rate_hz,
+            resolve_seed(config, scenario),
+            loop=bridge.loop,
+            height_m=bridge.height_m,
+            hip_clock=bridge.csv_hip_clock,
+        )
 
     @property
     def duration_s(self) -> float:
@@ -401,8 +419,10 @@ class CsvReplaySource:
         cm = self.columns
         t_src = table.column(cm.time)
         if len(t_src) < 4 or not np.all(np.isfinite(t_src)) or np.any(np.diff(t_src) <= 0):
-            raise ConfigError(f"CSV {table.path}: time column {cm.time!r} must be finite, "
-                              "strictly increasing and at least 4 samples long")
+            raise ConfigError(
+                f"CSV {table.path}: time column {cm.time!r} must be finite, "
+                "strictly increasing and at least 4 samples long"
+            )
         t0 = float(t_src[0])
         n = int(math.floor((t_src[-1] - t0) * self.rate_hz + 1e-9)) + 1
         index = np.arange(n)
@@ -448,10 +468,14 @@ class CsvReplaySource:
             out[f"{side}_shank_angle_rad"] = shank[0]
 
         if self.hip_clock == "thighs":
-            crossings = thigh_crossings(t_src, table.column(cm.left.thigh_pitch) * to_rad,
-                                        table.column(cm.right.thigh_pitch) * to_rad)
-            forward, vertical, speed = _hip_jets(crossings - t0, t_s, self.body,
-                                                 THIGH_CROSSING_STEP_FRACTION)
+            crossings = thigh_crossings(
+                t_src,
+                table.column(cm.left.thigh_pitch) * to_rad,
+                table.column(cm.right.thigh_pitch) * to_rad,
+            )
+            forward, vertical, speed = _hip_jets(
+                crossings - t0, t_s, self.body, THIGH_CROSSING_STEP_FRACTION
+            )
         elif self.hip_clock == "contacts":
             # sorted; a shared instant counts once
             strikes = np.unique(np.concatenate(strikes_both))
@@ -462,15 +486,20 @@ class CsvReplaySource:
             pelvis = _jet(_angle_spline(table, cm.pelvis_pitch, t_src, to_rad), t_file)
         else:
             pelvis = (np.zeros(n), np.zeros(n), np.zeros(n))
-        readings = sagittal_readings((forward[1], vertical[2]), pelvis,
-                                     (legs[0], legs[1]), self.body, self.mounting, np)
+        readings = sagittal_readings(
+            (forward[1], vertical[2]), pelvis, (legs[0], legs[1]), self.body, self.mounting, np
+        )
         error_ss, noise_ss = np.random.SeedSequence(self.seed).spawn(2)
         error_rng = np.random.default_rng(error_ss)
-        noise = (np.random.default_rng(noise_ss).standard_normal((n, 6 * len(SENSORS)))
-                 if self.imu_errors.has_noise else None)
+        noise = (
+            np.random.default_rng(noise_ss).standard_normal((n, 6 * len(SENSORS)))
+            if self.imu_errors.has_noise
+            else None
+        )
         for i, (side, segment) in enumerate(SENSORS):
-            sensor = SensorModel(segment, draw_sensor_errors(self.imu_errors, error_rng),
-                                 self.imu_errors)
+            sensor = SensorModel(
+                segment, draw_sensor_errors(self.imu_errors, error_rng), self.imu_errors
+            )
             cols = None if noise is None else tuple(noise[:, 6 * i + j] for j in range(6))
             gyro, accel = sensor.measure(*readings[i], cols)
             out[f"{side}_{segment}_gyro"] = np.stack(np.broadcast_arrays(*gyro), axis=1)
@@ -492,12 +521,20 @@ class CsvReplaySource:
         for side, segment in SENSORS:
             gyro = [tuple(r) for r in d[f"{side}_{segment}_gyro"].tolist()]
             accel = [tuple(r) for r in d[f"{side}_{segment}_accel"].tolist()]
-            rows[f"{side}/{segment}"] = [SegmentImu(g, a) for g, a in zip(gyro, accel,
-                                                                          strict=True)]
+            rows[f"{side}/{segment}"] = [SegmentImu(g, a) for g, a in zip(gyro, accel, strict=True)]
         for name in ("speed_mps",) + tuple(
-            f"{side}_{field}" for side in SIDES for field in (
-                "phase_pct", "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad",
-                "walking", "stride_index", "heel_strike")):
+            f"{side}_{field}"
+            for side in SIDES
+            for field in (
+                "phase_pct",
+                "knee_angle_rad",
+                "knee_velocity_rad_s",
+                "thigh_angle_rad",
+                "walking",
+                "stride_index",
+                "heel_strike",
+            )
+        ):
             rows[name] = d[name].tolist()
         return rows
 
@@ -519,8 +556,13 @@ class CsvReplaySource:
             if passes:
                 stride += passes * self._strides_per_loop[side]
             truth[side] = LegTruth(
-                r[f"{side}_phase_pct"][i], r[f"{side}_knee_angle_rad"][i],
-                r[f"{side}_knee_velocity_rad_s"][i], r[f"{side}_thigh_angle_rad"][i],
-                r[f"{side}_walking"][i], stride, r[f"{side}_heel_strike"][i])
+                r[f"{side}_phase_pct"][i],
+                r[f"{side}_knee_angle_rad"][i],
+                r[f"{side}_knee_velocity_rad_s"][i],
+                r[f"{side}_thigh_angle_rad"][i],
+                r[f"{side}_walking"][i],
+                stride,
+                r[f"{side}_heel_strike"][i],
+            )
         self._k = k + 1
         return GaitSample(k, k / self.rate_hz, imu, truth, r["speed_mps"][i])

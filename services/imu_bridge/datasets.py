@@ -78,8 +78,9 @@ def generate_arrays(
     if not (math.isfinite(duration) and 0 < duration <= MAX_DURATION_S):
         raise ConfigError(f"duration must be in (0, {MAX_DURATION_S:g}] s, got {duration}")
     params, timeline = scenario_gait(scenario)
-    source = SyntheticGaitSource(params, rate_hz, seed, timeline, imu_errors=imu_errors,
-                                 mounting=mounting)
+    source = SyntheticGaitSource(
+        params, rate_hz, seed, timeline, imu_errors=imu_errors, mounting=mounting
+    )
     n = max(1, round(duration * rate_hz))
     out: dict[str, np.ndarray] = {}
     done = 0
@@ -87,10 +88,11 @@ def generate_arrays(
         m = min(CHUNK_SAMPLES, n - done)
         chunk = source.step_many(m)
         if not out:
-            out = {k: np.empty((n, *v.shape[1:]), dtype=_storage_dtype(k, v))
-                   for k, v in chunk.items()}
+            out = {
+                k: np.empty((n, *v.shape[1:]), dtype=_storage_dtype(k, v)) for k, v in chunk.items()
+            }
         for k, v in chunk.items():
-            out[k][done:done + m] = v
+            out[k][done : done + m] = v
         done += m
         if progress is not None:
             progress(seed, done, n, "generating")
@@ -102,8 +104,9 @@ def generate_arrays(
 def save_npz(path: Path, arrays: dict[str, np.ndarray], *, compresslevel: int = 1) -> None:
     """Like ``np.savez_compressed`` (np.load reads it), with a chosen deflate level."""
     tmp = path.with_name(path.name + ".part")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED,
-                         compresslevel=compresslevel) as zf:
+    with zipfile.ZipFile(
+        tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel
+    ) as zf:
         for name, array in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.asanyarray(array), allow_pickle=False)
@@ -186,8 +189,9 @@ def write_dataset(
     params, _ = scenario_gait(scenario)
     files = []
     for seed in seed_list:
-        arrays = generate_arrays(scenario, seed, duration, rate_hz, imu_errors=errors,
-                                 mounting=mount, progress=progress)
+        arrays = generate_arrays(
+            scenario, seed, duration, rate_hz, imu_errors=errors, mounting=mount, progress=progress
+        )
         name = f"{scenario.name}-seed{seed}.npz"
         n = len(arrays["t_s"])
         if progress is not None:
@@ -195,13 +199,16 @@ def write_dataset(
         save_npz(out / name, arrays)
         if progress is not None:
             progress(seed, n, n, "done")
-        files.append({
-            "file": name,
-            "seed": seed,
-            "samples": int(n),
-            "arrays": {k: {"shape": list(v.shape), "dtype": str(v.dtype)}
-                       for k, v in arrays.items()},
-        })
+        files.append(
+            {
+                "file": name,
+                "seed": seed,
+                "samples": int(n),
+                "arrays": {
+                    k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()
+                },
+            }
+        )
         del arrays
     manifest = {
         "format": FORMAT,

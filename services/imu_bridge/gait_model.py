@@ -48,12 +48,34 @@ TWO_PI = 2.0 * math.pi
 # knee 0.37°. Stance (heel strike to toe-off) in that recording is 60–61 % of the stride.
 HARMONICS = 6
 THIGH_FOURIER: tuple[float, ...] = (
-    0.220124, 0.367352, -0.164129, -0.072886, -0.055197, 0.004627, 0.017351,
-    -0.010815, -0.002013, -0.002114, 0.006430, 0.002447, -0.003657,
+    0.220124,
+    0.367352,
+    -0.164129,
+    -0.072886,
+    -0.055197,
+    0.004627,
+    0.017351,
+    -0.010815,
+    -0.002013,
+    -0.002114,
+    0.006430,
+    0.002447,
+    -0.003657,
 )
 KNEE_FOURIER: tuple[float, ...] = (
-    0.324652, -0.043905, -0.533121, -0.272715, 0.056259, -0.002731, 0.067523,
-    -0.022505, 0.014087, -0.000267, 0.019813, 0.007049, 0.001421,
+    0.324652,
+    -0.043905,
+    -0.533121,
+    -0.272715,
+    0.056259,
+    -0.002731,
+    0.067523,
+    -0.022505,
+    0.014087,
+    -0.000267,
+    0.019813,
+    0.007049,
+    0.001421,
 )
 # Stride time of the calibration recording (README stride statistics, both sides).
 REFERENCE_STRIDE_TIME_S = 1.127
@@ -192,11 +214,13 @@ class CurvePair:
     def of(cls, first: FourierCurve, second: FourierCurve) -> CurvePair:
         n = max(len(first.terms), len(second.terms))
         pad = (0.0, 0.0, 0.0, 0.0, 0.0)
-        return cls(tuple(
-            (first.terms[i] if i < len(first.terms) else pad)
-            + (second.terms[i] if i < len(second.terms) else pad)
-            for i in range(n)
-        ))
+        return cls(
+            tuple(
+                (first.terms[i] if i < len(first.terms) else pad)
+                + (second.terms[i] if i < len(second.terms) else pad)
+                for i in range(n)
+            )
+        )
 
 
 def eval_curve_pair(pair: CurvePair, phase: Num, xp: ModuleType) -> tuple[Jet, Jet]:

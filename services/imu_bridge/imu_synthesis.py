@@ -77,8 +77,13 @@ class ImuErrorModel:
     misalignment_deg: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("gyro_noise_rad_s", "accel_noise_m_s2", "gyro_bias_rad_s",
-                     "accel_bias_m_s2", "misalignment_deg"):
+        for name in (
+            "gyro_noise_rad_s",
+            "accel_noise_m_s2",
+            "gyro_bias_rad_s",
+            "accel_bias_m_s2",
+            "misalignment_deg",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be finite and >= 0, got {value}")

@@ -73,9 +73,11 @@ END_OF_STREAM: Final = _EndOfStream()
 
 
 def _rotate(r: Matrix3, v: Vec3) -> Vec3:
-    return (r[0][0] * v[0] + r[0][1] * v[1] + r[0][2] * v[2],
-            r[1][0] * v[0] + r[1][1] * v[1] + r[1][2] * v[2],
-            r[2][0] * v[0] + r[2][1] * v[1] + r[2][2] * v[2])
+    return (
+        r[0][0] * v[0] + r[0][1] * v[1] + r[0][2] * v[2],
+        r[1][0] * v[0] + r[1][1] * v[1] + r[1][2] * v[2],
+        r[2][0] * v[0] + r[2][1] * v[1] + r[2][2] * v[2],
+    )
 
 
 class ImuDriver(ABC):
@@ -126,8 +128,12 @@ class ImuDriver(ABC):
                     raise
                 self.malformed += 1
                 if self.malformed in (1, 10, 100) or self.malformed % 1000 == 0:
-                    log.warning("%s: %d malformed IMU readings so far", type(self).__name__,
-                                self.malformed, exc_info=self.malformed == 1)
+                    log.warning(
+                        "%s: %d malformed IMU readings so far",
+                        type(self).__name__,
+                        self.malformed,
+                        exc_info=self.malformed == 1,
+                    )
             if time.monotonic() >= deadline:
                 raise StaleDataError(f"no valid IMU reading within {timeout:.3f} s")
 
@@ -141,14 +147,20 @@ class ImuDriver(ABC):
             raise DecodeError("gyro and accel need three channels each")
         last = self._last_t.get(key)
         if last is not None and raw.t_s < last:
-            raise DecodeError(f"device time of {raw.side}/{raw.segment} went backwards "
-                              f"({raw.t_s} < {last})")
+            raise DecodeError(
+                f"device time of {raw.side}/{raw.segment} went backwards ({raw.t_s} < {last})"
+            )
         self._last_t[key] = raw.t_s
         rotation = self.rotations.get(key, IDENTITY)
         if rotation is IDENTITY:
             return raw
-        return ImuReading(raw.t_s, raw.side, raw.segment, _rotate(rotation, raw.gyro),
-                          _rotate(rotation, raw.accel))
+        return ImuReading(
+            raw.t_s,
+            raw.side,
+            raw.segment,
+            _rotate(rotation, raw.gyro),
+            _rotate(rotation, raw.accel),
+        )
 
     # --- hooks ----------------------------------------------------------------------------
     @abstractmethod
@@ -176,14 +188,17 @@ class ImuDriver(ABC):
     def __enter__(self) -> ImuDriver:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.close()
 
     def __del__(self) -> None:
         if not getattr(self, "_closed", True):
-            warnings.warn(f"{type(self).__name__} was not closed", ResourceWarning,
-                          stacklevel=2)
+            warnings.warn(f"{type(self).__name__} was not closed", ResourceWarning, stacklevel=2)
             self.close()
 
 
@@ -197,8 +212,12 @@ def checksum(payload: bytes) -> int:
 
 def format_line(reading: ImuReading, *, with_checksum: bool = True) -> bytes:
     """One reading in the line format (the inverse of parsing; for tests and simulators)."""
-    fields = [repr(float(reading.t_s)), reading.side, reading.segment,
-              *(repr(float(v)) for v in reading.gyro + reading.accel)]
+    fields = [
+        repr(float(reading.t_s)),
+        reading.side,
+        reading.segment,
+        *(repr(float(v)) for v in reading.gyro + reading.accel),
+    ]
     payload = ",".join(fields).encode("ascii")
     if with_checksum:
         payload += b"*%02X" % checksum(payload)
@@ -230,8 +249,13 @@ def parse_line(line: bytes) -> ImuReading | None:
         raise DecodeError(f"non-numeric field in {text!r}") from exc
     if any(math.isinf(v) for v in values):
         raise DecodeError(f"infinite value in {text!r}")
-    return ImuReading(values[0], parts[1].strip(), parts[2].strip(),
-                      (values[1], values[2], values[3]), (values[4], values[5], values[6]))
+    return ImuReading(
+        values[0],
+        parts[1].strip(),
+        parts[2].strip(),
+        (values[1], values[2], values[3]),
+        (values[4], values[5], values[6]),
+    )
 
 
 class SerialLineImuDriver(ImuDriver):
@@ -245,8 +269,14 @@ class SerialLineImuDriver(ImuDriver):
 
     MAX_LINE = 512  # longer lines are garbage (noise on the wire), not readings
 
-    def __init__(self, stream: BinaryIO, *, eof_on_empty: bool = True, owns_stream: bool = True,
-                 **kwargs: object) -> None:
+    def __init__(
+        self,
+        stream: BinaryIO,
+        *,
+        eof_on_empty: bool = True,
+        owns_stream: bool = True,
+        **kwargs: object,
+    ) -> None:
         super().__init__(**kwargs)  # type: ignore[arg-type]
         self.stream = stream
         self.eof_on_empty = eof_on_empty
@@ -292,8 +322,11 @@ def open_port(port: str, baudrate: int, timeout_s: float) -> SerialLineImuDriver
             raise ConfigError(f"{port} is a serial device; install pyserial to use it") from exc
         stream = serial.Serial(port, baudrate=baudrate, timeout=timeout_s)
         return SerialLineImuDriver(stream, eof_on_empty=False, timeout_s=timeout_s)
-    return SerialLineImuDriver(open(port, "rb"), eof_on_empty=True,  # noqa: SIM115 - owned
-                               timeout_s=timeout_s)
+    return SerialLineImuDriver(
+        open(port, "rb"),
+        eof_on_empty=True,  # noqa: SIM115 - owned
+        timeout_s=timeout_s,
+    )
 
 
 class LiveImuSource:
@@ -308,8 +341,9 @@ class LiveImuSource:
 
     self_paced = True
 
-    def __init__(self, driver: ImuDriver, rate_hz: float,
-                 expected: tuple[tuple[str, str], ...] = SENSORS) -> None:
+    def __init__(
+        self, driver: ImuDriver, rate_hz: float, expected: tuple[tuple[str, str], ...] = SENSORS
+    ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ConfigError(f"rate_hz must be finite and > 0, got {rate_hz}")
         self.driver = driver

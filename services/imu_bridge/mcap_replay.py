@@ -56,9 +56,14 @@ def load_samples(path: Path) -> list[tuple[float, _Slot]]:
         elif isinstance(m, GaitTruth):
             slot = slots.setdefault(m.sim_time_s, _Slot())
             slot.truth[m.side] = LegTruth(
-                m.phase_pct if m.walking else math.nan, m.knee_angle_rad,
-                m.knee_velocity_rad_s, m.thigh_angle_rad, m.walking, m.stride_index,
-                m.heel_strike)
+                m.phase_pct if m.walking else math.nan,
+                m.knee_angle_rad,
+                m.knee_velocity_rad_s,
+                m.thigh_angle_rad,
+                m.walking,
+                m.stride_index,
+                m.heel_strike,
+            )
     return sorted(slots.items())
 
 

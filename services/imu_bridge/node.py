@@ -37,8 +37,11 @@ def _percentiles_us(samples_ns: list[int]) -> dict[str, float] | None:
     if not samples_ns:
         return None
     ordered = sorted(samples_ns)
-    return {"p50": ordered[len(ordered) // 2] / 1e3,
-            "p99": ordered[int(len(ordered) * 0.99)] / 1e3, "max": ordered[-1] / 1e3}
+    return {
+        "p50": ordered[len(ordered) // 2] / 1e3,
+        "p99": ordered[int(len(ordered) * 0.99)] / 1e3,
+        "max": ordered[-1] / 1e3,
+    }
 
 
 def main(config: ExoConfig) -> int:
@@ -54,23 +57,28 @@ def main(config: ExoConfig) -> int:
             close()
 
 
-def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
-            duration_s: float) -> int:
+def _stream(
+    config: ExoConfig, scenario: Scenario | None, source: ImuSource, duration_s: float
+) -> int:
     bridge = config.imu_bridge
     paced = not (bridge.as_fast_as_possible or source.self_paced)
     with NodeRuntime("imu_bridge", config) as rt:
         frame_pub = rt.publisher(keys.IMU_FRAME, ImuFrame)
-        truth_pubs = {side: rt.publisher(keys.truth(side), GaitTruth)
-                      for side in keys.LEG_SIDES}
+        truth_pubs = {side: rt.publisher(keys.truth(side), GaitTruth) for side in keys.LEG_SIDES}
         rt.ready()
         missing = rt.wait_for_peers(bridge.wait_for, bridge.wait_timeout_s)
         if missing:
             log.error("services never came up: %s", missing)
             rt.metrics["missing_peers"] = missing
             return 3
-        log.info("streaming %s from the %s source at %.0f Hz for %.1f s%s",
-                 scenario.name if scenario else "walking", bridge.source, source.rate_hz,
-                 duration_s, "" if paced else " (unpaced)")
+        log.info(
+            "streaming %s from the %s source at %.0f Hz for %.1f s%s",
+            scenario.name if scenario else "walking",
+            bridge.source,
+            source.rate_hz,
+            duration_s,
+            "" if paced else " (unpaced)",
+        )
         standing = StandingTracker()
         # Truths only feed the emulator's knee playback (which runs a jitter delay late)
         # and the observers: they leave a batch per leg, not a put per sample.
@@ -96,28 +104,43 @@ def _stream(config: ExoConfig, scenario: Scenario | None, source: ImuSource,
                     readings[channel] = (imu.gyro, imu.accel)
             frame_pub.put(ImuFrame.from_sensors(sample.t_s, readings))
             for side, truth in sample.truth.items():
-                truths.add(truth_pubs[side], GaitTruth(
-                    side=side, walking=truth.walking, phase_pct=truth.phase_pct,
-                    knee_angle_rad=truth.knee_angle_rad,
-                    knee_velocity_rad_s=truth.knee_velocity_rad_s,
-                    thigh_angle_rad=truth.thigh_angle_rad, sim_time_s=sample.t_s,
-                    stride_index=truth.stride_index, heel_strike=truth.heel_strike))
+                truths.add(
+                    truth_pubs[side],
+                    GaitTruth(
+                        side=side,
+                        walking=truth.walking,
+                        phase_pct=truth.phase_pct,
+                        knee_angle_rad=truth.knee_angle_rad,
+                        knee_velocity_rad_s=truth.knee_velocity_rad_s,
+                        thigh_angle_rad=truth.thigh_angle_rad,
+                        sim_time_s=sample.t_s,
+                        stride_index=truth.stride_index,
+                        heel_strike=truth.heel_strike,
+                    ),
+                )
                 standing.update(side, sample.t_s, truth.walking)
             truths.tick()
             samples += 1
             work_ns.append(time.perf_counter_ns() - tick_started)
         truths.flush()
         elapsed = time.monotonic() - started
-        rt.metrics.update({
-            "samples": samples, "wall_s": elapsed, "sim_s": samples / source.rate_hz,
-            "source": bridge.source,
-            "imu_missing_samples": {f"{side}/{segment}": n
-                                    for (side, segment), n in missing_samples.items()},
-            "overruns": loop.stats.overruns, "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
-            "publish_us": _percentiles_us(work_ns),
-            "standing_intervals_s": standing.intervals,
-            "scenario": scenario.name if scenario else None,
-        })
-        log.info("streamed %d samples in %.2f s (%d overruns)", samples, elapsed,
-                 loop.stats.overruns)
+        rt.metrics.update(
+            {
+                "samples": samples,
+                "wall_s": elapsed,
+                "sim_s": samples / source.rate_hz,
+                "source": bridge.source,
+                "imu_missing_samples": {
+                    f"{side}/{segment}": n for (side, segment), n in missing_samples.items()
+                },
+                "overruns": loop.stats.overruns,
+                "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
+                "publish_us": _percentiles_us(work_ns),
+                "standing_intervals_s": standing.intervals,
+                "scenario": scenario.name if scenario else None,
+            }
+        )
+        log.info(
+            "streamed %d samples in %.2f s (%d overruns)", samples, elapsed, loop.stats.overruns
+        )
     return 0

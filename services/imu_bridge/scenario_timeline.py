@@ -337,16 +337,16 @@ class GaitPlanner:
     def _decide_after(self, prev: _Draft) -> _Draft:
         b = prev.end
         if prev.kind == SegmentKind.STAND:
-            return _Draft(SegmentKind.START, b, self._draw_step_time(b), prev.clock0,
-                          self._draw_alpha())
+            return _Draft(
+                SegmentKind.START, b, self._draw_step_time(b), prev.clock0, self._draw_alpha()
+            )
         clock = prev.clock0 + 1
         if prev.kind == SegmentKind.STOP:
             assert prev.request is not None
             end = self._stand_end(b, prev.request)
             if end > b:
                 return _Draft(SegmentKind.STAND, b, end - b, clock, prev.alpha1)
-            return _Draft(SegmentKind.START, b, self._draw_step_time(b), clock,
-                          self._draw_alpha())
+            return _Draft(SegmentKind.START, b, self._draw_step_time(b), clock, self._draw_alpha())
         request = self._take_stop_request(b)
         if request is not None:
             t_stop = min(STOP_DECEL_MAX_S, self.nominal_step_time(b))
@@ -357,8 +357,19 @@ class GaitPlanner:
         cur = self._pending
         alpha0 = self._alpha
         if cur.kind == SegmentKind.STAND:
-            seg = Segment(cur.kind, cur.t0, cur.duration, cur.clock0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                          *alpha0, *alpha0)
+            seg = Segment(
+                cur.kind,
+                cur.t0,
+                cur.duration,
+                cur.clock0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                *alpha0,
+                *alpha0,
+            )
             self._prev_r1 = None
             if math.isinf(cur.duration):
                 self._append(seg)
@@ -384,8 +395,19 @@ class GaitPlanner:
                 SegmentKind.START: (0.0, 1.0),
                 SegmentKind.STOP: (1.0, 0.0),
             }[cur.kind]
-            seg = Segment(cur.kind, cur.t0, cur.duration, cur.clock0, r0, r1, k, env0, env1,
-                          *alpha0, *cur.alpha1)
+            seg = Segment(
+                cur.kind,
+                cur.t0,
+                cur.duration,
+                cur.clock0,
+                r0,
+                r1,
+                k,
+                env0,
+                env1,
+                *alpha0,
+                *cur.alpha1,
+            )
             self._prev_r1 = r1
         self._alpha = cur.alpha1
         self._append(seg)

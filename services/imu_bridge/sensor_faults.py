@@ -74,8 +74,10 @@ def faults_from_scenario(scenario: Scenario | None) -> list[SensorFault]:
     """The scenario's ``imu_fault`` events as faults (in time order)."""
     if scenario is None:
         return []
-    return [SensorFault(e.t, e.side, e.segment, e.fault, e.duration_s)  # type: ignore[arg-type]
-            for e in scenario.sensor_fault_events()]
+    return [
+        SensorFault(e.t, e.side, e.segment, e.fault, e.duration_s)  # type: ignore[arg-type]
+        for e in scenario.sensor_fault_events()
+    ]
 
 
 class _Window:
@@ -115,8 +117,11 @@ class SensorFaultInjector:
         self.rate_hz = float(rate_hz)
         self.seed = seed
         self._windows = [
-            _Window(f, self.rate_hz,
-                    np.random.default_rng(np.random.SeedSequence([seed, FAULT_STREAM, i])))
+            _Window(
+                f,
+                self.rate_hz,
+                np.random.default_rng(np.random.SeedSequence([seed, FAULT_STREAM, i])),
+            )
             for i, f in enumerate(self.faults)
         ]
 

@@ -117,16 +117,25 @@ def reject_gait_events(name: str, scenario: Scenario | None) -> None:
     if scenario is not None and scenario.gait_events():
         raise ConfigError(
             f"scenario {scenario.name!r} commands the gait (speed/stop events), which the "
-            f"{name!r} IMU source cannot execute; use source 'synthetic'")
+            f"{name!r} IMU source cannot execute; use source 'synthetic'"
+        )
 
 
 def scenario_gait(scenario: Scenario) -> tuple[GaitParams, list[GaitCommand]]:
     """The synthetic walker and command timeline a scenario describes."""
     gait = scenario.gait
-    params = GaitParams(speed_mps=gait.speed_mps, height_m=gait.height_m,
-                        mass_kg=gait.mass_kg, pattern=gait.pattern)
-    timeline = [GaitCommand(t_s=e.t, action=e.action, value=e.value,  # type: ignore[arg-type]
-                            duration_s=e.duration_s) for e in scenario.gait_events()]
+    params = GaitParams(
+        speed_mps=gait.speed_mps, height_m=gait.height_m, mass_kg=gait.mass_kg, pattern=gait.pattern
+    )
+    timeline = [
+        GaitCommand(
+            t_s=e.t,
+            action=e.action,
+            value=e.value,  # type: ignore[arg-type]
+            duration_s=e.duration_s,
+        )
+        for e in scenario.gait_events()
+    ]
     return params, timeline
 
 
@@ -145,12 +154,14 @@ class SyntheticImuSource:
         if scenario is not None:
             params, timeline = scenario_gait(scenario)
         else:
-            params = GaitParams(speed_mps=bridge.speed_mps, height_m=bridge.height_m,
-                                mass_kg=bridge.mass_kg)
+            params = GaitParams(
+                speed_mps=bridge.speed_mps, height_m=bridge.height_m, mass_kg=bridge.mass_kg
+            )
             timeline = []
         seed = resolve_seed(config, scenario)
-        return cls(SyntheticGaitSource(params, rate_hz=bridge.rate_hz, seed=seed,
-                                       timeline=timeline))
+        return cls(
+            SyntheticGaitSource(params, rate_hz=bridge.rate_hz, seed=seed, timeline=timeline)
+        )
 
     def step(self) -> GaitSample:
         return self.inner.step()

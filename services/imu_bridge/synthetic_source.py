@@ -114,8 +114,20 @@ class GaitSample:
 class _SegmentArrays:
     """Segment fields gathered per sample, with the attribute names the formulas expect."""
 
-    __slots__ = ("t0", "duration", "clock0", "r0", "r1", "k", "env0", "env1",
-                 "alpha0_left", "alpha0_right", "alpha1_left", "alpha1_right")
+    __slots__ = (
+        "t0",
+        "duration",
+        "clock0",
+        "r0",
+        "r1",
+        "k",
+        "env0",
+        "env1",
+        "alpha0_left",
+        "alpha0_right",
+        "alpha1_left",
+        "alpha1_right",
+    )
 
     def __init__(self, segments: list[Segment], index: np.ndarray) -> None:
         for name in self.__slots__:
@@ -210,9 +222,12 @@ class SyntheticGaitSource:
         forward, vertical = hip_kinematics(clock, env, speed, leg_m, xp)
         pelvis = pelvis_pitch(clock, env, thigh_rom, xp)
         readings = sagittal_readings(
-            (forward[1], vertical[2]), pelvis,
+            (forward[1], vertical[2]),
+            pelvis,
             ((legs[0][0], legs[0][2]), (legs[1][0], legs[1][2])),
-            self.body, self.mounting, xp,
+            self.body,
+            self.mounting,
+            xp,
         )
         extra = (forward[0], vertical[0], pelvis[0]) if vectorised else None
         return legs, readings, env[0] * speed[0], extra
@@ -260,8 +275,9 @@ class SyntheticGaitSource:
             heel_strike = m != self._prev_m[parity] and self.planner.heel_strike_is_real(m)
             self._prev_m[parity] = m
             thigh, knee, _ = legs[parity]
-            truth[side] = LegTruth(phase, knee[0], knee[1], thigh[0], walking, stride_index,
-                                   heel_strike)
+            truth[side] = LegTruth(
+                phase, knee[0], knee[1], thigh[0], walking, stride_index, heel_strike
+            )
         self._k = k + 1
         return GaitSample(k, t, imu, truth, speed)
 
@@ -297,8 +313,9 @@ class SyntheticGaitSource:
             i = m - base
             walking = walking_tab[i]
             with np.errstate(invalid="ignore"):
-                phase = np.where(walking, 100.0 * (t - start_tab[i]) / (end_tab[i] - start_tab[i]),
-                                 np.nan)
+                phase = np.where(
+                    walking, 100.0 * (t - start_tab[i]) / (end_tab[i] - start_tab[i]), np.nan
+                )
             prev = np.concatenate(([self._prev_m[parity]], m[:-1]))
             thigh, knee, shank = legs[parity]
             out[f"{side}_phase_pct"] = phase
@@ -314,24 +331,46 @@ class SyntheticGaitSource:
         self._k += n
         return out
 
-
     def step_block(self, n: int) -> list[GaitSample]:
         """The next n samples as ``step()`` gives them, computed at once by ``step_many``
         (a quarter of the cost per sample; equal to step() to rounding)."""
         a = self.step_many(n)
-        imu_rows = {key: (a[f"{key[0]}_{key[1]}_gyro"].tolist(),
-                          a[f"{key[0]}_{key[1]}_accel"].tolist()) for key in SENSORS}
-        legs = {side: [a[f"{side}_{name}"].tolist() for name in (
-            "phase_pct", "knee_angle_rad", "knee_velocity_rad_s", "thigh_angle_rad",
-            "walking", "stride_index", "heel_strike")] for side in SIDES}
+        imu_rows = {
+            key: (a[f"{key[0]}_{key[1]}_gyro"].tolist(), a[f"{key[0]}_{key[1]}_accel"].tolist())
+            for key in SENSORS
+        }
+        legs = {
+            side: [
+                a[f"{side}_{name}"].tolist()
+                for name in (
+                    "phase_pct",
+                    "knee_angle_rad",
+                    "knee_velocity_rad_s",
+                    "thigh_angle_rad",
+                    "walking",
+                    "stride_index",
+                    "heel_strike",
+                )
+            ]
+            for side in SIDES
+        }
         index, t, speed = a["index"].tolist(), a["t_s"].tolist(), a["speed_mps"].tolist()
-        return [GaitSample(
-            index[j], t[j],
-            {key: SegmentImu(tuple(gyro[j]), tuple(accel[j]))
-             for key, (gyro, accel) in imu_rows.items()},
-            {side: LegTruth(c[0][j], c[1][j], c[2][j], c[3][j], c[4][j], c[5][j], c[6][j])
-             for side, c in legs.items()},
-            speed[j]) for j in range(n)]
+        return [
+            GaitSample(
+                index[j],
+                t[j],
+                {
+                    key: SegmentImu(tuple(gyro[j]), tuple(accel[j]))
+                    for key, (gyro, accel) in imu_rows.items()
+                },
+                {
+                    side: LegTruth(c[0][j], c[1][j], c[2][j], c[3][j], c[4][j], c[5][j], c[6][j])
+                    for side, c in legs.items()
+                },
+                speed[j],
+            )
+            for j in range(n)
+        ]
 
 
 def _stack3(v: tuple[Num, Num, Num], n: int) -> np.ndarray:
@@ -359,7 +398,7 @@ def generate(
     """
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ConfigError(f"duration_s must be finite and > 0, got {duration_s}")
-    source = SyntheticGaitSource(params, rate_hz, seed, timeline, imu_errors=imu_errors,
-                                 mounting=mounting)
+    source = SyntheticGaitSource(
+        params, rate_hz, seed, timeline, imu_errors=imu_errors, mounting=mounting
+    )
     return source.step_many(max(1, round(duration_s * rate_hz)))
-

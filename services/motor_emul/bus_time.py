@@ -18,8 +18,9 @@ import math
 MAX_BACKLOG_S = 1.0
 
 
-def frame_arrival_s(bus_stamp_wall_s: float, wall_now_s: float, mono_now_s: float,
-                    not_before_s: float) -> float:
+def frame_arrival_s(
+    bus_stamp_wall_s: float, wall_now_s: float, mono_now_s: float, not_before_s: float
+) -> float:
     """The frame's arrival on the monotonic clock, within ``[not_before_s, mono_now_s]``.
 
     ``not_before_s`` is the time the physics was last advanced to: frames are handled

@@ -43,8 +43,11 @@ def eq6_transfer_function(params: ActuatorParams, gain_v_per_nm: float) -> contr
     n = p.gear_ratio
     return control.tf(
         [n * p.k_t * p.k_c * k],
-        [n**2 * p.r_ohm * p.j_m, n**2 * (p.r_ohm * p.b_m + p.k_b * p.k_t),
-         p.k_c * (p.r_ohm + k * p.k_t * n)],
+        [
+            n**2 * p.r_ohm * p.j_m,
+            n**2 * (p.r_ohm * p.b_m + p.k_b * p.k_t),
+            p.k_c * (p.r_ohm + k * p.k_t * n),
+        ],
     )
 
 
@@ -104,8 +107,11 @@ def eq6_closed_loop(
         v = max(-v_max, min(v_max, v))
         plant.step_driven(v, 0.0, 0.0)
         simulated[k] = plant.interface_torque(0.0, 0.0)
-    tf = (eq6_transfer_function(params, gain_v_per_nm) if model == "eq6"
-          else full_voltage_loop_transfer_function(params, gain_v_per_nm))
+    tf = (
+        eq6_transfer_function(params, gain_v_per_nm)
+        if model == "eq6"
+        else full_voltage_loop_transfer_function(params, gain_v_per_nm)
+    )
     _, predicted = control.step_response(tf * step_nm, T=t)
     return StepComparison(t, simulated, np.asarray(predicted).ravel())
 
@@ -145,15 +151,24 @@ def torque_chirp_bandwidth(
     measured = np.empty(n)
     peak = 0.0
     for i in range(n):
-        core.handle_frame(float(t[i]), 1, cc.encode_command(
-            cc.MitCommand(0.0, 0.0, 0.0, 0.0, float(command[i])), core.ranges))
+        core.handle_frame(
+            float(t[i]),
+            1,
+            cc.encode_command(cc.MitCommand(0.0, 0.0, 0.0, 0.0, float(command[i])), core.ranges),
+        )
         measured[i] = motor.tau_a_nm(core.time_s)
         peak = max(peak, abs(motor.firmware.current_ref_a) * params.k_t * params.gear_ratio)
     return bandwidth_from_chirp(command, measured, command_rate_hz, f0_hz, f1_hz, peak)
 
 
-def bandwidth_from_chirp(command: np.ndarray, measured: np.ndarray, rate_hz: float,
-                         f0_hz: float, f1_hz: float, peak_command_nm: float) -> BandwidthResult:
+def bandwidth_from_chirp(
+    command: np.ndarray,
+    measured: np.ndarray,
+    rate_hz: float,
+    f0_hz: float,
+    f1_hz: float,
+    peak_command_nm: float,
+) -> BandwidthResult:
     """−3 dB point of measured/command for a logarithmic chirp from f0 to f1.
 
     The gain is the ratio of the spectra, averaged in 1/12-octave bands and normalised to

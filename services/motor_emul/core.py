@@ -360,8 +360,9 @@ class MotorEmulatorCore:
             return out + replies
         for arbitration_id, data in replies:
             self._delayed_seq += 1
-            heapq.heappush(self._delayed,
-                           (now + delay, self._delayed_seq, arbitration_id, data, motor.side))
+            heapq.heappush(
+                self._delayed, (now + delay, self._delayed_seq, arbitration_id, data, motor.side)
+            )
         return out
 
     # ------------------------------------------------------------------ telemetry

@@ -22,18 +22,22 @@ BLOCK_STEPS = (16, 8, 4, 2, 1)
 class DrivenBlocks:
     """Fⁿ and the input offsets for each block length in ``BLOCK_STEPS``."""
 
-    def __init__(self, coefficients: tuple[float, ...], kp_i: float, ki_dt: float,
-                 dt_s: float) -> None:
+    def __init__(
+        self, coefficients: tuple[float, ...], kp_i: float, ki_dt: float, dt_s: float
+    ) -> None:
         self.coefficients = coefficients
-        a00, a01, a02, a10, a11, a12, a20, a21, a22, b00, b01, b02, b10, b11, b12, b20, b21, \
-            b22 = coefficients
-        f = np.array([
-            [a00 - b00 * kp_i, a01, a02, b00, b01],
-            [a10 - b10 * kp_i, a11, a12, b10, b11],
-            [a20 - b20 * kp_i, a21, a22, b20, b21],
-            [-ki_dt, 0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 0.0, 1.0],
-        ])
+        a00, a01, a02, a10, a11, a12, a20, a21, a22, b00, b01, b02, b10, b11, b12, b20, b21, b22 = (
+            coefficients
+        )
+        f = np.array(
+            [
+                [a00 - b00 * kp_i, a01, a02, b00, b01],
+                [a10 - b10 * kp_i, a11, a12, b10, b11],
+                [a20 - b20 * kp_i, a21, a22, b20, b21],
+                [-ki_dt, 0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 1.0],
+            ]
+        )
         g_r = np.array([b00 * kp_i, b10 * kp_i, b20 * kp_i, ki_dt, 0.0])
         g_th = np.array([b02, b12, b22, 0.0, dt_s])
         # Per block: (n, the 25 entries of Fⁿ row-major followed by the 5 r-offsets and
@@ -49,18 +53,47 @@ class DrivenBlocks:
             self.blocks.append((n, flat))
 
     @staticmethod
-    def apply(c: tuple[float, ...], s: tuple[float, float, float, float, float], r: float,
-              theta_h_dot: float) -> tuple[float, float, float, float, float]:
+    def apply(
+        c: tuple[float, ...],
+        s: tuple[float, float, float, float, float],
+        r: float,
+        theta_h_dot: float,
+    ) -> tuple[float, float, float, float, float]:
         s0, s1, s2, s3, s4 = s
         return (
-            c[0] * s0 + c[1] * s1 + c[2] * s2 + c[3] * s3 + c[4] * s4
-            + c[25] * r + c[30] * theta_h_dot,
-            c[5] * s0 + c[6] * s1 + c[7] * s2 + c[8] * s3 + c[9] * s4
-            + c[26] * r + c[31] * theta_h_dot,
-            c[10] * s0 + c[11] * s1 + c[12] * s2 + c[13] * s3 + c[14] * s4
-            + c[27] * r + c[32] * theta_h_dot,
-            c[15] * s0 + c[16] * s1 + c[17] * s2 + c[18] * s3 + c[19] * s4
-            + c[28] * r + c[33] * theta_h_dot,
-            c[20] * s0 + c[21] * s1 + c[22] * s2 + c[23] * s3 + c[24] * s4
-            + c[29] * r + c[34] * theta_h_dot,
+            c[0] * s0
+            + c[1] * s1
+            + c[2] * s2
+            + c[3] * s3
+            + c[4] * s4
+            + c[25] * r
+            + c[30] * theta_h_dot,
+            c[5] * s0
+            + c[6] * s1
+            + c[7] * s2
+            + c[8] * s3
+            + c[9] * s4
+            + c[26] * r
+            + c[31] * theta_h_dot,
+            c[10] * s0
+            + c[11] * s1
+            + c[12] * s2
+            + c[13] * s3
+            + c[14] * s4
+            + c[27] * r
+            + c[32] * theta_h_dot,
+            c[15] * s0
+            + c[16] * s1
+            + c[17] * s2
+            + c[18] * s3
+            + c[19] * s4
+            + c[28] * r
+            + c[33] * theta_h_dot,
+            c[20] * s0
+            + c[21] * s1
+            + c[22] * s2
+            + c[23] * s3
+            + c[24] * s4
+            + c[29] * r
+            + c[34] * theta_h_dot,
         )

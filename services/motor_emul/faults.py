@@ -82,8 +82,9 @@ class MotorFaultState:
 class FaultInjector:
     """A schedule of :class:`CanFault`; pure apart from its seeded drop RNG."""
 
-    def __init__(self, faults: Iterable[CanFault] = (), *, encoder_detect_s: float = 0.005,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, faults: Iterable[CanFault] = (), *, encoder_detect_s: float = 0.005, seed: int = 0
+    ) -> None:
         if not (math.isfinite(encoder_detect_s) and encoder_detect_s >= 0):
             raise ConfigError(f"encoder_detect_s must be >= 0, got {encoder_detect_s}")
         self.encoder_detect_s = float(encoder_detect_s)
@@ -104,8 +105,7 @@ class FaultInjector:
         return bool(self.faults)
 
     def _active(self, t_s: float, kind: str, side: str | None) -> list[CanFault]:
-        return [f for f in self.faults
-                if f.kind == kind and f.active(t_s) and f.applies_to(side)]
+        return [f for f in self.faults if f.kind == kind and f.active(t_s) and f.applies_to(side)]
 
     # ------------------------------------------------------------------ bus side
 
@@ -136,8 +136,10 @@ class FaultInjector:
     def motor_state(self, t_s: float, side: str | None) -> MotorFaultState:
         stuck = self._active(t_s, "encoder_stuck", side)
         bias = sum(f.value or 0.0 for f in self._active(t_s, "current_bias", side))
-        heating = sum(DEFAULT_HEATING_C_PER_S if f.value is None else f.value
-                      for f in self._active(t_s, "over_temperature", side))
+        heating = sum(
+            DEFAULT_HEATING_C_PER_S if f.value is None else f.value
+            for f in self._active(t_s, "over_temperature", side)
+        )
         return MotorFaultState(
             encoder_frozen=bool(stuck),
             encoder_error=any(t_s >= f.start_s + self.encoder_detect_s for f in stuck),
@@ -157,7 +159,8 @@ class ScenarioFaultSchedule:
 
     def __init__(self, events: Iterable[ScenarioEvent]) -> None:
         self._pending: list[ScenarioEvent] = sorted(
-            (e for e in events if e.action == "can_fault"), key=lambda e: e.t)
+            (e for e in events if e.action == "can_fault"), key=lambda e: e.t
+        )
 
     @classmethod
     def from_scenario(cls, scenario: Scenario | None) -> ScenarioFaultSchedule:
@@ -173,11 +176,13 @@ class ScenarioFaultSchedule:
         while self._pending and self._pending[0].t <= sim_now_s:
             event = self._pending.pop(0)
             late = sim_now_s - event.t
-            released.append(CanFault(
-                kind=str(event.fault),
-                start_s=max(0.0, emulator_now_s - late),
-                duration_s=event.duration_s,
-                value=event.value,
-                side=event.side,
-            ))
+            released.append(
+                CanFault(
+                    kind=str(event.fault),
+                    start_s=max(0.0, emulator_now_s - late),
+                    duration_s=event.duration_s,
+                    value=event.value,
+                    side=event.side,
+                )
+            )
         return released

@@ -167,9 +167,7 @@ class MitFirmware:
         else:
             self.commands_ignored += 1
 
-    def _apply_special(
-        self, t_s: float, special: SpecialCommand, plant: ActuatorPhysics
-    ) -> None:
+    def _apply_special(self, t_s: float, special: SpecialCommand, plant: ActuatorPhysics) -> None:
         new_mode = TRANSITIONS[(self.mode, special)]
         if special is SpecialCommand.SET_ZERO:
             self.set_zero(plant.theta_m)
@@ -424,8 +422,9 @@ class MitFirmware:
         self.current_ref_a = i_ref
         return i_squared_sum * p.r_ohm * dt
 
-    def _driven_blocks(self, plant: ActuatorPhysics, kp_i: float, ki_dt: float,
-                       dt: float) -> DrivenBlocks:
+    def _driven_blocks(
+        self, plant: ActuatorPhysics, kp_i: float, ki_dt: float, dt: float
+    ) -> DrivenBlocks:
         # The plant's matrices are replaced, never mutated, when its parameters change.
         key = (id(plant.driven_matrices), kp_i, ki_dt, dt)
         cached = self._blocks_cache
@@ -439,9 +438,11 @@ class MitFirmware:
         power_w = energy_j / duration_s
         steady_c = c.ambient_c + power_w * c.thermal_resistance_k_per_w
         tau_s = c.thermal_resistance_k_per_w * c.thermal_capacitance_j_per_k
-        self.temperature_c = steady_c + (self.temperature_c - steady_c) * math.exp(
-            -duration_s / tau_s
-        ) + self.heating_c_per_s * duration_s
+        self.temperature_c = (
+            steady_c
+            + (self.temperature_c - steady_c) * math.exp(-duration_s / tau_s)
+            + self.heating_c_per_s * duration_s
+        )
         if self.temperature_c > c.over_temperature_c:
             self.over_temperature = True
         elif self.temperature_c < c.over_temperature_c - c.over_temperature_hysteresis_c:

@@ -28,9 +28,14 @@ class KneeState:
 
 
 class KneePlayback:
-    def __init__(self, delay_s: float = 0.040, horizon_s: float = 1.0,
-                 max_extrapolation_s: float = 0.1, offset_drift_s_per_s: float = 0.002,
-                 extrapolation_decay_s: float = 0.020) -> None:
+    def __init__(
+        self,
+        delay_s: float = 0.040,
+        horizon_s: float = 1.0,
+        max_extrapolation_s: float = 0.1,
+        offset_drift_s_per_s: float = 0.002,
+        extrapolation_decay_s: float = 0.020,
+    ) -> None:
         if delay_s < 0 or horizon_s <= delay_s or max_extrapolation_s < 0:
             raise ConfigError("need 0 <= delay_s < horizon_s and max_extrapolation_s >= 0")
         self.delay_s = delay_s
@@ -56,8 +61,9 @@ class KneePlayback:
     def offset_s(self) -> float | None:
         return self._offset
 
-    def push(self, arrival_s: float, sim_t_s: float, theta_rad: float,
-             theta_dot_rad_s: float) -> None:
+    def push(
+        self, arrival_s: float, sim_t_s: float, theta_rad: float, theta_dot_rad_s: float
+    ) -> None:
         """Add one truth sample that arrived at ``arrival_s`` (emulator clock)."""
         if not all(math.isfinite(v) for v in (arrival_s, sim_t_s, theta_rad, theta_dot_rad_s)):
             self.rejected += 1
@@ -70,7 +76,8 @@ class KneePlayback:
             self._offset = candidate
         else:
             crept = self._offset + self.offset_drift_s_per_s * max(
-                0.0, arrival_s - self._offset_updated_s)
+                0.0, arrival_s - self._offset_updated_s
+            )
             self._offset = min(crept, candidate)
         self._offset_updated_s = arrival_s
         self._sim_t.append(sim_t_s)
@@ -81,17 +88,24 @@ class KneePlayback:
             self._theta.popleft()
             self._theta_dot.popleft()
 
-    def push_many(self, arrival_s: Sequence[float], sim_t_s: Sequence[float],
-                  theta_rad: Sequence[float], theta_dot_rad_s: Sequence[float]) -> None:
+    def push_many(
+        self,
+        arrival_s: Sequence[float],
+        sim_t_s: Sequence[float],
+        theta_rad: Sequence[float],
+        theta_dot_rad_s: Sequence[float],
+    ) -> None:
         """``push`` for each sample in order (the same checks and state), for a batch."""
         times, thetas, theta_dots = self._sim_t, self._theta, self._theta_dot
         offset, updated = self._offset, self._offset_updated_s
         drift = self.offset_drift_s_per_s
         isfinite = math.isfinite
-        for arrival, sim_t, theta, theta_dot in zip(arrival_s, sim_t_s, theta_rad,
-                                                    theta_dot_rad_s, strict=True):
-            if not (isfinite(arrival) and isfinite(sim_t) and isfinite(theta)
-                    and isfinite(theta_dot)):
+        for arrival, sim_t, theta, theta_dot in zip(
+            arrival_s, sim_t_s, theta_rad, theta_dot_rad_s, strict=True
+        ):
+            if not (
+                isfinite(arrival) and isfinite(sim_t) and isfinite(theta) and isfinite(theta_dot)
+            ):
                 self.rejected += 1
                 continue
             if times and sim_t <= times[-1]:
@@ -128,11 +142,12 @@ class KneePlayback:
             ahead = min(target - times[-1], self.max_extrapolation_s)
             tau = self.extrapolation_decay_s
             if tau <= 0:
-                return KneeState(self._theta[-1] + self._theta_dot[-1] * ahead,
-                                 self._theta_dot[-1])
+                return KneeState(self._theta[-1] + self._theta_dot[-1] * ahead, self._theta_dot[-1])
             fading = math.exp(-ahead / tau)
-            return KneeState(self._theta[-1] + self._theta_dot[-1] * tau * (1.0 - fading),
-                             self._theta_dot[-1] * fading)
+            return KneeState(
+                self._theta[-1] + self._theta_dot[-1] * tau * (1.0 - fading),
+                self._theta_dot[-1] * fading,
+            )
         i = bisect.bisect_right(times, target)
         t0, t1 = times[i - 1], times[i]
         w = (target - t0) / (t1 - t0)

@@ -56,9 +56,7 @@ MAX_FRAMES_PER_SEND = 16
 def main(config: ExoConfig) -> int:
     emul = config.motor_emul
     ranges = ranges_for_firmware(config.can.firmware)
-    core = MotorEmulatorCore.from_config(
-        emul, ranges, t0_s=time.monotonic(), seed=config.run.seed
-    )
+    core = MotorEmulatorCore.from_config(emul, ranges, t0_s=time.monotonic(), seed=config.run.seed)
     sides = list(emul.motor_ids)
     scenario_name = config.imu_bridge.scenario
     scenario_faults = ScenarioFaultSchedule.from_scenario(
@@ -79,8 +77,9 @@ def main(config: ExoConfig) -> int:
         # callback thread to wake), each sample placed at its publisher's send time on
         # this clock, so the drain's own delay does not enter the playback offset. The
         # truths come in batches, taken as columns: no message object per sample.
-        truth_feed = rt.subscribe_columns(keys.ALL_TRUTH, GaitTruth,
-                                          only_keys=[keys.truth(side) for side in sides])
+        truth_feed = rt.subscribe_columns(
+            keys.ALL_TRUTH, GaitTruth, only_keys=[keys.truth(side) for side in sides]
+        )
         knee_of_code = {SIDES.index(side): knee for side, knee in knees.items()}
 
         def take_truths() -> None:
@@ -91,10 +90,13 @@ def main(config: ExoConfig) -> int:
                     if knee is None:  # a leg this emulator does not drive
                         continue
                     mine = rows[rows["side"] == code] if len(rows) > 1 else rows
-                    knee.push_many((mine["stamp_ns"] * 1e-9 + wall_to_mono).tolist(),
-                                   mine["sim_time_s"].tolist(),
-                                   mine["knee_angle_rad"].astype(float).tolist(),
-                                   mine["knee_velocity_rad_s"].astype(float).tolist())
+                    knee.push_many(
+                        (mine["stamp_ns"] * 1e-9 + wall_to_mono).tolist(),
+                        mine["sim_time_s"].tolist(),
+                        mine["knee_angle_rad"].astype(float).tolist(),
+                        mine["knee_velocity_rad_s"].astype(float).tolist(),
+                    )
+
         rt.ready()
         log.info(
             "emulating motors %s on %s:%s (k_c %.0f N·m/rad, step %.0f µs)",
@@ -162,8 +164,11 @@ def main(config: ExoConfig) -> int:
                         # A driver whose bus is cut runs on: no command reaches it, so
                         # its watchdog zeroes the current, as the firmware's does.
                         bus_lost_at = time.monotonic()
-                        log.error("CAN bus lost (%r): emulating on without it; the "
-                                  "drivers' watchdogs hold the motors at zero current", exc)
+                        log.error(
+                            "CAN bus lost (%r): emulating on without it; the "
+                            "drivers' watchdogs hold the motors at zero current",
+                            exc,
+                        )
                 outgoing: list[tuple[int, bytes]] = []
                 sent_at: float | None = None
                 for msg in frames or [None]:
@@ -172,8 +177,13 @@ def main(config: ExoConfig) -> int:
                         # Frames sent together carry one bus stamp: the physics, the
                         # knees, the faults and the delayed replies move once for them.
                         mono_now = time.monotonic()
-                        now = mono_now if msg is None else frame_arrival_s(
-                            msg[3], time.time(), mono_now, not_before_s=advanced_to)
+                        now = (
+                            mono_now
+                            if msg is None
+                            else frame_arrival_s(
+                                msg[3], time.time(), mono_now, not_before_s=advanced_to
+                            )
+                        )
                         advanced_to = now
                         max_backlog_s = max(max_backlog_s, mono_now - now)
                         outgoing.extend(advance_world(now))
@@ -182,20 +192,23 @@ def main(config: ExoConfig) -> int:
                     arbitration_id, flags, data, sent_at = msg
                     received += 1
                     malformed_before = core.malformed
-                    outgoing.extend(core.handle_frame(
-                        now,
-                        arbitration_id,
-                        data,
-                        is_extended_id=bool(flags & EXTENDED),
-                        is_remote_frame=bool(flags & REMOTE),
-                        is_error_frame=bool(flags & ERROR),
-                    ))
+                    outgoing.extend(
+                        core.handle_frame(
+                            now,
+                            arbitration_id,
+                            data,
+                            is_extended_id=bool(flags & EXTENDED),
+                            is_remote_frame=bool(flags & REMOTE),
+                            is_error_frame=bool(flags & ERROR),
+                        )
+                    )
                     if core.malformed != malformed_before:
-                        malformed_log.warning("dropped malformed CAN frame: %s",
-                                              core.last_malformed)
+                        malformed_log.warning(
+                            "dropped malformed CAN frame: %s", core.last_malformed
+                        )
                     max_step_s = max(max_step_s, time.perf_counter() - started)
                 for k in range(0, len(outgoing), MAX_FRAMES_PER_SEND):
-                    send_all(outgoing[k:k + MAX_FRAMES_PER_SEND])
+                    send_all(outgoing[k : k + MAX_FRAMES_PER_SEND])
         finally:
             firmware = {m.motor_id: m.firmware for m in core.motors.values()}
             wall_minus_mono = time.time() - time.monotonic()
@@ -218,9 +231,10 @@ def main(config: ExoConfig) -> int:
                 max_frame_backlog_ms=max_backlog_s * 1e3,
                 watchdog_trips={mid: fw.watchdog_trips for mid, fw in firmware.items()},
                 # Wall clock, to line up with the launcher's events and CAN traces.
-                watchdog_trips_wall_s={mid: [t + wall_minus_mono for t in
-                                             fw.watchdog_trip_times_s]
-                                       for mid, fw in firmware.items()},
+                watchdog_trips_wall_s={
+                    mid: [t + wall_minus_mono for t in fw.watchdog_trip_times_s]
+                    for mid, fw in firmware.items()
+                },
                 commands_ignored={mid: fw.commands_ignored for mid, fw in firmware.items()},
                 motors=core.telemetry(),
                 k_c_nm_per_rad=core.motor(sides[0]).params.k_c,

@@ -59,7 +59,7 @@ def expm(m: np.ndarray) -> np.ndarray:
     """
     norm = float(np.max(np.sum(np.abs(m), axis=1)))
     squarings = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
-    scaled = m / (2.0 ** squarings)
+    scaled = m / (2.0**squarings)
     result = np.eye(m.shape[0])
     term = np.eye(m.shape[0])
     for k in range(1, 21):

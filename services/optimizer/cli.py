@@ -39,9 +39,17 @@ _NUMBER = r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
 _SPEC = re.compile(rf"^\s*({_NUMBER})\s*(?::\s*({_NUMBER})\s*:\s*({_NUMBER})\s*)?$")
 MAX_MASSES = 10_000
 # Table-only labels for the active set, matching the column headers (JSON keeps the names).
-_SHORT = {"torque": "τ_a", "speed": "ω", "bandwidth": "Ω_n", "backdrive": "τ_b",
-          "gap_radius_min": "r_g min", "gap_radius_max": "r_g max", "gear_ratio_min": "n min",
-          "gear_ratio_max": "n max", "mass_budget": "m budget"}
+_SHORT = {
+    "torque": "τ_a",
+    "speed": "ω",
+    "bandwidth": "Ω_n",
+    "backdrive": "τ_b",
+    "gap_radius_min": "r_g min",
+    "gap_radius_max": "r_g max",
+    "gear_ratio_min": "n min",
+    "gear_ratio_max": "n max",
+    "mass_budget": "m budget",
+}
 PROGRESS_THRESHOLD = 20
 _PARAM_SHORT = {"k_c": "k_c", "knee_amplitude": "knee amp.", "v_max": "V_max"}
 
@@ -67,8 +75,10 @@ def parse_mass_spec(spec: str) -> np.ndarray:
         masses = start + step * np.arange(count)
     bad = masses[(masses < MIN_BODY_MASS_KG) | (masses > MAX_BODY_MASS_KG)]
     if bad.size:
-        raise ConfigError(f"--mass {spec!r}: {bad[0]:g} kg is outside Eq. 2's valid range "
-                          f"{MIN_BODY_MASS_KG:g}–{MAX_BODY_MASS_KG:g} kg")
+        raise ConfigError(
+            f"--mass {spec!r}: {bad[0]:g} kg is outside Eq. 2's valid range "
+            f"{MIN_BODY_MASS_KG:g}–{MAX_BODY_MASS_KG:g} kg"
+        )
     return np.round(masses, 9)
 
 
@@ -82,17 +92,30 @@ def _pct(margin: float) -> str:
 
 
 def design_table(designs: Sequence[Design]) -> Table:
-    kind = ("Least-copper-loss" if designs and designs[0].objective == "energy"
-            else "Minimum-mass")
-    table = Table(title=f"{kind} actuator designs (Eq. 1): value and margin per constraint",
-                  header_style="bold", pad_edge=False)
-    for header in ("W kg", "r_g mm", "n", "m kg", "τ_a,max N·m", "ω_max rad/s", "Ω_n Hz",
-                   "τ_b N·m", "active"):
+    kind = "Least-copper-loss" if designs and designs[0].objective == "energy" else "Minimum-mass"
+    table = Table(
+        title=f"{kind} actuator designs (Eq. 1): value and margin per constraint",
+        header_style="bold",
+        pad_edge=False,
+    )
+    for header in (
+        "W kg",
+        "r_g mm",
+        "n",
+        "m kg",
+        "τ_a,max N·m",
+        "ω_max rad/s",
+        "Ω_n Hz",
+        "τ_b N·m",
+        "active",
+    ):
         table.add_column(header, justify="left" if header == "active" else "right")
     for d in designs:
         c = d.constraints
         table.add_row(
-            f"{d.body_mass_kg:g}", f"{d.gap_radius_m * 1e3:.2f}", f"{d.gear_ratio:.2f}",
+            f"{d.body_mass_kg:g}",
+            f"{d.gap_radius_m * 1e3:.2f}",
+            f"{d.gear_ratio:.2f}",
             f"{d.mass_kg:.3f}",
             f"{c['torque'].value:.2f} {_pct(c['torque'].margin)}",
             f"{c['speed'].value:.1f} {_pct(c['speed'].margin)}",
@@ -106,10 +129,13 @@ def design_table(designs: Sequence[Design]) -> Table:
 
 def sensitivity_table(rows: Sequence[SensitivityRow]) -> Table:
     base = rows[0].design
-    table = Table(title=f"Sensitivity of the optimum at {base.body_mass_kg:g} kg "
-                        f"({base.objective} objective)", header_style="bold", pad_edge=False)
-    for header in ("input", "factor", "value", "r_g mm", "n", "m kg", "Δm", "loss J",
-                   "active"):
+    table = Table(
+        title=f"Sensitivity of the optimum at {base.body_mass_kg:g} kg "
+        f"({base.objective} objective)",
+        header_style="bold",
+        pad_edge=False,
+    )
+    for header in ("input", "factor", "value", "r_g mm", "n", "m kg", "Δm", "loss J", "active"):
         table.add_column(header, justify="left" if header in ("input", "active") else "right")
     for row in rows:
         d = row.design
@@ -117,22 +143,33 @@ def sensitivity_table(rows: Sequence[SensitivityRow]) -> Table:
         unit = PARAMETERS[row.parameter][1] if row.parameter in PARAMETERS else ""
         value = "" if not math.isfinite(row.value) else f"{row.value:.3g} {unit}"
         table.add_row(
-            label, f"×{row.factor:g}", value, f"{d.gap_radius_m * 1e3:.2f}",
-            f"{d.gear_ratio:.2f}", f"{d.mass_kg:.3f}", _pct(row.mass_change),
+            label,
+            f"×{row.factor:g}",
+            value,
+            f"{d.gap_radius_m * 1e3:.2f}",
+            f"{d.gear_ratio:.2f}",
+            f"{d.mass_kg:.3f}",
+            _pct(row.mass_change),
             f"{d.copper_loss_j:.2f}",
             ", ".join(_SHORT.get(a, a) for a in d.active) if d.feasible else "INFEASIBLE",
-            style=None if d.feasible else "red")
+            style=None if d.feasible else "red",
+        )
     return table
 
 
-def run_sweep(masses: np.ndarray, settings: DesignSettings,
-              console: Console) -> tuple[list[Design], float]:
+def run_sweep(
+    masses: np.ndarray, settings: DesignSettings, console: Console
+) -> tuple[list[Design], float]:
     started = time.perf_counter()
     grid = evaluate_grid(settings)
     designs: list[Design] = []
     if len(masses) >= PROGRESS_THRESHOLD:
-        columns = (TextColumn("optimising"), BarColumn(), TextColumn("{task.completed}/"
-                   "{task.total} masses"), TimeElapsedColumn())
+        columns = (
+            TextColumn("optimising"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} masses"),
+            TimeElapsedColumn(),
+        )
         with Progress(*columns, console=console, transient=True) as progress:
             task = progress.add_task("sweep", total=len(masses))
             for mass in masses:
@@ -143,14 +180,19 @@ def run_sweep(masses: np.ndarray, settings: DesignSettings,
     return designs, time.perf_counter() - started
 
 
-def optimize_command(mass: str, out: Path | None, plot: Path | None,
-                     emit_actuator: Path | None = None, *,
-                     settings: DesignSettings | None = None,
-                     console: Console | None = None,
-                     objective: str | None = None,
-                     max_actuator_mass_kg: float | None = None,
-                     sensitivity_table_wanted: bool = False,
-                     emit_coupling: str = "emulator") -> int:
+def optimize_command(
+    mass: str,
+    out: Path | None,
+    plot: Path | None,
+    emit_actuator: Path | None = None,
+    *,
+    settings: DesignSettings | None = None,
+    console: Console | None = None,
+    objective: str | None = None,
+    max_actuator_mass_kg: float | None = None,
+    sensitivity_table_wanted: bool = False,
+    emit_coupling: str = "emulator",
+) -> int:
     """Entry point behind ``exo optimize``; returns the process exit code.
 
     ``objective`` / ``max_actuator_mass_kg`` override those fields of ``settings``;
@@ -163,30 +205,45 @@ def optimize_command(mass: str, out: Path | None, plot: Path | None,
         masses = parse_mass_spec(mass)
         settings = settings or DesignSettings()
         if objective is not None or max_actuator_mass_kg is not None:
-            settings = replace(settings, objective=objective or settings.objective,
-                               max_actuator_mass_kg=(max_actuator_mass_kg
-                                                     if max_actuator_mass_kg is not None
-                                                     else settings.max_actuator_mass_kg))
+            settings = replace(
+                settings,
+                objective=objective or settings.objective,
+                max_actuator_mass_kg=(
+                    max_actuator_mass_kg
+                    if max_actuator_mass_kg is not None
+                    else settings.max_actuator_mass_kg
+                ),
+            )
         if emit_coupling not in ("emulator", "optimizer"):
-            raise ConfigError(f"--emit-k-c must be 'emulator' or 'optimizer', got "
-                              f"{emit_coupling!r}")
+            raise ConfigError(
+                f"--emit-k-c must be 'emulator' or 'optimizer', got {emit_coupling!r}"
+            )
     except ConfigError as exc:
         err.print(f"[bold red]error:[/] {exc}")
         return 2
-    for flag, wanted in (("--emit-actuator", emit_actuator is not None),
-                         ("--sensitivity", sensitivity_table_wanted)):
+    for flag, wanted in (
+        ("--emit-actuator", emit_actuator is not None),
+        ("--sensitivity", sensitivity_table_wanted),
+    ):
         if wanted and len(masses) != 1:
-            err.print(f"[bold red]error:[/] {flag} needs a single body mass, "
-                      f"--mass {mass!r} gives {len(masses)}")
+            err.print(
+                f"[bold red]error:[/] {flag} needs a single body mass, "
+                f"--mass {mass!r} gives {len(masses)}"
+            )
             return 2
     designs, elapsed = run_sweep(masses, settings, console)
     console.print(design_table(designs))
-    console.print(f"{len(designs)} mass(es) in {elapsed:.3f} s; objective {settings.objective}"
-                  + (f" (actuator ≤ {settings.max_actuator_mass_kg:g} kg)"
-                     if settings.max_actuator_mass_kg is not None else "")
-                  + f"; k_c = {settings.stiffness:.2f} N·m/rad, K = "
-                  f"{settings.controller_gain:g} V/(N·m), backdrive metric "
-                  f"{settings.backdrive_metric}")
+    console.print(
+        f"{len(designs)} mass(es) in {elapsed:.3f} s; objective {settings.objective}"
+        + (
+            f" (actuator ≤ {settings.max_actuator_mass_kg:g} kg)"
+            if settings.max_actuator_mass_kg is not None
+            else ""
+        )
+        + f"; k_c = {settings.stiffness:.2f} N·m/rad, K = "
+        f"{settings.controller_gain:g} V/(N·m), backdrive metric "
+        f"{settings.backdrive_metric}"
+    )
     rows = sensitivity(float(masses[0]), settings) if sensitivity_table_wanted else None
     if rows is not None:
         console.print(sensitivity_table(rows))
@@ -202,8 +259,7 @@ def optimize_command(mass: str, out: Path | None, plot: Path | None,
             console.print(f"figure: {plot}")
         if emit_actuator is not None:
             if not designs[0].feasible:
-                err.print("[bold red]error:[/] no actuator file written: the design is "
-                          "infeasible")
+                err.print("[bold red]error:[/] no actuator file written: the design is infeasible")
                 return 1
             write_json(emit_actuator, actuator_file_dict(designs[0], settings, emit_coupling))
             console.print(f"actuator file: {emit_actuator}")

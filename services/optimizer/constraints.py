@@ -75,10 +75,13 @@ class DesignSettings:
     max_actuator_mass_kg: float | None = None
 
     def __post_init__(self) -> None:
-        positive = {"calibration_hz": self.calibration_hz,
-                    "calibration_gear_ratio": self.calibration_gear_ratio,
-                    "omega_req": self.omega_req, "omega_n_req_hz": self.omega_n_req_hz,
-                    "tau_b_req": self.tau_b_req}
+        positive = {
+            "calibration_hz": self.calibration_hz,
+            "calibration_gear_ratio": self.calibration_gear_ratio,
+            "omega_req": self.omega_req,
+            "omega_n_req_hz": self.omega_n_req_hz,
+            "tau_b_req": self.tau_b_req,
+        }
         if self.k_c is not None:
             positive["k_c"] = self.k_c
         if self.max_actuator_mass_kg is not None:
@@ -89,18 +92,23 @@ class DesignSettings:
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"optimizer setting {name} must be finite and > 0, got {value}")
         if not (math.isfinite(self.controller_gain) and self.controller_gain >= 0):
-            raise ConfigError(f"controller_gain must be finite and >= 0, got "
-                              f"{self.controller_gain}")
+            raise ConfigError(
+                f"controller_gain must be finite and >= 0, got {self.controller_gain}"
+            )
         if self.backdrive_metric not in ("rms", "peak"):
-            raise ConfigError(f"backdrive_metric must be 'rms' or 'peak', got "
-                              f"{self.backdrive_metric!r}")
+            raise ConfigError(
+                f"backdrive_metric must be 'rms' or 'peak', got {self.backdrive_metric!r}"
+            )
         if self.torque_limit not in ("tau_m_max", "current"):
-            raise ConfigError(f"torque_limit must be 'tau_m_max' or 'current', got "
-                              f"{self.torque_limit!r}")
+            raise ConfigError(
+                f"torque_limit must be 'tau_m_max' or 'current', got {self.torque_limit!r}"
+            )
         if self.peak_samples < 16:
             raise ConfigError("peak_samples must be >= 16")
-        for name, (lo, hi) in (("gap_radius_bounds_m", self.gap_radius_bounds_m),
-                               ("gear_ratio_bounds", self.gear_ratio_bounds)):
+        for name, (lo, hi) in (
+            ("gap_radius_bounds_m", self.gap_radius_bounds_m),
+            ("gear_ratio_bounds", self.gear_ratio_bounds),
+        ):
             if not (0 < lo < hi and math.isfinite(hi)):
                 raise ConfigError(f"{name} must satisfy 0 < low < high, got {(lo, hi)}")
 
@@ -109,8 +117,9 @@ class DesignSettings:
         """k_c actually used [N·m/rad]: the given one, or the 40 Hz calibration."""
         if self.k_c is not None:
             return self.k_c
-        return calibrate_stiffness(self.motor, self.calibration_gear_ratio,
-                                   self.controller_gain, self.calibration_hz)
+        return calibrate_stiffness(
+            self.motor, self.calibration_gear_ratio, self.controller_gain, self.calibration_hz
+        )
 
 
 @dataclass(frozen=True)
@@ -124,18 +133,28 @@ class Requirements:
     tau_b_req: float  # N·m
 
     def as_dict(self) -> dict[str, float]:
-        return {"tau_a_req_nm": self.tau_a_req, "omega_req_rad_s": self.omega_req,
-                "omega_n_req_hz": self.omega_n_req_hz, "tau_b_req_nm": self.tau_b_req}
+        return {
+            "tau_a_req_nm": self.tau_a_req,
+            "omega_req_rad_s": self.omega_req,
+            "omega_n_req_hz": self.omega_n_req_hz,
+            "tau_b_req_nm": self.tau_b_req,
+        }
 
 
 def requirements_for_mass(body_mass_kg: float, settings: DesignSettings) -> Requirements:
     w = float(body_mass_kg)
     if not (math.isfinite(w) and MIN_BODY_MASS_KG <= w <= MAX_BODY_MASS_KG):
-        raise ConfigError(f"body mass {body_mass_kg!r} kg is outside Eq. 2's valid range "
-                          f"{MIN_BODY_MASS_KG:g}–{MAX_BODY_MASS_KG:g} kg")
-    return Requirements(body_mass_kg=w, tau_a_req=float(required_torque(w)),
-                        omega_req=settings.omega_req, omega_n_req_hz=settings.omega_n_req_hz,
-                        tau_b_req=settings.tau_b_req)
+        raise ConfigError(
+            f"body mass {body_mass_kg!r} kg is outside Eq. 2's valid range "
+            f"{MIN_BODY_MASS_KG:g}–{MAX_BODY_MASS_KG:g} kg"
+        )
+    return Requirements(
+        body_mass_kg=w,
+        tau_a_req=float(required_torque(w)),
+        omega_req=settings.omega_req,
+        omega_n_req_hz=settings.omega_n_req_hz,
+        tau_b_req=settings.tau_b_req,
+    )
 
 
 @dataclass(frozen=True)
@@ -159,8 +178,12 @@ class ConstraintValues:
         }
 
 
-def backdrive_torque(settings: DesignSettings, gap_radius_m: ArrayLike, gear_ratio: ArrayLike,
-                     metric: BackdriveMetric | None = None) -> FloatArray:
+def backdrive_torque(
+    settings: DesignSettings,
+    gap_radius_m: ArrayLike,
+    gear_ratio: ArrayLike,
+    metric: BackdriveMetric | None = None,
+) -> FloatArray:
     """Unpowered backdrive torque (Eq. 9) under the knee trajectory, steady state [N·m]."""
     r, n = np.broadcast_arrays(np.asarray(gap_radius_m, float), np.asarray(gear_ratio, float))
     m = scale_motor(settings.motor, r)
@@ -170,8 +193,9 @@ def backdrive_torque(settings: DesignSettings, gap_radius_m: ArrayLike, gear_rat
     return backdrive_peak(harmonics, settings.peak_samples)
 
 
-def evaluate(settings: DesignSettings, gap_radius_m: ArrayLike,
-             gear_ratio: ArrayLike) -> ConstraintValues:
+def evaluate(
+    settings: DesignSettings, gap_radius_m: ArrayLike, gear_ratio: ArrayLike
+) -> ConstraintValues:
     """All constraint values at the broadcast of ``gap_radius_m`` and ``gear_ratio``."""
     r, n = np.broadcast_arrays(np.asarray(gap_radius_m, float), np.asarray(gear_ratio, float))
     if np.any(~np.isfinite(n)) or np.any(n <= 0):

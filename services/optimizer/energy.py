@@ -48,8 +48,9 @@ def assistance_peak(body_mass_kg: float) -> float:
     return ASSIST_FRACTION * float(peak_knee_moment(body_mass_kg))
 
 
-def _cycle_integrals(trajectory: KneeTrajectory, assist_peak_nm: float,
-                     samples: int = CYCLE_SAMPLES) -> dict[str, float]:
+def _cycle_integrals(
+    trajectory: KneeTrajectory, assist_peak_nm: float, samples: int = CYCLE_SAMPLES
+) -> dict[str, float]:
     """∫ over one cycle of the products the loss expands into (rectangle rule on a
     periodic grid, which is exact for the trigonometric trajectory up to aliasing)."""
     period = 1.0 / trajectory.frequency_hz
@@ -58,20 +59,33 @@ def _cycle_integrals(trajectory: KneeTrajectory, assist_peak_nm: float,
     assist = -assist_peak_nm * np.asarray(normalised_knee_moment(phase))
     velocity = trajectory.velocity(t)
     w = trajectory.angular_frequencies
-    accel = (-np.asarray(trajectory.amplitudes_rad) * w**2
-             * np.cos(w * t[:, None] + np.asarray(trajectory.phases_rad))).sum(axis=-1)
+    accel = (
+        -np.asarray(trajectory.amplitudes_rad)
+        * w**2
+        * np.cos(w * t[:, None] + np.asarray(trajectory.phases_rad))
+    ).sum(axis=-1)
     dt = period / samples
 
     def integral(x: np.ndarray) -> float:
         return float(np.sum(x) * dt)
 
-    return {"A": integral(assist**2), "C_v": integral(assist * velocity),
-            "C_a": integral(assist * accel), "V_vv": integral(velocity**2),
-            "V_va": integral(velocity * accel), "V_aa": integral(accel**2)}
+    return {
+        "A": integral(assist**2),
+        "C_v": integral(assist * velocity),
+        "C_a": integral(assist * accel),
+        "V_vv": integral(velocity**2),
+        "V_va": integral(velocity * accel),
+        "V_aa": integral(accel**2),
+    }
 
 
-def cycle_copper_loss(motor: MotorParams, trajectory: KneeTrajectory, body_mass_kg: float,
-                      gap_radius_m: ArrayLike, gear_ratio: ArrayLike) -> FloatArray:
+def cycle_copper_loss(
+    motor: MotorParams,
+    trajectory: KneeTrajectory,
+    body_mass_kg: float,
+    gap_radius_m: ArrayLike,
+    gear_ratio: ArrayLike,
+) -> FloatArray:
     """Joule heating ∫R·I² dt over one gait cycle [J], broadcast over (r_g, n)."""
     if not math.isfinite(body_mass_kg):
         raise ValueError("body mass must be finite")

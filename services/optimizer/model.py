@@ -77,8 +77,18 @@ class MotorParams:
 
 #: Table 3, "our optimized motor" (r_g = 0.039 m).
 TABLE3_MOTOR = MotorParams(
-    gap_radius_m=TABLE3_GAP_RADIUS_M, J_m=8.05e-6, b_m=0.01, k_t=0.232, k_b=0.04, R=0.94,
-    L=7.3e-4, V_max=48.0, I_max=7.0, tau_m_nominal=1.22, tau_m_max=3.33, mass_kg=0.566,
+    gap_radius_m=TABLE3_GAP_RADIUS_M,
+    J_m=8.05e-6,
+    b_m=0.01,
+    k_t=0.232,
+    k_b=0.04,
+    R=0.94,
+    L=7.3e-4,
+    V_max=48.0,
+    I_max=7.0,
+    tau_m_nominal=1.22,
+    tau_m_max=3.33,
+    mass_kg=0.566,
 )
 
 
@@ -157,15 +167,17 @@ def stall_torque(m: ScaledMotor, gear_ratio: ArrayLike, *, limit: str = "tau_m_m
     return n * motor_torque
 
 
-def dc_output_speed(m: ScaledMotor, gear_ratio: ArrayLike,
-                    voltage: ArrayLike | None = None) -> FloatArray:
+def dc_output_speed(
+    m: ScaledMotor, gear_ratio: ArrayLike, voltage: ArrayLike | None = None
+) -> FloatArray:
     """Eq. 7 at s = 0: free output speed ω = V·k_t / (n·(R·b_m + k_b·k_t)) [rad/s]."""
     v = m.V_max if voltage is None else np.asarray(voltage, dtype=float)
     return v * m.k_t / (np.asarray(gear_ratio, dtype=float) * electrical_damping(m))
 
 
-def torque_loop_coefficients(m: ScaledMotor, gear_ratio: ArrayLike, controller_gain: float,
-                             k_c: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+def torque_loop_coefficients(
+    m: ScaledMotor, gear_ratio: ArrayLike, controller_gain: float, k_c: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Eq. 6 with k_p·k_i read as K·k_t, for V = K·(τ_r − τ_a), θ_h = 0, L = 0, b_c = 0.
 
     Returns (numerator, a2, a1, a0) of  n·k_t·k_c·K / (a2 s² + a1 s + a0).
@@ -178,15 +190,17 @@ def torque_loop_coefficients(m: ScaledMotor, gear_ratio: ArrayLike, controller_g
     return numerator, a2, a1, a0
 
 
-def natural_frequency(m: ScaledMotor, gear_ratio: ArrayLike, controller_gain: float,
-                      k_c: float) -> FloatArray:
+def natural_frequency(
+    m: ScaledMotor, gear_ratio: ArrayLike, controller_gain: float, k_c: float
+) -> FloatArray:
     """Eq. 8, Ω_n = √(k_c(R + K·k_t·n) / (n²·R·J_m)) [rad/s]."""
     _, a2, _, a0 = torque_loop_coefficients(m, gear_ratio, controller_gain, k_c)
     return np.sqrt(a0 / a2)
 
 
-def calibrate_stiffness(reference: MotorParams, gear_ratio: float, controller_gain: float,
-                        natural_frequency_hz: float) -> float:
+def calibrate_stiffness(
+    reference: MotorParams, gear_ratio: float, controller_gain: float, natural_frequency_hz: float
+) -> float:
     """The k_c that puts Eq. 8's Ω_n of (reference motor, gear_ratio) at the given frequency."""
     if natural_frequency_hz <= 0 or gear_ratio <= 0:
         raise ConfigError("calibration frequency and gear ratio must be > 0")
@@ -195,8 +209,9 @@ def calibrate_stiffness(reference: MotorParams, gear_ratio: float, controller_ga
     return omega**2 * gear_ratio**2 * m.R * m.J_m / (m.R + controller_gain * m.k_t * gear_ratio)
 
 
-def backdrive_gain(m: ScaledMotor, gear_ratio: ArrayLike, k_c: float,
-                   angular_frequency: ArrayLike) -> ComplexArray:
+def backdrive_gain(
+    m: ScaledMotor, gear_ratio: ArrayLike, k_c: float, angular_frequency: ArrayLike
+) -> ComplexArray:
     """Eq. 9, τ_b/θ_h at s = jω with V = 0 (motor terminals shorted through R).
 
     −k_c·X / (X + R·k_c) with X = n²·s·(J_m·R·s + R·b_m + k_b·k_t): the reflected rotor
@@ -238,8 +253,9 @@ class KneeTrajectory:
 
     def angle(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=float)[..., None]
-        terms = np.asarray(self.amplitudes_rad) * np.cos(self.angular_frequencies * t
-                                                         + np.asarray(self.phases_rad))
+        terms = np.asarray(self.amplitudes_rad) * np.cos(
+            self.angular_frequencies * t + np.asarray(self.phases_rad)
+        )
         return self.mean_rad + terms.sum(axis=-1)
 
     def velocity(self, t: ArrayLike) -> FloatArray:
@@ -253,17 +269,21 @@ class KneeTrajectory:
         return replace(self, frequency_hz=frequency_hz)
 
     @classmethod
-    def from_cycle(cls, angles_rad: ArrayLike, frequency_hz: float = 1.0,
-                   harmonics: int = 6) -> KneeTrajectory:
+    def from_cycle(
+        cls, angles_rad: ArrayLike, frequency_hz: float = 1.0, harmonics: int = 6
+    ) -> KneeTrajectory:
         """Fit one evenly sampled cycle (endpoint excluded) with its first Fourier harmonics."""
         y = np.asarray(angles_rad, dtype=float)
         if y.ndim != 1 or y.size < 2 * harmonics + 1 or not np.all(np.isfinite(y)):
             raise ConfigError(f"need a finite 1-D cycle of at least {2 * harmonics + 1} samples")
         spectrum = np.fft.rfft(y) / y.size
-        coeffs = spectrum[1:harmonics + 1]
-        return cls(frequency_hz=frequency_hz, mean_rad=float(spectrum[0].real),
-                   amplitudes_rad=tuple(float(a) for a in 2.0 * np.abs(coeffs)),
-                   phases_rad=tuple(float(p) for p in np.angle(coeffs)))
+        coeffs = spectrum[1 : harmonics + 1]
+        return cls(
+            frequency_hz=frequency_hz,
+            mean_rad=float(spectrum[0].real),
+            amplitudes_rad=tuple(float(a) for a in 2.0 * np.abs(coeffs)),
+            phases_rad=tuple(float(p) for p in np.angle(coeffs)),
+        )
 
 
 #: Normative knee flexion: the mean of the 291 complete strides in
@@ -272,25 +292,31 @@ class KneeTrajectory:
 #: and played at 1 Hz. Range −1° … 62°: ~11° loading-response flexion at 15 %, ~61°
 #: swing peak at 70 %, peak velocity 7.5 rad/s. The paper does not give its trajectory.
 NORMATIVE_KNEE_FLEXION = KneeTrajectory(
-    frequency_hz=1.0, mean_rad=0.33367,
+    frequency_hz=1.0,
+    mean_rad=0.33367,
     amplitudes_rad=(0.40986, 0.30792, 0.07005, 0.01916, 0.01822, 0.0084),
     phases_rad=(1.679, -2.6739, -1.3582, -2.3289, -1.0543, 0.29),
 )
 
 
-def backdrive_harmonics(m: ScaledMotor, gear_ratio: ArrayLike, k_c: float,
-                        trajectory: KneeTrajectory) -> ComplexArray:
+def backdrive_harmonics(
+    m: ScaledMotor, gear_ratio: ArrayLike, k_c: float, trajectory: KneeTrajectory
+) -> ComplexArray:
     """Steady-state complex amplitude of τ_b for each harmonic: shape (..., harmonics).
 
     The constant part of θ_h produces no torque (Eq. 9 has a zero at s = 0).
     """
+
     def expand(a: ArrayLike) -> FloatArray:
         return np.asarray(a, dtype=float)[..., None]
 
     scaled = ScaledMotor(**{f.name: expand(getattr(m, f.name)) for f in fields(ScaledMotor)})
     gain = backdrive_gain(scaled, expand(gear_ratio), k_c, trajectory.angular_frequencies)
-    return gain * np.asarray(trajectory.amplitudes_rad) * np.exp(1j * np.asarray(
-        trajectory.phases_rad))
+    return (
+        gain
+        * np.asarray(trajectory.amplitudes_rad)
+        * np.exp(1j * np.asarray(trajectory.phases_rad))
+    )
 
 
 def backdrive_rms(harmonics: ComplexArray) -> FloatArray:
@@ -298,8 +324,7 @@ def backdrive_rms(harmonics: ComplexArray) -> FloatArray:
     return np.sqrt(0.5 * np.sum(np.abs(harmonics) ** 2, axis=-1))
 
 
-def backdrive_peak(harmonics: ComplexArray, samples: int = 256,
-                   chunk: int = 8192) -> FloatArray:
+def backdrive_peak(harmonics: ComplexArray, samples: int = 256, chunk: int = 8192) -> FloatArray:
     """max_t |Σ Re(c_h e^{jhωt})| over one cycle, sampled at ``samples`` points.
 
     Works through the design points in chunks so a large grid never materialises its
@@ -312,8 +337,8 @@ def backdrive_peak(harmonics: ComplexArray, samples: int = 256,
     flat = harmonics.reshape(-1, harmonics.shape[-1])
     peak = np.empty(flat.shape[0])
     for start in range(0, flat.shape[0], chunk):
-        block = flat[start:start + chunk]
+        block = flat[start : start + chunk]
         # Re(c·e^{jθ}) = Re(c)·cos θ − Im(c)·sin θ, in real arithmetic.
         signal = block.real @ cos_basis - block.imag @ sin_basis
-        peak[start:start + chunk] = np.max(np.abs(signal), axis=-1)
+        peak[start : start + chunk] = np.max(np.abs(signal), axis=-1)
     return peak.reshape(harmonics.shape[:-1])

@@ -75,8 +75,9 @@ def parse_parameters(parameters: str) -> float:
 class DesignResponder:
     """Turns query parameters into reply payloads; no Zenoh state, so it is testable alone."""
 
-    def __init__(self, settings: DesignSettings, cache_size: int,
-                 grid: DesignGrid | None = None) -> None:
+    def __init__(
+        self, settings: DesignSettings, cache_size: int, grid: DesignGrid | None = None
+    ) -> None:
         from services.optimizer.report import settings_to_dict
         from services.optimizer.solver import evaluate_grid
 
@@ -92,8 +93,9 @@ class DesignResponder:
         from services.optimizer.solver import optimize_mass
 
         design = optimize_mass(mass, self.settings, self.grid)
-        return json.dumps({**design_to_dict(design), "model": self._model},
-                          allow_nan=False).encode()
+        return json.dumps(
+            {**design_to_dict(design), "model": self._model}, allow_nan=False
+        ).encode()
 
     def respond(self, parameters: str) -> tuple[bool, bytes]:
         """(True, design JSON) or (False, error JSON)."""
@@ -102,8 +104,9 @@ class DesignResponder:
             requirements_for_mass(mass, self.settings)  # validates the range
         except ConfigError as exc:
             self.errors += 1
-            return False, json.dumps({"error": "bad_parameters", "message": str(exc),
-                                      "parameters": parameters}).encode()
+            return False, json.dumps(
+                {"error": "bad_parameters", "message": str(exc), "parameters": parameters}
+            ).encode()
         self.answered += 1
         return True, self.design_json(mass)
 
@@ -113,8 +116,11 @@ class DesignResponder:
             ok, payload = self.respond(parameters)
         except Exception as exc:  # noqa: BLE001 - a querier must hear about our failures
             log.exception("optimizer failed on %r", parameters)
-            query.reply_err(json.dumps({"error": "internal", "message": repr(exc),
-                                        "parameters": parameters}).encode())
+            query.reply_err(
+                json.dumps(
+                    {"error": "internal", "message": repr(exc), "parameters": parameters}
+                ).encode()
+            )
             return
         if ok:
             query.reply(query.key_expr, payload)
@@ -123,8 +129,13 @@ class DesignResponder:
 
     def metrics(self) -> dict[str, Any]:
         info = self.design_json.cache_info()
-        return {"answered": self.answered, "errors": self.errors, "cache_hits": info.hits,
-                "cache_misses": info.misses, "k_c_nm_per_rad": self.settings.stiffness}
+        return {
+            "answered": self.answered,
+            "errors": self.errors,
+            "cache_hits": info.hits,
+            "cache_misses": info.misses,
+            "k_c_nm_per_rad": self.settings.stiffness,
+        }
 
 
 class LazyResponder:
@@ -148,20 +159,28 @@ class LazyResponder:
 
     def metrics(self) -> dict[str, Any]:
         if self._responder is None:
-            return {"answered": 0, "errors": 0, "cache_hits": 0, "cache_misses": 0,
-                    "k_c_nm_per_rad": self.settings.stiffness, "solver_loaded": False}
+            return {
+                "answered": 0,
+                "errors": 0,
+                "cache_hits": 0,
+                "cache_misses": 0,
+                "k_c_nm_per_rad": self.settings.stiffness,
+                "solver_loaded": False,
+            }
         return {**self._responder.metrics(), "solver_loaded": True}
 
 
 def main(config: ExoConfig) -> int:
-    responder = LazyResponder(settings_from_config(config.optimizer),
-                              config.optimizer.cache_size)
+    responder = LazyResponder(settings_from_config(config.optimizer), config.optimizer.cache_size)
     with NodeRuntime("optimizer", config) as rt:
         queryable = rt.session.declare_queryable(keys.OPTIMIZER_DESIGN, responder.on_query)
         try:
             rt.ready()
-            log.info("optimizer answering %s?mass=KG (k_c = %.2f N·m/rad)",
-                     keys.OPTIMIZER_DESIGN, responder.settings.stiffness)
+            log.info(
+                "optimizer answering %s?mass=KG (k_c = %.2f N·m/rad)",
+                keys.OPTIMIZER_DESIGN,
+                responder.settings.stiffness,
+            )
             rt.wait_for_stop()
         finally:
             queryable.undeclare()

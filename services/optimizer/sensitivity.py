@@ -21,8 +21,10 @@ def _scale_stiffness(settings: DesignSettings, factor: float) -> DesignSettings:
 
 def _scale_knee_amplitude(settings: DesignSettings, factor: float) -> DesignSettings:
     traj = settings.trajectory
-    return replace(settings, trajectory=replace(
-        traj, amplitudes_rad=tuple(a * factor for a in traj.amplitudes_rad)))
+    return replace(
+        settings,
+        trajectory=replace(traj, amplitudes_rad=tuple(a * factor for a in traj.amplitudes_rad)),
+    )
 
 
 def _scale_supply_voltage(settings: DesignSettings, factor: float) -> DesignSettings:
@@ -30,11 +32,22 @@ def _scale_supply_voltage(settings: DesignSettings, factor: float) -> DesignSett
 
 
 #: name → (label, unit, the value at the settings, how to scale it)
-PARAMETERS: dict[str, tuple[str, str, Callable[[DesignSettings], float],
-                            Callable[[DesignSettings, float], DesignSettings]]] = {
+PARAMETERS: dict[
+    str,
+    tuple[
+        str,
+        str,
+        Callable[[DesignSettings], float],
+        Callable[[DesignSettings, float], DesignSettings],
+    ],
+] = {
     "k_c": ("wearable stiffness k_c", "N·m/rad", lambda s: s.stiffness, _scale_stiffness),
-    "knee_amplitude": ("knee-trajectory amplitude", "rad RMS",
-                       lambda s: _rms_amplitude(s), _scale_knee_amplitude),
+    "knee_amplitude": (
+        "knee-trajectory amplitude",
+        "rad RMS",
+        lambda s: _rms_amplitude(s),
+        _scale_knee_amplitude,
+    ),
     "v_max": ("supply voltage V_max", "V", lambda s: s.motor.V_max, _scale_supply_voltage),
 }
 
@@ -52,9 +65,12 @@ class SensitivityRow:
     mass_change: float  # relative to the baseline design's actuator mass
 
 
-def sensitivity(body_mass_kg: float, settings: DesignSettings | None = None,
-                factors: Sequence[float] = DEFAULT_FACTORS,
-                parameters: Sequence[str] = tuple(PARAMETERS)) -> list[SensitivityRow]:
+def sensitivity(
+    body_mass_kg: float,
+    settings: DesignSettings | None = None,
+    factors: Sequence[float] = DEFAULT_FACTORS,
+    parameters: Sequence[str] = tuple(PARAMETERS),
+) -> list[SensitivityRow]:
     """The baseline design, then one row per (parameter, factor)."""
     settings = settings or DesignSettings()
     base = optimize_mass(body_mass_kg, settings)
@@ -64,6 +80,13 @@ def sensitivity(body_mass_kg: float, settings: DesignSettings | None = None,
         for factor in factors:
             varied = scale(settings, float(factor))
             design = optimize_mass(body_mass_kg, varied)
-            rows.append(SensitivityRow(name, float(factor), value_of(varied), design,
-                                       design.mass_kg / base.mass_kg - 1.0))
+            rows.append(
+                SensitivityRow(
+                    name,
+                    float(factor),
+                    value_of(varied),
+                    design,
+                    design.mass_kg / base.mass_kg - 1.0,
+                )
+            )
     return rows

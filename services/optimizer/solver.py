@@ -112,8 +112,9 @@ def _coarse_optimum(grid: DesignGrid, req: Requirements) -> tuple[int, int] | No
     return row, int(np.flatnonzero(feasible[row])[0])
 
 
-def _along_torque_curve(settings: DesignSettings, req: Requirements,
-                        radii: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+def _along_torque_curve(
+    settings: DesignSettings, req: Requirements, radii: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """φ(r_g), n_lo(r_g) and the individual margins along the torque-active curve."""
     n_min, n_max = settings.gear_ratio_bounds
     n_needed = req.tau_a_req / torque_per_gear_ratio(settings, radii)
@@ -126,8 +127,9 @@ def _along_torque_curve(settings: DesignSettings, req: Requirements,
     return phi, n, margins
 
 
-def _status(settings: DesignSettings, req: Requirements, r: float,
-            n: float) -> tuple[dict[str, ConstraintStatus], float, float, float]:
+def _status(
+    settings: DesignSettings, req: Requirements, r: float, n: float
+) -> tuple[dict[str, ConstraintStatus], float, float, float]:
     values = evaluate(settings, r, n)
     margins = values.margins(req)
     table = {
@@ -136,17 +138,32 @@ def _status(settings: DesignSettings, req: Requirements, r: float,
         "bandwidth": (float(values.omega_n_hz), req.omega_n_req_hz, ">="),
         "backdrive": (float(values.tau_b), req.tau_b_req, "<="),
     }
-    status = {name: ConstraintStatus(name=name, value=value, bound=bound, sense=sense,
-                                     margin=float(margins[name]),
-                                     active=abs(float(margins[name])) <= ACTIVE_TOLERANCE)
-              for name, (value, bound, sense) in table.items()}
+    status = {
+        name: ConstraintStatus(
+            name=name,
+            value=value,
+            bound=bound,
+            sense=sense,
+            margin=float(margins[name]),
+            active=abs(float(margins[name])) <= ACTIVE_TOLERANCE,
+        )
+        for name, (value, bound, sense) in table.items()
+    }
     rms = float(backdrive_torque(settings, r, n, "rms"))
     peak = float(backdrive_torque(settings, r, n, "peak"))
     return status, float(values.mass_kg), rms, peak
 
 
-def _make_design(settings: DesignSettings, req: Requirements, r: float, n: float, *,
-                 feasible: bool, refined: bool, message: str = "") -> Design:
+def _make_design(
+    settings: DesignSettings,
+    req: Requirements,
+    r: float,
+    n: float,
+    *,
+    feasible: bool,
+    refined: bool,
+    message: str = "",
+) -> Design:
     status, mass, rms, peak = _status(settings, req, r, n)
     active = [name for name, s in status.items() if s.active]
     (r_lo, r_hi), (n_lo, n_hi) = settings.gap_radius_bounds_m, settings.gear_ratio_bounds
@@ -161,10 +178,21 @@ def _make_design(settings: DesignSettings, req: Requirements, r: float, n: float
     if feasible and not message:
         message = f"optimal ({settings.objective}); active: {', '.join(active) or 'none'}"
     loss = float(cycle_copper_loss(settings.motor, settings.trajectory, req.body_mass_kg, r, n))
-    return Design(requirements=req, feasible=feasible, gap_radius_m=float(r), gear_ratio=float(n),
-                  mass_kg=mass, constraints=status, active=tuple(active), message=message,
-                  refined=refined, backdrive_rms_nm=rms, backdrive_peak_nm=peak,
-                  copper_loss_j=loss, objective=settings.objective)
+    return Design(
+        requirements=req,
+        feasible=feasible,
+        gap_radius_m=float(r),
+        gear_ratio=float(n),
+        mass_kg=mass,
+        constraints=status,
+        active=tuple(active),
+        message=message,
+        refined=refined,
+        backdrive_rms_nm=rms,
+        backdrive_peak_nm=peak,
+        copper_loss_j=loss,
+        objective=settings.objective,
+    )
 
 
 def _describe_infeasible(settings: DesignSettings, req: Requirements) -> Design:
@@ -173,33 +201,44 @@ def _describe_infeasible(settings: DesignSettings, req: Requirements) -> Design:
     phi, n, margins = _along_torque_curve(settings, req, radii)
     best = int(np.argmax(phi))
     failing = [name for name in CONSTRAINTS if margins[name][best] < 0]
-    design = _make_design(settings, req, float(radii[best]), float(n[best]), feasible=False,
-                          refined=False)
+    design = _make_design(
+        settings, req, float(radii[best]), float(n[best]), feasible=False, refined=False
+    )
     details = "; ".join(
         f"{name} {design.constraints[name].value:.4g} {'<' if name != 'backdrive' else '>'} "
         f"required {design.constraints[name].bound:.4g} (margin {100 * margins[name][best]:+.1f} %)"
-        for name in failing)
+        for name in failing
+    )
     if failing == ["torque"]:
-        why = (f"the torque requirement {req.tau_a_req:.3g} N·m cannot be met with "
-               f"r_g ≤ {r_hi:g} m and n ≤ {n_hi:g}")
+        why = (
+            f"the torque requirement {req.tau_a_req:.3g} N·m cannot be met with "
+            f"r_g ≤ {r_hi:g} m and n ≤ {n_hi:g}"
+        )
     else:
         others = [name for name in failing if name != "torque"]
         plural = "s" if len(others) > 1 else ""
         if "torque" in failing:
-            why = (f"the torque requirement {req.tau_a_req:.3g} N·m needs n > {n_hi:g}, and the "
-                   f"{' and '.join(others)} constraint{plural} fail{'' if plural else 's'} too")
+            why = (
+                f"the torque requirement {req.tau_a_req:.3g} N·m needs n > {n_hi:g}, and the "
+                f"{' and '.join(others)} constraint{plural} fail{'' if plural else 's'} too"
+            )
         else:
-            why = (f"the {' and '.join(others)} constraint{plural} cannot be met together "
-                   f"with the torque requirement {req.tau_a_req:.3g} N·m")
-    message = (f"no feasible design for {req.body_mass_kg:g} kg within r_g ∈ [{r_lo:g}, "
-               f"{r_hi:g}] m, n ∈ [{n_lo:g}, {n_hi:g}]: {why}. Best compromise r_g = "
-               f"{radii[best]:.4f} m, "
-               f"n = {n[best]:.2f}: {details}")
+            why = (
+                f"the {' and '.join(others)} constraint{plural} cannot be met together "
+                f"with the torque requirement {req.tau_a_req:.3g} N·m"
+            )
+    message = (
+        f"no feasible design for {req.body_mass_kg:g} kg within r_g ∈ [{r_lo:g}, "
+        f"{r_hi:g}] m, n ∈ [{n_lo:g}, {n_hi:g}]: {why}. Best compromise r_g = "
+        f"{radii[best]:.4f} m, "
+        f"n = {n[best]:.2f}: {details}"
+    )
     return replace(design, message=message)
 
 
-def optimize_mass(body_mass_kg: float, settings: DesignSettings | None = None,
-                  grid: DesignGrid | None = None) -> Design:
+def optimize_mass(
+    body_mass_kg: float, settings: DesignSettings | None = None, grid: DesignGrid | None = None
+) -> Design:
     """The best feasible design for one body mass under ``settings.objective`` (the
     lightest by default; see the module docstring)."""
     settings = settings or DesignSettings()
@@ -210,9 +249,14 @@ def optimize_mass(body_mass_kg: float, settings: DesignSettings | None = None,
     design = _optimize_lightest(settings, req, grid)
     budget = settings.max_actuator_mass_kg
     if design.feasible and budget is not None and design.mass_kg > budget * (1 + _FEASIBLE_SLACK):
-        return replace(design, feasible=False, message=(
-            f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
-            f"{design.mass_kg:.3f} kg, over the {budget:g} kg actuator mass budget"))
+        return replace(
+            design,
+            feasible=False,
+            message=(
+                f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
+                f"{design.mass_kg:.3f} kg, over the {budget:g} kg actuator mass budget"
+            ),
+        )
     return design
 
 
@@ -228,23 +272,27 @@ def _optimize_energy(settings: DesignSettings, req: Requirements, grid: DesignGr
         return replace(lightest, objective="energy")
     (r_lo, r_hi), (n_lo, n_hi) = settings.gap_radius_bounds_m, settings.gear_ratio_bounds
     if settings.max_actuator_mass_kg is not None:
-        r_hi = min(r_hi, settings.motor.gap_radius_m * settings.max_actuator_mass_kg
-                   / settings.motor.mass_kg)
+        r_hi = min(
+            r_hi,
+            settings.motor.gap_radius_m * settings.max_actuator_mass_kg / settings.motor.mass_kg,
+        )
     if r_hi < lightest.gap_radius_m:
         return _optimize_lightest_over_budget(settings, req, lightest)
     # The lightest design is feasible by construction: it seeds the search, so a budget
     # that leaves no feasible grid cell still has an answer.
     best_r, best_n = lightest.gap_radius_m, lightest.gear_ratio
-    best_loss = float(cycle_copper_loss(settings.motor, settings.trajectory,
-                                        req.body_mass_kg, best_r, best_n))
+    best_loss = float(
+        cycle_copper_loss(settings.motor, settings.trajectory, req.body_mass_kg, best_r, best_n)
+    )
     radii, ratios = np.linspace(r_lo, r_hi, grid.gap_radius_m.size), grid.gear_ratio
     for _ in range(_ZOOM_ROUNDS + 1):
         values = evaluate(settings, radii[:, None], ratios[None, :])
         margins = values.margins(req)
         ok = np.logical_and.reduce([margins[name] >= 0 for name in CONSTRAINTS])
         ok &= _within_budget(settings, np.broadcast_to(values.mass_kg, ok.shape))
-        loss = cycle_copper_loss(settings.motor, settings.trajectory, req.body_mass_kg,
-                                 radii[:, None], ratios[None, :])
+        loss = cycle_copper_loss(
+            settings.motor, settings.trajectory, req.body_mass_kg, radii[:, None], ratios[None, :]
+        )
         loss = np.where(ok, loss, np.inf)
         i, j = np.unravel_index(int(np.argmin(loss)), loss.shape)
         if math.isfinite(loss[i, j]) and loss[i, j] < best_loss:
@@ -256,12 +304,19 @@ def _optimize_energy(settings: DesignSettings, req: Requirements, grid: DesignGr
     return _make_design(settings, req, best_r, best_n, feasible=True, refined=True)
 
 
-def _optimize_lightest_over_budget(settings: DesignSettings, req: Requirements,
-                                   lightest: Design) -> Design:
-    return replace(lightest, feasible=False, objective="energy", message=(
-        f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
-        f"{lightest.mass_kg:.3f} kg, over the {settings.max_actuator_mass_kg:g} kg actuator "
-        "mass budget"))
+def _optimize_lightest_over_budget(
+    settings: DesignSettings, req: Requirements, lightest: Design
+) -> Design:
+    return replace(
+        lightest,
+        feasible=False,
+        objective="energy",
+        message=(
+            f"no feasible design for {req.body_mass_kg:g} kg: the lightest one weighs "
+            f"{lightest.mass_kg:.3f} kg, over the {settings.max_actuator_mass_kg:g} kg actuator "
+            "mass budget"
+        ),
+    )
 
 
 def _optimize_lightest(settings: DesignSettings, req: Requirements, grid: DesignGrid) -> Design:
@@ -276,8 +331,14 @@ def _optimize_lightest(settings: DesignSettings, req: Requirements, grid: Design
         if coarse is None:
             return _describe_infeasible(settings, req)
         row, col = coarse
-        return _make_design(settings, req, float(grid.gap_radius_m[row]),
-                            float(grid.gear_ratio[col]), feasible=True, refined=False)
+        return _make_design(
+            settings,
+            req,
+            float(grid.gap_radius_m[row]),
+            float(grid.gear_ratio[col]),
+            feasible=True,
+            refined=False,
+        )
     first = int(ok[0])
     if first == 0:
         return _make_design(settings, req, r_lo, float(n_curve[0]), feasible=True, refined=True)
@@ -295,8 +356,12 @@ def _optimize_lightest(settings: DesignSettings, req: Requirements, grid: Design
     return _make_design(settings, req, root, n_root, feasible=True, refined=True)
 
 
-def sweep(masses: Iterable[float], settings: DesignSettings | None = None, *,
-          on_progress: Callable[[Design], None] | None = None) -> list[Design]:
+def sweep(
+    masses: Iterable[float],
+    settings: DesignSettings | None = None,
+    *,
+    on_progress: Callable[[Design], None] | None = None,
+) -> list[Design]:
     """Optimise every body mass in ``masses``, sharing one constraint grid."""
     settings = settings or DesignSettings()
     grid = evaluate_grid(settings)

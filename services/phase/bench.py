@@ -23,17 +23,28 @@ ESTIMATORS = ("oscillator", "stride_timer", "lstm", "cnn")
 
 def _percentiles(ns: list[int]) -> dict[str, float]:
     arr = np.asarray(ns, dtype=np.float64) / 1e3
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
-            "max": float(arr.max()), "n": int(arr.size)}
+    return {
+        "p50": float(np.percentile(arr, 50)),
+        "p99": float(np.percentile(arr, 99)),
+        "max": float(arr.max()),
+        "n": int(arr.size),
+    }
 
 
-def _per_sample(name: str, arrays: dict[str, np.ndarray], members: int | None = None
-                ) -> dict[str, float]:
+def _per_sample(
+    name: str, arrays: dict[str, np.ndarray], members: int | None = None
+) -> dict[str, float]:
     est = create_estimator(name, None, members)
     segs = [s for s in ("thigh", "shank") if s in est.required_segments]
     t = arrays["t_s"].tolist()
-    feeds = [(s, arrays[f"right_{s}_gyro"].astype(float).tolist(),
-              arrays[f"right_{s}_accel"].astype(float).tolist()) for s in segs]
+    feeds = [
+        (
+            s,
+            arrays[f"right_{s}_gyro"].astype(float).tolist(),
+            arrays[f"right_{s}_accel"].astype(float).tolist(),
+        )
+        for s in segs
+    ]
     update = est.update
     clock = time.perf_counter_ns
     times = []
@@ -58,7 +69,7 @@ def _network_step(name: str, steps: int, members: int | None = None) -> dict[str
         start = clock()
         net.step(row)
         times.append(clock() - start)
-    return _percentiles(times[steps // 10:])
+    return _percentiles(times[steps // 10 :])
 
 
 def _torch_lstm_step(steps: int) -> dict[str, float] | None:
@@ -80,7 +91,7 @@ def _torch_lstm_step(steps: int) -> dict[str, float] | None:
             y, state = model.lstm(row, state)
             model.fc(y)
             times.append(clock() - start)
-    return _percentiles(times[steps // 10:])
+    return _percentiles(times[steps // 10 :])
 
 
 def bench_phase_inference(quick: bool = False) -> dict[str, Any]:
@@ -88,8 +99,10 @@ def bench_phase_inference(quick: bool = False) -> dict[str, Any]:
     duration = 4.0 if quick else 20.0
     arrays = generate_arrays(load_scenario("walk-1.0"), seed=101, duration_s=duration)
     steps = 500 if quick else 5000
-    out: dict[str, Any] = {"unit": "us per sample (one leg, all its segments), batch 1",
-                           "samples": len(arrays["t_s"])}
+    out: dict[str, Any] = {
+        "unit": "us per sample (one leg, all its segments), batch 1",
+        "samples": len(arrays["t_s"]),
+    }
     for name in ESTIMATORS:
         entry: dict[str, Any] = _per_sample(name, arrays)
         if name in ("lstm", "cnn"):
@@ -98,8 +111,10 @@ def bench_phase_inference(quick: bool = False) -> dict[str, Any]:
             entry["network_step_us"] = _network_step(name, steps)
             entry["networks"] = len(load_bundle(default_path(name)).members)
             if entry["networks"] > 1:  # what the ensemble costs over its best member alone
-                entry["single_network"] = {**_per_sample(name, arrays, 1),
-                                           "network_step_us": _network_step(name, steps, 1)}
+                entry["single_network"] = {
+                    **_per_sample(name, arrays, 1),
+                    "network_step_us": _network_step(name, steps, 1),
+                }
         out[name] = entry
     torch_step = _torch_lstm_step(steps)
     if torch_step is not None:

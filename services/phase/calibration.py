@@ -27,14 +27,20 @@ SIDES = ("left", "right")
 LAG_GRID_SAMPLES = np.arange(-2.0, 4.01, 0.25)
 
 
-def _leg_outputs(bundle: ModelBundle, arrays: Mapping[str, np.ndarray], side: str
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _leg_outputs(
+    bundle: ModelBundle, arrays: Mapping[str, np.ndarray], side: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(phase at lag 0, phase rate %/s, standing, truth) per input sample."""
     est = LearnedPhaseEstimator(bundle, output_lag_s=0.0)
     t = np.asarray(arrays["t_s"], dtype=np.float64)
-    feeds = [(seg, np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
-              np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist())
-             for seg in bundle.spec.segments]
+    feeds = [
+        (
+            seg,
+            np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
+            np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist(),
+        )
+        for seg in bundle.spec.segments
+    ]
     n = len(t)
     phase, rate, stand = np.full(n, np.nan), np.zeros(n), np.ones(n, dtype=bool)
     for i, ti in enumerate(t.tolist()):
@@ -48,8 +54,9 @@ def _leg_outputs(bundle: ModelBundle, arrays: Mapping[str, np.ndarray], side: st
     return phase, rate, stand, truth
 
 
-def fit_output_lag(bundle: ModelBundle, recordings: Iterable[Mapping[str, np.ndarray]]
-                   ) -> dict[str, object]:
+def fit_output_lag(
+    bundle: ModelBundle, recordings: Iterable[Mapping[str, np.ndarray]]
+) -> dict[str, object]:
     """The lag [s] with the best pooled Pearson r, and r per grid point."""
     legs = [_leg_outputs(bundle, arrays, side) for arrays in recordings for side in SIDES]
     dt = 1.0 / bundle.spec.rate_hz
@@ -63,8 +70,12 @@ def fit_output_lag(bundle: ModelBundle, recordings: Iterable[Mapping[str, np.nda
             tru.append(truth[ok])
         scores.append(pearson_r(np.concatenate(est), np.concatenate(tru)))
     best = int(np.nanargmax(np.array(scores, dtype=np.float64)))
-    return {"output_lag_s": float(LAG_GRID_SAMPLES[best] * dt),
-            "output_lag_samples": float(LAG_GRID_SAMPLES[best]),
-            "pearson_r_at_lag": {f"{g:g}": (None if s is None else round(float(s), 5))
-                                 for g, s in zip(LAG_GRID_SAMPLES, scores, strict=True)},
-            "recordings": len(legs) // 2}
+    return {
+        "output_lag_s": float(LAG_GRID_SAMPLES[best] * dt),
+        "output_lag_samples": float(LAG_GRID_SAMPLES[best]),
+        "pearson_r_at_lag": {
+            f"{g:g}": (None if s is None else round(float(s), 5))
+            for g, s in zip(LAG_GRID_SAMPLES, scores, strict=True)
+        },
+        "recordings": len(legs) // 2,
+    }

@@ -1,9 +1,9 @@
 """``exo phase``: train the gait-phase networks and evaluate every estimator.
 
-    exo phase train --model lstm            # reproduces services/phase/weights/lstm.*
-    exo phase train --model cnn
-    exo phase train --model lstm --mode kfold    # k = 10 CV figure (not saved)
-    exo phase eval --estimator all --dataset all --report runs/phase_eval.json
+exo phase train --model lstm            # reproduces services/phase/weights/lstm.*
+exo phase train --model cnn
+exo phase train --model lstm --mode kfold    # k = 10 CV figure (not saved)
+exo phase eval --estimator all --dataset all --report runs/phase_eval.json
 """
 
 from __future__ import annotations
@@ -28,15 +28,18 @@ DEFAULT_PLOT = Path(__file__).resolve().parents[2] / "docs" / "img" / "phase_fig
 @phase_app.command("train")
 def train_cmd(
     model: Annotated[str, typer.Option(help="lstm or cnn")] = "lstm",
-    mode: Annotated[str, typer.Option(
-        help="single (saved), kfold or loto (scores only)")] = "single",
+    mode: Annotated[
+        str, typer.Option(help="single (saved), kfold or loto (scores only)")
+    ] = "single",
     trials: Annotated[int, typer.Option(help="synthetic training trials (30 s each)")] = 60,
     max_epochs: Annotated[int, typer.Option(help="upper bound; early stopping ends sooner")] = 1000,
     seed: Annotated[int, typer.Option(help="torch / split seed")] = 0,
-    head: Annotated[str, typer.Option(
-        help="cossin (default) or phase (paper's RMSE on φ)")] = "cossin",
+    head: Annotated[
+        str, typer.Option(help="cossin (default) or phase (paper's RMSE on φ)")
+    ] = "cossin",
     input_set: Annotated[str, typer.Option(help="services/phase/features.py INPUT_SETS")] = (
-        "thigh_shank_sagittal"),
+        "thigh_shank_sagittal"
+    ),
     window_ms: Annotated[int, typer.Option(help="CNN window: 200 or 100 ms")] = 200,
     k: Annotated[int, typer.Option(help="folds for --mode kfold")] = 10,
     max_folds: Annotated[int | None, typer.Option(help="kfold/loto: stop after N folds")] = None,
@@ -44,19 +47,32 @@ def train_cmd(
     max_minutes: Annotated[float | None, typer.Option(help="wall-clock cap per training")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate")] = 0.01,
     threads: Annotated[int, typer.Option(help="torch threads (1 or 2)")] = 1,
-    init: Annotated[Path | None, typer.Option(
-        help="fine-tune from this bundle (keeps its normalisation)")] = None,
-    real_dir: Annotated[Path | None, typer.Option(
-        help="loso: directory of gait-real CSVs (default: the shared gait-real)")] = None,
+    init: Annotated[
+        Path | None, typer.Option(help="fine-tune from this bundle (keeps its normalisation)")
+    ] = None,
+    real_dir: Annotated[
+        Path | None,
+        typer.Option(help="loso: directory of gait-real CSVs (default: the shared gait-real)"),
+    ] = None,
     real_copies: Annotated[int, typer.Option(help="loso: augmented replays per real file")] = 6,
-    held_out: Annotated[str | None, typer.Option(
-        help="loso: comma list of file stems to train folds for (default: all)")] = None,
-    restarts: Annotated[int, typer.Option(
-        help="single/loso: trainings per model (torch seeds --seed, --seed+1, …; same split), "
-             "the lowest validation loss is kept")] = 1,
-    ensemble: Annotated[bool, typer.Option(
-        help="keep every restart and average their outputs (an ensemble of --restarts "
-             "networks, best validation loss first)")] = False,
+    held_out: Annotated[
+        str | None,
+        typer.Option(help="loso: comma list of file stems to train folds for (default: all)"),
+    ] = None,
+    restarts: Annotated[
+        int,
+        typer.Option(
+            help="single/loso: trainings per model (torch seeds --seed, --seed+1, …; same split), "
+            "the lowest validation loss is kept"
+        ),
+    ] = 1,
+    ensemble: Annotated[
+        bool,
+        typer.Option(
+            help="keep every restart and average their outputs (an ensemble of --restarts "
+            "networks, best validation loss first)"
+        ),
+    ] = False,
 ) -> None:
     """Train a network on seeded synthetic walks (deterministic on CPU).
 
@@ -75,9 +91,17 @@ def train_cmd(
             raise ConfigError("--ensemble needs --restarts >= 2")
         spec = FeatureSpec(input_set=input_set)
         window = max(7, round(window_ms * spec.model_rate_hz / 1000.0))
-        cfg = TrainConfig(model=model, head=head, max_epochs=max_epochs, seed=seed,
-                          window_frames=window, max_minutes=max_minutes, lr=lr,
-                          threads=threads, init_from=None if init is None else str(init))
+        cfg = TrainConfig(
+            model=model,
+            head=head,
+            max_epochs=max_epochs,
+            seed=seed,
+            window_frames=window,
+            max_minutes=max_minutes,
+            lr=lr,
+            threads=threads,
+            init_from=None if init is None else str(init),
+        )
         real_files: tuple[str, ...] = ()
         if mode == "loso":
             from services.phase.evaluation import REAL_DIR
@@ -87,9 +111,16 @@ def train_cmd(
             if len(real_files) < 2:
                 raise ConfigError(f"--mode loso needs >= 2 CSV files in {directory}")
         pipe = PipelineConfig(
-            n_trials=trials, mode=mode, k=k, max_folds=max_folds, real_files=real_files,
-            real_copies=real_copies, restarts=restarts, ensemble=ensemble,
-            only_held_out=tuple(s.strip() for s in held_out.split(",")) if held_out else ())
+            n_trials=trials,
+            mode=mode,
+            k=k,
+            max_folds=max_folds,
+            real_files=real_files,
+            real_copies=real_copies,
+            restarts=restarts,
+            ensemble=ensemble,
+            only_held_out=tuple(s.strip() for s in held_out.split(",")) if held_out else (),
+        )
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
     if mode == "loso":
@@ -97,48 +128,64 @@ def train_cmd(
     else:
         target = out if out is not None else default_path(model)
     started = time.monotonic()
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}"),
-               TimeElapsedColumn())
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}"),
+        TimeElapsedColumn(),
+    )
     with Progress(*columns, console=console) as bar:
         task = bar.add_task(f"{model}: generating {trials} trials", total=max_epochs)
 
         def on_epoch(epoch: int, train_loss: float, val_loss: float, best: float) -> None:
-            bar.update(task, completed=epoch, description=(
-                f"{model} loss {train_loss:.4f} val {val_loss:.4f} best {best:.4f}"))
+            bar.update(
+                task,
+                completed=epoch,
+                description=(f"{model} loss {train_loss:.4f} val {val_loss:.4f} best {best:.4f}"),
+            )
 
         def on_fold(i: int, n: int, score: dict[str, object]) -> None:
             if mode == "loso":
-                bar.console.print(f"fold {i + 1}/{n}: held out {score['held_out']}, saved "
-                                  f"{score['path']} after {score['epochs']} epochs "
-                                  f"({score['train_seconds']} s), validation "
-                                  f"{score['validation']}, lag {score['output_lag_samples']}")
+                bar.console.print(
+                    f"fold {i + 1}/{n}: held out {score['held_out']}, saved "
+                    f"{score['path']} after {score['epochs']} epochs "
+                    f"({score['train_seconds']} s), validation "
+                    f"{score['validation']}, lag {score['output_lag_samples']}"
+                )
             else:
-                bar.console.print(f"fold {i + 1}/{n}: r={score['pearson_r']:.4f} "
-                                  f"rmse={score['rmse_pct']:.2f}%")
+                bar.console.print(
+                    f"fold {i + 1}/{n}: r={score['pearson_r']:.4f} rmse={score['rmse_pct']:.2f}%"
+                )
             bar.reset(task)
 
-        summary = run(target if mode in ("single", "loso") else None, cfg, pipe, spec,
-                      on_epoch, on_fold)
+        summary = run(
+            target if mode in ("single", "loso") else None, cfg, pipe, spec, on_epoch, on_fold
+        )
     minutes = (time.monotonic() - started) / 60.0
     if mode == "single":
         card = summary["card"]
-        console.print(f"saved {target} (+ .json card) after {card['training']['epochs']} epochs, "
-                      f"{minutes:.1f} min; validation {card['validation_metrics']}; output lag "
-                      f"{summary['calibration']['output_lag_samples']} samples")
+        console.print(
+            f"saved {target} (+ .json card) after {card['training']['epochs']} epochs, "
+            f"{minutes:.1f} min; validation {card['validation_metrics']}; output lag "
+            f"{summary['calibration']['output_lag_samples']} samples"
+        )
     elif mode == "loso":
         console.print(f"loso: {len(summary['folds'])} folds, {minutes:.1f} min")
     else:
-        console.print(f"{mode}: mean r = {summary['mean_pearson_r']:.4f}, mean RMSE = "
-                      f"{summary['mean_rmse_pct']:.2f}% over {len(summary['folds'])} folds, "
-                      f"{minutes:.1f} min")
+        console.print(
+            f"{mode}: mean r = {summary['mean_pearson_r']:.4f}, mean RMSE = "
+            f"{summary['mean_rmse_pct']:.2f}% over {len(summary['folds'])} folds, "
+            f"{minutes:.1f} min"
+        )
 
 
 @phase_app.command("calibrate")
 def calibrate_cmd(
     model: Annotated[str, typer.Option(help="lstm or cnn")] = "lstm",
     weights: Annotated[Path | None, typer.Option(help="bundle (.npz); default: committed")] = None,
-    trials: Annotated[int, typer.Option(help="first N synthetic training trials of the card "
-                                              "to fit on (60: all)")] = 60,
+    trials: Annotated[
+        int, typer.Option(help="first N synthetic training trials of the card to fit on (60: all)")
+    ] = 60,
 ) -> None:
     """Fit a bundle's output lag on its own training data (card) and store it in the card.
 
@@ -156,10 +203,17 @@ def calibrate_cmd(
     from services.phase.evaluation import REAL_DIR
 
     pipe = PipelineConfig(calibrate_trials=trials)
-    fit = calibrate(path, load_bundle(path).spec, pipe, training["train_trials"],
-                    [REAL_DIR / f"{stem}.csv" for stem in real])
-    console.print(f"{path}: output lag {fit['output_lag_samples']} samples "
-                  f"({fit['output_lag_s'] * 1000:.1f} ms), fitted on {fit['fitted_on']}")
+    fit = calibrate(
+        path,
+        load_bundle(path).spec,
+        pipe,
+        training["train_trials"],
+        [REAL_DIR / f"{stem}.csv" for stem in real],
+    )
+    console.print(
+        f"{path}: output lag {fit['output_lag_samples']} samples "
+        f"({fit['output_lag_s'] * 1000:.1f} ms), fitted on {fit['fitted_on']}"
+    )
 
 
 def _parse_estimators(spec: str) -> list[str]:
@@ -172,24 +226,40 @@ def _parse_estimators(spec: str) -> list[str]:
 
 @phase_app.command("eval")
 def eval_cmd(
-    estimator: Annotated[str, typer.Option(help="lstm, cnn, oscillator, stride_timer, a "
-                                                "comma list, or all")] = "all",
-    dataset: Annotated[str, typer.Option(help="all, synthetic-all, synthetic-<scenario>, real, "
-                                              "or a path (.csv / dir / .npz)")] = "all",
+    estimator: Annotated[
+        str, typer.Option(help="lstm, cnn, oscillator, stride_timer, a comma list, or all")
+    ] = "all",
+    dataset: Annotated[
+        str,
+        typer.Option(
+            help="all, synthetic-all, synthetic-<scenario>, real, or a path (.csv / dir / .npz)"
+        ),
+    ] = "all",
     seeds: Annotated[str, typer.Option(help="held-out synthetic seeds")] = "101,102,103",
     report: Annotated[Path, typer.Option(help="JSON report")] = Path("runs/phase_eval.json"),
     plot: Annotated[Path | None, typer.Option(help="Fig. 8-style stop plot (abrupt-stop)")] = (
-        DEFAULT_PLOT),
+        DEFAULT_PLOT
+    ),
     lstm_weights: Annotated[Path | None, typer.Option(help="other LSTM bundle")] = None,
     cnn_weights: Annotated[Path | None, typer.Option(help="other CNN bundle")] = None,
-    real_weights: Annotated[str, typer.Option(
-        help="real recordings: 'loso' (each scored by the {model}_loso_{file}.npz that never "
-             "saw it) or 'default' (the --lstm/cnn-weights or committed bundles)")] = "loso",
-    loso_dir: Annotated[Path | None, typer.Option(
-        help="directory of the leave-one-subject-out bundles (default: committed)")] = None,
-    members: Annotated[int | None, typer.Option(
-        help="ensemble bundles: score only their first N networks (1: the single best); "
-             "default all")] = None,
+    real_weights: Annotated[
+        str,
+        typer.Option(
+            help="real recordings: 'loso' (each scored by the {model}_loso_{file}.npz that never "
+            "saw it) or 'default' (the --lstm/cnn-weights or committed bundles)"
+        ),
+    ] = "loso",
+    loso_dir: Annotated[
+        Path | None,
+        typer.Option(help="directory of the leave-one-subject-out bundles (default: committed)"),
+    ] = None,
+    members: Annotated[
+        int | None,
+        typer.Option(
+            help="ensemble bundles: score only their first N networks (1: the single best); "
+            "default all"
+        ),
+    ] = None,
 ) -> None:
     """Score estimators through their live update() path; write JSON (+ plot).
 
@@ -231,8 +301,7 @@ def eval_cmd(
             return None
         path = bundle_path(case, name)
         bundle = load_bundle(path)
-        info: dict[str, object] = {"bundle": str(path),
-                                   "networks": members or len(bundle.members)}
+        info: dict[str, object] = {"bundle": str(path), "networks": members or len(bundle.members)}
         if case.startswith("gait-real/"):
             info.update(check_never_seen(bundle.card, case.removeprefix("gait-real/")))
         models.setdefault(case, {})[name] = info
@@ -249,24 +318,29 @@ def eval_cmd(
         raise typer.BadParameter(str(exc)) from exc
     started = time.monotonic()
     results, traces = evaluate(
-        cases, {n: factory(n) for n in names},
+        cases,
+        {n: factory(n) for n in names},
         on_case=lambda case, est, s: console.print(
             f"{case:28s} {est:13s} r={_fmt(s['pearson_r'], 4)} rmse={_fmt(s['rmse_pct'], 2)}% "
             f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms "
-            f"offset={_fmt(s['phase_offset_pct'], 2)}% wrap={_fmt(s['wrap_offset_ms'], 1)} ms"),
-        per_case=per_case)
+            f"offset={_fmt(s['phase_offset_pct'], 2)}% wrap={_fmt(s['wrap_offset_ms'], 1)} ms"
+        ),
+        per_case=per_case,
+    )
     rows = summary_rows(results, traces, names)
     payload = {
         "format": "exo-phase-eval/1",
         "estimators": names,
         "synthetic_seeds": seed_list,
-        "note": ("Synthetic cases use held-out seeds (training uses scenario seeds >= 10000). "
-                 "Each gait-real figure of a network comes from the bundle listed in 'models' "
-                 "for that case; its model card shows that the file was not in its training "
-                 "data (leave-one-subject-out: trained on the synthetic corpus plus the other "
-                 "real files, or synthetic-only). Real files are replayed with IMU signals "
-                 "synthesised from thigh and shank pitch alone; the replayed hip is timed by "
-                 "the thighs' crossings, not by the heel-contact labels."),
+        "note": (
+            "Synthetic cases use held-out seeds (training uses scenario seeds >= 10000). "
+            "Each gait-real figure of a network comes from the bundle listed in 'models' "
+            "for that case; its model card shows that the file was not in its training "
+            "data (leave-one-subject-out: trained on the synthetic corpus plus the other "
+            "real files, or synthetic-only). Real files are replayed with IMU signals "
+            "synthesised from thigh and shank pitch alone; the replayed hip is timed by "
+            "the thighs' crossings, not by the heel-contact labels."
+        ),
         "real_replay": {"hip_clock": REAL_HIP_CLOCK},
         "real_weights": real_weights,
         "members": members,
@@ -300,7 +374,9 @@ def _print_summary(rows: dict[str, dict[str, dict[str, object]]], names: list[st
                 cells.append("-")
                 continue
             mark = {True: " ✓", False: " ✗"}.get(s.get("meets_target"), "")  # type: ignore[arg-type]
-            cells.append(f"{_fmt(s['pearson_r'], 4)}{mark} / {_fmt(s['rmse_pct'], 2)} / "  # type: ignore[arg-type]
-                         f"{_fmt(s['stop_detect_latency_ms'], 0)}")  # type: ignore[arg-type]
+            cells.append(
+                f"{_fmt(s['pearson_r'], 4)}{mark} / {_fmt(s['rmse_pct'], 2)} / "  # type: ignore[arg-type]
+                f"{_fmt(s['stop_detect_latency_ms'], 0)}"
+            )  # type: ignore[arg-type]
         table.add_row(row, *cells)
     console.print(table)

@@ -20,8 +20,9 @@ class LegPhaseEstimator(Protocol):
 
     required_segments: tuple[str, ...]
 
-    def update(self, t_s: float, segment: str, gyro: Sequence[float],
-               accel: Sequence[float]) -> PhaseOutput | None:
+    def update(
+        self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+    ) -> PhaseOutput | None:
         """Fold in one sample; return an estimate when this sample completes one."""
         ...
 
@@ -36,8 +37,9 @@ REGISTRY: dict[str, tuple[str, str]] = {
 LEARNED = ("lstm", "cnn")
 
 
-def create_estimator(name: str, model_path: str | None = None,
-                     members: int | None = None) -> LegPhaseEstimator:
+def create_estimator(
+    name: str, model_path: str | None = None, members: int | None = None
+) -> LegPhaseEstimator:
     """A fresh estimator; ``model_path`` selects other weights for a learned one, and
     ``members`` runs only the first N networks of an ensemble bundle."""
     try:

@@ -20,13 +20,17 @@ TARGETS: dict[str, dict[str, float]] = {
     "gait-real": {"lstm": 0.95, "cnn": 0.95},
 }
 STOP_LATENCY_TARGET_MS = 150.0
-PAPER = {"abrupt-stop": {"lstm": 0.946, "cnn": 0.9451, "oscillator": 0.6556},
-         "cp-crouch": {"lstm": 0.9675, "cnn": 0.9512, "oscillator": 0.3189}}
+PAPER = {
+    "abrupt-stop": {"lstm": 0.946, "cnn": 0.9451, "oscillator": 0.6556},
+    "cp-crouch": {"lstm": 0.9675, "cnn": 0.9512, "oscillator": 0.3189},
+}
 
 
-def summary_rows(results: Mapping[str, Mapping[str, Any]],
-                 traces: Mapping[str, Mapping[str, list[LegTrace]]],
-                 estimators: Sequence[str]) -> dict[str, dict[str, Any]]:
+def summary_rows(
+    results: Mapping[str, Mapping[str, Any]],
+    traces: Mapping[str, Mapping[str, list[LegTrace]]],
+    estimators: Sequence[str],
+) -> dict[str, dict[str, Any]]:
     """Acceptance rows: steady (all speeds pooled), abrupt-stop, cp-crouch, gait-real."""
     rows: dict[str, dict[str, Any]] = {}
     groups = {
@@ -59,8 +63,12 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.write_text(json.dumps(json_safe(payload), indent=2, allow_nan=False) + "\n")
 
 
-def plot_stop(path: Path, traces: Mapping[str, list[LegTrace]], leg: int = 0,
-              window_s: tuple[float, float] = (-3.0, 4.0)) -> Path | None:
+def plot_stop(
+    path: Path,
+    traces: Mapping[str, list[LegTrace]],
+    leg: int = 0,
+    window_s: tuple[float, float] = (-3.0, 4.0),
+) -> Path | None:
     """Estimated vs true phase around the first true stop, one panel per estimator."""
     import matplotlib
 
@@ -74,15 +82,15 @@ def plot_stop(path: Path, traces: Mapping[str, list[LegTrace]], leg: int = 0,
     t0 = float(first.t_s[onset[0] + 1])
     lo, hi = t0 + window_s[0], t0 + window_s[1]
     names = list(traces)
-    fig, axes = plt.subplots(len(names), 1, figsize=(8, 1.9 * len(names)), sharex=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(names), 1, figsize=(8, 1.9 * len(names)), sharex=True, squeeze=False
+    )
     for ax, name in zip(axes[:, 0], names, strict=True):
         tr = traces[name][leg]
         sel = (tr.t_s >= lo) & (tr.t_s <= hi)
         ax.plot(tr.t_s[sel] - t0, tr.true_phase[sel], color="black", lw=1.2, label="true")
         es = (tr.est_t_s >= lo) & (tr.est_t_s <= hi)
-        ax.plot(tr.est_t_s[es] - t0, tr.est_phase[es], color="tab:red", lw=0.9,
-                label="estimate")
+        ax.plot(tr.est_t_s[es] - t0, tr.est_phase[es], color="tab:red", lw=0.9, label="estimate")
         stand = np.where(tr.est_standing[es], 105.0, np.nan)
         ax.plot(tr.est_t_s[es] - t0, stand, color="tab:blue", lw=3, label="est. standing")
         true_stand = np.where(tr.true_standing[sel], 110.0, np.nan)

@@ -60,12 +60,17 @@ class LegTrace:
         return self.est_phase, self.true_phase[idx]
 
 
-def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side: str
-            ) -> LegTrace:
+def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side: str) -> LegTrace:
     t = np.asarray(arrays["t_s"], dtype=np.float64)
-    feeds = [(seg, np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
-              np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist())
-             for seg in ("thigh", "shank") if seg in estimator.required_segments]
+    feeds = [
+        (
+            seg,
+            np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
+            np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist(),
+        )
+        for seg in ("thigh", "shank")
+        if seg in estimator.required_segments
+    ]
     est_t, est_phase, est_stand, est_conf = [], [], [], []
     update = estimator.update
     for i, ti in enumerate(t.tolist()):
@@ -78,8 +83,15 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
                 est_conf.append(out.confidence)
     walking = np.asarray(arrays[f"{side}_walking"], dtype=bool)
     phase = np.where(walking, np.asarray(arrays[f"{side}_phase_pct"], dtype=np.float64), np.nan)
-    return LegTrace(t, phase, ~walking, np.array(est_t), np.array(est_phase),
-                    np.array(est_stand, dtype=bool), np.array(est_conf))
+    return LegTrace(
+        t,
+        phase,
+        ~walking,
+        np.array(est_t),
+        np.array(est_phase),
+        np.array(est_stand, dtype=bool),
+        np.array(est_conf),
+    )
 
 
 def mean_phase_offset_pct(estimate: np.ndarray, truth: np.ndarray) -> float | None:
@@ -94,10 +106,12 @@ def mean_phase_offset_pct(estimate: np.ndarray, truth: np.ndarray) -> float | No
     return float(np.mean((estimate[mask] - truth[mask] + 50.0) % 100.0 - 50.0))
 
 
-def wrap_offsets_s(t_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray,
-                   max_offset_s: float = 0.05) -> np.ndarray:
+def wrap_offsets_s(
+    t_s: np.ndarray, estimate: np.ndarray, truth: np.ndarray, max_offset_s: float = 0.05
+) -> np.ndarray:
     """For each true heel strike (a wrap of the defined truth) with an estimated wrap
     within ``max_offset_s``: estimated minus true wrap time (negative: early)."""
+
     def wraps(phase: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore"):
             return np.flatnonzero(np.diff(phase) < -50.0) + 1
@@ -175,12 +189,10 @@ def synthetic_case(scenario: str, seeds: Iterable[int]) -> Case:
 
 def real_cases(directory: Path) -> list[Case]:
     files = sorted(directory.glob("*.csv"))
-    return [Case(f"gait-real/{f.stem}", ((lambda f=f: real_arrays(f)),), real=True)
-            for f in files]
+    return [Case(f"gait-real/{f.stem}", ((lambda f=f: real_arrays(f)),), real=True) for f in files]
 
 
-def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DIR
-                    ) -> list[Case]:
+def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DIR) -> list[Case]:
     """``synthetic-all``, ``synthetic-<scenario>``, ``real``, ``all``, or a path (a
     gait-real style CSV, a directory of them, or an ``exo gait generate`` .npz)."""
     seeds = tuple(seeds)
@@ -201,10 +213,12 @@ def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DI
     return [Case(path.stem, ((lambda: real_arrays(path)),), real=True)]
 
 
-def evaluate(cases: list[Case], estimators: Mapping[str, EstimatorFactory],
-             on_case: Callable[[str, str, dict[str, Any]], None] | None = None,
-             per_case: Callable[[str, str], EstimatorFactory | None] | None = None
-             ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, list[LegTrace]]]]:
+def evaluate(
+    cases: list[Case],
+    estimators: Mapping[str, EstimatorFactory],
+    on_case: Callable[[str, str, dict[str, Any]], None] | None = None,
+    per_case: Callable[[str, str], EstimatorFactory | None] | None = None,
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, list[LegTrace]]]]:
     """Scores per case and estimator, plus the traces (for plots).
 
     ``per_case(case, estimator)`` may return another factory for one case (the
@@ -240,16 +254,24 @@ def check_never_seen(card: Mapping[str, Any], stem: str) -> dict[str, Any]:
     if loso is None:
         if "no real recordings" not in data:
             raise ConfigError(f"model card does not show that {stem} was never trained on")
-        return {"held_out_real_file": None, "real_training_files": [],
-                "note": "synthetic-only model (no real recordings in training)"}
+        return {
+            "held_out_real_file": None,
+            "real_training_files": [],
+            "note": "synthetic-only model (no real recordings in training)",
+        }
     if loso.get("held_out_real_file") != stem or stem in loso.get("real_training_files", []):
-        raise ConfigError(f"model held out {loso.get('held_out_real_file')!r}, trained on "
-                          f"{loso.get('real_training_files')}: not valid for {stem}")
-    return {"held_out_real_file": stem,
-            "real_training_files": list(loso.get("real_training_files", []))}
+        raise ConfigError(
+            f"model held out {loso.get('held_out_real_file')!r}, trained on "
+            f"{loso.get('real_training_files')}: not valid for {stem}"
+        )
+    return {
+        "held_out_real_file": stem,
+        "real_training_files": list(loso.get("real_training_files", [])),
+    }
 
 
-def pooled(traces: dict[str, dict[str, list[LegTrace]]], names: Iterable[str],
-           estimator: str) -> dict[str, Any] | None:
+def pooled(
+    traces: dict[str, dict[str, list[LegTrace]]], names: Iterable[str], estimator: str
+) -> dict[str, Any] | None:
     legs = [tr for n in names if n in traces for tr in traces[n].get(estimator, [])]
     return score(legs) if legs else None

@@ -36,8 +36,9 @@ INPUT_SETS: dict[str, tuple[str, ...]] = {
     "thigh_sagittal": tuple(f"thigh_{k}" for k in _SAGITTAL),
     # Every axis of both IMUs plus the pitch estimates.
     "thigh_shank_full": tuple(
-        [f"{seg}_{q}{ax}" for seg in ("thigh", "shank") for q in ("gyro", "accel")
-         for ax in "xyz"] + [f"{seg}_angle" for seg in ("thigh", "shank")]),
+        [f"{seg}_{q}{ax}" for seg in ("thigh", "shank") for q in ("gyro", "accel") for ax in "xyz"]
+        + [f"{seg}_angle" for seg in ("thigh", "shank")]
+    ),
 }
 
 
@@ -53,16 +54,18 @@ def channels_of(input_set: str) -> tuple[str, ...]:
         raise ConfigError(f"unknown input set {input_set!r}; known: {sorted(INPUT_SETS)}") from None
 
 
-def sagittal(segment: str, gyro: Sequence[float] | np.ndarray,
-             accel: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+def sagittal(
+    segment: str, gyro: Sequence[float] | np.ndarray, accel: Sequence[float] | np.ndarray
+) -> tuple[float, float, float]:
     """(pitch rate, anterior force, proximal force) of one sample (docs/frames.md)."""
     if segment == "shank":
         return -float(gyro[0]), float(accel[2]), float(accel[1])
     return float(gyro[2]), float(accel[0]), float(accel[1])
 
 
-def _sagittal_arrays(segment: str, gyro: np.ndarray,
-                     accel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sagittal_arrays(
+    segment: str, gyro: np.ndarray, accel: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     g = gyro.astype(np.float64)
     a = accel.astype(np.float64)
     if segment == "shank":
@@ -108,16 +111,25 @@ class FeatureSpec:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, object]) -> FeatureSpec:
-        return cls(input_set=str(d["input_set"]), rate_hz=float(d["rate_hz"]),  # type: ignore[arg-type]
-                   decimation=int(d["decimation"]), cutoff_hz=float(d["cutoff_hz"]))  # type: ignore[call-overload]
+        return cls(
+            input_set=str(d["input_set"]),
+            rate_hz=float(d["rate_hz"]),  # type: ignore[arg-type]
+            decimation=int(d["decimation"]),
+            cutoff_hz=float(d["cutoff_hz"]),
+        )  # type: ignore[call-overload]
 
     def to_dict(self) -> dict[str, object]:
-        return {"input_set": self.input_set, "rate_hz": self.rate_hz,
-                "decimation": self.decimation, "cutoff_hz": self.cutoff_hz}
+        return {
+            "input_set": self.input_set,
+            "rate_hz": self.rate_hz,
+            "decimation": self.decimation,
+            "cutoff_hz": self.cutoff_hz,
+        }
 
 
-def complementary_pitch(rate: np.ndarray, ae: np.ndarray, an: np.ndarray,
-                        weight: float, dt_s: float) -> np.ndarray:
+def complementary_pitch(
+    rate: np.ndarray, ae: np.ndarray, an: np.ndarray, weight: float, dt_s: float
+) -> np.ndarray:
     """Vectorised complementary filter; equals :class:`StreamingPitch` sample by sample.
 
     y_k = (1 − w)·(y_{k−1} + dt·(g_{k−1} + g_k)/2) + w·tilt_k, y_0 = tilt_0: linear, so an
@@ -200,14 +212,18 @@ class StreamingFeatures:
         self._count = 0
         self._angle_idx = [i for i, ch in enumerate(self._channels) if ch.endswith("_angle")]
         self._raw_axes = any(ch[-1] in "xyz" for ch in self._channels)
-        self._keys = {seg: (f"{seg}_rate", f"{seg}_ae", f"{seg}_an", f"{seg}_angle")
-                      for seg in spec.segments}
-        self._raw_keys = {seg: [(q, i, f"{seg}_{q}{ax}") for q in ("gyro", "accel")
-                                for i, ax in enumerate("xyz")] for seg in spec.segments}
+        self._keys = {
+            seg: (f"{seg}_rate", f"{seg}_ae", f"{seg}_an", f"{seg}_angle") for seg in spec.segments
+        }
+        self._raw_keys = {
+            seg: [(q, i, f"{seg}_{q}{ax}") for q in ("gyro", "accel") for i, ax in enumerate("xyz")]
+            for seg in spec.segments
+        }
         self._acc = [0.0] * len(self._channels)
 
-    def update(self, frame: Mapping[str, tuple[Sequence[float], Sequence[float]]]
-               ) -> np.ndarray | None:
+    def update(
+        self, frame: Mapping[str, tuple[Sequence[float], Sequence[float]]]
+    ) -> np.ndarray | None:
         """``frame``: segment → (gyro, accel) of one instant. Returns a row at block ends."""
         values: dict[str, float] = {}
         for seg in self._segments:

@@ -51,8 +51,9 @@ class FrameAssembler:
         self._last_emitted: int | None = None
         self.dropped = 0
 
-    def add(self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
-            ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
+    def add(
+        self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+    ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
         if segment not in self.segments:
             return None
         key = round(t_s * 1e6)  # equal timestamps, whatever the float formatting
@@ -73,8 +74,9 @@ class FrameAssembler:
         self._last_emitted = key
         return parts
 
-    def whole(self, t_s: float, readings: dict[str, tuple[Sequence[float], Sequence[float]]]
-              ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
+    def whole(
+        self, t_s: float, readings: dict[str, tuple[Sequence[float], Sequence[float]]]
+    ) -> dict[str, tuple[Sequence[float], Sequence[float]]] | None:
         """A complete instant given at once: ``add`` of each segment in turn, in one step
         (the same frame out, order and drop counts)."""
         key = round(t_s * 1e6)
@@ -106,8 +108,11 @@ class LearnedPhaseEstimator:
         self.bundle = bundle
         # Reported phase = the network's phase extrapolated to t − lag (calibration.py;
         # fitted on training data and stored in the model card, 0 for older cards).
-        self.output_lag_s = (float(bundle.card.get("calibration", {}).get("output_lag_s", 0.0))
-                             if output_lag_s is None else float(output_lag_s))
+        self.output_lag_s = (
+            float(bundle.card.get("calibration", {}).get("output_lag_s", 0.0))
+            if output_lag_s is None
+            else float(output_lag_s)
+        )
         self.required_segments = bundle.spec.segments
         self._assembler = FrameAssembler(self.required_segments)
         self._features = StreamingFeatures(bundle.spec)
@@ -137,16 +142,17 @@ class LearnedPhaseEstimator:
     def _held(self) -> PhaseOutput:
         return PhaseOutput(self._phase, self._standing, 0.0)
 
-    def update(self, t_s: float, segment: str, gyro: Sequence[float],
-               accel: Sequence[float]) -> PhaseOutput | None:
+    def update(
+        self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+    ) -> PhaseOutput | None:
         frame = self._assembler.add(t_s, segment, gyro, accel)
         if frame is None:
             return None
         return self._fold(t_s, frame)
 
-    def update_frame(self, t_s: float,
-                     readings: dict[str, tuple[Sequence[float], Sequence[float]]]
-                     ) -> PhaseOutput | None:
+    def update_frame(
+        self, t_s: float, readings: dict[str, tuple[Sequence[float], Sequence[float]]]
+    ) -> PhaseOutput | None:
         """Every required segment of one instant at once (an IMU frame): what ``update``
         per segment returns for its last one, without the assembler's bookkeeping."""
         frame = self._assembler.whole(t_s, readings)
@@ -154,8 +160,9 @@ class LearnedPhaseEstimator:
             return None
         return self._fold(t_s, frame)
 
-    def _fold(self, t_s: float, frame: dict[str, tuple[Sequence[float], Sequence[float]]]
-              ) -> PhaseOutput:
+    def _fold(
+        self, t_s: float, frame: dict[str, tuple[Sequence[float], Sequence[float]]]
+    ) -> PhaseOutput:
         if not _finite(frame):
             # A corrupt reading must not enter the filter or the network state.
             self.rejected += 1
@@ -165,8 +172,9 @@ class LearnedPhaseEstimator:
             self._network_step(t_s, row)
         if self._standing:
             return PhaseOutput(self._phase, True, 0.0)
-        phase = (self._anchor_phase
-                 + self._rate_pct_s * (t_s - self._anchor_t - self.output_lag_s)) % 100.0
+        phase = (
+            self._anchor_phase + self._rate_pct_s * (t_s - self._anchor_t - self.output_lag_s)
+        ) % 100.0
         if phase >= 100.0:
             phase = 0.0
         self._phase = phase

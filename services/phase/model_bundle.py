@@ -44,14 +44,22 @@ class ModelBundle:
     @property
     def members(self) -> list[dict[str, np.ndarray]]:
         """Each member's network arrays (one for an ordinary bundle), best first."""
-        first = {k: v for k, v in self.weights.items()
-                 if not k.startswith("member") and not k.startswith("norm_")}
+        first = {
+            k: v
+            for k, v in self.weights.items()
+            if not k.startswith("member") and not k.startswith("norm_")
+        }
         count = 1 + len({k.split(".", 1)[0] for k in self.weights if k.startswith("member")})
         out = [first]
         for k in range(1, count):
             prefix = f"member{k}."
-            out.append({name[len(prefix):]: v for name, v in self.weights.items()
-                        if name.startswith(prefix)})
+            out.append(
+                {
+                    name[len(prefix) :]: v
+                    for name, v in self.weights.items()
+                    if name.startswith(prefix)
+                }
+            )
             if set(out[-1]) != set(first):
                 raise ConfigError(f"ensemble member {k} does not match member 0's arrays")
         return out
@@ -65,15 +73,13 @@ class ModelBundle:
         arrays = {"norm_mean": self.norm_mean, "norm_std": self.norm_std, **members[0]}
         for k in range(1, count):
             arrays.update({f"member{k}.{name}": v for name, v in members[k].items()})
-        return ModelBundle(self.kind, self.head, self.spec, self.window_frames, arrays,
-                           self.card)
+        return ModelBundle(self.kind, self.head, self.spec, self.window_frames, arrays, self.card)
 
     def network(self) -> StreamingLSTM | WindowCNN:
         """A fresh NumPy inference network (state reset); an ensemble runs as one."""
         members = self.members
         if self.kind == "lstm":
-            return StreamingLSTM(members[0] if len(members) == 1
-                                 else merge_lstm_members(members))
+            return StreamingLSTM(members[0] if len(members) == 1 else merge_lstm_members(members))
         return WindowCNN(members, self.window_frames)
 
 
@@ -93,10 +99,14 @@ def load_bundle(path: str | Path) -> ModelBundle:
     if card.get("format") != CARD_FORMAT:
         raise ConfigError(f"{card_path}: format {card.get('format')!r}, expected {CARD_FORMAT!r}")
     arch = card["architecture"]
-    return ModelBundle(kind=arch["model"], head=arch["head"],
-                       spec=FeatureSpec.from_dict(card["features"]),
-                       window_frames=int(arch.get("window_frames", 0)), weights=weights,
-                       card=card)
+    return ModelBundle(
+        kind=arch["model"],
+        head=arch["head"],
+        spec=FeatureSpec.from_dict(card["features"]),
+        window_frames=int(arch.get("window_frames", 0)),
+        weights=weights,
+        card=card,
+    )
 
 
 def save_bundle(path: str | Path, weights: dict[str, np.ndarray], card: dict[str, Any]) -> Path:

@@ -34,25 +34,32 @@ def head_outputs(head: str) -> int:
 
 
 class PhaseLSTM(nn.Module):
-    def __init__(self, n_inputs: int, head: str = "cossin", hidden: int = 30, layers: int = 2,
-                 dropout: float = 0.2) -> None:
+    def __init__(
+        self,
+        n_inputs: int,
+        head: str = "cossin",
+        hidden: int = 30,
+        layers: int = 2,
+        dropout: float = 0.2,
+    ) -> None:
         super().__init__()
         self.head = head
-        self.lstm = nn.LSTM(n_inputs, hidden, num_layers=layers, dropout=dropout,
-                            batch_first=True)
+        self.lstm = nn.LSTM(n_inputs, hidden, num_layers=layers, dropout=dropout, batch_first=True)
         self.out_dropout = nn.Dropout(dropout)
         self.fc = nn.Linear(hidden, head_outputs(head))
 
-    def forward(self, x: torch.Tensor,
-                state: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """x: (batch, time, inputs) → (batch, time, outputs)."""
         y, _ = self.lstm(x, state)
         return self.fc(self.out_dropout(y))
 
 
 class PhaseCNN(nn.Module):
-    def __init__(self, n_inputs: int, window: int, head: str = "cossin", filters: int = 128,
-                 hidden: int = 50) -> None:
+    def __init__(
+        self, n_inputs: int, window: int, head: str = "cossin", filters: int = 128, hidden: int = 50
+    ) -> None:
         super().__init__()
         self.head = head
         self.window = window

@@ -28,8 +28,9 @@ log = logging.getLogger("exo.phase")
 class LegPipeline:
     """One leg: estimator + publisher."""
 
-    def __init__(self, side: str, estimator: LegPhaseEstimator,
-                 publisher: TypedPublisher[PhaseEstimate]) -> None:
+    def __init__(
+        self, side: str, estimator: LegPhaseEstimator, publisher: TypedPublisher[PhaseEstimate]
+    ) -> None:
         self.side = side
         self.estimator = estimator
         self.publisher = publisher
@@ -40,8 +41,10 @@ class LegPipeline:
 
     def on_frame(self, frame: ImuFrame) -> None:
         started = time.perf_counter_ns()
-        readings = [(segment, frame.reading(self.side, segment))
-                    for segment in self.estimator.required_segments]
+        readings = [
+            (segment, frame.reading(self.side, segment))
+            for segment in self.estimator.required_segments
+        ]
         if any(reading is None for _, reading in readings):
             self.missing_readings += 1  # a dropout: this instant gives this leg no estimate
             return
@@ -55,21 +58,29 @@ class LegPipeline:
             return
         self.compute_ns.append(time.perf_counter_ns() - started)
         self.publisher.put(
-            PhaseEstimate(side=self.side,
-                          state=GaitState.STANDING if output.standing else GaitState.WALKING,
-                          phase_pct=output.phase_pct, confidence=output.confidence,
-                          sim_time_s=frame.sim_time_s, imu_seq=frame.seq),
-            origin_ns=frame.stamp_ns)
+            PhaseEstimate(
+                side=self.side,
+                state=GaitState.STANDING if output.standing else GaitState.WALKING,
+                phase_pct=output.phase_pct,
+                confidence=output.confidence,
+                sim_time_s=frame.sim_time_s,
+                imu_seq=frame.seq,
+            ),
+            origin_ns=frame.stamp_ns,
+        )
 
 
 def main(config: ExoConfig) -> int:
     with NodeRuntime("phase", config) as rt:
         pipelines = []
         for side in config.phase.sides:
-            estimator = create_estimator(config.phase.estimator, config.phase.model_path,
-                                         config.phase.model_members)
-            pipelines.append(LegPipeline(side, estimator,
-                                         rt.publisher(keys.phase(side), PhaseEstimate)))
+            estimator = create_estimator(
+                config.phase.estimator, config.phase.model_path, config.phase.model_members
+            )
+            pipelines.append(
+                LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
+            )
+
         def on_frame(frame: ImuFrame) -> None:
             for pipeline in pipelines:
                 pipeline.on_frame(frame)

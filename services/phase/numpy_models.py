@@ -46,8 +46,9 @@ def decode_head(head: str, out: np.ndarray) -> tuple[float, float, float]:
     return phase, 1.0 / (1.0 + math.exp(-logit)), magnitude
 
 
-def merge_lstm_members(members: Sequence[Mapping[str, np.ndarray]], layers: int = 2
-                       ) -> dict[str, np.ndarray]:
+def merge_lstm_members(
+    members: Sequence[Mapping[str, np.ndarray]], layers: int = 2
+) -> dict[str, np.ndarray]:
     """K LSTMs (hidden H each, same input) → the weights of one LSTM with K·H units whose
     output is the mean of theirs.
 
@@ -73,16 +74,24 @@ def merge_lstm_members(members: Sequence[Mapping[str, np.ndarray]], layers: int 
                     w_ih[rows] = wi
                 else:
                     w_ih[rows, cols] = wi
-                w_hh[rows, cols] = np.asarray(m[f"lstm.weight_hh_l{layer}"],
-                                              dtype=np.float64)[src]
+                w_hh[rows, cols] = np.asarray(m[f"lstm.weight_hh_l{layer}"], dtype=np.float64)[src]
                 b_ih[rows] = np.asarray(m[f"lstm.bias_ih_l{layer}"], dtype=np.float64)[src]
                 b_hh[rows] = np.asarray(m[f"lstm.bias_hh_l{layer}"], dtype=np.float64)[src]
-        merged.update({f"lstm.weight_ih_l{layer}": w_ih, f"lstm.weight_hh_l{layer}": w_hh,
-                       f"lstm.bias_ih_l{layer}": b_ih, f"lstm.bias_hh_l{layer}": b_hh})
-    merged["fc.weight"] = np.concatenate(
-        [np.asarray(m["fc.weight"], dtype=np.float64) for m in members], axis=1) / k_members
-    merged["fc.bias"] = np.mean([np.asarray(m["fc.bias"], dtype=np.float64) for m in members],
-                                axis=0)
+        merged.update(
+            {
+                f"lstm.weight_ih_l{layer}": w_ih,
+                f"lstm.weight_hh_l{layer}": w_hh,
+                f"lstm.bias_ih_l{layer}": b_ih,
+                f"lstm.bias_hh_l{layer}": b_hh,
+            }
+        )
+    merged["fc.weight"] = (
+        np.concatenate([np.asarray(m["fc.weight"], dtype=np.float64) for m in members], axis=1)
+        / k_members
+    )
+    merged["fc.bias"] = np.mean(
+        [np.asarray(m["fc.bias"], dtype=np.float64) for m in members], axis=0
+    )
     return merged
 
 
@@ -97,8 +106,10 @@ class StreamingLSTM:
             w_hh = np.asarray(weights[f"lstm.weight_hh_l{k}"], dtype=np.float64)
             # One mat-vec on [x, h] instead of two: half the numpy call overhead.
             self._w.append(np.ascontiguousarray(np.concatenate([w_ih, w_hh], axis=1)))
-            self._b.append(np.asarray(weights[f"lstm.bias_ih_l{k}"], dtype=np.float64)
-                           + np.asarray(weights[f"lstm.bias_hh_l{k}"], dtype=np.float64))
+            self._b.append(
+                np.asarray(weights[f"lstm.bias_ih_l{k}"], dtype=np.float64)
+                + np.asarray(weights[f"lstm.bias_hh_l{k}"], dtype=np.float64)
+            )
         self.hidden = self._w[0].shape[0] // 4
         self.n_inputs = self._w[0].shape[1] - self.hidden
         self._fc_w = np.asarray(weights["fc.weight"], dtype=np.float64)
@@ -121,12 +132,12 @@ class StreamingLSTM:
             # One sigmoid over all four gates (the g slice is replaced by its tanh):
             # fewer numpy calls is what makes a 30-unit step fast.
             act = _sigmoid(gates)
-            g = np.tanh(gates[2 * h:3 * h])
-            c = act[h:2 * h] * self._c[k] + act[:h] * g
-            o = act[3 * h:]
+            g = np.tanh(gates[2 * h : 3 * h])
+            c = act[h : 2 * h] * self._c[k] + act[:h] * g
+            o = act[3 * h :]
             self._c[k] = c
             hk = o * np.tanh(c)
-            z[z.size - h:] = hk
+            z[z.size - h :] = hk
             inp = hk
         return self._fc_w @ inp + self._fc_b
 
@@ -143,8 +154,9 @@ class WindowCNN:
     ``weights`` is one network's arrays or a sequence of several (an ensemble: the mean of
     their outputs)."""
 
-    def __init__(self, weights: Mapping[str, np.ndarray] | Sequence[Mapping[str, np.ndarray]],
-                 window: int) -> None:
+    def __init__(
+        self, weights: Mapping[str, np.ndarray] | Sequence[Mapping[str, np.ndarray]], window: int
+    ) -> None:
         members = [weights] if isinstance(weights, Mapping) else list(weights)
         self.window = window
 
@@ -158,12 +170,14 @@ class WindowCNN:
             raise ConfigError("WindowCNN supports kernel size 2 only")
         # The first layer sees the same window in every member: one matmul over all their
         # filters, (C, K·F) per kernel tap.
-        self._c1w = [c1w[:, :, :, tap].reshape(self.members * filters, -1).T.copy()
-                     for tap in (0, 1)]
+        self._c1w = [
+            c1w[:, :, :, tap].reshape(self.members * filters, -1).T.copy() for tap in (0, 1)
+        ]
         self._c1b = stack("conv1.bias").reshape(-1)
         c2w = stack("conv2.weight")  # (K, F2, F, 2)
-        self._c2w = [np.ascontiguousarray(c2w[:, :, :, tap].transpose(0, 2, 1))
-                     for tap in (0, 1)]  # (K, F, F2)
+        self._c2w = [
+            np.ascontiguousarray(c2w[:, :, :, tap].transpose(0, 2, 1)) for tap in (0, 1)
+        ]  # (K, F, F2)
         self._c2b = stack("conv2.bias")[:, None, :]
         self._f1w = np.ascontiguousarray(stack("fc1.weight").transpose(0, 2, 1))
         self._f1b = stack("fc1.bias")[:, None, :]

@@ -17,8 +17,9 @@ class OscillatorEstimator:
         self._last_t: float | None = None
         self.rejected = 0
 
-    def update(self, t_s: float, segment: str, gyro: Sequence[float],
-               accel: Sequence[float]) -> PhaseOutput | None:
+    def update(
+        self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+    ) -> PhaseOutput | None:
         if segment != "thigh":
             return None
         dt = 0.0 if self._last_t is None else t_s - self._last_t

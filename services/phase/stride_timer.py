@@ -62,12 +62,15 @@ class StrideTimerEstimator:
         p = self.params
         if rate > p.swing_rate_rad_s:
             self._armed = True
-        if (self._armed and self._last_rate is not None and self._last_t is not None
-                and self._last_rate > 0.0 >= rate):
+        if (
+            self._armed
+            and self._last_rate is not None
+            and self._last_t is not None
+            and self._last_rate > 0.0 >= rate
+        ):
             # Interpolated zero crossing, then the typical delay to heel contact.
             frac = self._last_rate / (self._last_rate - rate)
-            self._pending_t = (self._last_t + frac * (t_s - self._last_t)
-                               + p.heel_strike_delay_s)
+            self._pending_t = self._last_t + frac * (t_s - self._last_t) + p.heel_strike_delay_s
             self._armed = False
         if self._pending_t is not None and t_s >= self._pending_t:
             # The previous stride runs on until the (delayed) heel strike itself.
@@ -80,8 +83,9 @@ class StrideTimerEstimator:
                     self._strides.clear()  # after a stand the old cadence means nothing
             self._heel_strike_t = strike
 
-    def update(self, t_s: float, segment: str, gyro: Sequence[float],
-               accel: Sequence[float]) -> PhaseOutput | None:
+    def update(
+        self, t_s: float, segment: str, gyro: Sequence[float], accel: Sequence[float]
+    ) -> PhaseOutput | None:
         if segment != "shank":
             return None
         rate = sagittal("shank", gyro, accel)[0]

@@ -41,14 +41,16 @@ def decode(head: str, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(phase >= 100.0, 0.0, phase), 1.0 / (1.0 + np.exp(-logit))
 
 
-def predict_sequence(result: TrainResult, features: np.ndarray,
-                     cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+def predict_sequence(
+    result: TrainResult, features: np.ndarray, cfg: TrainConfig
+) -> tuple[np.ndarray, np.ndarray]:
     x = (features - result.norm_mean) / result.norm_std
     return decode(cfg.head, raw_outputs(result.model, x))
 
 
-def predict_ensemble(members: list[TrainResult], features: np.ndarray,
-                     cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+def predict_ensemble(
+    members: list[TrainResult], features: np.ndarray, cfg: TrainConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """The members' raw outputs averaged, then decoded (numpy_models.EnsembleNetwork)."""
     outs = [raw_outputs(m.model, (features - m.norm_mean) / m.norm_std) for m in members]
     return decode(cfg.head, np.mean(outs, axis=0))

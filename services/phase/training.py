@@ -102,8 +102,9 @@ def _targets(seq: Sequence, head: str) -> tuple[np.ndarray, np.ndarray]:
     return target, (~seq.walking).astype(np.float64)
 
 
-def _chunks(sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: np.ndarray
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _chunks(
+    sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Overlapping chunks so every frame past the first burn-in is scored exactly once."""
     xs, ys, stands, masks = [], [], [], []
     step = cfg.chunk_frames - cfg.burn_in_frames
@@ -117,18 +118,21 @@ def _chunks(sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: 
                 break
             pad = cfg.chunk_frames - (stop - start)
             mask = np.zeros(cfg.chunk_frames)
-            mask[cfg.burn_in_frames: stop - start] = 1.0
+            mask[cfg.burn_in_frames : stop - start] = 1.0
             xs.append(np.pad(x[start:stop], ((0, pad), (0, 0))))
             ys.append(np.pad(y[start:stop], ((0, pad), (0, 0))))
             stands.append(np.pad(stand[start:stop], (0, pad)))
             masks.append(mask)
+
     def t(a: list[np.ndarray]) -> torch.Tensor:
         return torch.tensor(np.stack(a), dtype=torch.float32)
+
     return t(xs), t(ys), t(stands), t(masks)
 
 
-def _windows(sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: np.ndarray
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _windows(
+    sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     w = cfg.window_frames
     xs, ys, stands = [], [], []
     for seq in sequences:
@@ -136,22 +140,26 @@ def _windows(sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std:
         y, stand = _targets(seq, cfg.head)
         view = np.lib.stride_tricks.sliding_window_view(x, w, axis=0)  # (n-w+1, C, w)
         xs.append(np.transpose(view, (0, 2, 1)))
-        ys.append(y[w - 1:])
-        stands.append(stand[w - 1:])
+        ys.append(y[w - 1 :])
+        stands.append(stand[w - 1 :])
     x_all = torch.tensor(np.concatenate(xs), dtype=torch.float32)
     stand_all = torch.tensor(np.concatenate(stands), dtype=torch.float32)
-    return (x_all, torch.tensor(np.concatenate(ys), dtype=torch.float32), stand_all,
-            torch.ones_like(stand_all))
+    return (
+        x_all,
+        torch.tensor(np.concatenate(ys), dtype=torch.float32),
+        stand_all,
+        torch.ones_like(stand_all),
+    )
 
 
-def _loss(out: torch.Tensor, y: torch.Tensor, stand: torch.Tensor, mask: torch.Tensor,
-          cfg: TrainConfig) -> torch.Tensor:
+def _loss(
+    out: torch.Tensor, y: torch.Tensor, stand: torch.Tensor, mask: torch.Tensor, cfg: TrainConfig
+) -> torch.Tensor:
     n_phase = y.shape[-1]
     walk = mask * (1.0 - stand)
     sq = ((out[..., :n_phase] - y) ** 2).sum(dim=-1)
     rmse = torch.sqrt((sq * walk).sum() / walk.sum().clamp(min=1.0) + 1e-12)
-    bce = nn.functional.binary_cross_entropy_with_logits(out[..., n_phase], stand,
-                                                         reduction="none")
+    bce = nn.functional.binary_cross_entropy_with_logits(out[..., n_phase], stand, reduction="none")
     bce = (bce * mask).sum() / mask.sum().clamp(min=1.0)
     return rmse + cfg.stand_weight * bce
 
@@ -168,8 +176,13 @@ def set_deterministic(seed: int, threads: int) -> None:
     torch.use_deterministic_algorithms(True)
 
 
-def train(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig,
-          spec: FeatureSpec, progress: Progress | None = None) -> TrainResult:
+def train(
+    train_seqs: list[Sequence],
+    val_seqs: list[Sequence],
+    cfg: TrainConfig,
+    spec: FeatureSpec,
+    progress: Progress | None = None,
+) -> TrainResult:
     """Train one network; returns the weights of the best validation epoch."""
     set_deterministic(cfg.seed, cfg.threads)
     started = time.monotonic()
@@ -179,19 +192,20 @@ def train(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig
 
         base = load_bundle(cfg.init_from)
         if base.kind != cfg.model or base.spec != spec or base.head != cfg.head:
-            raise ConfigError(f"{cfg.init_from}: not a {cfg.model}/{cfg.head} model over "
-                              f"{spec.input_set}")
+            raise ConfigError(
+                f"{cfg.init_from}: not a {cfg.model}/{cfg.head} model over {spec.input_set}"
+            )
         mean, std = base.norm_mean.copy(), base.norm_std.copy()
-        model.load_state_dict({k: torch.tensor(v) for k, v in base.weights.items()
-                               if not k.startswith("norm_")})
+        model.load_state_dict(
+            {k: torch.tensor(v) for k, v in base.weights.items() if not k.startswith("norm_")}
+        )
     else:
         mean, std = normalisation(train_seqs)  # training data only
     make = _chunks if cfg.model == "lstm" else _windows
     tr = make(train_seqs, cfg, mean, std)
     va = make(val_seqs, cfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5,
-                                                       patience=cfg.lr_patience)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.lr_patience)
     gen = torch.Generator().manual_seed(cfg.seed)
     best = math.inf
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -203,10 +217,12 @@ def train(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig
         n = tr[0].shape[0]
         if cfg.model == "lstm":
             order = torch.randperm(n, generator=gen)
-            batches = [order[i:i + cfg.batch_size] for i in range(0, n, cfg.batch_size)]
+            batches = [order[i : i + cfg.batch_size] for i in range(0, n, cfg.batch_size)]
         else:
-            batches = [torch.randint(0, n, (cfg.cnn_batch_size,), generator=gen)
-                       for _ in range(cfg.cnn_batches_per_epoch)]
+            batches = [
+                torch.randint(0, n, (cfg.cnn_batch_size,), generator=gen)
+                for _ in range(cfg.cnn_batches_per_epoch)
+            ]
         total = 0.0
         for idx in batches:
             opt.zero_grad()
@@ -228,22 +244,27 @@ def train(train_seqs: list[Sequence], val_seqs: list[Sequence], cfg: TrainConfig
             stale += 1
         if progress is not None:
             progress(epoch, train_loss, val_loss, best)
-        over_time = (cfg.max_minutes is not None
-                     and time.monotonic() - started > cfg.max_minutes * 60.0)
+        over_time = (
+            cfg.max_minutes is not None and time.monotonic() - started > cfg.max_minutes * 60.0
+        )
         if stale >= cfg.patience or over_time:
             break
-    reason = ("early_stopping" if stale >= cfg.patience
-              else "max_minutes" if epoch < cfg.max_epochs else "max_epochs")
+    reason = (
+        "early_stopping"
+        if stale >= cfg.patience
+        else "max_minutes"
+        if epoch < cfg.max_epochs
+        else "max_epochs"
+    )
     model.load_state_dict(best_state)
     model.eval()
-    return TrainResult(model, mean, std, epoch, best, time.monotonic() - started, history,
-                       reason)
+    return TrainResult(model, mean, std, epoch, best, time.monotonic() - started, history, reason)
 
 
 def _eval_loss(model: nn.Module, data: tuple[torch.Tensor, ...], cfg: TrainConfig) -> torch.Tensor:
     x, y, stand, mask = data
     step = 64 if cfg.model == "lstm" else 8192
-    outs = [model(x[i:i + step]) for i in range(0, x.shape[0], step)]
+    outs = [model(x[i : i + step]) for i in range(0, x.shape[0], step)]
     return _loss(torch.cat(outs), y, stand, mask, cfg)
 
 
@@ -261,8 +282,9 @@ def folds(trials: list[int], k: int, seed: int) -> list[list[int]]:
 
 
 def state_arrays(result: TrainResult) -> dict[str, np.ndarray]:
-    arrays = {k: v.detach().cpu().numpy().astype(np.float32)
-              for k, v in result.model.state_dict().items()}
+    arrays = {
+        k: v.detach().cpu().numpy().astype(np.float32) for k, v in result.model.state_dict().items()
+    }
     arrays["norm_mean"] = result.norm_mean.astype(np.float64)
     arrays["norm_std"] = result.norm_std.astype(np.float64)
     return arrays

@@ -44,8 +44,9 @@ class Sequence:
     walking: np.ndarray  # (frames,) bool
 
 
-def random_scenario(trial: int, seed_base: int = DEFAULT_SEED_BASE,
-                    duration_s: float = 30.0) -> Scenario:
+def random_scenario(
+    trial: int, seed_base: int = DEFAULT_SEED_BASE, duration_s: float = 30.0
+) -> Scenario:
     """The scenario of one training trial (a pure function of its index and base)."""
     seed = seed_base + trial
     rng = np.random.default_rng(seed)
@@ -67,19 +68,24 @@ def random_scenario(trial: int, seed_base: int = DEFAULT_SEED_BASE,
     if 0.3 < kind < 0.75:  # speed changes (some together with stops)
         times = rng.uniform(0.15 * duration_s, 0.85 * duration_s, size=int(rng.integers(1, 3)))
         for t in sorted(times):
-            events.append(ScenarioEvent(t=float(t), action="speed",
-                                        value=float(rng.uniform(0.3, speed_hi))))
+            events.append(
+                ScenarioEvent(t=float(t), action="speed", value=float(rng.uniform(0.3, speed_hi)))
+            )
     return Scenario(
         name=f"phase-train-{seed}",
         description="random walker for gait-phase training",
-        duration_s=duration_s, seed=seed,
-        gait=GaitSettings(speed_mps=speed, height_m=height, mass_kg=mass,
-                          pattern="crouch" if crouch else "normal"),
-        events=events)
+        duration_s=duration_s,
+        seed=seed,
+        gait=GaitSettings(
+            speed_mps=speed, height_m=height, mass_kg=mass, pattern="crouch" if crouch else "normal"
+        ),
+        events=events,
+    )
 
 
-def sequences_from_arrays(arrays: dict[str, np.ndarray], spec: FeatureSpec,
-                          trial: int = -1) -> list[Sequence]:
+def sequences_from_arrays(
+    arrays: dict[str, np.ndarray], spec: FeatureSpec, trial: int = -1
+) -> list[Sequence]:
     n = len(arrays["t_s"])
     idx = frame_sample_index(n, spec)
     out = []
@@ -94,8 +100,9 @@ def sequences_from_arrays(arrays: dict[str, np.ndarray], spec: FeatureSpec,
 MAX_PITCH_OFFSET_RAD = np.radians(10.0)
 
 
-def pitch_mounting(arrays: dict[str, np.ndarray], offsets: dict[tuple[str, str], float]
-                   ) -> dict[str, np.ndarray]:
+def pitch_mounting(
+    arrays: dict[str, np.ndarray], offsets: dict[tuple[str, str], float]
+) -> dict[str, np.ndarray]:
     """Rotate each listed sensor's accelerometer about the sagittal axis by its offset, so
     its tilt reads the segment pitch + offset (docs/frames.md axes)."""
     out = dict(arrays)
@@ -110,24 +117,39 @@ def pitch_mounting(arrays: dict[str, np.ndarray], offsets: dict[tuple[str, str],
     return out
 
 
-def trial_arrays(trial: int, spec: FeatureSpec, seed_base: int = DEFAULT_SEED_BASE,
-                 duration_s: float = 30.0, augment: bool = True) -> dict[str, np.ndarray]:
+def trial_arrays(
+    trial: int,
+    spec: FeatureSpec,
+    seed_base: int = DEFAULT_SEED_BASE,
+    duration_s: float = 30.0,
+    augment: bool = True,
+) -> dict[str, np.ndarray]:
     scenario = random_scenario(trial, seed_base, duration_s)
     if not augment:
         return generate_arrays(scenario, scenario.seed, duration_s, spec.rate_hz)
     rng = np.random.default_rng([scenario.seed, 1])  # independent of the scenario's draws
-    mounting = ImuMounting(thigh_fraction=float(rng.uniform(0.25, 0.75)),
-                           shank_fraction=float(rng.uniform(0.25, 0.75)))
+    mounting = ImuMounting(
+        thigh_fraction=float(rng.uniform(0.25, 0.75)), shank_fraction=float(rng.uniform(0.25, 0.75))
+    )
     errors = ImuErrorModel(misalignment_deg=float(rng.uniform(0.0, 8.0)))
-    arrays = generate_arrays(scenario, scenario.seed, duration_s, spec.rate_hz,
-                             imu_errors=errors, mounting=mounting)
-    offsets = {(side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
-               for side in SIDES for seg in ("thigh", "shank")}
+    arrays = generate_arrays(
+        scenario, scenario.seed, duration_s, spec.rate_hz, imu_errors=errors, mounting=mounting
+    )
+    offsets = {
+        (side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
+        for side in SIDES
+        for seg in ("thigh", "shank")
+    }
     return pitch_mounting(arrays, offsets)
 
 
-def make_trials(n_trials: int, spec: FeatureSpec, seed_base: int = DEFAULT_SEED_BASE,
-                duration_s: float = 30.0, augment: bool = True) -> list[Sequence]:
+def make_trials(
+    n_trials: int,
+    spec: FeatureSpec,
+    seed_base: int = DEFAULT_SEED_BASE,
+    duration_s: float = 30.0,
+    augment: bool = True,
+) -> list[Sequence]:
     sequences: list[Sequence] = []
     for i in range(n_trials):
         arrays = trial_arrays(i, spec, seed_base, duration_s, augment)
@@ -164,8 +186,9 @@ def _warped_csv(path: Path, factor: float, directory: Path) -> Path:
     return target
 
 
-def real_trial_arrays(path: Path, copy: int, spec: FeatureSpec, seed: int,
-                      augment: bool = True) -> dict[str, np.ndarray]:
+def real_trial_arrays(
+    path: Path, copy: int, spec: FeatureSpec, seed: int, augment: bool = True
+) -> dict[str, np.ndarray]:
     """One augmented 500 Hz replay of a real recording (copy ``copy``)."""
     import tempfile
 
@@ -173,26 +196,42 @@ def real_trial_arrays(path: Path, copy: int, spec: FeatureSpec, seed: int,
     from services.phase.evaluation import REAL_HIP_CLOCK
 
     if not augment:
-        return CsvReplaySource(path, rate_hz=spec.rate_hz, seed=seed,
-                               hip_clock=REAL_HIP_CLOCK).arrays()
+        return CsvReplaySource(
+            path, rate_hz=spec.rate_hz, seed=seed, hip_clock=REAL_HIP_CLOCK
+        ).arrays()
     rng = np.random.default_rng([seed, copy, 7])
     warp = float(rng.uniform(1.0 - MAX_TIME_WARP, 1.0 + MAX_TIME_WARP)) if copy > 0 else 1.0
-    mounting = ImuMounting(thigh_fraction=float(rng.uniform(0.25, 0.75)),
-                           shank_fraction=float(rng.uniform(0.25, 0.75)))
+    mounting = ImuMounting(
+        thigh_fraction=float(rng.uniform(0.25, 0.75)), shank_fraction=float(rng.uniform(0.25, 0.75))
+    )
     errors = ImuErrorModel(misalignment_deg=float(rng.uniform(0.0, 8.0)))
     height = float(rng.uniform(1.5, 1.95))
     with tempfile.TemporaryDirectory() as tmp:
         source_path = _warped_csv(path, warp, Path(tmp)) if warp != 1.0 else path
-        arrays = CsvReplaySource(source_path, rate_hz=spec.rate_hz, seed=seed * 1000 + copy,
-                                 height_m=height, imu_errors=errors,
-                                 mounting=mounting, hip_clock=REAL_HIP_CLOCK).arrays()
-    offsets = {(side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
-               for side in SIDES for seg in ("thigh", "shank")}
+        arrays = CsvReplaySource(
+            source_path,
+            rate_hz=spec.rate_hz,
+            seed=seed * 1000 + copy,
+            height_m=height,
+            imu_errors=errors,
+            mounting=mounting,
+            hip_clock=REAL_HIP_CLOCK,
+        ).arrays()
+    offsets = {
+        (side, seg): float(rng.uniform(-MAX_PITCH_OFFSET_RAD, MAX_PITCH_OFFSET_RAD))
+        for side in SIDES
+        for seg in ("thigh", "shank")
+    }
     return pitch_mounting(arrays, offsets)
 
 
-def make_real_trials(paths: list[Path], copies: int, spec: FeatureSpec, seed: int = 0,
-                     file_ids: list[int] | None = None) -> list[Sequence]:
+def make_real_trials(
+    paths: list[Path],
+    copies: int,
+    spec: FeatureSpec,
+    seed: int = 0,
+    file_ids: list[int] | None = None,
+) -> list[Sequence]:
     """``copies`` augmented replays of each file; trial id base + 100·file id + copy."""
     ids = file_ids if file_ids is not None else list(range(len(paths)))
     sequences: list[Sequence] = []
@@ -206,6 +245,13 @@ def make_real_trials(paths: list[Path], copies: int, spec: FeatureSpec, seed: in
                 # teach the standing head that they are standing.
                 defined = np.flatnonzero(np.isfinite(seq.phase_pct))
                 keep = slice(int(defined[0]), int(defined[-1]) + 1)
-                sequences.append(Sequence(seq.trial, seq.side, seq.features[keep],
-                                          seq.phase_pct[keep], seq.walking[keep]))
+                sequences.append(
+                    Sequence(
+                        seq.trial,
+                        seq.side,
+                        seq.features[keep],
+                        seq.phase_pct[keep],
+                        seq.walking[keep],
+                    )
+                )
     return sequences

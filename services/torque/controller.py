@@ -99,21 +99,35 @@ class ControllerParams:
     def from_config(cls, t: TorqueConfig) -> ControllerParams:
         """The controller's share of the torque service's config."""
         return cls(
-            peak_assist_nm=t.peak_assist_nm, max_torque_nm=t.max_torque_nm,
-            max_rate_nm_per_s=t.max_rate_nm_per_s, phase_timeout_s=t.phase_timeout_s,
-            reply_timeout_s=t.can_reply_timeout_s, reply_fault_timeout_s=t.can_fault_timeout_s,
-            fade_time_s=t.fade_time_s, kp=t.kp, ki=t.ki, kd=t.kd,
-            velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad, inertia_ff_kgm2=t.inertia_ff_kgm2,
+            peak_assist_nm=t.peak_assist_nm,
+            max_torque_nm=t.max_torque_nm,
+            max_rate_nm_per_s=t.max_rate_nm_per_s,
+            phase_timeout_s=t.phase_timeout_s,
+            reply_timeout_s=t.can_reply_timeout_s,
+            reply_fault_timeout_s=t.can_fault_timeout_s,
+            fade_time_s=t.fade_time_s,
+            kp=t.kp,
+            ki=t.ki,
+            kd=t.kd,
+            velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad,
+            inertia_ff_kgm2=t.inertia_ff_kgm2,
             velocity_ff_cutoff_hz=t.velocity_ff_cutoff_hz,
             coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
-            knee_min_rad=t.knee_min_rad, knee_max_rad=t.knee_max_rad,
-            phase_extrapolation=t.phase_extrapolation)
+            knee_min_rad=t.knee_min_rad,
+            knee_max_rad=t.knee_max_rad,
+            phase_extrapolation=t.phase_extrapolation,
+        )
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
             raise ConfigError("peak assistance must lie in [0, max_torque_nm]")
-        for name in ("phase_timeout_s", "reply_timeout_s", "fade_time_s", "max_rate_nm_per_s",
-                     "enter_retry_s"):
+        for name in (
+            "phase_timeout_s",
+            "reply_timeout_s",
+            "fade_time_s",
+            "max_rate_nm_per_s",
+            "enter_retry_s",
+        ):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be positive")
         if self.velocity_ff_nms_per_rad < 0 or self.inertia_ff_kgm2 < 0:
@@ -197,9 +211,14 @@ class LegController:
         # are still in the socket, read one tick later by the subscriber thread.
         self._last_step_s: float | None = None
         self._observing_since_s = -math.inf
-        self.feed_forward = KneeMotionFeedForward(FeedForwardParams(
-            params.velocity_ff_nms_per_rad, params.inertia_ff_kgm2,
-            params.coupling_stiffness_nm_per_rad, params.velocity_ff_cutoff_hz))
+        self.feed_forward = KneeMotionFeedForward(
+            FeedForwardParams(
+                params.velocity_ff_nms_per_rad,
+                params.inertia_ff_kgm2,
+                params.coupling_stiffness_nm_per_rad,
+                params.velocity_ff_cutoff_hz,
+            )
+        )
 
     @property
     def state(self) -> AssistState:
@@ -328,7 +347,8 @@ class LegController:
         if self.params.phase_extrapolation:
             self.phase_extrapolator.observe(phase)
             phase_pct = self.phase_extrapolator.phase_at(
-                phase, _age(now_s, inputs.phase_received_s))
+                phase, _age(now_s, inputs.phase_received_s)
+            )
         ref = reference_torque(phase_pct, self.params.peak_assist_nm) * self.assist_scale
         limited_nm = self._track(dt_s, ref, inputs, self.assist_scale)
         if self._disable_requested and self.assist_scale <= 0.0:
@@ -342,15 +362,17 @@ class LegController:
             phase_pct,
         )
 
-    def track_reference(self, now_s: float, dt_s: float, ref_nm: float,
-                        inputs: LegInputs) -> LegOutput:
+    def track_reference(
+        self, now_s: float, dt_s: float, ref_nm: float, inputs: LegInputs
+    ) -> LegOutput:
         """Bench mode: follow ``ref_nm`` directly instead of Eq. 13 — the same feedback,
         feed-forward and limits, and the same driver supervision, but no phase (used to
         measure the closed-loop bandwidth with the output locked)."""
         return self._issued(now_s, self._track_reference(now_s, dt_s, ref_nm, inputs))
 
-    def _track_reference(self, now_s: float, dt_s: float, ref_nm: float,
-                         inputs: LegInputs) -> LegOutput:
+    def _track_reference(
+        self, now_s: float, dt_s: float, ref_nm: float, inputs: LegInputs
+    ) -> LegOutput:
         state = self.safety.state
         if state in (S.DISABLED, S.FAULT):
             return self._leave_motor_mode(now_s)
@@ -358,8 +380,14 @@ class LegController:
             return self._calibrate(now_s, inputs)
         if not self._check_driver(now_s, inputs):
             return LegOutput(BusAction.COMMAND, 0.0, 0.0, 0.0, self.safety.state, math.nan)
-        return LegOutput(BusAction.COMMAND, self._track(dt_s, ref_nm, inputs, 1.0), ref_nm, 1.0,
-                         self.safety.state, math.nan)
+        return LegOutput(
+            BusAction.COMMAND,
+            self._track(dt_s, ref_nm, inputs, 1.0),
+            ref_nm,
+            1.0,
+            self.safety.state,
+            math.nan,
+        )
 
     def _track(self, dt_s: float, ref: float, inputs: LegInputs, scale: float) -> float:
         """Reference + PID on the torque sensor + feed-forward, through the limiter."""
@@ -368,12 +396,19 @@ class LegController:
             # The PID runs once per new torque-sensor reading, over the time since the
             # previous one. Re-using a stale reading would integrate the same error
             # again and again while the bus is late, and wind the loop into a limit cycle.
-            feedback_dt = (dt_s if self._last_feedback_s is None or inputs.sensor_received_s is None
-                           else min(inputs.sensor_received_s - self._last_feedback_s,
-                                    self.params.max_feedback_dt_s))
+            feedback_dt = (
+                dt_s
+                if self._last_feedback_s is None or inputs.sensor_received_s is None
+                else min(
+                    inputs.sensor_received_s - self._last_feedback_s, self.params.max_feedback_dt_s
+                )
+            )
             self._last_feedback_s = inputs.sensor_received_s
-            self._correction = self.pid.update(max(feedback_dt, 1e-6), ref, measured) \
-                if feedback_dt > 0 else self._correction
+            self._correction = (
+                self.pid.update(max(feedback_dt, 1e-6), ref, measured)
+                if feedback_dt > 0
+                else self._correction
+            )
         requested = ref + self._correction + self._feed_forward(inputs) * scale
         return self.limiter.apply(dt_s, requested).torque_nm
 
@@ -389,8 +424,7 @@ class LegController:
         if inputs.sensor_received_s is not None and inputs.sensor_torque_nm is not None:
             self.feed_forward.observe_torque(inputs.sensor_received_s, inputs.sensor_torque_nm)
         velocity = inputs.output_velocity_rad_s
-        if (inputs.reply_received_s is not None and velocity is not None
-                and math.isfinite(velocity)):
+        if inputs.reply_received_s is not None and velocity is not None and math.isfinite(velocity):
             self.feed_forward.observe_velocity(inputs.reply_received_s, velocity)
         return self.feed_forward.torque_nm()
 
@@ -426,13 +460,19 @@ class LegController:
         if error is not None and error != MitError.NONE:
             self.safety.fault(now_s, f"driver error {_error_name(error)}")
         elif knee is not None and not self.params.knee_min_rad <= knee <= self.params.knee_max_rad:
-            self.safety.fault(now_s, f"knee angle {knee:.2f} rad outside "
-                                     f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]")
+            self.safety.fault(
+                now_s,
+                f"knee angle {knee:.2f} rad outside "
+                f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]",
+            )
         elif silence > self.params.reply_fault_timeout_s:
             late_reply = pending is not None and reply_s < pending
             self.safety.fault(now_s, "CAN replies stale" if late_reply else "torque sensor stale")
-        fresh = (inputs.reply is not None and inputs.sensor_torque_nm is not None
-                 and silence <= self.params.reply_timeout_s)
+        fresh = (
+            inputs.reply is not None
+            and inputs.sensor_torque_nm is not None
+            and silence <= self.params.reply_timeout_s
+        )
         if not fresh or self.safety.state == S.FAULT:
             self.limiter.force_zero()
         return fresh and self.safety.state != S.FAULT
@@ -445,8 +485,10 @@ class LegController:
         sensed = inputs.sensor_received_s is not None and inputs.sensor_received_s >= started
         if not (answered and (sensed or not self._zero_sent)):
             if now_s - started > self.params.calibration_timeout_s:
-                self.safety.fault(now_s, "no reply to enter-motor-mode" if not answered
-                                  else "no torque-sensor reading")
+                self.safety.fault(
+                    now_s,
+                    "no reply to enter-motor-mode" if not answered else "no torque-sensor reading",
+                )
                 return self._leave_motor_mode(now_s)
             if answered:
                 return LegOutput(BusAction.NONE, 0.0, 0.0, 0.0, S.CALIBRATING, math.nan)

@@ -59,8 +59,9 @@ class KneeMotionFeedForward:
     def observe_torque(self, received_s: float, torque_nm: float) -> None:
         last = self._last_torque
         if last is not None and received_s > last[0]:
-            self._torque_rate.update(received_s - last[0],
-                                     (torque_nm - last[1]) / (received_s - last[0]))
+            self._torque_rate.update(
+                received_s - last[0], (torque_nm - last[1]) / (received_s - last[0])
+            )
         if last is None or received_s > last[0]:
             self._last_torque = (received_s, torque_nm)
 
@@ -85,5 +86,7 @@ class KneeMotionFeedForward:
     def torque_nm(self) -> float:
         if not self.params.enabled or self._last_velocity_s is None:
             return 0.0
-        return (self.params.drag_nms_per_rad * self._human_velocity
-                + self.params.inertia_kgm2 * self._acceleration)
+        return (
+            self.params.drag_nms_per_rad * self._human_velocity
+            + self.params.inertia_kgm2 * self._acceleration
+        )

@@ -122,8 +122,7 @@ class BusDrain:
         arbitration_id, flags, data, _ = frame
         if flags & (EXTENDED | ERROR | REMOTE):
             self.malformed += 1
-            self._malformed_log.warning("dropped unexpected CAN frame %s",
-                                        message_of(frame))
+            self._malformed_log.warning("dropped unexpected CAN frame %s", message_of(frame))
             return
         if arbitration_id in self._links:
             # A frame on our motor's id that we did not send: another node commanding
@@ -159,8 +158,11 @@ class PeerLiveliness:
         self.alive = False
         self.seen = False
         self.lost = 0
-        rt.declare(rt.session.liveliness().declare_subscriber(
-            keys.alive(service), self._on_change, history=True))
+        rt.declare(
+            rt.session.liveliness().declare_subscriber(
+                keys.alive(service), self._on_change, history=True
+            )
+        )
 
     @property
     def gone(self) -> bool:
@@ -179,9 +181,13 @@ class PeerLiveliness:
 ESTIMATE_POLL_S = 40e-6
 
 
-def _wait_for_estimates(feed: PolledSubscription[PhaseEstimate],
-                        on_phase: Callable[[PhaseEstimate], None], fresh: list[int],
-                        wanted: int, deadline_ns: int) -> int:
+def _wait_for_estimates(
+    feed: PolledSubscription[PhaseEstimate],
+    on_phase: Callable[[PhaseEstimate], None],
+    fresh: list[int],
+    wanted: int,
+    deadline_ns: int,
+) -> int:
     """Poll the phase feed until ``wanted`` estimates are in or ``deadline_ns`` (wall
     clock) passes; returns when it stopped."""
     while True:
@@ -207,14 +213,25 @@ def main(config: ExoConfig) -> int:
         phases = {side: LatestValue[PhaseEstimate]() for side in sides}
 
         period_s = 1.0 / config.torque.rate_hz
-        aligner = TickAligner(
-            period_s, margin_s=min(config.torque.tick_alignment_margin_s, 0.4 * period_s),
-            min_margin_s=min(0.1e-3, 0.2 * period_s)) if config.torque.align_ticks_to_phase \
+        aligner = (
+            TickAligner(
+                period_s,
+                margin_s=min(config.torque.tick_alignment_margin_s, 0.4 * period_s),
+                min_margin_s=min(0.1e-3, 0.2 * period_s),
+            )
+            if config.torque.align_ticks_to_phase
             else None
+        )
         # A due estimate that is late is waited for, briefly (tick_alignment.EstimateWait).
-        waiter = EstimateWait(round(1e9 / config.imu_bridge.rate_hz), round(period_s * 1e9),
-                              round(min(config.torque.phase_wait_s, 0.5 * period_s) * 1e9)) \
-            if aligner is not None and config.torque.phase_wait_s > 0 else None
+        waiter = (
+            EstimateWait(
+                round(1e9 / config.imu_bridge.rate_hz),
+                round(period_s * 1e9),
+                round(min(config.torque.phase_wait_s, 0.5 * period_s) * 1e9),
+            )
+            if aligner is not None and config.torque.phase_wait_s > 0
+            else None
+        )
         fresh_stamps_ns: list[int] = []
 
         def on_phase(estimate: PhaseEstimate) -> None:
@@ -226,8 +243,9 @@ def main(config: ExoConfig) -> int:
         # One subscription for both legs, drained by the loop at the start of each tick
         # (no callback thread to wake and trade the GIL with): an estimate is taken in
         # at the first tick after it arrived, as the bus replies are.
-        phase_feed = rt.subscribe_polled(keys.ALL_PHASE, PhaseEstimate,
-                                         only_keys=[keys.phase(side) for side in sides])
+        phase_feed = rt.subscribe_polled(
+            keys.ALL_PHASE, PhaseEstimate, only_keys=[keys.phase(side) for side in sides]
+        )
         state_pubs = {side: rt.publisher(keys.torque_state(side), TorqueState) for side in sides}
         phase_alive = PeerLiveliness(rt, "phase")
         # The IMU source's death stops the estimates too: caught at once through its
@@ -294,16 +312,17 @@ def main(config: ExoConfig) -> int:
                     side = side_of_motor.get(motor_id)
                     if side is not None:
                         controllers[side].external_fault(
-                            now, f"foreign frame for this motor: {description} to motor "
-                                 f"{motor_id}")
+                            now, f"foreign frame for this motor: {description} to motor {motor_id}"
+                        )
                 reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
             taken_at_ns = tick_ns
             if waiter is not None and not fresh_stamps_ns:
                 deadline_ns = waiter.deadline_ns(tick_ns)
                 if deadline_ns is not None:
-                    taken_at_ns = _wait_for_estimates(phase_feed, on_phase, fresh_stamps_ns,
-                                                      len(sides), deadline_ns)
+                    taken_at_ns = _wait_for_estimates(
+                        phase_feed, on_phase, fresh_stamps_ns, len(sides), deadline_ns
+                    )
                     waiter.waited(taken_at_ns - tick_ns, bool(fresh_stamps_ns))
                     # The tick acts now: its time and time step include the wait.
                     waited_s = (taken_at_ns - tick_ns) * 1e-9
@@ -315,8 +334,12 @@ def main(config: ExoConfig) -> int:
                     # An estimate the wait caught would have gone to the next tick: the
                     # aligner is told so, and steers as it would without the wait.
                     late_ns = 0 if taken_at_ns == tick_ns else round(period_s * 1e9)
-                    loop.shift(sum(aligner.observe((tick_ns + late_ns - stamp) * 1e-9)
-                                   for stamp in fresh_stamps_ns))
+                    loop.shift(
+                        sum(
+                            aligner.observe((tick_ns + late_ns - stamp) * 1e-9)
+                            for stamp in fresh_stamps_ns
+                        )
+                    )
                 if waiter is not None:
                     waiter.taken(fresh_stamps_ns)
                 fresh_stamps_ns.clear()
@@ -396,7 +419,8 @@ def main(config: ExoConfig) -> int:
                         motor_velocity_rad_s=motor.velocity if motor else 0.0,
                         motor_torque_nm=motor.torque if motor else 0.0,
                         temperature_c=float(motor.temperature_c)
-                        if motor and motor.temperature_c is not None else math.nan,
+                        if motor and motor.temperature_c is not None
+                        else math.nan,
                     ),
                     origin_ns=phase_msg.origin_ns if phase_msg is not None else None,
                     # The stamp is the CAN send time, so a recording's IMU→CAN latency
@@ -405,8 +429,9 @@ def main(config: ExoConfig) -> int:
                 )
             telemetry.tick()
             rt.state = "/".join(c.state.name for c in controllers.values())
-            if not announced and all(c.state != AssistState.CALIBRATING
-                                     for c in controllers.values()):
+            if not announced and all(
+                c.state != AssistState.CALIBRATING for c in controllers.values()
+            ):
                 # Only a calibrated torque service counts as up, so the IMU stream
                 # (and thus assistance) starts on a ready actuator.
                 rt.ready()
@@ -420,13 +445,17 @@ def main(config: ExoConfig) -> int:
         _record_metrics(rt, links, reader, bus, loop, safety_events, config)
         if aligner is not None:
             rt.metrics["loop"]["phase_alignment"] = {
-                "margin_ms": aligner.margin_s * 1e3, "estimates_on_time": aligner.hits,
+                "margin_ms": aligner.margin_s * 1e3,
+                "estimates_on_time": aligner.hits,
                 "estimates_a_tick_late": aligner.misses,
-                "ticks_moved_ms": aligner.shifted_s * 1e3}
+                "ticks_moved_ms": aligner.shifted_s * 1e3,
+            }
         if waiter is not None:
             rt.metrics["loop"]["phase_wait"] = {
-                "waits": waiter.waits, "estimates_caught": waiter.caught,
-                "waited_ms": waiter.waited_ns * 1e-6}
+                "waits": waiter.waits,
+                "estimates_caught": waiter.caught,
+                "waited_ms": waiter.waited_ns * 1e-6,
+            }
         rt.metrics["phase_service_lost"] = phase_alive.lost
         rt.metrics["control_queries"] = control_answered
     return 0
@@ -434,8 +463,11 @@ def main(config: ExoConfig) -> int:
 
 def describe_command(data: bytes) -> str:
     """What a frame sent to a motor asks of it, for the safety event."""
-    special = {ENTER_MOTOR_MODE: "ENTER_MOTOR_MODE", EXIT_MOTOR_MODE: "EXIT_MOTOR_MODE",
-               SET_ZERO: "SET_ZERO"}.get(data)
+    special = {
+        ENTER_MOTOR_MODE: "ENTER_MOTOR_MODE",
+        EXIT_MOTOR_MODE: "EXIT_MOTOR_MODE",
+        SET_ZERO: "SET_ZERO",
+    }.get(data)
     if special is not None:
         return special
     return "a command" if len(data) == 8 else f"a {len(data)}-byte frame"
@@ -462,8 +494,9 @@ def _record_metrics(
                 "replies_received": sum(link.replies_received for link in links.values()),
                 "sensor_frames": sum(link.sensor_frames for link in links.values()),
                 "timeouts": sum(link.timeouts for link in links.values()),
-            "replies_after_next_command": sum(link.replies_after_next_command
-                                              for link in links.values()),
+                "replies_after_next_command": sum(
+                    link.replies_after_next_command for link in links.values()
+                ),
                 "malformed": reader.malformed,
                 "foreign_commands": reader.foreign,
                 "receive_errors": reader.receive_errors,
@@ -471,7 +504,7 @@ def _record_metrics(
             },
             "imu_to_can_ms": {
                 "count": int(latencies.size),
-            "superseded": sum(link.phase_superseded for link in links.values()),
+                "superseded": sum(link.phase_superseded for link in links.values()),
                 "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
                 "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                 "max": float(latencies.max()) if latencies.size else None,
@@ -482,7 +515,8 @@ def _record_metrics(
                 "max_lateness_ms": loop.stats.max_lateness_s * 1e3,
                 # Seconds after the loop's first tick (0 when it was never late).
                 "max_lateness_after_s": loop.stats.max_lateness_at_s - loop.started_s
-                if loop.stats.max_lateness_s > 0 else 0.0,
+                if loop.stats.max_lateness_s > 0
+                else 0.0,
                 "max_lateness_wall_s": loop.stats.max_lateness_wall_s or None,
             },
             "safety_events": safety_events,

@@ -46,7 +46,8 @@ class TickAligner:
         if not 0 < self.min_margin_s <= self.margin_s <= 0.5 * self.period_s:
             raise ConfigError(
                 f"need 0 < min margin {self.min_margin_s} <= margin {self.margin_s} <= half "
-                f"the period {0.5 * self.period_s}")
+                f"the period {0.5 * self.period_s}"
+            )
         self.misses = 0
         self.hits = 0
         self.shifted_s = 0.0
@@ -96,8 +97,10 @@ class EstimateWait:
         if self.estimate_period_ns <= 0 or self.tick_period_ns <= 0:
             raise ConfigError("estimate and tick periods must be > 0")
         if not 0 <= self.budget_ns <= self.tick_period_ns // 2:
-            raise ConfigError(f"an estimate wait of {self.budget_ns} ns must be within half "
-                              f"the tick period ({self.tick_period_ns // 2} ns)")
+            raise ConfigError(
+                f"an estimate wait of {self.budget_ns} ns must be within half "
+                f"the tick period ({self.tick_period_ns // 2} ns)"
+            )
         self.last_stamp_ns: int | None = None
         self.waits = 0
         self.caught = 0

@@ -63,12 +63,16 @@ def apply(request: ControlRequest, controllers: dict[str, LegController], now_s:
             outcome = controller.reset_fault(now_s)
         else:
             outcome = "status"
-        request.result[side] = {"state": controller.state.name, "result": outcome,
-                                "assist_scale": controller.assist_scale}
+        request.result[side] = {
+            "state": controller.state.name,
+            "result": outcome,
+            "assist_scale": controller.assist_scale,
+        }
 
 
-def handle(parameters: str, controllers: dict[str, LegController],
-           now_s: float) -> tuple[bool, bytes]:
+def handle(
+    parameters: str, controllers: dict[str, LegController], now_s: float
+) -> tuple[bool, bytes]:
     """(True, result JSON) or (False, error JSON) for one query's parameters."""
     try:
         request = parse_request(parameters, controllers)

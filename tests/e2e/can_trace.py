@@ -41,8 +41,11 @@ class CanTrace:
 
     def nonzero_commands_after(self, motor_id: int, t_s: float) -> list[tuple[float, float]]:
         lsb = AK80_9_V1.lsb("t")
-        return [(round(ts - t_s, 4), tau) for ts, tau in self.commands.get(motor_id, [])
-                if ts > t_s and abs(tau) > lsb]
+        return [
+            (round(ts - t_s, 4), tau)
+            for ts, tau in self.commands.get(motor_id, [])
+            if ts > t_s and abs(tau) > lsb
+        ]
 
 
 def read_trace(path: Path) -> CanTrace:
@@ -60,15 +63,16 @@ def read_trace(path: Path) -> CanTrace:
             trace.sensor_frames += 1
         elif data[:7] != SPECIAL_PREFIX:
             trace.commands.setdefault(frame.arbitration_id, []).append(
-                (frame.timestamp, decode_command(data, AK80_9_V1).t_ff))
+                (frame.timestamp, decode_command(data, AK80_9_V1).t_ff)
+            )
         else:
-            trace.specials.setdefault(frame.arbitration_id, []).append(
-                (frame.timestamp, data[7]))
+            trace.specials.setdefault(frame.arbitration_id, []).append((frame.timestamp, data[7]))
     return trace
 
 
-def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tuple[dict, CanTrace,
-                                                                                 str]:
+def exo_up_with_trace(
+    tmp_path: Path, *args: str, timeout_s: float = 180
+) -> tuple[dict, CanTrace, str]:
     """``exo up ARGS`` on a CAN channel of its own, the bus recorded by ``python -m can.logger``."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     channel = unique_can_channel("trace")
@@ -79,9 +83,22 @@ def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tup
     try:
         # python-can's own logger joins the bus before the stack does: the trace holds
         # every frame from the first.
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", LOOPBACK,
-                                   "-c", channel, "-f", str(trace_path)],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+        logger = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "can.logger",
+                "-i",
+                LOOPBACK,
+                "-c",
+                channel,
+                "-f",
+                str(trace_path),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env=ENV,
+        )
         assert wait_until(lambda: live_clients(channel), 60, 0.02), "CAN logger never joined"
         # The logger is the test's instrument, at normal priority below a real-time stack:
         # ahead of the launcher's monitor (nice -10) it gets the CPU left over. (At the
@@ -90,9 +107,22 @@ def exo_up_with_trace(tmp_path: Path, *args: str, timeout_s: float = 180) -> tup
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, logger.pid, LOGGER_NICE)
         stack = subprocess.Popen(
-            [*EXO, "up", "--report", str(report_path), "--run-dir", str(tmp_path / "run"),
-             "--set", f"can.channel={channel}", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+            [
+                *EXO,
+                "up",
+                "--report",
+                str(report_path),
+                "--run-dir",
+                str(tmp_path / "run"),
+                "--set",
+                f"can.channel={channel}",
+                *args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=ENV,
+        )
         output, _ = stack.communicate(timeout=timeout_s)
         stopped_s = time.time()
     finally:

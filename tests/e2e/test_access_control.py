@@ -40,8 +40,7 @@ def _monitor_endpoint(stack: subprocess.Popen, deadline_s: float) -> str:
 
 
 def _exo(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*EXO, *args], capture_output=True, text=True, timeout=90,
-                          check=False)
+    return subprocess.run([*EXO, *args], capture_output=True, text=True, timeout=90, check=False)
 
 
 @pytest.fixture(scope="module")
@@ -50,16 +49,39 @@ def access_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("access")
     run_dir = tmp / "run"
     stack = subprocess.Popen(
-        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "20", "--run-dir", str(run_dir),
-         "--set", f"can.channel={unique_can_channel('acl')}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            *EXO,
+            "up",
+            "--scenario",
+            "walk-1.0",
+            "--duration",
+            "20",
+            "--run-dir",
+            str(run_dir),
+            "--set",
+            f"can.channel={unique_can_channel('acl')}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     results: dict[str, object] = {}
     try:
         monitor = _monitor_endpoint(stack, 60)
         torque = load_config(run_dir / "config-torque.json").zenoh.listen[0]
         mcap = tmp / "observer.mcap"
-        results["recorder"] = _exo("record", "--connect", monitor, "--run-dir", str(run_dir),
-                                   "--no-can", "--duration", "3", "--out", str(mcap))
+        results["recorder"] = _exo(
+            "record",
+            "--connect",
+            monitor,
+            "--run-dir",
+            str(run_dir),
+            "--no-can",
+            "--duration",
+            "3",
+            "--out",
+            str(mcap),
+        )
         results["check"] = _exo("check", str(mcap), "--json")
         results["credentials_mode"] = stat.S_IMODE((run_dir / CREDENTIALS_FILE).stat().st_mode)
         results["operator"] = _exo("torque", "status", "--run-dir", str(run_dir))
@@ -121,6 +143,11 @@ def test_an_observer_with_the_run_credentials_records_the_stack(access_run) -> N
     assert result.returncode == 0, result.stdout + result.stderr
     check = json.loads(access_run["check"].stdout)
     assert check["ok"], check
-    for key in (keys.IMU_FRAME, keys.phase("left"), keys.phase("right"),
-                keys.torque_state("left"), keys.torque_state("right")):
+    for key in (
+        keys.IMU_FRAME,
+        keys.phase("left"),
+        keys.phase("right"),
+        keys.torque_state("left"),
+        keys.torque_state("right"),
+    ):
         assert check["topics"][key]["messages"] > 500, key

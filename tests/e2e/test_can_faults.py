@@ -23,13 +23,23 @@ RIGHT, LEFT = 1, 2
 @pytest.fixture(scope="module")
 def fault_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("can-faults")
-    return exo_up_with_trace(tmp, "--scenario", "can-faults",
-                             "--set", "torque.sides=[left,right]", "--set", "torque.rate_hz=500")
+    return exo_up_with_trace(
+        tmp,
+        "--scenario",
+        "can-faults",
+        "--set",
+        "torque.sides=[left,right]",
+        "--set",
+        "torque.rate_hz=500",
+    )
 
 
 def _fault_events(report: dict, side: str) -> list[dict]:
-    return [e for e in report["torque"]["safety_events"]
-            if e["side"] == side and e["to_state"] == "FAULT"]
+    return [
+        e
+        for e in report["torque"]["safety_events"]
+        if e["side"] == side and e["to_state"] == "FAULT"
+    ]
 
 
 def test_both_legs_assisted_before_the_faults(fault_run):
@@ -60,26 +70,32 @@ def test_replies_that_stop_latch_fault_and_no_torque_follows(fault_run):
     # the rest of the 50 ms covers the bus hops and a late tick on a loaded host.
     _assert_no_torque_after(report, trace, RIGHT, silence_start, "the last reply")
     last = max((t for t, tau in trace.commands[RIGHT] if abs(tau) > 0.05), default=0.0)
-    print(f"right: last non-zero command {1e3 * (last - silence_start):+.1f} ms after the "
-          f"last reply; FAULT at {events[0]['t_s']:.3f} (monotonic)")
+    print(
+        f"right: last non-zero command {1e3 * (last - silence_start):+.1f} ms after the "
+        f"last reply; FAULT at {events[0]['t_s']:.3f} (monotonic)"
+    )
 
 
 def _skip_if_starved(report: dict, what: str) -> None:
     """A count or an order of events that needs real time is judged only when the host
     kept it (else skipped with the measured reason, never passed)."""
     if host_starved(report):
-        pytest.skip(f"host starved ({report['timing']['imu_overruns']} IMU overruns; "
-                    f"{outside_load(report)}): {what}")
+        pytest.skip(
+            f"host starved ({report['timing']['imu_overruns']} IMU overruns; "
+            f"{outside_load(report)}): {what}"
+        )
 
 
-def _assert_no_torque_after(report: dict, trace: CanTrace, motor_id: int, t_s: float, what: str,
-                            within_s: float = 0.050) -> None:
+def _assert_no_torque_after(
+    report: dict, trace: CanTrace, motor_id: int, t_s: float, what: str, within_s: float = 0.050
+) -> None:
     """No non-zero command on ``motor_id`` later than ``within_s`` after ``t_s``; judged
     only when the host kept real time (else skipped with the measured reason)."""
     late = trace.nonzero_commands_after(motor_id, t_s + within_s)
     if late:
-        _skip_if_starved(report, f"non-zero torque {(late[0][0] + within_s) * 1e3:.0f} ms "
-                                 f"after {what}")
+        _skip_if_starved(
+            report, f"non-zero torque {(late[0][0] + within_s) * 1e3:.0f} ms after {what}"
+        )
     assert not late, f"non-zero torque later than {within_s * 1e3:.0f} ms after {what}: {late[:5]}"
 
 

@@ -62,8 +62,9 @@ class Legs:
                     self.states += 1
                     self.latest[state.side] = state.assist_state
                     if state.assist_state == AssistState.ASSIST:
-                        self.assisting[state.side] = max(self.assisting.get(state.side, 0.0),
-                                                         abs(state.ref_nm))
+                        self.assisting[state.side] = max(
+                            self.assisting.get(state.side, 0.0), abs(state.ref_nm)
+                        )
 
 
 def _port_open(port: int) -> bool:
@@ -74,45 +75,94 @@ def _port_open(port: int) -> bool:
 def test_both_legs_assist_through_the_authenticated_router(tmp_path: Path):
     router_port, can_port = free_ports(2)
     endpoint = f"tls/127.0.0.1:{router_port}"
-    secrets_dir = write_compose_secrets(tmp_path / "secrets", mount=str(tmp_path / "secrets"),
-                                        router_endpoint=endpoint, can_port=can_port).out
+    secrets_dir = write_compose_secrets(
+        tmp_path / "secrets",
+        mount=str(tmp_path / "secrets"),
+        router_endpoint=endpoint,
+        can_port=can_port,
+    ).out
     env = dict(os.environ)
-    can_env = dict(line.split("=", 1) for line in
-                   (secrets_dir / CAN_ENV).read_text().splitlines() if "=" in line)
+    can_env = dict(
+        line.split("=", 1)
+        for line in (secrets_dir / CAN_ENV).read_text().splitlines()
+        if "=" in line
+    )
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
     session = None
     try:
         procs["zenoh-router"] = subprocess.Popen(
             [sys.executable, "-c", ROUTER, str(secrets_dir / "router.json5")],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert procs["zenoh-router"].stdout.readline().strip() == "ready"
         procs["can-bus"] = subprocess.Popen(
-            [sys.executable, "-m", "deploy.can_relay", "-i", "virtual", "-c", "exo", "-H",
-             "127.0.0.1", "-p", str(can_port)], env={**env, **can_env},
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                sys.executable,
+                "-m",
+                "deploy.can_relay",
+                "-i",
+                "virtual",
+                "-c",
+                "exo",
+                "-H",
+                "127.0.0.1",
+                "-p",
+                str(can_port),
+            ],
+            env={**env, **can_env},
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         assert wait_until(lambda: _port_open(can_port), 30, 0.05), "the bus server never came up"
-        session = open_session(ZenohConfig(
-            mode="client", connect=[endpoint], tls_root_ca=str(secrets_dir / "tls" / "ca.pem"),
-            identity="recorder", password=read_password(secrets_dir, "recorder")))
+        session = open_session(
+            ZenohConfig(
+                mode="client",
+                connect=[endpoint],
+                tls_root_ca=str(secrets_dir / "tls" / "ca.pem"),
+                identity="recorder",
+                password=read_password(secrets_dir, "recorder"),
+            )
+        )
         legs = Legs()
         session.declare_subscriber(f"{keys.ROOT}/*/torque/state", legs)
         for name in SERVICES:
             logs[name] = (tmp_path / f"{name}.log").open("w")
             procs[name] = subprocess.Popen(
-                [sys.executable, "-m", "deploy.cli", "run", name, "--config",
-                 str(secrets_dir / service_config_name(name))],
-                cwd=REPO, env=env, stdout=logs[name], stderr=subprocess.STDOUT)
-        both = wait_until(lambda: {"left", "right"} <= {
-            side for side, ref in legs.assisting.items() if ref > 1.0}, ASSIST_WITHIN_S, 0.2)
+                [
+                    sys.executable,
+                    "-m",
+                    "deploy.cli",
+                    "run",
+                    name,
+                    "--config",
+                    str(secrets_dir / service_config_name(name)),
+                ],
+                cwd=REPO,
+                env=env,
+                stdout=logs[name],
+                stderr=subprocess.STDOUT,
+            )
+        both = wait_until(
+            lambda: (
+                {"left", "right"} <= {side for side, ref in legs.assisting.items() if ref > 1.0}
+            ),
+            ASSIST_WITHIN_S,
+            0.2,
+        )
         died = {name: proc.returncode for name, proc in procs.items() if proc.poll() is not None}
         assert not died, f"exited early: {died}; logs in {tmp_path}"
-        assert both, (f"legs assisting after {ASSIST_WITHIN_S} s: {legs.assisting} "
-                      f"({legs.states} torque states seen; logs in {tmp_path})")
+        assert both, (
+            f"legs assisting after {ASSIST_WITHIN_S} s: {legs.assisting} "
+            f"({legs.states} torque states seen; logs in {tmp_path})"
+        )
         # Walking on through the router for a few seconds, both legs keep assisting.
         time.sleep(WALK_ON_S)
         assert legs.latest == {"left": AssistState.ASSIST, "right": AssistState.ASSIST}, (
-            f"after {WALK_ON_S} s more: {legs.latest}; logs in {tmp_path}")
+            f"after {WALK_ON_S} s more: {legs.latest}; logs in {tmp_path}"
+        )
     finally:
         if session is not None:
             session.close()

@@ -30,22 +30,55 @@ def _endpoint(stack: subprocess.Popen, deadline_s: float) -> str:
 def test_dashboard_records_a_running_bilateral_stack(tmp_path):
     channel = unique_can_channel("dash")
     stack = subprocess.Popen(
-        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "10", "--run-dir",
-         str(tmp_path / "run"), "--set", f"can.channel={channel}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            *EXO,
+            "up",
+            "--scenario",
+            "walk-1.0",
+            "--duration",
+            "10",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            f"can.channel={channel}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         endpoint = _endpoint(stack, 60)
         rrd = tmp_path / "live.rrd"
         result = subprocess.run(
-            [*EXO, "dashboard", "--connect", endpoint, "--run-dir", str(tmp_path / "run"),
-             "--set", f"can.channel={channel}",
-             "--save", str(rrd), "--duration", "4"],
-            capture_output=True, text=True, timeout=90, check=False)
+            [
+                *EXO,
+                "dashboard",
+                "--connect",
+                endpoint,
+                "--run-dir",
+                str(tmp_path / "run"),
+                "--set",
+                f"can.channel={channel}",
+                "--save",
+                str(rrd),
+                "--duration",
+                "4",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=90,
+            check=False,
+        )
         assert result.returncode == 0, result.stdout + result.stderr
         assert rrd.stat().st_size > 100_000
         rerun = Path(sys.executable).with_name("rerun")
-        verify = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True,
-                                text=True, timeout=60, check=False)
+        verify = subprocess.run(
+            [str(rerun), "rrd", "verify", str(rrd)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
         assert verify.returncode == 0, verify.stdout + verify.stderr
         stack.communicate(timeout=90)
         assert stack.returncode == 0

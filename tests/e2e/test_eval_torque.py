@@ -13,8 +13,23 @@ EXO = [sys.executable, "-m", "deploy.cli"]
 
 def test_eval_torque_runs_the_default_stack_and_scores_each_leg(tmp_path):
     result = subprocess.run(
-        [*EXO, "eval", "torque", "--speeds", "1.0", "--duration", "5", "--no-bench",
-         "--out", str(tmp_path)], capture_output=True, text=True, timeout=240, check=False)
+        [
+            *EXO,
+            "eval",
+            "torque",
+            "--speeds",
+            "1.0",
+            "--duration",
+            "5",
+            "--no-bench",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     table = json.loads((tmp_path / "torque_eval.json").read_text())
     (row,) = table["speeds"]

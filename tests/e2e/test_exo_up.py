@@ -26,7 +26,12 @@ def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, 
     report = tmp_path / "report.json"
     result = subprocess.run(
         [*EXO, "up", "--report", str(report), "--run-dir", str(tmp_path / "run"), *args],
-        capture_output=True, text=True, timeout=timeout, env=ENV, check=False)
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+        check=False,
+    )
     assert report.exists(), result.stdout + result.stderr
     return json.loads(report.read_text()), result.stdout + result.stderr
 
@@ -59,7 +64,8 @@ def outside_load_is_high(report: dict) -> bool:
     host = report["timing"].get("host") or {}
     foreign, steal = host.get("foreign_cpu_cores"), host.get("steal_pct")
     return (foreign is not None and foreign > OUTSIDE_LOAD_CORES) or (
-        steal is not None and steal > OUTSIDE_STEAL_PCT)
+        steal is not None and steal > OUTSIDE_STEAL_PCT
+    )
 
 
 def host_starved(report: dict) -> bool:
@@ -79,9 +85,17 @@ def walk_run(tmp_path_factory):
     for attempt in range(2):
         tmp = tmp_path_factory.mktemp(f"walk{attempt}")
         rrd = tmp / "walk.rrd"
-        report, output = run_exo_up(tmp, "--scenario", "walk-1.0", "--duration", "15",
-                                    "--rerun-save", str(rrd),
-                                    "--set", f"can.channel={unique_can_channel()}")
+        report, output = run_exo_up(
+            tmp,
+            "--scenario",
+            "walk-1.0",
+            "--duration",
+            "15",
+            "--rerun-save",
+            str(rrd),
+            "--set",
+            f"can.channel={unique_can_channel()}",
+        )
         if not host_starved(report):
             break
     return report, output, rrd
@@ -112,8 +126,11 @@ def outside_load(report: dict) -> str:
     """The load from outside the stack over the run, as the report measured it."""
     host = report["timing"].get("host") or {}
     foreign, steal = host.get("foreign_cpu_cores"), host.get("steal_pct")
-    return (f"load from other processes {foreign:.2f} cores, steal {steal:.1f} %"
-            if foreign is not None and steal is not None else "outside load not measured")
+    return (
+        f"load from other processes {foreign:.2f} cores, steal {steal:.1f} %"
+        if foreign is not None and steal is not None
+        else "outside load not measured"
+    )
 
 
 def skip_if_starved(report: dict) -> None:
@@ -124,9 +141,11 @@ def skip_if_starved(report: dict) -> None:
     """
     if host_starved(report):
         overruns = report["timing"]["imu_overruns"]
-        pytest.skip(f"host could not keep real time in two runs: {overruns} IMU deadline "
-                    f"overruns in {report['duration_s'] * 500:.0f} samples; "
-                    f"{outside_load(report)}")
+        pytest.skip(
+            f"host could not keep real time in two runs: {overruns} IMU deadline "
+            f"overruns in {report['duration_s'] * 500:.0f} samples; "
+            f"{outside_load(report)}"
+        )
 
 
 def test_can_commands_and_replies(walk_run):
@@ -161,8 +180,14 @@ def test_latency_is_measured_per_sample(walk_run):
 def test_rerun_recording_verifies(walk_run):
     _, _, rrd = walk_run
     rerun = Path(sys.executable).with_name("rerun")
-    result = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True,
-                            text=True, timeout=120, env=ENV, check=False)
+    result = subprocess.run(
+        [str(rerun), "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+        check=False,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
 
 
@@ -173,12 +198,16 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
     # real-time figure, and a host that stalls every process stalls this one too.
     for attempt in range(2):
         # Both legs (the default); motor 1 is judged on python-can's logger.
-        report, trace, output = exo_up_with_trace(tmp_path / f"run{attempt}",
-                                                  "--scenario", "phase-kill")
+        report, trace, output = exo_up_with_trace(
+            tmp_path / f"run{attempt}", "--scenario", "phase-kill"
+        )
         assert report["services"]["phase"]["killed_by_scenario"]
         assert report["services"]["torque"]["exit_code"] == 0, output
-        kill_t = next(e["t_wall_s"] for e in report["events"]
-                      if e["event"] == "killed by scenario" and e["service"] == "phase")
+        kill_t = next(
+            e["t_wall_s"]
+            for e in report["events"]
+            if e["event"] == "killed by scenario" and e["service"] == "phase"
+        )
         assert trace.undecoded == 0  # every frame on the bus is described by the DBC
         commands = trace.commands[1]
         replies = len(trace.replies.get(1, []))
@@ -193,22 +222,29 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
             on_time, zero_at = False, float("inf")
             continue
         assert traffic, f"{len(commands)} commands, {replies} replies"
-        assert assisting, ("torque was not assisting before the kill "
-                           f"({len(before)} commands on the trace in the second before it)")
+        assert assisting, (
+            "torque was not assisting before the kill "
+            f"({len(before)} commands on the trace in the second before it)"
+        )
         # No zero command on the trace at all (a stream that stopped) counts as never.
-        zero_at = min((ts for ts, t in commands if ts > kill_t and abs(t) <= lsb),
-                      default=float("inf"))
-        print(f"attempt {attempt}: torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms "
-              f"after the phase kill; {len(commands)} commands, {replies} replies, "
-              f"{trace.sensor_frames} sensor frames, "
-              f"{report['timing']['imu_overruns']} IMU overruns")
+        zero_at = min(
+            (ts for ts, t in commands if ts > kill_t and abs(t) <= lsb), default=float("inf")
+        )
+        print(
+            f"attempt {attempt}: torque command reached 0 {1e3 * (zero_at - kill_t):.1f} ms "
+            f"after the phase kill; {len(commands)} commands, {replies} replies, "
+            f"{trace.sensor_frames} sensor frames, "
+            f"{report['timing']['imu_overruns']} IMU overruns"
+        )
         on_time = not late_nonzero and zero_at - kill_t <= KILL_TO_ZERO_S
         if on_time or not host_starved(report):
             break
     if not on_time and host_starved(report):
-        pytest.skip(f"host starved in two runs ({report['timing']['imu_overruns']} IMU "
-                    f"overruns; {outside_load(report)}): zero reached "
-                    f"{1e3 * (zero_at - kill_t):.1f} ms after the kill")
+        pytest.skip(
+            f"host starved in two runs ({report['timing']['imu_overruns']} IMU "
+            f"overruns; {outside_load(report)}): zero reached "
+            f"{1e3 * (zero_at - kill_t):.1f} ms after the kill"
+        )
     assert not late_nonzero, f"non-zero torque after the kill: {late_nonzero[:5]}"
     # Zero is reached and no non-zero follows, yet late: the command stream itself paused.
     assert zero_at - kill_t <= KILL_TO_ZERO_S
@@ -216,11 +252,28 @@ def test_killing_phase_zeroes_torque_on_the_can_trace(tmp_path):
 
 def test_a_service_failing_at_start_up_aborts_the_run_with_its_log(tmp_path):
     result = subprocess.run(
-        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "3", "--run-dir",
-         str(tmp_path / "run"), "--report", str(tmp_path / "r.json"),
-         "--set", f"can.channel={unique_can_channel()}",
-         "--set", f"motor_emul.actuator_file={tmp_path / 'missing.json'}"],
-        capture_output=True, text=True, timeout=120, env=ENV, check=False)
+        [
+            *EXO,
+            "up",
+            "--scenario",
+            "walk-1.0",
+            "--duration",
+            "3",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--report",
+            str(tmp_path / "r.json"),
+            "--set",
+            f"can.channel={unique_can_channel()}",
+            "--set",
+            f"motor_emul.actuator_file={tmp_path / 'missing.json'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+        check=False,
+    )
     assert result.returncode == 1
     report = json.loads((tmp_path / "r.json").read_text())
     assert "motor_emul exited during start-up" in report["aborted"]
@@ -232,11 +285,28 @@ def test_sigterm_stops_every_service_and_still_writes_the_report(tmp_path):
     """`docker stop` or a supervisor sends SIGTERM: the run ends like Ctrl-C, cleanly."""
     report_path = tmp_path / "report.json"
     stack = subprocess.Popen(
-        [*EXO, "up", "--scenario", "walk-1.0", "--duration", "60", "--report", str(report_path),
-         "--run-dir", str(tmp_path / "run"), "--set", f"can.channel={unique_can_channel()}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+        [
+            *EXO,
+            "up",
+            "--scenario",
+            "walk-1.0",
+            "--duration",
+            "60",
+            "--report",
+            str(report_path),
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            f"can.channel={unique_can_channel()}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+    )
     launcher = psutil.Process(stack.pid)
     try:
+
         def streaming() -> bool:
             names = [" ".join(c.cmdline()) for c in launcher.children(recursive=True)]
             return sum(" run " in n for n in names) == 5 and (tmp_path / "run").exists()
@@ -264,16 +334,17 @@ def test_abrupt_stop_with_the_lstm_fills_the_phase_report_and_fades_torque(tmp_p
     trace the assistance fades to nothing while the wearer stands."""
     # Both legs (the default); motor 1 is judged on python-can's logger.
     report, trace, output = exo_up_with_trace(
-        tmp_path, "--scenario", "abrupt-stop", "--duration", "14",
-        "--set", "phase.estimator=lstm")
+        tmp_path, "--scenario", "abrupt-stop", "--duration", "14", "--set", "phase.estimator=lstm"
+    )
     assert report["aborted"] is None, output
     phase = report["phase"]
     assert phase["estimator"] == "lstm"
     assert phase["pearson_r"] > 0.95 and phase["rmse_pct"] < 5.0, phase
     assert phase["stops_missed"] == 0 and phase["stop_detect_latency_ms"] is not None, phase
     start = next(e["t_wall_s"] for e in report["events"] if e["event"] == "stream started")
-    intervals = [iv for side in ("left", "right")
-                 for iv in report["truth"]["standing_intervals_s"][side]]
+    intervals = [
+        iv for side in ("left", "right") for iv in report["truth"]["standing_intervals_s"][side]
+    ]
     assert len(intervals) == 2, intervals
     # Both legs still: from the later leg's stop plus detection (≤ 150 ms), the 0.3 s fade
     # and 0.15 s for the wall-clock alignment, to one step (the restart's first step moves
@@ -283,9 +354,11 @@ def test_abrupt_stop_with_the_lstm_fills_the_phase_report_and_fades_torque(tmp_p
     commands = trace.commands[1]
     walking = [abs(t) for ts, t in commands if start + 3.0 < ts < start + still_from - 1.0]
     settled = [abs(t) for ts, t in commands if start + still_from < ts < start + still_to]
-    print(f"phase r {phase['pearson_r']:.3f}, stop latency {phase['stop_detect_latency_ms']:.0f}"
-          f" ms; {len(walking)} commands walking, {len(settled)} standing; |τ| walking max "
-          f"{max(walking, default=0.0):.2f} N m, standing max {max(settled, default=0.0):.3f} N m")
+    print(
+        f"phase r {phase['pearson_r']:.3f}, stop latency {phase['stop_detect_latency_ms']:.0f}"
+        f" ms; {len(walking)} commands walking, {len(settled)} standing; |τ| walking max "
+        f"{max(walking, default=0.0):.2f} N m, standing max {max(settled, default=0.0):.3f} N m"
+    )
     # The trace is judged in wall-clock windows: on a host that starves the stack, the
     # relay stamps frames late and skipped ticks thin the window, so neither holds there.
     skip_if_starved(report)

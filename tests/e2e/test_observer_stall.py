@@ -30,8 +30,15 @@ gait: {{speed_mps: 1.0}}
 events:
   - {{t: {PAUSE_AT_S}, action: pause, service: recorder, duration_s: {PAUSE_S}}}
 """
-DATA_TOPICS = ("exo/imu", "exo/left/phase", "exo/right/phase", "exo/left/torque/state",
-               "exo/right/torque/state", "exo/sim/truth/left", "exo/sim/truth/right")
+DATA_TOPICS = (
+    "exo/imu",
+    "exo/left/phase",
+    "exo/right/phase",
+    "exo/left/torque/state",
+    "exo/right/torque/state",
+    "exo/sim/truth/left",
+    "exo/sim/truth/right",
+)
 # A loop held up by its observer waits for the observer: BLOCK gave 469 ms.
 HELD_UP_MS = 100.0
 
@@ -43,10 +50,25 @@ def stalled_recorder_run(tmp_path_factory):
     scenario.write_text(SCENARIO)
     report_path, mcap = tmp / "report.json", tmp / "walk.mcap"
     result = subprocess.run(
-        [*EXO, "up", "--scenario", str(scenario), "--record", str(mcap),
-         "--report", str(report_path), "--run-dir", str(tmp / "run"),
-         "--set", f"can.channel={unique_can_channel()}"],
-        capture_output=True, text=True, timeout=240, check=False)
+        [
+            *EXO,
+            "up",
+            "--scenario",
+            str(scenario),
+            "--record",
+            str(mcap),
+            "--report",
+            str(report_path),
+            "--run-dir",
+            str(tmp / "run"),
+            "--set",
+            f"can.channel={unique_can_channel()}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
     assert report_path.exists(), result.stdout + result.stderr
     return json.loads(report_path.read_text()), mcap, result.stdout + result.stderr
 
@@ -77,8 +99,11 @@ def _drop_outs(report: dict) -> list[dict]:
     events = report["torque"]["safety_events"]
     disabled = [e["t_s"] for e in events if e["reason"] == "disable requested"]
     end_s = min(disabled) - 1.0 if disabled else float("inf")
-    return [e for e in events if e["from_state"] == "ASSIST" and e["to_state"] == "STANDBY"
-            and e["t_s"] < end_s]
+    return [
+        e
+        for e in events
+        if e["from_state"] == "ASSIST" and e["to_state"] == "STANDBY" and e["t_s"] < end_s
+    ]
 
 
 # Tracking bound of this 20-s run: the paper's best figure. The stack's own rare stall
@@ -99,15 +124,15 @@ def test_assistance_holds_while_the_recorder_stops_and_resumes(stalled_recorder_
         pytest.skip(f"host starved by load from outside the stack: {outside_load(report)}")
     assert not _drop_outs(report), outside_load(report)
     for side, leg in report["torque"]["per_side"].items():
-        assert leg["rms_error_pct_of_peak"] <= TRACKING_BOUND_PCT, (side, leg,
-                                                                    outside_load(report))
+        assert leg["rms_error_pct_of_peak"] <= TRACKING_BOUND_PCT, (side, leg, outside_load(report))
     # A loop late by more than a few ms while the recorder was stopped, or in the second
     # after it resumed, is the recorder's doing.
     loop = report["timing"]["torque_loop"]
     events = {e["event"]: e["t_wall_s"] for e in report["events"] if e["service"] == "recorder"}
     worst_at = loop["max_lateness_wall_s"]  # None: the loop was never late at all
     in_window = worst_at is not None and (
-        events["paused by scenario"] <= worst_at <= events["resumed"] + 1.0)
+        events["paused by scenario"] <= worst_at <= events["resumed"] + 1.0
+    )
     assert not (in_window and loop["max_lateness_ms"] > OWN_STALL_MS), (loop, events)
 
 
@@ -125,4 +150,5 @@ def test_what_the_recorder_missed_is_counted_never_silent(stalled_recorder_run):
         assert topic["last_seq"] == published[key], (key, topic, published[key])
         assert topic["messages"] + topic["gaps"] == topic["last_seq"] - topic["first_seq"] + 1
     assert report["recording"]["sequence_gaps"] == sum(
-        check["topics"][key]["gaps"] for key in check["topics"])
+        check["topics"][key]["gaps"] for key in check["topics"]
+    )

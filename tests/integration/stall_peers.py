@@ -36,8 +36,13 @@ def publish(port: int, seconds: float, rate_hz: float, out: str) -> None:
     with open_session(settings) as session:
         publisher = TypedPublisher(session, KEY, ImuSample, counters)
         time.sleep(2.0)  # the reader connects and subscribes
-        sample = ImuSample(side="left", segment="thigh", sim_time_s=0.0,
-                           gyro=(0.1, 0.2, 0.3), accel=(0.0, 0.0, 9.81))
+        sample = ImuSample(
+            side="left",
+            segment="thigh",
+            sim_time_s=0.0,
+            gyro=(0.1, 0.2, 0.3),
+            accel=(0.0, 0.0, 9.81),
+        )
         period = 1.0 / rate_hz
         started = time.perf_counter()
         longest_put = 0.0
@@ -55,8 +60,10 @@ def publish(port: int, seconds: float, rate_hz: float, out: str) -> None:
             longest_put = max(longest_put, time.perf_counter() - before)
             n += 1
         with open(out, "w") as f:
-            json.dump({"published": n, "longest_put_s": longest_put,
-                       "worst_lateness_s": worst_lateness}, f)
+            json.dump(
+                {"published": n, "longest_put_s": longest_put, "worst_lateness_s": worst_lateness},
+                f,
+            )
         publisher.undeclare()
 
 
@@ -65,8 +72,12 @@ def read(port: int, out: str) -> None:
     counters = TopicCounters()
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    handler = make_decoding_handler(ImuSample, counters, lambda _m: None,
-                                    RateLimitedLog(__import__("logging").getLogger("stall")))
+    handler = make_decoding_handler(
+        ImuSample,
+        counters,
+        lambda _m: None,
+        RateLimitedLog(__import__("logging").getLogger("stall")),
+    )
     with open_session(settings) as session:
         subscriber = session.declare_subscriber(KEY, handler)
         print("subscribed", flush=True)
@@ -74,8 +85,9 @@ def read(port: int, out: str) -> None:
         subscriber.undeclare()
         snapshot = counters.snapshot()
     with open(out, "w") as f:
-        json.dump({"received": snapshot["received"].get(KEY, 0),
-                   "gaps": snapshot["gaps"].get(KEY, 0)}, f)
+        json.dump(
+            {"received": snapshot["received"].get(KEY, 0), "gaps": snapshot["gaps"].get(KEY, 0)}, f
+        )
 
 
 if __name__ == "__main__":

@@ -17,15 +17,15 @@ from tests.conftest import connect_remote_bus, free_port
 pytestmark = pytest.mark.integration
 
 
-
-
-
-
 @pytest.fixture
 def relay() -> Iterator[tuple[str, subprocess.Popen]]:
     port = free_port()
-    server = subprocess.Popen(remote_server_command(port, "test", "exo-relay"),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server = subprocess.Popen(
+        remote_server_command(port, "test", "exo-relay"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         url = remote_channel_url(port)
         connect_remote_bus(url).shutdown()
@@ -65,9 +65,12 @@ def test_python_can_clients_exchange_frames_in_order_through_the_relay(relay) ->
 
 def test_a_client_that_stops_reading_slows_nobody() -> None:
     port = free_port()
-    server = subprocess.Popen([*remote_server_command(port, "test", "exo-relay"),
-                               "--max-pending", "16384"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server = subprocess.Popen(
+        [*remote_server_command(port, "test", "exo-relay"), "--max-pending", "16384"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url = remote_channel_url(port)
     sender, reader, stalled = (connect_remote_bus(url) for _ in range(3))
     try:
@@ -108,7 +111,11 @@ def test_a_busy_port_is_a_clear_error() -> None:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        result = subprocess.run(remote_server_command(port, "x", "exo-relay"),
-                                capture_output=True, text=True, timeout=20)
+        result = subprocess.run(
+            remote_server_command(port, "x", "exo-relay"),
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
     assert result.returncode == 1
     assert f"cannot listen on 127.0.0.1:{port}" in result.stderr

@@ -53,18 +53,29 @@ def deployment(tmp_path: Path):
     (port,) = free_ports(1)
     endpoint = f"tls/127.0.0.1:{port}"
     write_compose_secrets(secrets_dir, mount=str(secrets_dir), router_endpoint=endpoint)
-    router = subprocess.Popen([sys.executable, "-c", ROUTER, str(secrets_dir / "router.json5")],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    router = subprocess.Popen(
+        [sys.executable, "-c", ROUTER, str(secrets_dir / "router.json5")],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     opened: list[zenoh.Session] = []
     try:
         assert router.stdout is not None and router.stdout.readline().strip() == "ready"
 
-        def client(identity: str | None, *, ca: Path | None = secrets_dir / "tls" / "ca.pem",
-                   to: str = endpoint) -> zenoh.Session:
+        def client(
+            identity: str | None,
+            *,
+            ca: Path | None = secrets_dir / "tls" / "ca.pem",
+            to: str = endpoint,
+        ) -> zenoh.Session:
             settings = ZenohConfig(
-                mode="client", connect=[to], tls_root_ca=None if ca is None else str(ca),
+                mode="client",
+                connect=[to],
+                tls_root_ca=None if ca is None else str(ca),
                 identity=identity,
-                password=read_password(secrets_dir, identity) if identity else None)
+                password=read_password(secrets_dir, identity) if identity else None,
+            )
             session = open_session(settings)
             opened.append(session)
             return session
@@ -120,12 +131,15 @@ def test_existing_secrets_are_kept_unless_forced(tmp_path: Path):
     assert (tmp_path / "s" / CREDENTIALS_FILE).read_text() != before
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"router_endpoint": "tcp/127.0.0.1:7447"}, r"must be tls/HOST:PORT"),
-    ({"mount": "secrets"}, r"must be an absolute path"),
-    ({"hosts": ["exo station"]}, r"neither a host name nor an IP address"),
-    ({"can_port": 70000}, r"is not a TCP port"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"router_endpoint": "tcp/127.0.0.1:7447"}, r"must be tls/HOST:PORT"),
+        ({"mount": "secrets"}, r"must be an absolute path"),
+        ({"hosts": ["exo station"]}, r"neither a host name nor an IP address"),
+        ({"can_port": 70000}, r"is not a TCP port"),
+    ],
+)
 def test_bad_options_are_refused_with_a_reason(tmp_path: Path, kwargs, message):
     with pytest.raises(ConfigError, match=message):
         write_compose_secrets(tmp_path / "s", **kwargs)
@@ -145,14 +159,24 @@ def test_no_session_without_credentials_the_ca_or_tls(deployment, tmp_path: Path
     with pytest.raises(zenoh.ZError):
         client("imu_bridge", ca=other / "tls" / "ca.pem")  # a CA that did not sign it
     with pytest.raises(zenoh.ZError):
-        open_session(ZenohConfig(
-            mode="client", connect=[f"tcp/127.0.0.1:{deployment['port']}"],
-            identity="imu_bridge", password=read_password(deployment["dir"], "imu_bridge")))
+        open_session(
+            ZenohConfig(
+                mode="client",
+                connect=[f"tcp/127.0.0.1:{deployment['port']}"],
+                identity="imu_bridge",
+                password=read_password(deployment["dir"], "imu_bridge"),
+            )
+        )
     with pytest.raises(zenoh.ZError):
-        open_session(ZenohConfig(
-            mode="client", connect=[deployment["endpoint"]],
-            tls_root_ca=str(deployment["dir"] / "tls" / "ca.pem"),
-            identity="imu_bridge", password="not-the-password"))
+        open_session(
+            ZenohConfig(
+                mode="client",
+                connect=[deployment["endpoint"]],
+                tls_root_ca=str(deployment["dir"] / "tls" / "ca.pem"),
+                identity="imu_bridge",
+                password="not-the-password",
+            )
+        )
 
 
 def test_each_identity_puts_only_on_its_own_topics(deployment):
@@ -190,10 +214,14 @@ def test_only_the_operator_reaches_the_torque_control(deployment):
     torque.declare_queryable(keys.TORQUE_CONTROL, answer)
     phase, operator = client("phase"), client("operator")
     time.sleep(SETTLE_S)
-    denied = [r for r in phase.get(f"{keys.TORQUE_CONTROL}?action=reset", timeout=1.0)
-              if r.ok is not None]
-    replies = [r.ok.payload.to_bytes() for r in operator.get(
-        f"{keys.TORQUE_CONTROL}?action=status", timeout=3.0) if r.ok is not None]
+    denied = [
+        r for r in phase.get(f"{keys.TORQUE_CONTROL}?action=reset", timeout=1.0) if r.ok is not None
+    ]
+    replies = [
+        r.ok.payload.to_bytes()
+        for r in operator.get(f"{keys.TORQUE_CONTROL}?action=status", timeout=3.0)
+        if r.ok is not None
+    ]
     assert denied == []
     assert replies == [b"ok"]
     assert asked == [f"{keys.TORQUE_CONTROL}?action=status"]
@@ -203,8 +231,7 @@ def test_a_liveliness_token_only_under_its_own_name(deployment):
     client = deployment["client"]
     torque = client("torque")
     alive: list[str] = []
-    torque.liveliness().declare_subscriber(
-        keys.ALL_ALIVE, lambda s: alive.append(str(s.key_expr)))
+    torque.liveliness().declare_subscriber(keys.ALL_ALIVE, lambda s: alive.append(str(s.key_expr)))
     time.sleep(SETTLE_S / 2)
     impostor, phase = client("imu_bridge"), client("phase")
     fake = impostor.liveliness().declare_token(keys.alive("phase"))

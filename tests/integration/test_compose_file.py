@@ -34,8 +34,13 @@ def test_compose_file_matches_the_compose_schema(compose):
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
 def test_docker_compose_config_accepts_it():
-    result = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", "-q"],
-                            capture_output=True, text=True, timeout=60, check=False)
+    result = subprocess.run(
+        ["docker-compose", "-f", str(COMPOSE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr
 
 
@@ -83,8 +88,9 @@ def test_each_container_mounts_only_its_own_secrets(compose):
     for name in yaml.safe_load((DEPLOY / "topology.yaml").read_text())["services"]:
         service = compose["services"][name["name"]]
         mounts = sorted(volume.split(":")[0] for volume in service["volumes"])
-        assert mounts == sorted([f"./compose/secrets/config-{name['name']}.yaml",
-                                 "./compose/secrets/tls/ca.pem"]), name
+        assert mounts == sorted(
+            [f"./compose/secrets/config-{name['name']}.yaml", "./compose/secrets/tls/ca.pem"]
+        ), name
         assert service["user"] == "${EXO_UID:-10001}:${EXO_GID:-10001}"
     router = compose["services"]["zenoh-router"]
     assert router["command"] == ["-c", "/secrets/router.json5"]
@@ -93,8 +99,11 @@ def test_each_container_mounts_only_its_own_secrets(compose):
 
 
 def test_the_image_runs_as_an_unprivileged_user_and_a_failed_install_fails_the_build():
-    lines = [line.strip() for line in (DEPLOY / "Dockerfile").read_text().splitlines()
-             if line.strip() and not line.strip().startswith("#")]
+    lines = [
+        line.strip()
+        for line in (DEPLOY / "Dockerfile").read_text().splitlines()
+        if line.strip() and not line.strip().startswith("#")
+    ]
     users = [line.split()[1] for line in lines if line.startswith("USER ")]
     assert users and users[-1] not in ("root", "0"), users
     assert not any("|| true" in line or "|| :" in line for line in lines)

@@ -40,8 +40,9 @@ def _track(actuator_file: Path) -> float:
     # The estimator of docs/optimizer.md's table: its phase errors roughen the reference,
     # which the damping-limited designs then fail to follow (the LSTM halves the 30 kg
     # design's error, 27 % → 13 %, and the gap to b_m / 4 stays).
-    config = load_config(overrides=[f"motor_emul.actuator_file={actuator_file}",
-                                    "phase.estimator=oscillator"])
+    config = load_config(
+        overrides=[f"motor_emul.actuator_file={actuator_file}", "phase.estimator=oscillator"]
+    )
     return simulate(config, "walk-1.0", duration_s=DURATION_S).tracking_error_pct()
 
 
@@ -57,8 +58,9 @@ def test_emulator_tracks_assistance_on_an_optimised_design(tmp_path):
     assert abs(params.gear_ratio - table3.gear_ratio) > 2.0
     assert params.r_ohm != pytest.approx(table3.r_ohm)
     config = load_config(overrides=[f"motor_emul.actuator_file={path}"])
-    core = MotorEmulatorCore.from_config(config.motor_emul,
-                                         ranges_for_firmware(config.can.firmware))
+    core = MotorEmulatorCore.from_config(
+        config.motor_emul, ranges_for_firmware(config.can.firmware)
+    )
     assert {motor.params for motor in core.motors.values()} == {params}
     # It can deliver the 7.5 N·m peak assistance with room for the loop to correct.
     assert params.torque_limit_nm > 2 * config.torque.peak_assist_nm
@@ -72,7 +74,8 @@ def test_light_designs_are_limited_by_the_reflected_rotor_damping(tmp_path):
     assert params.torque_limit_nm > 7.5  # enough peak torque: that is not the limit
     poor = _track(path)
     low_drag = tmp_path / "actuator_30kg_low_bm.json"
-    low_drag.write_text(json.dumps(dataclasses.asdict(
-        dataclasses.replace(params, b_m=params.b_m / 4))))
+    low_drag.write_text(
+        json.dumps(dataclasses.asdict(dataclasses.replace(params, b_m=params.b_m / 4)))
+    )
     good = _track(low_drag)
     assert poor > 15.0 and good < 10.0, (poor, good)

@@ -44,11 +44,13 @@ class Processes:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         self.logs.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, PYTHONUNBUFFERED="1",
-                   PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        )
         with (self.logs / f"{name}.log").open("wb") as log:
-            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                    cwd=REPO)
+            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
         self.running[name] = proc
         return proc
 
@@ -119,14 +121,47 @@ def live_recording(tmp_path_factory) -> Iterator[tuple[Path, Path]]:
     eps = endpoints("recorder", "phase", "imu_bridge")
     out = tmp / "walk.mcap"
     try:
-        p.start("recorder", [*EXO, "record", "--config",
-                             str(write_config(tmp, "recorder", eps)), "--out", str(out),
-                             "--no-can"])
-        p.start("phase", [*EXO, "run", "phase", "--config", str(write_config(
-            tmp, "phase", eps, phase__estimator=SINGLE_KEY_ESTIMATOR))])
-        bridge = p.start("imu_bridge", [*EXO, "run", "imu_bridge", "--config", str(write_config(
-            tmp, "imu_bridge", eps, imu_bridge__scenario="walk-1.0", imu_bridge__duration_s=4.0,
-            imu_bridge__wait_for=["phase", "recorder"]))])
+        p.start(
+            "recorder",
+            [
+                *EXO,
+                "record",
+                "--config",
+                str(write_config(tmp, "recorder", eps)),
+                "--out",
+                str(out),
+                "--no-can",
+            ],
+        )
+        p.start(
+            "phase",
+            [
+                *EXO,
+                "run",
+                "phase",
+                "--config",
+                str(write_config(tmp, "phase", eps, phase__estimator=SINGLE_KEY_ESTIMATOR)),
+            ],
+        )
+        bridge = p.start(
+            "imu_bridge",
+            [
+                *EXO,
+                "run",
+                "imu_bridge",
+                "--config",
+                str(
+                    write_config(
+                        tmp,
+                        "imu_bridge",
+                        eps,
+                        imu_bridge__scenario="walk-1.0",
+                        imu_bridge__duration_s=4.0,
+                        imu_bridge__wait_for=["phase", "recorder"],
+                    )
+                ),
+            ],
+        )
         assert bridge.wait(timeout=90) == 0, p.log("imu_bridge")
         assert p.stop("phase") == 0, p.log("phase")
         assert p.stop("recorder") == 0, p.log("recorder")
@@ -137,8 +172,9 @@ def live_recording(tmp_path_factory) -> Iterator[tuple[Path, Path]]:
 
 def test_recording_holds_every_published_message_without_gaps(live_recording) -> None:
     tmp, out = live_recording
-    result = subprocess.run([*EXO, "check", str(out), "--json"], capture_output=True,
-                            text=True, timeout=60, check=False)
+    result = subprocess.run(
+        [*EXO, "check", str(out), "--json"], capture_output=True, text=True, timeout=60, check=False
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     check = json.loads(result.stdout)
     assert check["ok"] and check["sequence_gaps"] == 0
@@ -162,12 +198,14 @@ def test_offline_rerun_of_the_estimator_reproduces_phase_bit_for_bit(live_record
 
 
 def _recorded_phase(path: Path) -> list[PhaseEstimate]:
-    return [m.message() for m in iter_messages(path)  # type: ignore[misc]
-            if m.topic in (keys.phase("left"), keys.phase("right"))]
+    return [
+        m.message()
+        for m in iter_messages(path)  # type: ignore[misc]
+        if m.topic in (keys.phase("left"), keys.phase("right"))
+    ]
 
 
-def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
-                                                          tmp_path) -> None:
+def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs, tmp_path) -> None:
     """exo replay republishes the recorded IMU payloads unchanged; a fresh phase service
     fed with them publishes the recorded estimates again, bit for bit."""
     _, out = live_recording
@@ -186,19 +224,43 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
                 got_phase[(m.side, m.imu_seq)] = phase_signature(m)
 
     with open_session(mesh(eps, "collector")) as session:
-        subs = [session.declare_subscriber(keys.IMU_FRAME, on_sample),
-                session.declare_subscriber("exo/*/phase", on_sample)]
+        subs = [
+            session.declare_subscriber(keys.IMU_FRAME, on_sample),
+            session.declare_subscriber("exo/*/phase", on_sample),
+        ]
         token = session.liveliness().declare_token(keys.alive("collector"))
-        procs.start("phase", [*EXO, "run", "phase", "--config",
-                              str(write_config(tmp_path, "phase", eps,
-                                               phase__estimator=SINGLE_KEY_ESTIMATOR))])
-        replay = procs.start("replay", [
-            *EXO, "replay", str(out), "--fast", "--topic", keys.IMU_FRAME, "--no-can",
-            "--config", str(write_config(tmp_path, "replay", eps)),
-            "--wait-for", "phase", "--wait-for", "collector"])
+        procs.start(
+            "phase",
+            [
+                *EXO,
+                "run",
+                "phase",
+                "--config",
+                str(write_config(tmp_path, "phase", eps, phase__estimator=SINGLE_KEY_ESTIMATOR)),
+            ],
+        )
+        replay = procs.start(
+            "replay",
+            [
+                *EXO,
+                "replay",
+                str(out),
+                "--fast",
+                "--topic",
+                keys.IMU_FRAME,
+                "--no-can",
+                "--config",
+                str(write_config(tmp_path, "replay", eps)),
+                "--wait-for",
+                "phase",
+                "--wait-for",
+                "collector",
+            ],
+        )
         assert replay.wait(timeout=90) == 0, procs.log("replay")
-        recorded_imu = [(m.topic, m.payload()) for m in iter_messages(out)
-                        if m.topic == keys.IMU_FRAME]
+        recorded_imu = [
+            (m.topic, m.payload()) for m in iter_messages(out) if m.topic == keys.IMU_FRAME
+        ]
         assert wait_until(lambda: len(got_imu) >= len(recorded_imu), 20)
         expected = {(m.side, m.imu_seq): phase_signature(m) for m in _recorded_phase(out)}
         assert wait_until(lambda: len(got_phase) >= len(expected), 20), procs.log("phase")
@@ -213,8 +275,9 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
 
 def test_trace_reports_the_imu_to_phase_hop(live_recording) -> None:
     _, out = live_recording
-    result = subprocess.run([*EXO, "trace", str(out), "--json"], capture_output=True, text=True,
-                            timeout=60, check=True)
+    result = subprocess.run(
+        [*EXO, "trace", str(out), "--json"], capture_output=True, text=True, timeout=60, check=True
+    )
     hops = json.loads(result.stdout)["hops_ms"]
     assert hops["imu_to_phase"]["count"] == 2 * 4 * 500
     assert 0 < hops["imu_to_phase"]["p50"] <= hops["imu_to_phase"]["p99"] < 1000
@@ -224,15 +287,28 @@ def test_trace_reports_the_imu_to_phase_hop(live_recording) -> None:
 def test_convert_to_rrd_verifies_and_csv_has_every_row(live_recording, tmp_path) -> None:
     _, out = live_recording
     rrd = tmp_path / "walk.rrd"
-    subprocess.run([*EXO, "convert", str(out), "--to", "rrd", "--out", str(rrd)], check=True,
-                   capture_output=True, timeout=120)
+    subprocess.run(
+        [*EXO, "convert", str(out), "--to", "rrd", "--out", str(rrd)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     rerun = Path(sys.executable).with_name("rerun")
-    verify = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True,
-                            text=True, timeout=60, check=False)
+    verify = subprocess.run(
+        [str(rerun), "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert verify.returncode == 0, verify.stdout + verify.stderr
     csv_dir = tmp_path / "csv"
-    subprocess.run([*EXO, "convert", str(out), "--to", "csv", "--out", str(csv_dir)], check=True,
-                   capture_output=True, timeout=120)
+    subprocess.run(
+        [*EXO, "convert", str(out), "--to", "csv", "--out", str(csv_dir)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     lines = (csv_dir / "exo_imu.csv").read_text().splitlines()
     assert lines[0].startswith("log_time_ns,")
     assert "right_thigh_gyro_0" in lines[0].split(",")
@@ -249,21 +325,49 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
     eps = endpoints("recorder", "imu_bridge")
     out = tmp_path / "killed.mcap"
     can_cfg = {"can__interface": "remote", "can__channel": url}
-    recorder = procs.start("recorder", [
-        *EXO, "record", "--config", str(write_config(tmp_path, "recorder", eps, **can_cfg)),
-        "--out", str(out)])
-    procs.start("imu_bridge", [*EXO, "run", "imu_bridge", "--config", str(write_config(
-        tmp_path, "imu_bridge", eps, imu_bridge__scenario="walk-1.0",
-        imu_bridge__duration_s=30.0, imu_bridge__wait_for=["recorder"]))])
+    recorder = procs.start(
+        "recorder",
+        [
+            *EXO,
+            "record",
+            "--config",
+            str(write_config(tmp_path, "recorder", eps, **can_cfg)),
+            "--out",
+            str(out),
+        ],
+    )
+    procs.start(
+        "imu_bridge",
+        [
+            *EXO,
+            "run",
+            "imu_bridge",
+            "--config",
+            str(
+                write_config(
+                    tmp_path,
+                    "imu_bridge",
+                    eps,
+                    imu_bridge__scenario="walk-1.0",
+                    imu_bridge__duration_s=30.0,
+                    imu_bridge__wait_for=["recorder"],
+                )
+            ),
+        ],
+    )
     sent: list[int] = []  # stamp (ns) of CAN frame k, sent with k in its data
     try:
-        assert wait_until(lambda: out.exists() and out.stat().st_size > 300_000, 60), \
-            procs.log("recorder")
+        assert wait_until(lambda: out.exists() and out.stat().st_size > 300_000, 60), procs.log(
+            "recorder"
+        )
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
             sent.append(time.time_ns())
-            bus.send(can.Message(arbitration_id=0x555, is_extended_id=False,
-                                 data=len(sent).to_bytes(4, "little")))
+            bus.send(
+                can.Message(
+                    arbitration_id=0x555, is_extended_id=False, data=len(sent).to_bytes(4, "little")
+                )
+            )
             time.sleep(0.001)
         kill_ns = time.time_ns()
         recorder.send_signal(signal.SIGKILL)
@@ -271,15 +375,26 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
     finally:
         bus.shutdown()
     assert procs.stop("imu_bridge") == 0
-    broken = subprocess.run([*EXO, "check", str(out), "--json"], capture_output=True,
-                            text=True, timeout=60, check=False)
+    broken = subprocess.run(
+        [*EXO, "check", str(out), "--json"], capture_output=True, text=True, timeout=60, check=False
+    )
     assert broken.returncode == 1  # no summary, no footer: not a finished file
     fixed = tmp_path / "fixed.mcap"
-    subprocess.run([*EXO, "recover", str(out), "--out", str(fixed)], check=True,
-                   capture_output=True, timeout=120)
-    check = json.loads(subprocess.run([*EXO, "check", str(fixed), "--json"],
-                                      capture_output=True, text=True, timeout=60,
-                                      check=False).stdout)
+    subprocess.run(
+        [*EXO, "recover", str(out), "--out", str(fixed)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    check = json.loads(
+        subprocess.run(
+            [*EXO, "check", str(fixed), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        ).stdout
+    )
     assert check["ok"], check["problems"]
     published = stats(tmp_path, "imu_bridge")["published"]
     # Everything published more than the loss bound before the kill is in the file:
@@ -302,10 +417,10 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
     assert frames == list(range(1, len(frames) + 1))
     assert sum(1 for stamp in sent if stamp < kill_ns - bound_ns) <= len(frames)
     lost_s = max((kill_ns - stamp) / 1e9 for stamp in last_stamp.values())
-    print(f"recovered {check['messages']} messages; newest IMU sample {lost_s:.3f} s before "
-          f"the kill; {len(frames)} of {len(sent)} test CAN frames")
-
-
+    print(
+        f"recovered {check['messages']} messages; newest IMU sample {lost_s:.3f} s before "
+        f"the kill; {len(frames)} of {len(sent)} test CAN frames"
+    )
 
 
 def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
@@ -329,10 +444,19 @@ def test_replay_puts_recorded_can_frames_back_on_a_bus(tmp_path, procs) -> None:
     got: list[tuple[int, bytes]] = []
     try:
         eps = endpoints("replay")
-        replay = procs.start("replay", [*EXO, "replay", str(path), "--fast", "--config",
-                                        str(write_config(tmp_path, "replay", eps,
-                                                         can__interface="remote",
-                                                         can__channel=url))])
+        replay = procs.start(
+            "replay",
+            [
+                *EXO,
+                "replay",
+                str(path),
+                "--fast",
+                "--config",
+                str(
+                    write_config(tmp_path, "replay", eps, can__interface="remote", can__channel=url)
+                ),
+            ],
+        )
         deadline = time.monotonic() + 60
         while len(got) < len(frames) and time.monotonic() < deadline:
             msg = bus.recv(timeout=0.2)
@@ -349,17 +473,50 @@ def test_a_recording_with_a_duration_ends_while_the_stack_streams_on(tmp_path, p
     not wait for a lull (it did, and recorded until the stream ended)."""
     eps = endpoints("recorder", "imu_bridge")
     out = tmp_path / "timed.mcap"
-    procs.start("imu_bridge", [*EXO, "run", "imu_bridge", "--config", str(write_config(
-        tmp_path, "imu_bridge", eps, imu_bridge__scenario="walk-1.0",
-        imu_bridge__duration_s=60.0, imu_bridge__wait_for=["recorder"]))])
-    recorder = procs.start("recorder", [
-        *EXO, "record", "--config", str(write_config(tmp_path, "recorder", eps)),
-        "--out", str(out), "--no-can", "--duration", "2"])
+    procs.start(
+        "imu_bridge",
+        [
+            *EXO,
+            "run",
+            "imu_bridge",
+            "--config",
+            str(
+                write_config(
+                    tmp_path,
+                    "imu_bridge",
+                    eps,
+                    imu_bridge__scenario="walk-1.0",
+                    imu_bridge__duration_s=60.0,
+                    imu_bridge__wait_for=["recorder"],
+                )
+            ),
+        ],
+    )
+    recorder = procs.start(
+        "recorder",
+        [
+            *EXO,
+            "record",
+            "--config",
+            str(write_config(tmp_path, "recorder", eps)),
+            "--out",
+            str(out),
+            "--no-can",
+            "--duration",
+            "2",
+        ],
+    )
     assert recorder.wait(timeout=30) == 0, procs.log("recorder")
     assert procs.running["imu_bridge"].poll() is None, "the stream ended first"
-    check = json.loads(subprocess.run([*EXO, "check", str(out), "--json"],
-                                      capture_output=True, text=True, timeout=60,
-                                      check=False).stdout)
+    check = json.loads(
+        subprocess.run(
+            [*EXO, "check", str(out), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        ).stdout
+    )
     assert check["ok"], check["problems"]
     # 2 s of a 500 Hz stream (the stream starts once the recorder is up), and not more.
     assert 500 <= check["topics"][keys.IMU_FRAME]["messages"] <= 1_300

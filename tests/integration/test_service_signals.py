@@ -35,20 +35,25 @@ def tgkill(pid: int, tid: int, signum: int) -> None:
 
 @pytest.mark.skipif(os.uname().machine != "x86_64", reason="tgkill syscall number is x86_64's")
 @pytest.mark.parametrize("service", ["optimizer", "phase"])
-def test_a_signal_taken_by_a_zenoh_thread_still_stops_the_service(tmp_path: Path,
-                                                                    service: str) -> None:
+def test_a_signal_taken_by_a_zenoh_thread_still_stops_the_service(
+    tmp_path: Path, service: str
+) -> None:
     (port,) = free_ports(1)
     config = ExoConfig(zenoh=ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"]))
     config.run.stats_dir = str(tmp_path / "stats")
     path = tmp_path / "config.json"
     dump_config(config, path)
     log = (tmp_path / f"{service}.log").open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", service, "--config",
-                             str(path)], stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "run", service, "--config", str(path)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         log_path = tmp_path / f"{service}.log"
-        assert wait_until(lambda: " up (zenoh" in log_path.read_text(), 60, 0.1), \
+        assert wait_until(lambda: " up (zenoh" in log_path.read_text(), 60, 0.1), (
             log_path.read_text()
+        )
         time.sleep(0.5)
         main_tid = proc.pid
         others = [t.id for t in psutil.Process(proc.pid).threads() if t.id != main_tid]
@@ -56,8 +61,9 @@ def test_a_signal_taken_by_a_zenoh_thread_still_stops_the_service(tmp_path: Path
         sent = time.monotonic()
         tgkill(proc.pid, others[-1], signal.SIGHUP)
         proc.wait(timeout=10)
-        print(f"{service} stopped {time.monotonic() - sent:.2f} s after SIGHUP to thread "
-              f"{others[-1]}")
+        print(
+            f"{service} stopped {time.monotonic() - sent:.2f} s after SIGHUP to thread {others[-1]}"
+        )
         assert proc.returncode == 0, log_path.read_text()
     finally:
         if proc.poll() is None:

@@ -29,10 +29,16 @@ def test_a_stopped_reader_costs_the_publisher_nothing_and_its_loss_is_counted(tm
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     pub_out, read_out = tmp_path / "pub.json", tmp_path / "read.json"
-    publisher = subprocess.Popen([*PEERS, "publish", str(port), "14", "10000", str(pub_out)],
-                                 cwd=REPO, env=env)
-    reader = subprocess.Popen([*PEERS, "read", str(port), str(read_out)], cwd=REPO, env=env,
-                              stdout=subprocess.PIPE, text=True)
+    publisher = subprocess.Popen(
+        [*PEERS, "publish", str(port), "14", "10000", str(pub_out)], cwd=REPO, env=env
+    )
+    reader = subprocess.Popen(
+        [*PEERS, "read", str(port), str(read_out)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert reader.stdout is not None and "subscribed" in reader.stdout.readline()
         time.sleep(3.0)  # streaming
@@ -58,5 +64,6 @@ def test_a_stopped_reader_costs_the_publisher_nothing_and_its_loss_is_counted(tm
     # The reader lost samples while stopped, and every one of them is counted.
     assert seen["gaps"] > 0, seen
     assert seen["received"] + seen["gaps"] <= published["published"]
-    assert published["published"] - seen["received"] - seen["gaps"] < 0.01 * published[
-        "published"], (published, seen)
+    assert (
+        published["published"] - seen["received"] - seen["gaps"] < 0.01 * published["published"]
+    ), (published, seen)

@@ -63,15 +63,33 @@ class BusTrace(threading.Thread):
 def torque_stack(tmp_path: Path):
     zenoh_ports = free_ports(4)
     can_port = zenoh_ports.pop()
-    endpoints = {name: f"tcp/127.0.0.1:{port}"
-                 for name, port in zip(("motor_emul", "torque", "tester"), zenoh_ports,
-                                       strict=True)}
+    endpoints = {
+        name: f"tcp/127.0.0.1:{port}"
+        for name, port in zip(("motor_emul", "torque", "tester"), zenoh_ports, strict=True)
+    }
     channel = f"ws://127.0.0.1:{can_port}/"
     stats = tmp_path / "stats"
     stats.mkdir()
-    procs: list[subprocess.Popen] = [subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "exo", "-H", "127.0.0.1",
-         "-p", str(can_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)]
+    procs: list[subprocess.Popen] = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "can_remote",
+                "-i",
+                "virtual",
+                "-c",
+                "exo",
+                "-H",
+                "127.0.0.1",
+                "-p",
+                str(can_port),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=ENV,
+        )
+    ]
     try:
         import socket
 
@@ -81,20 +99,29 @@ def torque_stack(tmp_path: Path):
 
         assert wait_until(can_up, 30, 0.05), "CAN server never came up"
         for name in ("motor_emul", "torque"):
-            config = load_config(overrides=["can.interface=remote", f"can.channel={channel}",
-                                           "torque.sides=[right]"])
+            config = load_config(
+                overrides=["can.interface=remote", f"can.channel={channel}", "torque.sides=[right]"]
+            )
             config.zenoh = mesh(endpoints, name)
             config.run.stats_dir = str(stats)
             path = tmp_path / f"{name}.json"
             dump_config(config, path)
             log = (tmp_path / f"{name}.log").open("w")
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
-                stdout=log, stderr=subprocess.STDOUT, env=ENV))
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "deploy.cli", "run", name, "--config", str(path)],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env=ENV,
+                )
+            )
         # The tester links to both services itself (its endpoint list names them in the
         # order motor_emul, torque), so it can also reach torque's control queryable.
-        tester = ZenohConfig(mode="peer", listen=[endpoints["tester"]],
-                             connect=[endpoints["motor_emul"], endpoints["torque"]])
+        tester = ZenohConfig(
+            mode="peer",
+            listen=[endpoints["tester"]],
+            connect=[endpoints["motor_emul"], endpoints["torque"]],
+        )
         yield channel, tester, stats
     finally:
         for proc in reversed(procs):
@@ -133,8 +160,11 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
         with contextlib.suppress(DecodeError, KeyError, ValueError):
             report = StatusReport.decode(bytes(sample.payload))
             malformed.append(int(report.counters["malformed"]))
-            transitions.extend((e["from_state"], e["to_state"], e["reason"])
-                               for e in report.events if e.get("kind") == "safety")
+            transitions.extend(
+                (e["from_state"], e["to_state"], e["reason"])
+                for e in report.events
+                if e.get("kind") == "safety"
+            )
 
     session.declare_subscriber(keys.status("torque"), on_status)
     try:
@@ -145,16 +175,35 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
             return any(r.ok is not None for r in replies)
 
         assert wait_until(torque_alive, 60, 0.1), "torque service never became ready"
-        valid = [PhaseEstimate(side="right", state=GaitState.WALKING,
-                               phase_pct=(100.0 * i / RATE_HZ) % 100.0, confidence=1.0,
-                               sim_time_s=i / RATE_HZ) for i in range(int(1.5 * RATE_HZ))]
+        valid = [
+            PhaseEstimate(
+                side="right",
+                state=GaitState.WALKING,
+                phase_pct=(100.0 * i / RATE_HZ) % 100.0,
+                confidence=1.0,
+                sim_time_s=i / RATE_HZ,
+            )
+            for i in range(int(1.5 * RATE_HZ))
+        ]
         seq = _publish(session, keys.phase("right"), valid, 0)
         switched_at = time.monotonic()
-        bad_values = [(math.nan, 1.0), (150.0, 1.0), (-5.0, 1.0), (100.0, 1.0),
-                      (math.inf, 1.0), (40.0, math.nan), (40.0, math.inf), (40.0, 7.0)]
-        invalid = [PhaseEstimate(side="right", state=GaitState.WALKING, phase_pct=p,
-                                 confidence=c, sim_time_s=2.0)
-                   for _ in range(RATE_HZ // len(bad_values)) for p, c in bad_values]
+        bad_values = [
+            (math.nan, 1.0),
+            (150.0, 1.0),
+            (-5.0, 1.0),
+            (100.0, 1.0),
+            (math.inf, 1.0),
+            (40.0, math.nan),
+            (40.0, math.inf),
+            (40.0, 7.0),
+        ]
+        invalid = [
+            PhaseEstimate(
+                side="right", state=GaitState.WALKING, phase_pct=p, confidence=c, sim_time_s=2.0
+            )
+            for _ in range(RATE_HZ // len(bad_values))
+            for p, c in bad_values
+        ]
         _publish(session, keys.phase("right"), invalid, seq)
         time.sleep(1.2)  # two status periods, so the counters include every estimate
         token.undeclare()
@@ -169,8 +218,11 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
     assert max(abs(t) for t in assisting) > 1.0, "the leg never assisted on valid phase"
     # The last valid estimate is at most phase_timeout_s (30 ms) old before the torque
     # service stops using it; a tick and the bus add a few ms.
-    late = [(round(ts - switched_at, 4), t) for ts, t in trace.commands
-            if ts > switched_at + 0.060 and abs(t) > lsb]
+    late = [
+        (round(ts - switched_at, 4), t)
+        for ts, t in trace.commands
+        if ts > switched_at + 0.060 and abs(t) > lsb
+    ]
     after = [t for ts, t in trace.commands if ts > switched_at + 0.060]
     assert len(after) > 500, "the torque service stopped commanding (expected zeros)"
     assert not late, f"non-zero torque commanded from invalid phase: {late[:5]}"
@@ -179,13 +231,19 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
     assert ("STANDBY", "ASSIST", "fresh walking phase") in transitions, transitions
     assert ("ASSIST", "STANDBY", "phase stale") in transitions, transitions
     assert malformed and malformed[-1] >= 0.9 * len(invalid), (
-        f"torque counted {malformed[-1:]} malformed estimates of {len(invalid)} sent")
+        f"torque counted {malformed[-1:]} malformed estimates of {len(invalid)} sent"
+    )
 
 
 def _exo_torque(action: str, endpoint: str, *, check: bool = True) -> str:
-    result = subprocess.run([sys.executable, "-m", "deploy.cli", "torque", action,
-                             "--connect", endpoint], capture_output=True, text=True,
-                            timeout=60, env=ENV, check=False)
+    result = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "torque", action, "--connect", endpoint],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=ENV,
+        check=False,
+    )
     assert result.returncode == 0 or not check, result.stdout + result.stderr
     return result.stdout
 
@@ -196,16 +254,18 @@ def test_disable_and_enable_over_zenoh(torque_stack):
     trace = BusTrace(channel)
     trace.start()
     try:
-        assert wait_until(lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint,
-                                                                  check=False),
-                          60, 0.5), "torque service never reached STANDBY"
+        assert wait_until(
+            lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint, check=False), 60, 0.5
+        ), "torque service never reached STANDBY"
         assert "disabling" in _exo_torque("disable", torque_endpoint)
-        assert wait_until(lambda: "right: DISABLED" in _exo_torque("status", torque_endpoint),
-                          10, 0.2)
+        assert wait_until(
+            lambda: "right: DISABLED" in _exo_torque("status", torque_endpoint), 10, 0.2
+        )
         disabled_at = time.monotonic()
         assert "enabling" in _exo_torque("enable", torque_endpoint)
-        assert wait_until(lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint),
-                          10, 0.2)
+        assert wait_until(
+            lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint), 10, 0.2
+        )
     finally:
         trace.stop.set()
         trace.join(timeout=5)
@@ -215,7 +275,6 @@ def test_disable_and_enable_over_zenoh(torque_stack):
     zeros = [t for t, code in trace.specials if code == 0xFE and t > disabled_at]
     assert exits and enters, trace.specials
     assert not zeros, "a re-enable must keep the first zero"
-
 
 
 def test_a_foreign_frame_to_our_motor_faults_the_leg(torque_stack):
@@ -229,22 +288,25 @@ def test_a_foreign_frame_to_our_motor_faults_the_leg(torque_stack):
     def on_status(sample) -> None:
         with contextlib.suppress(DecodeError, KeyError, ValueError):
             report = StatusReport.decode(bytes(sample.payload))
-            transitions.extend((e["from_state"], e["to_state"], e["reason"])
-                               for e in report.events if e.get("kind") == "safety")
+            transitions.extend(
+                (e["from_state"], e["to_state"], e["reason"])
+                for e in report.events
+                if e.get("kind") == "safety"
+            )
 
     session.declare_subscriber(keys.status("torque"), on_status)
     trace = BusTrace(channel)
     trace.start()
     intruder = can.Bus(interface="remote", channel=channel)
     try:
-        assert wait_until(lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint,
-                                                                  check=False),
-                          60, 0.5), "torque service never reached STANDBY"
+        assert wait_until(
+            lambda: "right: STANDBY" in _exo_torque("status", torque_endpoint, check=False), 60, 0.5
+        ), "torque service never reached STANDBY"
         sent_at = time.monotonic()
-        intruder.send(can.Message(arbitration_id=1, data=b"\xff" * 7 + b"\xfe",
-                                  is_extended_id=False))
-        assert wait_until(lambda: "right: FAULT" in _exo_torque("status", torque_endpoint),
-                          10, 0.2)
+        intruder.send(
+            can.Message(arbitration_id=1, data=b"\xff" * 7 + b"\xfe", is_extended_id=False)
+        )
+        assert wait_until(lambda: "right: FAULT" in _exo_torque("status", torque_endpoint), 10, 0.2)
         assert wait_until(lambda: any(to == "FAULT" for _, to, _ in transitions), 5, 0.05)
     finally:
         intruder.shutdown()

@@ -39,14 +39,24 @@ def run(tmp_path: Path):
     torque_ep = f"tcp/127.0.0.1:{torque_port}"
     opened: list[zenoh.Session] = []
 
-    def session(identity: str | None, *, listen: list[str] = (), connect: list[str] = (),
-                acl: bool = True, mode: str = "peer", password: str | None = None
-                ) -> zenoh.Session:
+    def session(
+        identity: str | None,
+        *,
+        listen: list[str] = (),
+        connect: list[str] = (),
+        acl: bool = True,
+        mode: str = "peer",
+        password: str | None = None,
+    ) -> zenoh.Session:
         settings = ZenohConfig(
-            mode=mode, listen=list(listen), connect=list(connect), identity=identity,
+            mode=mode,
+            listen=list(listen),
+            connect=list(connect),
+            identity=identity,
             password=password or (read_password(tmp_path, identity) if identity else None),
             dictionary_file=str(dictionary) if identity else None,
-            access_control=acl and identity is not None)
+            access_control=acl and identity is not None,
+        )
         s = open_session(settings)
         opened.append(s)
         return s
@@ -57,8 +67,14 @@ def run(tmp_path: Path):
     torque.declare_subscriber(keys.ALL_PHASE, phases)
     torque.declare_queryable(keys.TORQUE_CONTROL, queries)
     time.sleep(SETTLE_S)
-    yield {"torque": torque_ep, "phase": phase, "phases": phases, "queries": queries,
-           "session": session, "observer_ep": f"tcp/127.0.0.1:{observer_port}"}
+    yield {
+        "torque": torque_ep,
+        "phase": phase,
+        "phases": phases,
+        "queries": queries,
+        "session": session,
+        "observer_ep": f"tcp/127.0.0.1:{observer_port}",
+    }
     for s in reversed(opened):
         s.close()
 
@@ -74,8 +90,7 @@ def test_the_owner_of_a_topic_reaches_its_consumer(run) -> None:
 
 
 def test_an_observer_reads_but_its_put_and_its_command_never_arrive(run) -> None:
-    recorder = run["session"]("recorder", connect=[run["torque"]],
-                              listen=[run["observer_ep"]])
+    recorder = run["session"]("recorder", connect=[run["torque"]], listen=[run["observer_ep"]])
     seen = Counter()
     recorder.declare_subscriber(keys.ALL_PHASE, seen)
     time.sleep(SETTLE_S)
@@ -101,8 +116,9 @@ def test_an_observer_takes_each_topic_only_from_its_owner(run) -> None:
     torque.put(keys.phase("left"), b"forged")
     torque.put(keys.torque_state("left"), b"state")
     time.sleep(0.3)
-    assert sorted(seen.keys) == sorted([keys.phase("right"), keys.status("phase"),
-                                        keys.torque_state("left")])
+    assert sorted(seen.keys) == sorted(
+        [keys.phase("right"), keys.status("phase"), keys.torque_state("left")]
+    )
 
 
 def test_only_the_operator_reaches_the_control_queryable(run) -> None:
@@ -115,9 +131,10 @@ def test_only_the_operator_reaches_the_control_queryable(run) -> None:
     assert run["queries"].keys == [keys.TORQUE_CONTROL]
 
 
-STRANGERS = {"no credentials": {"identity": None},
-             "a wrong password": {"identity": "operator", "password": "not-the-password",
-                                  "acl": False}}
+STRANGERS = {
+    "no credentials": {"identity": None},
+    "a wrong password": {"identity": "operator", "password": "not-the-password", "acl": False},
+}
 
 
 @pytest.mark.parametrize("credentials", STRANGERS)
@@ -125,15 +142,15 @@ def test_a_client_without_the_runs_credentials_cannot_open_a_session(run, creden
     stranger = STRANGERS[credentials]
     settings = dict(stranger)
     with pytest.raises(zenoh.ZError, match="Unable to connect"):
-        run["session"](settings.pop("identity"), connect=[run["torque"]], mode="client",
-                       **settings)
+        run["session"](settings.pop("identity"), connect=[run["torque"]], mode="client", **settings)
 
 
 @pytest.mark.parametrize("credentials", STRANGERS)
 def test_a_peer_without_the_runs_credentials_reaches_nothing(run, credentials) -> None:
     stranger_settings = dict(STRANGERS[credentials])
-    stranger = run["session"](stranger_settings.pop("identity"), connect=[run["torque"]],
-                              **stranger_settings)
+    stranger = run["session"](
+        stranger_settings.pop("identity"), connect=[run["torque"]], **stranger_settings
+    )
     seen = Counter()
     stranger.declare_subscriber(keys.ALL_DATA, seen)
     time.sleep(SETTLE_S)

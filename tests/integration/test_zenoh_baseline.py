@@ -11,8 +11,9 @@ pytestmark = pytest.mark.integration
 def test_every_sample_crosses_three_hops_and_its_latency_is_measured(access_control):
     # With access control, each hop is published by the identity that owns its key, so
     # the stack's rules let every sample through.
-    result = measure(seconds=2.0, rate_hz=500.0, payload_bytes=58, warmup_s=0.5,
-                     access_control=access_control)
+    result = measure(
+        seconds=2.0, rate_hz=500.0, payload_bytes=58, warmup_s=0.5, access_control=access_control
+    )
     assert result["access_control"] is access_control
     assert result["sent"] == 1250
     assert result["received"] == result["sent"]

@@ -22,8 +22,10 @@ def two_peers(tmp_path):
     conf_a = ExoConfig(zenoh=ZenohConfig(listen=[a_ep], connect=[b_ep]))
     conf_b = ExoConfig(zenoh=ZenohConfig(listen=[b_ep], connect=[a_ep]))
     conf_a.run.stats_dir = str(tmp_path)
-    with NodeRuntime("pub", conf_a, handle_signals=False) as a, \
-            NodeRuntime("sub", conf_b, handle_signals=False) as b:
+    with (
+        NodeRuntime("pub", conf_a, handle_signals=False) as a,
+        NodeRuntime("sub", conf_b, handle_signals=False) as b,
+    ):
         yield a, b
 
 
@@ -119,8 +121,11 @@ def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_pee
     pub = a.publisher(keys.truth("left"), GaitTruth)
     batch = TelemetryBatch(10)
     for i in range(25):
-        batch.add(pub, GaitTruth(side="left", phase_pct=float(i), sim_time_s=i * 0.002),
-                  stamp_ns=1_000 + i)
+        batch.add(
+            pub,
+            GaitTruth(side="left", phase_pct=float(i), sim_time_s=i * 0.002),
+            stamp_ns=1_000 + i,
+        )
         batch.tick()
     batch.flush()
     assert wait_until(lambda: len(got) == 25, 10)
@@ -157,8 +162,7 @@ def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     assert wait_until(lambda: len(got) == 1, 10)
     assert got[0].phase_pct == 20.0
     # Both subscriptions judge alike, and each counts what it dropped.
-    assert wait_until(
-        lambda: b.counters.snapshot()["malformed"].get(keys.truth("right")) == 2, 5)
+    assert wait_until(lambda: b.counters.snapshot()["malformed"].get(keys.truth("right")) == 2, 5)
     rows = columns.drain()
     assert [float(r["phase_pct"][0]) for r in rows] == [20.0]
     assert b.counters.snapshot()["malformed"][keys.truth("right")] == 4
@@ -180,8 +184,9 @@ def test_a_one_slot_handoff_keeps_the_newest_and_a_wake_stops_its_reader(two_pee
         if message.seq == 1:
             busy.wait(5.0)  # a reader that falls behind while more frames arrive
 
-    reader = threading.Thread(target=lambda: [None for _ in iter(
-        lambda: feed.receive(take, stop), False)], daemon=True)
+    reader = threading.Thread(
+        target=lambda: [None for _ in iter(lambda: feed.receive(take, stop), False)], daemon=True
+    )
     reader.start()
     pub.put(PhaseEstimate(side="left", phase_pct=1.0))
     assert wait_until(lambda: got == [1], 10)

@@ -34,10 +34,16 @@ def test_every_pair_is_linked_once() -> None:
         assert (b in opens(a)) != (a in opens(b)), (a, b)
 
 
-@pytest.mark.parametrize(("source", "consumer"), [
-    ("imu_bridge", "phase"), ("imu_bridge", "motor_emul"), ("phase", "torque"),
-    ("motor_emul", "torque"), *((s, o) for s in SERVICE_TOPICS for o in ("monitor", "recorder")),
-])
+@pytest.mark.parametrize(
+    ("source", "consumer"),
+    [
+        ("imu_bridge", "phase"),
+        ("imu_bridge", "motor_emul"),
+        ("phase", "torque"),
+        ("motor_emul", "torque"),
+        *((s, o) for s in SERVICE_TOPICS for o in ("monitor", "recorder")),
+    ],
+)
 def test_a_source_opens_the_link_to_its_consumer(source, consumer) -> None:
     # Only the accepting side of a link learns (authenticated) who is at the other end.
     assert consumer in opens(source)
@@ -59,10 +65,15 @@ def test_each_session_denies_by_default_and_takes_puts_only_from_owners(identity
     acl = acl_for(identity)
     assert acl["enabled"] and acl["default_permission"] == "deny"
     assert all(r["permission"] == "allow" for r in acl["rules"])
-    ingress_puts = {subject: [k for r in rules_of(identity, subject)
-                              if "ingress" in r["flows"] and "put" in r["messages"]
-                              for k in r["key_exprs"]]
-                    for subject in ("stack", *IDENTITIES)}
+    ingress_puts = {
+        subject: [
+            k
+            for r in rules_of(identity, subject)
+            if "ingress" in r["flows"] and "put" in r["messages"]
+            for k in r["key_exprs"]
+        ]
+        for subject in ("stack", *IDENTITIES)
+    }
     assert ingress_puts["stack"] == []
     assert ingress_puts["operator"] == []
     assert ingress_puts["phase"] == ["exo/*/phase", "exo/status/phase"]
@@ -72,9 +83,12 @@ def test_each_session_denies_by_default_and_takes_puts_only_from_owners(identity
 
 def test_only_the_operator_may_query_the_torque_control() -> None:
     for subject in ("stack", *IDENTITIES):
-        queries = [k for r in rules_of("torque", subject)
-                   if "ingress" in r["flows"] and "query" in r["messages"]
-                   for k in r["key_exprs"]]
+        queries = [
+            k
+            for r in rules_of("torque", subject)
+            if "ingress" in r["flows"] and "query" in r["messages"]
+            for k in r["key_exprs"]
+        ]
         assert ("exo/torque/control" in queries) == (subject == "operator"), subject
 
 
@@ -107,16 +121,19 @@ def test_the_credentials_file_is_private_and_holds_every_identity(tmp_path) -> N
 def test_an_observer_allows_all_but_a_put_on_a_topic_another_identity_owns() -> None:
     acl = observer_acl()
     assert acl["enabled"] and acl["default_permission"] == "allow"
-    assert all(rule["permission"] == "deny" and rule["flows"] == ["ingress"]
-               for rule in acl["rules"])
-    denied = {policy["subjects"][0]: next(r for r in acl["rules"]
-                                          if r["id"] == policy["rules"][0])["key_exprs"]
-              for policy in acl["policies"]}
+    assert all(
+        rule["permission"] == "deny" and rule["flows"] == ["ingress"] for rule in acl["rules"]
+    )
+    denied = {
+        policy["subjects"][0]: next(r for r in acl["rules"] if r["id"] == policy["rules"][0])[
+            "key_exprs"
+        ]
+        for policy in acl["policies"]
+    }
     assert set(denied) == set(IDENTITIES)
     for identity in IDENTITIES:
         own = {*SERVICE_TOPICS.get(identity, ()), keys.status(identity)}
         assert not own & set(denied[identity])
         for other in (*SERVICE_TOPICS, *OBSERVERS):
             if other != identity:
-                assert {*SERVICE_TOPICS.get(other, ()), keys.status(other)} <= set(
-                    denied[identity])
+                assert {*SERVICE_TOPICS.get(other, ()), keys.status(other)} <= set(denied[identity])

@@ -16,12 +16,21 @@ def test_recorder_bench_records_the_stack_mix_without_gaps():
 def test_cpu_per_unit_of_work_from_a_report():
     from deploy.bench import cpu_per_unit
 
-    report = {"duration_s": 10.0,
-              "timing": {"cpu_s": {"torque": 4.0, "motor_emul": 6.0, "imu_bridge": 1.0,
-                                   "phase": 2.5, "launcher": 0.5},
-                         "torque_loop": {"ticks": 10_000}},
-              "torque": {"per_side": {"left": {}, "right": {}}},
-              "can": {"commands_sent": 20_000, "replies_received": 20_000}}
+    report = {
+        "duration_s": 10.0,
+        "timing": {
+            "cpu_s": {
+                "torque": 4.0,
+                "motor_emul": 6.0,
+                "imu_bridge": 1.0,
+                "phase": 2.5,
+                "launcher": 0.5,
+            },
+            "torque_loop": {"ticks": 10_000},
+        },
+        "torque": {"per_side": {"left": {}, "right": {}}},
+        "can": {"commands_sent": 20_000, "replies_received": 20_000},
+    }
     units = cpu_per_unit(report)
     assert units["torque_us_per_tick_per_leg"] == pytest.approx(200.0)
     assert units["emulator_us_per_tick_per_leg"] == pytest.approx(300.0)

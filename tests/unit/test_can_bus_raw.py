@@ -13,8 +13,10 @@ from exolink.can_loopback import EXTENDED
 
 def test_any_python_can_bus_gives_and_takes_raw_frames() -> None:
     channel = f"raw-{time.monotonic_ns()}"
-    with can.Bus(interface="virtual", channel=channel) as a, \
-            can.Bus(interface="virtual", channel=channel) as b:
+    with (
+        can.Bus(interface="virtual", channel=channel) as a,
+        can.Bus(interface="virtual", channel=channel) as b,
+    ):
         assert not hasattr(a, "recv_raw")
         assert recv_raw(b, 8) == []
         started = time.monotonic()

@@ -50,8 +50,9 @@ def test_python_can_finds_the_interface_by_name(bus_dir):
 
 def test_a_frame_reaches_every_other_client_with_its_fields(bus_dir):
     with open_client(bus_dir) as a, open_client(bus_dir) as b, open_client(bus_dir) as c:
-        sent = can.Message(arbitration_id=0x123, data=[1, 2, 3, 4, 5, 6, 7, 8],
-                           is_extended_id=False)
+        sent = can.Message(
+            arbitration_id=0x123, data=[1, 2, 3, 4, 5, 6, 7, 8], is_extended_id=False
+        )
         a.send(sent)
         for receiver in (b, c):
             got = receiver.recv(timeout=1.0)
@@ -65,8 +66,13 @@ def test_a_frame_reaches_every_other_client_with_its_fields(bus_dir):
         b.send(can.Message(arbitration_id=5, is_remote_frame=True, dlc=4, is_extended_id=False))
         got = a.recv(timeout=1.0)
         assert got.is_remote_frame and got.dlc == 4
-        fd = can.Message(arbitration_id=7, data=bytes(range(64)), is_fd=True,
-                         bitrate_switch=True, is_extended_id=False)
+        fd = can.Message(
+            arbitration_id=7,
+            data=bytes(range(64)),
+            is_fd=True,
+            bitrate_switch=True,
+            is_extended_id=False,
+        )
         b.send(fd)
         got = a.recv(timeout=1.0)
         assert got.is_fd and got.bitrate_switch and bytes(got.data) == bytes(range(64))
@@ -74,8 +80,10 @@ def test_a_frame_reaches_every_other_client_with_its_fields(bus_dir):
 
 def test_frames_sent_together_arrive_in_order_in_one_datagram(bus_dir):
     with open_client(bus_dir) as a, open_client(bus_dir) as b:
-        frames = [can.Message(arbitration_id=i, data=bytes([i] * 8), is_extended_id=False)
-                  for i in (1, 2, 3)]
+        frames = [
+            can.Message(arbitration_id=i, data=bytes([i] * 8), is_extended_id=False)
+            for i in (1, 2, 3)
+        ]
         a.send_frames(frames)
         got = [b.recv(timeout=1.0) for _ in frames]
         assert [m.arbitration_id for m in got] == [1, 2, 3]
@@ -89,15 +97,17 @@ def test_frames_sent_together_arrive_in_order_in_one_datagram(bus_dir):
 def test_recv_pending_takes_what_arrived_in_order_up_to_the_limit_and_keeps_the_rest(bus_dir):
     with open_client(bus_dir) as a, open_client(bus_dir) as b:
         assert b.recv_pending(8) == []  # nothing yet, and no waiting
-        a.send_frames([can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False)
-                       for i in (1, 2, 3)])
+        a.send_frames(
+            [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in (1, 2, 3)]
+        )
         a.send(can.Message(arbitration_id=4, data=bytes(8), is_extended_id=False))
         time.sleep(0.05)
         assert [m.arbitration_id for m in b.recv_pending(3)] == [1, 2, 3]
         assert [m.arbitration_id for m in b.recv_pending(8)] == [4]
         b.set_filters([{"can_id": 2, "can_mask": 0x7FF}])
-        a.send_frames([can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False)
-                       for i in (1, 2)])
+        a.send_frames(
+            [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in (1, 2)]
+        )
         time.sleep(0.05)
         assert [m.arbitration_id for m in b.recv_pending(8)] == [2]  # filters still apply
 
@@ -108,17 +118,29 @@ def test_raw_frames_are_the_messages_frames_without_the_messages(bus_dir):
         started = time.monotonic()
         assert b.recv_raw(8, timeout=0.05) == [] and time.monotonic() - started >= 0.04
         a.send_raw([(1, bytes(range(8))), (2, b"\x05\x06")])
-        a.send_frames([
-            can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
-            can.Message(arbitration_id=5, is_remote_frame=True, dlc=4, is_extended_id=False),
-            can.Message(arbitration_id=7, data=bytes(range(12)), is_fd=True,
-                        bitrate_switch=True, is_extended_id=False)])
+        a.send_frames(
+            [
+                can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
+                can.Message(arbitration_id=5, is_remote_frame=True, dlc=4, is_extended_id=False),
+                can.Message(
+                    arbitration_id=7,
+                    data=bytes(range(12)),
+                    is_fd=True,
+                    bitrate_switch=True,
+                    is_extended_id=False,
+                ),
+            ]
+        )
         frames = b.recv_raw(16, timeout=1.0)
         while len(frames) < 5:
             frames += b.recv_raw(16, timeout=1.0)
         assert [(f[0], f[1], f[2]) for f in frames] == [
-            (1, 0, bytes(range(8))), (2, 0, b"\x05\x06"), (0x1ABCDE, EXTENDED, b"\x01"),
-            (5, REMOTE | 4 << 8, b""), (7, FD | BRS, bytes(range(12)))]
+            (1, 0, bytes(range(8))),
+            (2, 0, b"\x05\x06"),
+            (0x1ABCDE, EXTENDED, b"\x01"),
+            (5, REMOTE | 4 << 8, b""),
+            (7, FD | BRS, bytes(range(12))),
+        ]
         assert frames[0][3] == frames[1][3] and abs(frames[0][3] - time.time()) < 5
         # Round trip through a Message, for the tools and the logs.
         for frame in frames:
@@ -151,8 +173,7 @@ def registered_socket(bus_dir: str, receiver: LoopbackBus):
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         raw.bind(("127.0.0.1", 0))
-        (channel_directory("t", bus_dir) / str(raw.getsockname()[1])).write_text(
-            str(os.getpid()))
+        (channel_directory("t", bus_dir) / str(raw.getsockname()[1])).write_text(str(os.getpid()))
         yield raw, ("127.0.0.1", receiver._port)
     finally:
         raw.close()
@@ -182,8 +203,9 @@ def test_a_client_that_only_sends_reaches_a_later_newcomer(bus_dir):
         with open_client(bus_dir) as late:
             # The sender never reads the newcomer's HELLO; it sees the directory change.
             for attempt in range(200):
-                sender.send(can.Message(arbitration_id=2, data=bytes([attempt % 256]),
-                                        is_extended_id=False))
+                sender.send(
+                    can.Message(arbitration_id=2, data=bytes([attempt % 256]), is_extended_id=False)
+                )
                 if late.recv(timeout=0.005) is not None:
                     break
             else:
@@ -216,11 +238,15 @@ def test_strangers_and_garbage_are_counted_and_dropped(bus_dir):
             assert receiver.foreign == 1
             directory = channel_directory("t", bus_dir)
             (directory / str(stranger.getsockname()[1])).write_text(str(os.getpid()))
-            for garbage in (b"", b"EXC1", b"XXXX" + bytes(30),
-                            HEADER.pack(MAGIC, 2, 1.0, 1, 0, 9) + bytes(9),   # dlc 9
-                            HEADER.pack(MAGIC, 3, 1.0, 0x800, 0, 0),          # 12-bit id
-                            HEADER.pack(MAGIC, 4, 1.0, 1, 0, 2) + b"\x00",   # short data
-                            HEADER.pack(MAGIC, 5, 1.0, 1, 0, 0) + b"\x01"):  # a stray byte
+            for garbage in (
+                b"",
+                b"EXC1",
+                b"XXXX" + bytes(30),
+                HEADER.pack(MAGIC, 2, 1.0, 1, 0, 9) + bytes(9),  # dlc 9
+                HEADER.pack(MAGIC, 3, 1.0, 0x800, 0, 0),  # 12-bit id
+                HEADER.pack(MAGIC, 4, 1.0, 1, 0, 2) + b"\x00",  # short data
+                HEADER.pack(MAGIC, 5, 1.0, 1, 0, 0) + b"\x01",
+            ):  # a stray byte
                 stranger.sendto(garbage, target)
             assert receiver.recv(timeout=0.1) is None
             assert receiver.malformed == 7
@@ -231,8 +257,12 @@ def test_strangers_and_garbage_are_counted_and_dropped(bus_dir):
 def test_a_dead_client_is_pruned_and_a_live_one_listed(bus_dir):
     directory = channel_directory("t", bus_dir)
     with open_client(bus_dir) as live:
-        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True, check=True)
+        dead = subprocess.run(
+            [sys.executable, "-c", "import os; print(os.getpid())"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         (directory / "1").write_text(dead.stdout.strip())
         assert live_clients("t", bus_dir) == [os.getpid()]
         live._rescan()

@@ -32,9 +32,11 @@ MASK = b"\x37\xfa\x21\x3d"
 
 
 def upgrade(protocols: str = f"{BINARY_PROTOCOL},{JSON_PROTOCOL}") -> bytes:
-    return ("GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: WebSocket\r\nConnection: Upgrade\r\n"
-            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
-            f"Sec-WebSocket-Protocol: {protocols}\r\n\r\n").encode()
+    return (
+        "GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: WebSocket\r\nConnection: Upgrade\r\n"
+        "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+        f"Sec-WebSocket-Protocol: {protocols}\r\n\r\n"
+    ).encode()
 
 
 def client_text(event: dict) -> bytes:
@@ -56,21 +58,28 @@ def server_frames(core: RelayCore, cid: int) -> list[tuple[int, bytes]]:
         head = 2 if n <= 125 else 4
         if n == 126:
             (n,) = struct.unpack_from(">H", out, 2)
-        frames.append((out[0] & 0x0F, bytes(out[head:head + n])))
+        frames.append((out[0] & 0x0F, bytes(out[head : head + n])))
         core.sent(cid, head + n)
     return frames
 
 
-def open_client(core: RelayCore, receive_own: bool = False,
-                protocols: str = f"{BINARY_PROTOCOL},{JSON_PROTOCOL}") -> int:
+def open_client(
+    core: RelayCore,
+    receive_own: bool = False,
+    protocols: str = f"{BINARY_PROTOCOL},{JSON_PROTOCOL}",
+) -> int:
     cid = core.connect()
     core.receive(cid, upgrade(protocols))
     response = bytes(core.take_output(cid))
     assert response.startswith(b"HTTP/1.1 101 ")
     assert f"Sec-WebSocket-Accept: {accept_key('dGhlIHNhbXBsZSBub25jZQ==')}".encode() in response
     core.sent(cid, len(response))
-    core.receive(cid, client_text({"type": "bus_request", "payload": {
-        "config": {"receive_own_messages": receive_own}}}))
+    core.receive(
+        cid,
+        client_text(
+            {"type": "bus_request", "payload": {"config": {"receive_own_messages": receive_own}}}
+        ),
+    )
     [(opcode, payload)] = server_frames(core, cid)
     assert opcode == OP_TEXT and json.loads(payload)["type"] == "bus_response"
     return cid
@@ -90,15 +99,19 @@ def test_unmask_is_an_involution_and_matches_the_byte_loop(payload: bytes, mask:
     assert unmask(expected, mask) == payload
 
 
-@given(st.lists(st.tuples(st.sampled_from([OP_BINARY, OP_TEXT, OP_PING]),
-                          st.binary(max_size=400)), max_size=12),
-       st.lists(st.integers(1, 97), min_size=1, max_size=40))
+@given(
+    st.lists(
+        st.tuples(st.sampled_from([OP_BINARY, OP_TEXT, OP_PING]), st.binary(max_size=400)),
+        max_size=12,
+    ),
+    st.lists(st.integers(1, 97), min_size=1, max_size=40),
+)
 def test_frames_parse_identically_however_the_stream_is_cut(messages, cuts) -> None:
     stream = b"".join(encode_ws_frame(op, data, MASK) for op, data in messages)
     buffer, parsed, i, k = bytearray(), [], 0, 0
     while i < len(stream):
         step = cuts[k % len(cuts)]
-        buffer += stream[i:i + step]
+        buffer += stream[i : i + step]
         i += step
         k += 1
         parsed += parse_ws_frames(buffer)
@@ -134,7 +147,9 @@ def test_receive_own_messages_echoes_to_the_sender_only_when_asked() -> None:
     core.receive(echoing, client_frame(0x100, b"\x01"))
     core.receive(quiet, client_frame(0x200, b"\x02"))
     assert [decode_can_binary(p).arbitration_id for _, p in server_frames(core, echoing)] == [
-        0x100, 0x200]
+        0x100,
+        0x200,
+    ]
     assert [decode_can_binary(p).arbitration_id for _, p in server_frames(core, quiet)] == [0x100]
 
 

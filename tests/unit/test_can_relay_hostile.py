@@ -27,10 +27,11 @@ from tests.unit.test_can_relay_core import (
 )
 
 
-def _request(path: str = "/", key: str = "dGhlIHNhbXBsZSBub25jZQ==",
-             extra: str = "") -> bytes:
-    return (f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
-            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n{extra}\r\n").encode()
+def _request(path: str = "/", key: str = "dGhlIHNhbXBsZSBub25jZQ==", extra: str = "") -> bytes:
+    return (
+        f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n{extra}\r\n"
+    ).encode()
 
 
 def _status(core: RelayCore, cid: int) -> bytes:
@@ -44,8 +45,9 @@ def _bus_still_works(core: RelayCore) -> None:
     assert opcode == OP_BINARY
 
 
-@pytest.mark.parametrize("key", ["dGhlIHNhbXBsZSBub25jZQ==\u00e9", "ünïcode", "not base64!",
-                                 "AAAA", ""])
+@pytest.mark.parametrize(
+    "key", ["dGhlIHNhbXBsZSBub25jZQ==\u00e9", "ünïcode", "not base64!", "AAAA", ""]
+)
 def test_a_bad_websocket_key_is_refused_and_the_bus_goes_on(key: str) -> None:
     # The reproduction: a non-ASCII key raised UnicodeEncodeError out of serve().
     core = RelayCore("exo", clock=lambda: 0.0)
@@ -77,10 +79,19 @@ def test_with_a_secret_only_its_path_opens_the_bus() -> None:
     assert _status(core, cid) == b"HTTP/1.1 101 Switching Protocols"
 
 
-@pytest.mark.parametrize("event", [
-    "just a string", [1, 2, 3], 42, None, {"type": 7}, {"no": "type"},
-    {"type": "bus_request", "payload": "x"}, {"type": "bus_request", "payload": {"config": []}},
-])
+@pytest.mark.parametrize(
+    "event",
+    [
+        "just a string",
+        [1, 2, 3],
+        42,
+        None,
+        {"type": 7},
+        {"no": "type"},
+        {"type": "bus_request", "payload": "x"},
+        {"type": "bus_request", "payload": {"config": []}},
+    ],
+)
 def test_a_malformed_bus_request_never_raises(event: object) -> None:
     core = RelayCore("exo", clock=lambda: 0.0)
     cid = core.connect()
@@ -91,20 +102,26 @@ def test_a_malformed_bus_request_never_raises(event: object) -> None:
     _bus_still_works(core)
 
 
-@pytest.mark.parametrize("payload, reason", [
-    ("x", "object"), ([1], "object"),
-    ({"arbitration_id": float("inf")}, "not a CAN id"),
-    ({"arbitration_id": "1"}, "not a CAN id"), ({"arbitration_id": True}, "not a CAN id"),
-    ({"arbitration_id": -1}, "not a CAN id"), ({"arbitration_id": 2**40}, "not a CAN id"),
-    ({"arbitration_id": 1, "data": "abc"}, "list"),
-    ({"arbitration_id": 1, "data": [256]}, "list"),
-    ({"arbitration_id": 1, "data": [1.5]}, "list"),
-    ({"arbitration_id": 1, "data": [0] * 65}, "list"),
-    ({"arbitration_id": 1, "dlc": 99}, "dlc"),
-    ({"arbitration_id": 1, "timestamp": float("nan")}, "finite"),
-    ({"arbitration_id": 1, "timestamp": "now"}, "finite"),
-    ({"arbitration_id": 0x800, "is_extended_id": False}, "11 bits"),
-])
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        ("x", "object"),
+        ([1], "object"),
+        ({"arbitration_id": float("inf")}, "not a CAN id"),
+        ({"arbitration_id": "1"}, "not a CAN id"),
+        ({"arbitration_id": True}, "not a CAN id"),
+        ({"arbitration_id": -1}, "not a CAN id"),
+        ({"arbitration_id": 2**40}, "not a CAN id"),
+        ({"arbitration_id": 1, "data": "abc"}, "list"),
+        ({"arbitration_id": 1, "data": [256]}, "list"),
+        ({"arbitration_id": 1, "data": [1.5]}, "list"),
+        ({"arbitration_id": 1, "data": [0] * 65}, "list"),
+        ({"arbitration_id": 1, "dlc": 99}, "dlc"),
+        ({"arbitration_id": 1, "timestamp": float("nan")}, "finite"),
+        ({"arbitration_id": 1, "timestamp": "now"}, "finite"),
+        ({"arbitration_id": 0x800, "is_extended_id": False}, "11 bits"),
+    ],
+)
 def test_a_json_frame_is_checked_field_by_field(payload: object, reason: str) -> None:
     with pytest.raises(CanProtocolError, match=reason):
         frame_from_json(payload)

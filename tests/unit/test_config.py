@@ -26,14 +26,17 @@ def test_file_and_overrides(tmp_path):
     assert config.zenoh.listen == ["tcp/127.0.0.1:7000"]
 
 
-@pytest.mark.parametrize("override", [
-    "torque.kpp=1",                         # typo: unknown keys fail loudly
-    "zenoh.multicast_scouting=true",        # multicast can never be turned on
-    "can.interface=ip_multicast_bus",       # any multicast backend is forbidden
-    "zenoh.connect=[127.0.0.1:7447]",       # endpoints must be explicit
-    "torque.rate_hz=-5",
-    "novalue",
-])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "torque.kpp=1",  # typo: unknown keys fail loudly
+        "zenoh.multicast_scouting=true",  # multicast can never be turned on
+        "can.interface=ip_multicast_bus",  # any multicast backend is forbidden
+        "zenoh.connect=[127.0.0.1:7447]",  # endpoints must be explicit
+        "torque.rate_hz=-5",
+        "novalue",
+    ],
+)
 def test_bad_config_is_rejected(override):
     with pytest.raises(ConfigError):
         load_config(overrides=[override])

@@ -25,8 +25,7 @@ def _topology_with(tmp_path: Path, **changes: object) -> Path:
 
 
 def test_a_layout_is_read_per_service_and_applied_whole_or_not_at_all(tmp_path: Path):
-    topology = Topology.load(_topology_with(tmp_path, torque=[1], motor_emul=[1, 1],
-                                            phase=[0]))
+    topology = Topology.load(_topology_with(tmp_path, torque=[1], motor_emul=[1, 1], phase=[0]))
     assert topology.cpus == {"torque": (1,), "motor_emul": (1,), "phase": (0,)}
     assert topology.cpu_layout({0, 1}) == topology.cpus
     assert topology.cpu_layout({0, 1, 2, 3}) == topology.cpus
@@ -47,10 +46,19 @@ def test_a_malformed_cpu_list_is_a_config_error(tmp_path: Path, bad: object):
 
 def test_pinning_reaches_every_thread_of_a_running_process():
     available = sorted(os.sched_getaffinity(0))
-    child = subprocess.Popen([sys.executable, "-c", (
-        "import threading, time\n"
-        "threading.Thread(target=time.sleep, args=(30,), daemon=True).start()\n"
-        "print('up', flush=True); time.sleep(30)")], stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import threading, time\n"
+                "threading.Thread(target=time.sleep, args=(30,), daemon=True).start()\n"
+                "print('up', flush=True); time.sleep(30)"
+            ),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert child.stdout is not None and child.stdout.readline().strip() == "up"
         target = (available[-1],)

@@ -33,8 +33,14 @@ SYNTH_MAP = {
 
 
 def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    np.savetxt(path, np.column_stack(list(columns.values())), delimiter=",",
-               header=",".join(columns), comments="", fmt="%.12g")
+    np.savetxt(
+        path,
+        np.column_stack(list(columns.values())),
+        delimiter=",",
+        header=",".join(columns),
+        comments="",
+        fmt="%.12g",
+    )
     return path
 
 
@@ -75,7 +81,7 @@ def test_replayed_accelerometer_matches_the_model_away_from_the_ends(synthetic_r
         err = (replay[f"{side}_{segment}_accel"] - model[f"{side}_{segment}_accel"])[inner]
         # the only difference is the hip clock: a spline through the thighs' crossings vs
         # the model's
-        assert np.sqrt(np.mean(err ** 2)) < 0.15, (side, segment)
+        assert np.sqrt(np.mean(err**2)) < 0.15, (side, segment)
         assert np.abs(err).max() < 0.5, (side, segment)
 
 
@@ -86,8 +92,9 @@ def test_replayed_truth_matches_the_model(synthetic_round_trip) -> None:
         # heel strikes are known to the nearest 200 Hz sample: ≤ 5 ms ≈ 0.5 % of a stride
         assert np.nanmax(np.abs(d)) < 0.6
         assert np.array_equal(replay[f"{side}_walking"], model[f"{side}_walking"])
-        np.testing.assert_allclose(replay[f"{side}_knee_angle_rad"],
-                                   model[f"{side}_knee_angle_rad"], atol=1e-6)
+        np.testing.assert_allclose(
+            replay[f"{side}_knee_angle_rad"], model[f"{side}_knee_angle_rad"], atol=1e-6
+        )
         hs_replay = np.flatnonzero(replay[f"{side}_heel_strike"])
         hs_model = np.flatnonzero(model[f"{side}_heel_strike"])
         assert len(hs_replay) == len(hs_model)
@@ -98,12 +105,12 @@ def test_replayed_truth_matches_the_model(synthetic_round_trip) -> None:
 
 @pytest.mark.parametrize("speed", [0.5, 1.0, 2.0])
 def test_thighs_cross_where_the_replay_assumes_in_the_synthetic_walker(speed) -> None:
-    data = generate(GaitParams(speed_mps=speed, height_m=1.55), 20.0, 500.0, seed=3,
-                    imu_errors=IDEAL)
+    data = generate(
+        GaitParams(speed_mps=speed, height_m=1.55), 20.0, 500.0, seed=3, imu_errors=IDEAL
+    )
     t = data["t_s"]
     crossings = thigh_crossings(t, data["left_thigh_angle_rad"], data["right_thigh_angle_rad"])
-    strikes = np.sort(np.concatenate([t[data["left_heel_strike"]],
-                                      t[data["right_heel_strike"]]]))
+    strikes = np.sort(np.concatenate([t[data["left_heel_strike"]], t[data["right_heel_strike"]]]))
     k = np.searchsorted(strikes, crossings) - 1
     inner = (k >= 0) & (k < len(strikes) - 1)
     k = k[inner]
@@ -139,13 +146,15 @@ def test_replayed_imu_signals_do_not_depend_on_the_heel_contact_labels(shared, t
     for clock, same in (("thighs", True), ("contacts", False)):
         a = CsvReplaySource(path, None, 500.0, hip_clock=clock).arrays()
         b = CsvReplaySource(moved, None, 500.0, hip_clock=clock).arrays()
-        assert not np.allclose(np.nan_to_num(a["left_phase_pct"]),
-                               np.nan_to_num(b["left_phase_pct"]))
+        assert not np.allclose(
+            np.nan_to_num(a["left_phase_pct"]), np.nan_to_num(b["left_phase_pct"])
+        )
         for side, segment in SENSORS:
             key = f"{side}_{segment}_accel"
             assert np.allclose(a[key], b[key], atol=1e-6) is same, (clock, key)
-            np.testing.assert_allclose(a[f"{side}_{segment}_gyro"],
-                                       b[f"{side}_{segment}_gyro"], atol=1e-6)
+            np.testing.assert_allclose(
+                a[f"{side}_{segment}_gyro"], b[f"{side}_{segment}_gyro"], atol=1e-6
+            )
 
 
 def test_an_unknown_hip_clock_is_rejected(tmp_path) -> None:
@@ -158,17 +167,29 @@ def test_an_unknown_hip_clock_is_rejected(tmp_path) -> None:
 def test_still_recording_reads_gravity_in_the_documented_frames(tmp_path) -> None:
     t = np.arange(0, 2.0, 0.01)
     th, sh = math.radians(20.0), math.radians(-10.0)
-    path = write_csv(tmp_path / "still.csv", {
-        "t": t, "a": np.full_like(t, th), "b": np.full_like(t, sh),
-        "c": np.full_like(t, th), "d": np.full_like(t, sh)})
-    cm = {"time": "t", "angle_unit": "rad",
-          "left": {"thigh_pitch": "a", "shank_pitch": "b"},
-          "right": {"thigh_pitch": "c", "shank_pitch": "d"}}
+    path = write_csv(
+        tmp_path / "still.csv",
+        {
+            "t": t,
+            "a": np.full_like(t, th),
+            "b": np.full_like(t, sh),
+            "c": np.full_like(t, th),
+            "d": np.full_like(t, sh),
+        },
+    )
+    cm = {
+        "time": "t",
+        "angle_unit": "rad",
+        "left": {"thigh_pitch": "a", "shank_pitch": "b"},
+        "right": {"thigh_pitch": "c", "shank_pitch": "d"},
+    }
     d = CsvReplaySource(path, cm, 100.0, imu_errors=IDEAL).arrays()
-    np.testing.assert_allclose(d["left_thigh_accel"], [[G * math.sin(th), G * math.cos(th), 0]] *
-                               len(d["t_s"]), atol=1e-9)
-    np.testing.assert_allclose(d["right_shank_accel"], [[0, G * math.cos(sh), G * math.sin(sh)]] *
-                               len(d["t_s"]), atol=1e-9)
+    np.testing.assert_allclose(
+        d["left_thigh_accel"], [[G * math.sin(th), G * math.cos(th), 0]] * len(d["t_s"]), atol=1e-9
+    )
+    np.testing.assert_allclose(
+        d["right_shank_accel"], [[0, G * math.cos(sh), G * math.sin(sh)]] * len(d["t_s"]), atol=1e-9
+    )
     np.testing.assert_allclose(d["center_pelvis_accel"], [[0, G, 0]] * len(d["t_s"]), atol=1e-9)
     assert np.abs(d["left_thigh_gyro"]).max() < 1e-12
     # no phase, no contact: nothing is walking, knee = thigh − shank
@@ -183,27 +204,39 @@ def test_custom_map_with_contacts_negation_and_yaml(tmp_path) -> None:
     phase_true = (t % 1.0) * 100.0  # one stride per second, heel strikes at whole seconds
     thigh = 0.3 * np.cos(2 * np.pi * t)
     contact = np.where(phase_true < 60.0, 1.0, 0.0)
-    path = write_csv(tmp_path / "mine.csv", {
-        "sec": t, "hipL": -np.degrees(thigh), "kneeL": np.degrees(thigh) + 5,
-        "footL": contact, "hipR": -np.degrees(thigh), "kneeR": np.degrees(thigh) + 5,
-        "footR": contact})
+    path = write_csv(
+        tmp_path / "mine.csv",
+        {
+            "sec": t,
+            "hipL": -np.degrees(thigh),
+            "kneeL": np.degrees(thigh) + 5,
+            "footL": contact,
+            "hipR": -np.degrees(thigh),
+            "kneeR": np.degrees(thigh) + 5,
+            "footR": contact,
+        },
+    )
     yaml_path = tmp_path / "map.yaml"
     yaml_path.write_text(
         "time: sec\ncontact_threshold: 0.5\n"
         "left: {thigh_pitch: -hipL, shank_pitch: -kneeL, contact: footL}\n"
-        "right: {thigh_pitch: -hipR, shank_pitch: -kneeR, contact: footR}\n")
+        "right: {thigh_pitch: -hipR, shank_pitch: -kneeR, contact: footR}\n"
+    )
     src = CsvReplaySource(path, yaml_path, 200.0, imu_errors=IDEAL)
     d = src.arrays()
-    np.testing.assert_allclose(d["left_thigh_angle_rad"], 0.3 * np.cos(2 * np.pi * d["t_s"]),
-                               atol=1e-4)
+    np.testing.assert_allclose(
+        d["left_thigh_angle_rad"], 0.3 * np.cos(2 * np.pi * d["t_s"]), atol=1e-4
+    )
     assert d["left_thigh_gyro"][:, 2] == pytest.approx(
-        -0.6 * np.pi * np.sin(2 * np.pi * d["t_s"]), abs=2e-3)
+        -0.6 * np.pi * np.sin(2 * np.pi * d["t_s"]), abs=2e-3
+    )
     # heel strikes at rising edges (t = 1..5 s), phase linear between them, NaN outside
     assert d["t_s"][d["left_heel_strike"]] == pytest.approx([1.0, 2.0, 3.0, 4.0, 5.0])
     walking = d["left_walking"]
     assert d["t_s"][walking].min() == pytest.approx(1.0) and d["t_s"][walking].max() < 5.0
-    np.testing.assert_allclose(d["left_phase_pct"][walking], (d["t_s"][walking] % 1.0) * 100,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        d["left_phase_pct"][walking], (d["t_s"][walking] % 1.0) * 100, atol=1e-6
+    )
     assert d["left_stride_index"][d["t_s"] >= 5.0].min() == 4
 
 
@@ -234,14 +267,18 @@ def test_noise_is_seeded_and_step_matches_arrays(tmp_path) -> None:
         assert s.index == k and s.t_s == b["t_s"][k]
         assert s.imu[("right", "thigh")].gyro == tuple(b["right_thigh_gyro"][k])
         assert s.truth["left"].phase_pct == b["left_phase_pct"][k] or (
-            math.isnan(s.truth["left"].phase_pct) and math.isnan(b["left_phase_pct"][k]))
+            math.isnan(s.truth["left"].phase_pct) and math.isnan(b["left_phase_pct"][k])
+        )
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda c: c.pop("thigh_lt"), "no column 'thigh_lt'"),
-    (lambda c: c["shank_rt"].__setitem__(7, np.nan), "not finite"),
-    (lambda c: c["time_s"].__setitem__(3, 0.0), "strictly increasing"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda c: c.pop("thigh_lt"), "no column 'thigh_lt'"),
+        (lambda c: c["shank_rt"].__setitem__(7, np.nan), "not finite"),
+        (lambda c: c["time_s"].__setitem__(3, 0.0), "strictly increasing"),
+    ],
+)
 def test_broken_recordings_fail_loudly(tmp_path, mutate, match) -> None:
     data = generate(GaitParams(), 1.0, 100.0, seed=0)
     cols = {"time_s": data["t_s"].copy()}
@@ -250,21 +287,31 @@ def test_broken_recordings_fail_loudly(tmp_path, mutate, match) -> None:
         cols[f"shank_{tag}"] = np.degrees(data[f"{side}_shank_angle_rad"])
     mutate(cols)
     path = write_csv(tmp_path / "bad.csv", cols)
-    cm = {side: {"thigh_pitch": f"thigh_{tag}", "shank_pitch": f"shank_{tag}"}
-          for side, tag in (("left", "lt"), ("right", "rt"))}
+    cm = {
+        side: {"thigh_pitch": f"thigh_{tag}", "shank_pitch": f"shank_{tag}"}
+        for side, tag in (("left", "lt"), ("right", "rt"))
+    }
     with pytest.raises(ConfigError, match=match):
         CsvReplaySource(path, cm)
 
 
-@pytest.mark.parametrize("tree", [
-    {"left": {"thigh_pitch": "a", "shank_pitch": "b"}},  # no right leg
-    {"left": {"thigh_pitch": "a"}, "right": {"thigh_pitch": "a", "shank_pitch": "b"}},
-    {"left": {"thigh_pitch": "a", "shank_pitch": "b", "ankle": "c"},
-     "right": {"thigh_pitch": "a", "shank_pitch": "b"}},
-    {"time": "t", "units": "deg", "left": {}, "right": {}},
-    {"angle_unit": "grad", "left": {"thigh_pitch": "a", "shank_pitch": "b"},
-     "right": {"thigh_pitch": "a", "shank_pitch": "b"}},
-])
+@pytest.mark.parametrize(
+    "tree",
+    [
+        {"left": {"thigh_pitch": "a", "shank_pitch": "b"}},  # no right leg
+        {"left": {"thigh_pitch": "a"}, "right": {"thigh_pitch": "a", "shank_pitch": "b"}},
+        {
+            "left": {"thigh_pitch": "a", "shank_pitch": "b", "ankle": "c"},
+            "right": {"thigh_pitch": "a", "shank_pitch": "b"},
+        },
+        {"time": "t", "units": "deg", "left": {}, "right": {}},
+        {
+            "angle_unit": "grad",
+            "left": {"thigh_pitch": "a", "shank_pitch": "b"},
+            "right": {"thigh_pitch": "a", "shank_pitch": "b"},
+        },
+    ],
+)
 def test_bad_column_maps_are_rejected(tree) -> None:
     with pytest.raises(ConfigError):
         ColumnMap.from_mapping(tree)
@@ -272,7 +319,8 @@ def test_bad_column_maps_are_rejected(tree) -> None:
 
 def test_cadence_law_inversion_recovers_the_reference_walker() -> None:
     assert speed_from_stride_frequency(1 / 1.127, REFERENCE_HEIGHT_M) == pytest.approx(
-        REFERENCE_SPEED_MPS, rel=1e-9)
+        REFERENCE_SPEED_MPS, rel=1e-9
+    )
 
 
 # --- the real recordings ------------------------------------------------------------------
@@ -286,16 +334,20 @@ def test_gait_real_default_map_reproduces_the_file_truth(shared) -> None:
     d = src.arrays()
     raw = np.genfromtxt(path, delimiter=",", names=True)
     # output times that are also recorded samples: every 10 ms
-    common = np.flatnonzero(np.isclose((d["t_s"] * 100) % 1, 0) | np.isclose(
-        (d["t_s"] * 100) % 1, 1))
+    common = np.flatnonzero(
+        np.isclose((d["t_s"] * 100) % 1, 0) | np.isclose((d["t_s"] * 100) % 1, 1)
+    )
     rows = np.rint(d["t_s"][common] * 200).astype(int)
     for side, tag in (("left", "lt"), ("right", "rt")):
         phase = raw[f"phase_{tag}"][rows]
         got = d[f"{side}_phase_pct"][common]
         assert np.array_equal(np.isnan(got), np.isnan(phase))
         np.testing.assert_allclose(got[~np.isnan(phase)], phase[~np.isnan(phase)], atol=1e-3)
-        np.testing.assert_allclose(np.degrees(d[f"{side}_knee_angle_rad"][common]),
-                                   raw[f"knee_flexion_{tag}_deg"][rows], atol=1e-9)
+        np.testing.assert_allclose(
+            np.degrees(d[f"{side}_knee_angle_rad"][common]),
+            raw[f"knee_flexion_{tag}_deg"][rows],
+            atol=1e-9,
+        )
         ok = raw[f"stride_{tag}"][rows] >= 0
         assert np.array_equal(d[f"{side}_stride_index"][common][ok], raw[f"stride_{tag}"][rows][ok])
     # README: 44 left and 45 right heel strikes
@@ -303,19 +355,23 @@ def test_gait_real_default_map_reproduces_the_file_truth(shared) -> None:
     # speed by the cadence law at the calibration height ≈ the calibration speed
     assert d["speed_mps"].max() == pytest.approx(REFERENCE_SPEED_MPS, abs=0.02)
     # pelvis pitch = −lumbar flexion
-    np.testing.assert_allclose(np.degrees(d["pelvis_angle_rad"][common]),
-                               -raw["lumbar_flexion_deg"][rows], atol=1e-9)
+    np.testing.assert_allclose(
+        np.degrees(d["pelvis_angle_rad"][common]), -raw["lumbar_flexion_deg"][rows], atol=1e-9
+    )
 
 
 def test_gait_real_replay_from_config_streams_gait_samples(shared) -> None:
-    cfg = load_config(overrides=["imu_bridge.source=csv",
-                                 f"imu_bridge.csv_path={real_file(shared, 'healthy_old')}",
-                                 "imu_bridge.rate_hz=500"])
+    cfg = load_config(
+        overrides=[
+            "imu_bridge.source=csv",
+            f"imu_bridge.csv_path={real_file(shared, 'healthy_old')}",
+            "imu_bridge.rate_hz=500",
+        ]
+    )
     source = sources.open_source(cfg)
     assert source.columns == GAIT_REAL_COLUMNS and source.rate_hz == 500.0
     samples = [source.step() for _ in range(1000)]
-    assert all(set(s.imu) == set(SENSORS) and set(s.truth) == {"left", "right"}
-               for s in samples)
+    assert all(set(s.imu) == set(SENSORS) and set(s.truth) == {"left", "right"} for s in samples)
     # thigh gyro z is the rate of the recorded thigh pitch
     gz = np.array([s.imu[("left", "thigh")].gyro[2] for s in samples])
     th = np.array([s.truth["left"].thigh_angle_rad for s in samples])

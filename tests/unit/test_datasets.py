@@ -36,8 +36,9 @@ def scenario_file(tmp_path: Path, body: str, name: str = "mine") -> Path:
 @pytest.fixture(scope="module")
 def abrupt_stop_set(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds")
-    manifest = write_dataset("abrupt-stop", out, [0, 1], duration_s=12.0, rate_hz=200.0,
-                             command=["test"])
+    manifest = write_dataset(
+        "abrupt-stop", out, [0, 1], duration_s=12.0, rate_hz=200.0, command=["test"]
+    )
     return out, manifest
 
 
@@ -57,8 +58,9 @@ def test_manifest_describes_every_file(abrupt_stop_set) -> None:
     for entry in manifest["files"]:
         data = load_dataset(out / entry["file"])
         assert entry["samples"] == 2400
-        assert {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in data.items()} \
-            == entry["arrays"]
+        assert {
+            k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in data.items()
+        } == entry["arrays"]
 
 
 def test_files_hold_generate_output_with_storage_types(abrupt_stop_set) -> None:
@@ -91,8 +93,11 @@ def test_seeds_differ(abrupt_stop_set) -> None:
 
 
 def test_duration_beyond_the_scenario_continues_steady_walking(tmp_path) -> None:
-    path = scenario_file(tmp_path, "duration_s: 4\ngait: {speed_mps: 1.2}\n"
-                                   "events: [{t: 1.0, action: stop, duration_s: 1.0}]\n")
+    path = scenario_file(
+        tmp_path,
+        "duration_s: 4\ngait: {speed_mps: 1.2}\n"
+        "events: [{t: 1.0, action: stop, duration_s: 1.0}]\n",
+    )
     data = generate_arrays(load_scenario(path), 0, 20.0, 100.0)
     assert len(data["t_s"]) == 2000
     later = data["t_s"] > 6.0
@@ -103,11 +108,14 @@ def test_duration_beyond_the_scenario_continues_steady_walking(tmp_path) -> None
 
 
 def test_scenario_sensor_faults_are_in_the_dataset(tmp_path) -> None:
-    path = scenario_file(tmp_path, "duration_s: 3\nevents:\n"
-                         "  - {t: 1.0, action: imu_fault, side: right, segment: shank,"
-                         " fault: dropout, duration_s: 0.5}\n"
-                         "  - {t: 2.0, action: imu_fault, side: left, segment: thigh,"
-                         " fault: nan, duration_s: 0.25}\n")
+    path = scenario_file(
+        tmp_path,
+        "duration_s: 3\nevents:\n"
+        "  - {t: 1.0, action: imu_fault, side: right, segment: shank,"
+        " fault: dropout, duration_s: 0.5}\n"
+        "  - {t: 2.0, action: imu_fault, side: left, segment: thigh,"
+        " fault: nan, duration_s: 0.25}\n",
+    )
     write_dataset(path, tmp_path / "out", [3], rate_hz=200.0)
     data = load_dataset(tmp_path / "out" / "mine-seed3.npz")
     t = data["t_s"]
@@ -120,8 +128,10 @@ def test_scenario_sensor_faults_are_in_the_dataset(tmp_path) -> None:
     assert np.array_equal(np.isnan(data["left_thigh_accel"][:, 0]), nan)
 
 
-@pytest.mark.parametrize("kwargs", [{"seeds": [0, 0]}, {"seeds": []}, {"seeds": [-1]},
-                                    {"duration_s": -1.0}, {"rate_hz": 5.0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"seeds": [0, 0]}, {"seeds": []}, {"seeds": [-1]}, {"duration_s": -1.0}, {"rate_hz": 5.0}],
+)
 def test_invalid_requests_raise_config_error(tmp_path, kwargs) -> None:
     with pytest.raises(ConfigError):
         write_dataset("walk-1.0", tmp_path, **{"duration_s": 1.0, **kwargs})
@@ -143,17 +153,31 @@ def test_generation_is_fast_enough_for_an_hour_in_a_minute(tmp_path) -> None:
 
 
 # --- CLI ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("text, seeds", [("0,1,2", [0, 1, 2]), ("0-3,7", [0, 1, 2, 3, 7]),
-                                         ("5", [5]), ("1, 2,", [1, 2])])
+@pytest.mark.parametrize(
+    "text, seeds", [("0,1,2", [0, 1, 2]), ("0-3,7", [0, 1, 2, 3, 7]), ("5", [5]), ("1, 2,", [1, 2])]
+)
 def test_parse_seeds(text, seeds) -> None:
     assert parse_seeds(text) == seeds
 
 
 def test_cli_generate_writes_files_and_reports(tmp_path) -> None:
     path = scenario_file(tmp_path, "duration_s: 2\n")
-    result = runner.invoke(gait_app, ["generate", "--scenario", str(path), "--out",
-                                      str(tmp_path / "set"), "--seeds", "0-1",
-                                      "--duration", "3", "--rate", "200"])
+    result = runner.invoke(
+        gait_app,
+        [
+            "generate",
+            "--scenario",
+            str(path),
+            "--out",
+            str(tmp_path / "set"),
+            "--seeds",
+            "0-1",
+            "--duration",
+            "3",
+            "--rate",
+            "200",
+        ],
+    )
     assert result.exit_code == 0, result.output
     manifest = load_manifest(tmp_path / "set")
     assert [f["file"] for f in manifest["files"]] == ["mine-seed0.npz", "mine-seed1.npz"]
@@ -172,15 +196,26 @@ def test_cli_generate_rejects_bad_arguments(tmp_path, args) -> None:
 
 def test_cli_compare_real_writes_a_png_and_prints_r(shared, tmp_path) -> None:
     out = tmp_path / "img" / "cmp.png"
-    result = runner.invoke(gait_app, ["compare-real", "--out", str(out), "--real",
-                                      str(shared / "data" / "gait-real" / "healthy_young.csv"),
-                                      "--duration", "30"])
+    result = runner.invoke(
+        gait_app,
+        [
+            "compare-real",
+            "--out",
+            str(out),
+            "--real",
+            str(shared / "data" / "gait-real" / "healthy_young.csv"),
+            "--duration",
+            "30",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
     assert "healthy_young" in result.output and "0.99" in result.output
 
 
 def test_cli_compare_real_needs_the_file(tmp_path) -> None:
-    result = runner.invoke(gait_app, ["compare-real", "--out", str(tmp_path / "x.png"),
-                                      "--real", str(tmp_path / "absent.csv")])
+    result = runner.invoke(
+        gait_app,
+        ["compare-real", "--out", str(tmp_path / "x.png"), "--real", str(tmp_path / "absent.csv")],
+    )
     assert result.exit_code == 2 and "not found" in " ".join(result.output.split())

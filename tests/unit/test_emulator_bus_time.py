@@ -28,8 +28,7 @@ def test_missing_future_or_foreign_stamps_mean_now():
     assert frame_arrival_s(0.0, WALL_NOW, MONO_NOW, floor) == MONO_NOW  # interface left 0
     assert frame_arrival_s(math.nan, WALL_NOW, MONO_NOW, floor) == MONO_NOW
     assert frame_arrival_s(WALL_NOW + 0.2, WALL_NOW, MONO_NOW, floor) == MONO_NOW  # skew
-    assert frame_arrival_s(WALL_NOW - MAX_BACKLOG_S - 0.1, WALL_NOW, MONO_NOW,
-                           floor) == MONO_NOW
+    assert frame_arrival_s(WALL_NOW - MAX_BACKLOG_S - 0.1, WALL_NOW, MONO_NOW, floor) == MONO_NOW
 
 
 @given(age=st.floats(-10, 10, allow_nan=False), since_floor=st.floats(0, 5))

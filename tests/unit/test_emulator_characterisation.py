@@ -52,8 +52,10 @@ def test_voltage_torque_loop_on_emulator_physics_matches_eq6(gain: float) -> Non
 def test_torque_chirp_bandwidth_at_16_nm_is_reported_near_the_papers_40_hz() -> None:
     result = torque_chirp_bandwidth(amplitude_nm=16.0)
     # Figure for docs/can.md (paper: 40.2 Hz at 16 N·m).
-    print(f"chirp bandwidth at 16 N·m: {result.bandwidth_hz:.1f} Hz, "
-          f"low-frequency gain {result.low_frequency_gain:.3f}")
+    print(
+        f"chirp bandwidth at 16 N·m: {result.bandwidth_hz:.1f} Hz, "
+        f"low-frequency gain {result.low_frequency_gain:.3f}"
+    )
     assert 36.0 < result.bandwidth_hz < 46.0
     # Table 3's I_max = 7 A clips 16 N·m at k_t·n·I_max = 14.6 N·m: the gain drops a few %.
     assert result.peak_command_nm == pytest.approx(NOMINAL.torque_limit_nm, rel=1e-3)
@@ -65,16 +67,19 @@ def test_torque_chirp_bandwidth_at_16_nm_is_reported_near_the_papers_40_hz() -> 
 def test_chirp_bandwidth_agrees_with_the_linear_model_when_not_clipped() -> None:
     from services.motor_emul.actuator import torque_mode_bandwidth_hz
 
-    result = torque_chirp_bandwidth(dataclasses.replace(NOMINAL, i_max_a=14.4),
-                                    amplitude_nm=16.0, duration_s=4.0)
+    result = torque_chirp_bandwidth(
+        dataclasses.replace(NOMINAL, i_max_a=14.4), amplitude_nm=16.0, duration_s=4.0
+    )
     assert result.low_frequency_gain == pytest.approx(1.0, abs=0.01)
     assert result.bandwidth_hz == pytest.approx(torque_mode_bandwidth_hz(NOMINAL), rel=0.05)
 
 
 def test_backdrive_rms_over_ten_unpowered_strides_at_1_mps() -> None:
     result = backdrive_rms(speed_mps=1.0, strides=10)
-    print(f"backdrive RMS {result.rms_nm:.2f} N·m (peak {result.peak_nm:.2f}) over "
-          f"{result.strides} strides, knee velocity RMS {result.knee_velocity_rms_rad_s:.2f}")
+    print(
+        f"backdrive RMS {result.rms_nm:.2f} N·m (peak {result.peak_nm:.2f}) over "
+        f"{result.strides} strides, knee velocity RMS {result.knee_velocity_rms_rad_s:.2f}"
+    )
     assert result.strides == 10 and 8.0 < result.duration_s < 13.0
     # Table 3's b_m dominates: τ_a ≈ −n²·b_m·θ̇_h at gait frequencies (inertia adds little).
     viscous = NOMINAL.output_damping * result.knee_velocity_rms_rad_s

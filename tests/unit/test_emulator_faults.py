@@ -41,8 +41,9 @@ FAULT_TIMEOUT = CONFIG.torque.can_fault_timeout_s
 
 
 def _core(*faults: CanFault, seed: int = 0) -> MotorEmulatorCore:
-    return MotorEmulatorCore({"right": 1}, NOMINAL, sensor_spec=QUIET,
-                             faults=FaultInjector(faults, seed=seed))
+    return MotorEmulatorCore(
+        {"right": 1}, NOMINAL, sensor_spec=QUIET, faults=FaultInjector(faults, seed=seed)
+    )
 
 
 def _cmd(t_ff: float) -> bytes:
@@ -78,8 +79,9 @@ class LoopRun:
         return 100.0 * rms / float(np.max(np.abs(self.ref_nm[mask])))
 
 
-def _closed_loop(core: MotorEmulatorCore, duration_s: float,
-                 hook: dict[float, object] | None = None) -> LoopRun:
+def _closed_loop(
+    core: MotorEmulatorCore, duration_s: float, hook: dict[float, object] | None = None
+) -> LoopRun:
     """LegController ↔ emulator core; replies are visible to the controller one tick later."""
     controller = LegController("right", ControllerParams.from_config(CONFIG.torque))
     controller.enable(0.0)
@@ -93,13 +95,22 @@ def _closed_loop(core: MotorEmulatorCore, duration_s: float,
             hooks.pop(when)(core)  # type: ignore[operator]
         # The knee walks at 1 Hz so the coupling sees motion; the phase follows it.
         phase_pct = (t * 100.0) % 100.0
-        core.set_human_knee(1, 0.3 * (1 - math.cos(2 * math.pi * t)),
-                            0.6 * math.pi * math.sin(2 * math.pi * t))
+        core.set_human_knee(
+            1, 0.3 * (1 - math.cos(2 * math.pi * t)), 0.6 * math.pi * math.sin(2 * math.pi * t)
+        )
         phase = PhaseEstimate(side="right", state=GaitState.WALKING, phase_pct=phase_pct)
-        out = controller.step(t, DT, LegInputs(
-            phase=phase, phase_received_s=t,
-            sensor_torque_nm=None if sensor is None else SIGN * sensor, sensor_received_s=sensor_t,
-            reply=reply, reply_received_s=reply_t))
+        out = controller.step(
+            t,
+            DT,
+            LegInputs(
+                phase=phase,
+                phase_received_s=t,
+                sensor_torque_nm=None if sensor is None else SIGN * sensor,
+                sensor_received_s=sensor_t,
+                reply=reply,
+                reply_received_s=reply_t,
+            ),
+        )
         data = frame_for(out.action, SIGN * out.command_nm, R)
         frames = core.handle_frame(t, 1, data) if data is not None else core.poll(t)
         new_reply, new_torque = _decode(frames)
@@ -109,8 +120,14 @@ def _closed_loop(core: MotorEmulatorCore, duration_s: float,
         if new_torque is not None:
             sensor, sensor_t = new_torque, t
         states.append(out.state)
-        rows.append((t, out.command_nm if out.action == BusAction.COMMAND else 0.0, out.ref_nm,
-                     SIGN * sensor if sensor is not None else 0.0))
+        rows.append(
+            (
+                t,
+                out.command_nm if out.action == BusAction.COMMAND else 0.0,
+                out.ref_nm,
+                SIGN * sensor if sensor is not None else 0.0,
+            )
+        )
     arr = np.array(rows)
     return LoopRun(arr[:, 0], states, arr[:, 1], arr[:, 2], arr[:, 3], errors)
 
@@ -258,8 +275,12 @@ def test_drops_are_seeded_and_reproducible() -> None:
 
 
 def test_side_selects_the_motor() -> None:
-    core = MotorEmulatorCore({"right": 1, "left": 2}, NOMINAL, sensor_spec=QUIET,
-                             faults=FaultInjector([CanFault("silence", 0.0, side="left")]))
+    core = MotorEmulatorCore(
+        {"right": 1, "left": 2},
+        NOMINAL,
+        sensor_spec=QUIET,
+        faults=FaultInjector([CanFault("silence", 0.0, side="left")]),
+    )
     assert core.handle_frame(0.001, 1, cc.ENTER_MOTOR_MODE)
     assert core.handle_frame(0.002, 2, cc.ENTER_MOTOR_MODE) == []
 
@@ -268,10 +289,13 @@ def test_side_selects_the_motor() -> None:
 
 
 def test_faults_from_config_reach_the_core() -> None:
-    config = MotorEmulConfig(faults=[
-        CanFaultConfig(kind="silence", start_s=0.5, duration_s=0.1),
-        CanFaultConfig(kind="current_bias", value=0.5, side="right"),
-    ], encoder_fault_detect_s=0.01)
+    config = MotorEmulConfig(
+        faults=[
+            CanFaultConfig(kind="silence", start_s=0.5, duration_s=0.1),
+            CanFaultConfig(kind="current_bias", value=0.5, side="right"),
+        ],
+        encoder_fault_detect_s=0.01,
+    )
     core = MotorEmulatorCore.from_config(config, R, t0_s=100.0)
     assert core.faults.encoder_detect_s == 0.01
     assert core.handle_frame(100.4, 1, cc.ENTER_MOTOR_MODE)
@@ -279,12 +303,19 @@ def test_faults_from_config_reach_the_core() -> None:
     assert core.motor("right").firmware.current_bias_a == 0.5
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"kind": "drop"}, {"kind": "drop", "value": 1.5}, {"kind": "delay", "value": -1.0},
-    {"kind": "current_bias"}, {"kind": "silence", "value": 1.0},
-    {"kind": "over_temperature", "value": -5.0}, {"kind": "melt"},
-    {"kind": "silence", "duration_s": 0.0},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"kind": "drop"},
+        {"kind": "drop", "value": 1.5},
+        {"kind": "delay", "value": -1.0},
+        {"kind": "current_bias"},
+        {"kind": "silence", "value": 1.0},
+        {"kind": "over_temperature", "value": -5.0},
+        {"kind": "melt"},
+        {"kind": "silence", "duration_s": 0.0},
+    ],
+)
 def test_invalid_fault_settings_fail_loudly(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         CanFaultConfig(**kwargs)
@@ -293,12 +324,22 @@ def test_invalid_fault_settings_fail_loudly(kwargs: dict) -> None:
 
 
 def test_scenario_can_fault_events_validate_and_release_on_the_simulation_clock() -> None:
-    scenario = Scenario(name="x", description="y", events=[
-        ScenarioEvent(t=2.0, action="can_fault", fault="silence", duration_s=0.5, side="right"),
-        ScenarioEvent(t=5.0, action="can_fault", fault="drop", value=0.1),
-        ScenarioEvent(t=1.0, action="imu_fault", side="left", segment="thigh",
-                      fault="dropout", duration_s=0.5),
-    ])
+    scenario = Scenario(
+        name="x",
+        description="y",
+        events=[
+            ScenarioEvent(t=2.0, action="can_fault", fault="silence", duration_s=0.5, side="right"),
+            ScenarioEvent(t=5.0, action="can_fault", fault="drop", value=0.1),
+            ScenarioEvent(
+                t=1.0,
+                action="imu_fault",
+                side="left",
+                segment="thigh",
+                fault="dropout",
+                duration_s=0.5,
+            ),
+        ],
+    )
     assert [e.t for e in scenario.can_fault_events()] == [2.0, 5.0]
     schedule = ScenarioFaultSchedule.from_scenario(scenario)
     assert schedule.due(1.99, 11.99) == []
@@ -306,13 +347,17 @@ def test_scenario_can_fault_events_validate_and_release_on_the_simulation_clock(
     assert released.kind == "silence" and released.side == "right"
     assert released.start_s == pytest.approx(12.0) and released.duration_s == 0.5
     assert schedule.pending == 1
-    for bad in ({"fault": "dropout", "duration_s": 1.0}, {"fault": "drop"},
-                {"fault": "silence", "segment": "thigh"}):
+    for bad in (
+        {"fault": "dropout", "duration_s": 1.0},
+        {"fault": "drop"},
+        {"fault": "silence", "segment": "thigh"},
+    ):
         with pytest.raises(ValueError):
             ScenarioEvent(t=0.0, action="can_fault", **bad)
     with pytest.raises(ValueError):
-        ScenarioEvent(t=0.0, action="imu_fault", side="left", segment="thigh",
-                      fault="silence", duration_s=1.0)
+        ScenarioEvent(
+            t=0.0, action="imu_fault", side="left", segment="thigh", fault="silence", duration_s=1.0
+        )
 
 
 def test_lockstep_simulation_with_configured_silence_faults() -> None:

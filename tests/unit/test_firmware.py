@@ -53,8 +53,9 @@ def _sensor(frames: list[tuple[int, bytes]]) -> cc.TorqueSensorReading:
     return reading
 
 
-def _hold(core: MotorEmulatorCore, motor_id: int, t0: float, t1: float, data: bytes,
-          period: float = 0.005) -> list[tuple[int, bytes]]:
+def _hold(
+    core: MotorEmulatorCore, motor_id: int, t0: float, t1: float, data: bytes, period: float = 0.005
+) -> list[tuple[int, bytes]]:
     """Send the same command every ``period`` from t0 to t1 (keeps the watchdog fed)."""
     frames: list[tuple[int, bytes]] = []
     for k in range(math.floor((t1 - t0) / period + 1e-9) + 1):
@@ -435,7 +436,13 @@ def test_core_from_config_and_telemetry(tmp_path) -> None:  # noqa: ANN001
     assert cc.decode_reply(frames[0][1], cc.AK80_9_V2).motor_id == 3
     telemetry = core.telemetry()[3]
     assert set(telemetry) == {
-        "current_a", "voltage_v", "tau_a_nm", "temperature_c", "mode", "error", "current_bias_a"
+        "current_a",
+        "voltage_v",
+        "tau_a_nm",
+        "temperature_c",
+        "mode",
+        "error",
+        "current_bias_a",
     }
     assert telemetry["mode"] == "motor" and telemetry["error"] == "NONE"
     with pytest.raises(ConfigError):
@@ -456,9 +463,15 @@ def test_first_knee_sample_straps_the_exo_on_relaxed() -> None:
     assert motor.tau_a_nm(core.time_s) == pytest.approx(-NOMINAL.k_c * 0.02)
 
 
-def _reference_torque_mode(params: ActuatorParams, config: FirmwareConfig, t_ff: float,
-                           steps: int, theta_h: float, theta_h_dot: float,
-                           plant: ActuatorPhysics) -> None:
+def _reference_torque_mode(
+    params: ActuatorParams,
+    config: FirmwareConfig,
+    t_ff: float,
+    steps: int,
+    theta_h: float,
+    theta_h_dot: float,
+    plant: ActuatorPhysics,
+) -> None:
     """Step-by-step torque mode with the PI clamp and conditional integration."""
     w_c = 2 * math.pi * config.current_loop_bandwidth_hz
     kp_i, ki_dt = params.l_h * w_c, params.r_ohm * w_c * plant.dt_s
@@ -488,10 +501,10 @@ def test_torque_mode_blocks_equal_step_by_step(t_ff, theta_h_dot) -> None:
     plant = ActuatorPhysics(params, 50e-6)
     reference = ActuatorPhysics(params, 50e-6)
     firmware.receive(0.0, cc.MotorSpecialFrame(1, cc.SpecialCommand.ENTER_MOTOR_MODE), plant)
-    firmware.receive(0.0, cc.MotorCommandFrame(1, cc.MitCommand(0.0, 0.0, 0.0, 0.0, t_ff)),
-                     plant)
+    firmware.receive(0.0, cc.MotorCommandFrame(1, cc.MitCommand(0.0, 0.0, 0.0, 0.0, t_ff)), plant)
     steps, theta_h = 300, 0.05
     firmware.run(plant, 0.0, steps, theta_h, theta_h_dot)
     _reference_torque_mode(params, config, t_ff, steps, theta_h, theta_h_dot, reference)
     assert (plant.current_a, plant.omega_m, plant.theta_m) == pytest.approx(
-        (reference.current_a, reference.omega_m, reference.theta_m), rel=1e-9, abs=1e-12)
+        (reference.current_a, reference.omega_m, reference.theta_m), rel=1e-9, abs=1e-12
+    )

@@ -68,8 +68,13 @@ def test_a_recording_with_a_corrupt_compressed_chunk_gets_a_verdict(tmp_path: Pa
     assert corrupt is not None, "no torn zstd chunk among this seed's inputs any more"
     assert not result["ok"]
     path = _write(tmp_path / "bad.mcap", corrupt)
-    cli = subprocess.run([sys.executable, "-m", "deploy.cli", "check", str(path)],
-                         capture_output=True, text=True, timeout=60, check=False)
+    cli = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "check", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert cli.returncode == 1 and "INVALID" in cli.stdout and "Traceback" not in cli.stderr
 
 
@@ -80,9 +85,26 @@ def _write(path: Path, data: bytes) -> Path:
 
 def test_exo_fuzz_prints_a_table_and_writes_json(tmp_path: Path) -> None:
     out = tmp_path / "fuzz.json"
-    cli = subprocess.run([sys.executable, "-m", "deploy.cli", "fuzz", "--cases", "30",
-                          "--target", "messages", "--target", "mit_codec", "--out", str(out)],
-                         capture_output=True, text=True, timeout=120, check=False)
+    cli = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "fuzz",
+            "--cases",
+            "30",
+            "--target",
+            "messages",
+            "--target",
+            "mit_codec",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert cli.returncode == 0, cli.stdout + cli.stderr
     assert "exo fuzz" in cli.stdout and "messages" in cli.stdout
     import json
@@ -90,18 +112,26 @@ def test_exo_fuzz_prints_a_table_and_writes_json(tmp_path: Path) -> None:
     tree = json.loads(out.read_text())
     assert [t["name"] for t in tree["targets"]] == ["messages", "mit_codec"]
     assert all(t["ok"] and t["cases"] == 30 for t in tree["targets"])
-    bad = subprocess.run([sys.executable, "-m", "deploy.cli", "fuzz", "--target", "nope"],
-                         capture_output=True, text=True, timeout=60, check=False)
+    bad = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "fuzz", "--target", "nope"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert bad.returncode == 2 and "unknown fuzz target(s) nope" in bad.stdout + bad.stderr
 
 
-@pytest.mark.parametrize("case, problem", [
-    # exo fuzz --cases 100000 (seed 0) found both: a footer whose summary offset sends
-    # the reader's seek before the file's start (OSError), and a message on a channel
-    # the file never defined (KeyError).
-    ("mcap-footer-seeks-before-start.bin", "summary unreadable: OSError"),
-    ("mcap-message-on-undefined-channel.bin", "never defined"),
-])
+@pytest.mark.parametrize(
+    "case, problem",
+    [
+        # exo fuzz --cases 100000 (seed 0) found both: a footer whose summary offset sends
+        # the reader's seek before the file's start (OSError), and a message on a channel
+        # the file never defined (KeyError).
+        ("mcap-footer-seeks-before-start.bin", "summary unreadable: OSError"),
+        ("mcap-message-on-undefined-channel.bin", "never defined"),
+    ],
+)
 def test_corrupt_recordings_found_by_the_fuzzer_get_a_verdict(case: str, problem: str) -> None:
     path = Path(__file__).resolve().parents[1] / "data" / "fuzz" / case
     result = validate(path)
@@ -112,8 +142,12 @@ def test_corrupt_recordings_found_by_the_fuzzer_get_a_verdict(case: str, problem
 def test_recover_keeps_what_precedes_a_message_on_an_undefined_channel(tmp_path: Path) -> None:
     from deploy.recording.recovery import recover
 
-    source = Path(__file__).resolve().parents[1] / "data" / "fuzz" / (
-        "mcap-message-on-undefined-channel.bin")
+    source = (
+        Path(__file__).resolve().parents[1]
+        / "data"
+        / "fuzz"
+        / ("mcap-message-on-undefined-channel.bin")
+    )
     result = recover(source, tmp_path / "out.mcap")
     assert result.stopped_at is not None and "never defined" in result.stopped_at
     # Nothing came before it here; what recover wrote is a complete, finished file.

@@ -60,8 +60,10 @@ def test_generated_mean_curves_correlate_with_healthy_young(real_means, speed) -
     d = generate(GaitParams(speed_mps=speed), 40.0, 200.0, seed=1)
     for joint, key in (("thigh", "thigh_angle_rad"), ("knee", "knee_angle_rad")):
         sim = np.mean(
-            [phase_average(d[f"{s}_phase_pct"], np.rad2deg(d[f"{s}_{key}"]))
-             for s in ("left", "right")],
+            [
+                phase_average(d[f"{s}_phase_pct"], np.rad2deg(d[f"{s}_{key}"]))
+                for s in ("left", "right")
+            ],
             axis=0,
         )
         r = np.corrcoef(sim, real_means[joint])[0, 1]
@@ -74,8 +76,13 @@ def test_reference_walk_matches_real_range_of_motion(real_means) -> None:
     # amplitude too, not just in shape.
     height = 1.55
     v = gm.REFERENCE_FROUDE_SPEED * math.sqrt(gm.G * gm.HIP_HEIGHT_PER_HEIGHT * height)
-    d = generate(GaitParams(speed_mps=v, height_m=height), 40.0, 200.0, seed=2,
-                 imu_errors=ImuErrorModel.ideal())
+    d = generate(
+        GaitParams(speed_mps=v, height_m=height),
+        40.0,
+        200.0,
+        seed=2,
+        imu_errors=ImuErrorModel.ideal(),
+    )
     for joint, key in (("thigh", "thigh_angle_rad"), ("knee", "knee_angle_rad")):
         sim = phase_average(d["left_phase_pct"], np.rad2deg(d[f"left_{key}"]))
         rom_sim = sim.max() - sim.min()
@@ -96,7 +103,9 @@ def test_adult_cadence_law_at_reference_height() -> None:
 
 
 @given(
-    v1=st.floats(0.05, 2.5), v2=st.floats(0.05, 2.5), h=st.floats(0.8, 2.2),
+    v1=st.floats(0.05, 2.5),
+    v2=st.floats(0.05, 2.5),
+    h=st.floats(0.8, 2.2),
 )
 def test_cadence_rises_with_speed_and_falls_with_height(v1, v2, h) -> None:
     lo, hi = sorted((v1, v2))
@@ -146,10 +155,10 @@ def test_fourier_pair_equals_plain_series_and_vectorises() -> None:
         b = np.asarray(c[2::2])[:, None]
         return c[0] + (a * np.cos(2 * np.pi * n * p) + b * np.sin(2 * np.pi * n * p)).sum(0)
 
-    np.testing.assert_allclose(f + gm.THIGH_FOURIER[0], series(gm.THIGH_FOURIER, phases),
-                               atol=1e-12)
-    np.testing.assert_allclose(g + gm.KNEE_FOURIER[0], series(gm.KNEE_FOURIER, phases),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        f + gm.THIGH_FOURIER[0], series(gm.THIGH_FOURIER, phases), atol=1e-12
+    )
+    np.testing.assert_allclose(g + gm.KNEE_FOURIER[0], series(gm.KNEE_FOURIER, phases), atol=1e-12)
     scalar = [gm.eval_curve_pair(shape.pair, float(p), math)[0][0] for p in phases]
     np.testing.assert_allclose(f, scalar, atol=1e-12)
 
@@ -182,8 +191,13 @@ def test_segment_lengths_follow_winter() -> None:
 @pytest.mark.parametrize(
     "kwargs",
     [
-        {"speed_mps": -0.1}, {"speed_mps": 2.6}, {"speed_mps": math.nan},
-        {"height_m": 0.5}, {"height_m": 2.5}, {"mass_kg": 5.0}, {"mass_kg": 200.0},
+        {"speed_mps": -0.1},
+        {"speed_mps": 2.6},
+        {"speed_mps": math.nan},
+        {"height_m": 0.5},
+        {"height_m": 2.5},
+        {"mass_kg": 5.0},
+        {"mass_kg": 200.0},
         {"pattern": "hopping"},
     ],
 )

@@ -14,8 +14,7 @@ from deploy.host_load import (
     read_process_times,
 )
 
-STAT = ("cpu  1000 0 500 8000 100 0 50 200 0 0\n"
-        "cpu0 500 0 250 4000 50 0 25 100 0 0\n")
+STAT = "cpu  1000 0 500 8000 100 0 50 200 0 0\ncpu0 500 0 250 4000 50 0 25 100 0 0\n"
 
 
 def test_the_aggregate_line_is_parsed_into_seconds():
@@ -41,8 +40,10 @@ def test_foreign_load_is_the_other_processes_cpu_and_the_steal():
 
 
 def test_a_process_stat_line_gives_its_start_its_cpu_its_parent_and_whether_a_kernel_thread():
-    line = ("4242 (a (tricky) name) S 17 4242 4242 0 -1 4194560 10 0 0 0 "
-            "150 50 30 20 20 0 1 0 123456 1000 10 18446744073709551615")
+    line = (
+        "4242 (a (tricky) name) S 17 4242 4242 0 -1 4194560 10 0 0 0 "
+        "150 50 30 20 20 0 1 0 123456 1000 10 18446744073709551615"
+    )
     assert parse_process_stat(line, 100.0) == (123456, 2.5, 17, False)
     kthread = line.replace(" 4194560 ", f" {4194560 | 0x00200000} ")
     assert parse_process_stat(kthread, 100.0)[3] is True
@@ -51,12 +52,22 @@ def test_a_process_stat_line_gives_its_start_its_cpu_its_parent_and_whether_a_ke
 
 def test_outside_cpu_is_the_rest_of_the_machine_minus_the_stack_tree():
     # pid: (start, cpu s, parent). 10 is the launcher, 11 its service, 12 a grandchild.
-    before = {1: (0, 5.0, 0), 10: (100, 1.0, 1), 11: (101, 2.0, 10), 20: (50, 4.0, 1),
-              30: (60, 1.0, 1)}
-    after = {1: (0, 5.5, 0), 10: (100, 9.0, 1), 11: (101, 12.0, 10), 12: (105, 3.0, 11),
-             20: (50, 6.0, 1),    # an editor: 2 s
-             30: (70, 0.5, 1),    # a new process that reused pid 30: counts whole
-             40: (80, 1.0, 1)}    # started during the run
+    before = {
+        1: (0, 5.0, 0),
+        10: (100, 1.0, 1),
+        11: (101, 2.0, 10),
+        20: (50, 4.0, 1),
+        30: (60, 1.0, 1),
+    }
+    after = {
+        1: (0, 5.5, 0),
+        10: (100, 9.0, 1),
+        11: (101, 12.0, 10),
+        12: (105, 3.0, 11),
+        20: (50, 6.0, 1),  # an editor: 2 s
+        30: (70, 0.5, 1),  # a new process that reused pid 30: counts whole
+        40: (80, 1.0, 1),
+    }  # started during the run
     assert outside_cpu_s(before, after, stack_root=10) == pytest.approx(0.5 + 2.0 + 0.5 + 1.0)
 
 

@@ -36,8 +36,9 @@ def test_an_event_covers_its_wake_up_and_the_lateness_after_it():
 
 def test_the_verdict_blames_the_host_only_when_a_witness_stopped_too():
     def report(lateness_ms, at):
-        return {"timing": {"torque_loop": {"max_lateness_ms": lateness_ms,
-                                           "max_lateness_wall_s": at}}}
+        return {
+            "timing": {"torque_loop": {"max_lateness_ms": lateness_ms, "max_lateness_wall_s": at}}
+        }
 
     witness = _witness([{"wall_s": 50.0, "late_ms": 9.0, "after_s": 1.0, "steal_ms": 0.0}])
     assert _attribute(report(11.8, 50.004), witness)["verdict"] == "host"
@@ -50,10 +51,15 @@ def test_the_verdict_blames_the_host_only_when_a_witness_stopped_too():
 def test_a_short_watch_counts_every_period():
     # In a child: the watch pins its thread and raises it to SCHED_FIFO.
     cpu = sorted(os.sched_getaffinity(0))[0]
-    code = (f"import json; from deploy.host_witness import watch_cpu; "
-            f"print(json.dumps(watch_cpu({cpu}, 0.3, 0.01, 0.5, priority=40)))")
-    result = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True,
-                                       text=True, check=True, timeout=30).stdout)
+    code = (
+        f"import json; from deploy.host_witness import watch_cpu; "
+        f"print(json.dumps(watch_cpu({cpu}, 0.3, 0.01, 0.5, priority=40)))"
+    )
+    result = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=30
+        ).stdout
+    )
     assert 25 <= result["wakes"] <= 30
     assert result["worst_lateness_ms"] >= 0.0
     assert result["scheduling"] in ("fifo 40", "normal")
@@ -61,8 +67,19 @@ def test_a_short_watch_counts_every_period():
 
 def test_the_command_stops_on_sigint_and_still_writes_its_figures(tmp_path):
     out = tmp_path / "w.json"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.host_witness", "--duration", "60",
-                             "--out", str(out), "--period-ms", "5"])
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.host_witness",
+            "--duration",
+            "60",
+            "--out",
+            str(out),
+            "--period-ms",
+            "5",
+        ]
+    )
     try:
         time.sleep(1.0)
         proc.send_signal(2)

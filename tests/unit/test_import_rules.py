@@ -11,13 +11,21 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
-pytestmark = pytest.mark.skipif(not LINT_IMPORTS.exists(),
-                                reason=f"import-linter not installed ({LINT_IMPORTS})")
+pytestmark = pytest.mark.skipif(
+    not LINT_IMPORTS.exists(), reason=f"import-linter not installed ({LINT_IMPORTS})"
+)
 
 
 def _lint(root: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(LINT_IMPORTS)], cwd=root, capture_output=True, text=True,
-                          timeout=300, check=False, env={**os.environ, "PYTHONPATH": str(root)})
+    return subprocess.run(
+        [str(LINT_IMPORTS)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        env={**os.environ, "PYTHONPATH": str(root)},
+    )
 
 
 def test_the_tree_keeps_every_contract():
@@ -28,8 +36,11 @@ def test_the_tree_keeps_every_contract():
 
 def test_a_core_that_imports_zenoh_breaks_its_contract(tmp_path):
     for package in ("exolink", "services", "deploy"):
-        shutil.copytree(REPO / package, tmp_path / package,
-                        ignore=shutil.ignore_patterns("__pycache__", "weights", "*.npz"))
+        shutil.copytree(
+            REPO / package,
+            tmp_path / package,
+            ignore=shutil.ignore_patterns("__pycache__", "weights", "*.npz"),
+        )
     shutil.copy(REPO / ".importlinter", tmp_path / ".importlinter")
     core = tmp_path / "services" / "torque" / "pid.py"
     core.write_text(core.read_text() + "\nimport zenoh  # a core must not\n")

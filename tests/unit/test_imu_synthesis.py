@@ -52,7 +52,9 @@ def test_at_rest_the_accelerometer_reads_the_documented_gravity_vector(thigh, sh
 
 
 @given(
-    thigh=angles, shank=angles, pelvis=angles,
+    thigh=angles,
+    shank=angles,
+    pelvis=angles,
     axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: sum(x * x for x in a) > 1e-3),
     angle_deg=st.floats(0, 20),
 )
@@ -61,8 +63,9 @@ def test_at_rest_accel_norm_is_one_g_for_any_pitch_and_misalignment(
 ):
     rotation = rotation_about_axis(axis, math.radians(angle_deg))
     errors = SensorErrors(rotation, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    for (_, segment), (omega, fe, fn) in zip(SENSORS, readings_at_rest(thigh, shank, pelvis),
-                                             strict=True):
+    for (_, segment), (omega, fe, fn) in zip(
+        SENSORS, readings_at_rest(thigh, shank, pelvis), strict=True
+    ):
         _, accel = SensorModel(segment, errors, ImuErrorModel.ideal()).measure(omega, fe, fn, None)
         assert math.hypot(*accel) == pytest.approx(G, rel=1e-12)
 
@@ -98,13 +101,18 @@ def _sinusoid(a: float, b: float, w: float, p: float):
     return f
 
 
-motion = st.tuples(st.floats(-0.5, 0.5), st.floats(0.0, 0.8), st.floats(1.0, 40.0),
-                   st.floats(0.0, 6.3))
+motion = st.tuples(
+    st.floats(-0.5, 0.5), st.floats(0.0, 0.8), st.floats(1.0, 40.0), st.floats(0.0, 6.3)
+)
 
 
 @settings(max_examples=60)
 @given(
-    hip_x=motion, hip_y=motion, thigh=motion, shank=motion, pelvis=motion,
+    hip_x=motion,
+    hip_y=motion,
+    thigh=motion,
+    shank=motion,
+    pelvis=motion,
     fractions=st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(-0.2, 0.2)),
     t=st.floats(0.0, 2.0),
 )
@@ -163,10 +171,8 @@ def test_sensor_model_is_rotation_plus_bias_plus_noise(segment) -> None:
     gyro, accel = SensorModel(segment, errors, model).measure(omega, fe, fn, list(noise))
     ideal_g, ideal_a = ideal_vectors(segment, omega, fe, fn)
     r = np.array(errors.rotation)
-    np.testing.assert_allclose(
-        gyro, r @ ideal_g + errors.gyro_bias + 0.01 * noise[:3], atol=1e-12)
-    np.testing.assert_allclose(
-        accel, r @ ideal_a + errors.accel_bias + 0.1 * noise[3:], atol=1e-12)
+    np.testing.assert_allclose(gyro, r @ ideal_g + errors.gyro_bias + 0.01 * noise[:3], atol=1e-12)
+    np.testing.assert_allclose(accel, r @ ideal_a + errors.accel_bias + 0.1 * noise[3:], atol=1e-12)
 
 
 def test_sensor_errors_are_seeded_and_scale_with_the_model() -> None:
@@ -193,8 +199,14 @@ def test_readings_vectorise_identically() -> None:
     for i in range(len(t)):
         th = tuple(float(x[i]) for x in thigh)
         sh = tuple(float(x[i]) for x in shank)
-        sc = sagittal_readings((float(hip[0][i]), float(hip[1][i])), th, ((th, sh), (sh, th)),
-                               body, ImuMounting(), math)
+        sc = sagittal_readings(
+            (float(hip[0][i]), float(hip[1][i])),
+            th,
+            ((th, sh), (sh, th)),
+            body,
+            ImuMounting(),
+            math,
+        )
         for s_read, v_read in zip(sc, vec, strict=True):
             assert s_read == pytest.approx([float(v[i]) for v in v_read], abs=1e-12)
 

@@ -9,8 +9,9 @@ import pytest
 from deploy.kernel_preemption import kernel_preemption, parse_cmdline, parse_config, parse_debugfs
 
 
-def _root(tmp_path: Path, debugfs: str | None = None, cmdline: str = "quiet",
-          config: str | None = None) -> Path:
+def _root(
+    tmp_path: Path, debugfs: str | None = None, cmdline: str = "quiet", config: str | None = None
+) -> Path:
     (tmp_path / "proc").mkdir()
     (tmp_path / "proc" / "cmdline").write_text(cmdline)
     if debugfs is not None:
@@ -22,8 +23,10 @@ def _root(tmp_path: Path, debugfs: str | None = None, cmdline: str = "quiet",
     return tmp_path
 
 
-@pytest.mark.parametrize(("text", "model"), [
-    ("none voluntary (full) lazy\n", "full"), ("(none) voluntary full\n", "none"), ("", None)])
+@pytest.mark.parametrize(
+    ("text", "model"),
+    [("none voluntary (full) lazy\n", "full"), ("(none) voluntary full\n", "none"), ("", None)],
+)
 def test_debugfs_marks_the_current_model(text, model):
     assert parse_debugfs(text) == model
 
@@ -41,8 +44,12 @@ def test_the_build_config_gives_the_default():
 
 
 def test_the_current_model_wins_over_the_boot_parameter_and_the_build(tmp_path):
-    root = _root(tmp_path, debugfs="none (voluntary) full", cmdline="preempt=full",
-                 config="CONFIG_PREEMPT_NONE=y\n")
+    root = _root(
+        tmp_path,
+        debugfs="none (voluntary) full",
+        cmdline="preempt=full",
+        config="CONFIG_PREEMPT_NONE=y\n",
+    )
     found = kernel_preemption(root)
     assert (found.model, found.preempts_for_realtime) == ("voluntary", False)
 
@@ -50,16 +57,24 @@ def test_the_current_model_wins_over_the_boot_parameter_and_the_build(tmp_path):
 def test_without_debugfs_the_boot_parameter_then_the_build(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    assert kernel_preemption(_root(tmp_path / "a", cmdline="preempt=full",
-                                   config="CONFIG_PREEMPT_NONE=y\n")).model == "full"
+    assert (
+        kernel_preemption(
+            _root(tmp_path / "a", cmdline="preempt=full", config="CONFIG_PREEMPT_NONE=y\n")
+        ).model
+        == "full"
+    )
     found = kernel_preemption(_root(tmp_path / "b", config="CONFIG_PREEMPT_NONE=y\n"))
     assert found.model == "none" and "build" in found.source
-    assert found.as_report() == {"model": "none", "source": found.source,
-                                 "preempts_for_realtime": False}
+    assert found.as_report() == {
+        "model": "none",
+        "source": found.source,
+        "preempts_for_realtime": False,
+    }
 
 
 def test_nothing_readable_is_unknown_not_a_guess(tmp_path, monkeypatch):
-    monkeypatch.setattr(os, "uname", lambda: os.uname_result(("Linux", "h", "6.0", "#1 SMP",
-                                                               "x86_64")))
+    monkeypatch.setattr(
+        os, "uname", lambda: os.uname_result(("Linux", "h", "6.0", "#1 SMP", "x86_64"))
+    )
     found = kernel_preemption(_root(tmp_path))
     assert found.model is None and found.preempts_for_realtime is None

@@ -70,11 +70,15 @@ def test_invalid_or_out_of_order_samples_are_rejected(values):
     assert state is not None and state.theta_rad == 0.2
 
 
-samples = st.lists(st.tuples(
-    st.floats(-1e3, 1e3) | st.just(math.nan),  # arrival
-    st.floats(0, 50),                          # sim time (any order, duplicates)
-    st.floats(-3, 3) | st.just(math.inf),      # angle
-    st.floats(-20, 20)), max_size=60)
+samples = st.lists(
+    st.tuples(
+        st.floats(-1e3, 1e3) | st.just(math.nan),  # arrival
+        st.floats(0, 50),  # sim time (any order, duplicates)
+        st.floats(-3, 3) | st.just(math.inf),  # angle
+        st.floats(-20, 20),
+    ),
+    max_size=60,
+)
 
 
 @given(first=samples, batch=samples, now=st.floats(0, 1e3))

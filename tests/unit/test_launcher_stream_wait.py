@@ -17,8 +17,10 @@ def test_a_monitor_that_sees_the_stream_late_is_waited_for_while_the_bridge_runs
 def test_a_bridge_that_exits_before_the_monitor_saw_anything_is_reported() -> None:
     seen = threading.Event()
     started = time.monotonic()
-    assert wait_for_stream(seen, lambda: 3, timeout_s=5.0, poll_s=0.05) == \
-        "imu_bridge exited with 3 before streaming"
+    assert (
+        wait_for_stream(seen, lambda: 3, timeout_s=5.0, poll_s=0.05)
+        == "imu_bridge exited with 3 before streaming"
+    )
     reason = wait_for_stream(seen, lambda: 0, timeout_s=5.0, poll_s=0.05)
     assert reason is not None and "starved" in reason
     assert time.monotonic() - started < 2.0  # an exit ends the wait, not the timeout
@@ -36,6 +38,8 @@ def test_a_first_sample_seen_as_the_bridge_exits_counts_as_seen() -> None:
 
 def test_a_silent_running_bridge_times_out() -> None:
     started = time.monotonic()
-    assert wait_for_stream(threading.Event(), lambda: None, timeout_s=0.3, poll_s=0.05) == \
-        "imu_bridge never started streaming"
+    assert (
+        wait_for_stream(threading.Event(), lambda: None, timeout_s=0.3, poll_s=0.05)
+        == "imu_bridge never started streaming"
+    )
     assert 0.3 <= time.monotonic() - started < 2.0

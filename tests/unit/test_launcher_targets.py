@@ -24,22 +24,27 @@ events:
 
 
 def prepare(tmp_path: Path, target: str, *overrides: str) -> Stack:
-    stack = Stack(UpOptions(scenario=scenario(tmp_path, target), run_dir=tmp_path / "run",
-                            overrides=list(overrides)))
+    stack = Stack(
+        UpOptions(
+            scenario=scenario(tmp_path, target), run_dir=tmp_path / "run", overrides=list(overrides)
+        )
+    )
     stack.prepare()
     return stack
 
 
 def test_a_misspelled_target_is_an_error_that_names_the_processes(tmp_path) -> None:
-    with pytest.raises(LaunchError, match=r"names 'phse', which this run does not start "
-                                          r"\(it starts .*phase.*; the recorder only with "
-                                          r"--record; can_bus only with a CAN server\)"):
+    with pytest.raises(
+        LaunchError,
+        match=r"names 'phse', which this run does not start "
+        r"\(it starts .*phase.*; the recorder only with "
+        r"--record; can_bus only with a CAN server\)",
+    ):
         prepare(tmp_path, "phse")
 
 
 def test_the_bus_server_is_a_target_only_where_the_run_starts_one(tmp_path) -> None:
     with pytest.raises(LaunchError, match="can_bus only with a CAN server"):
         prepare(tmp_path, "can_bus")
-    stack = prepare(tmp_path, "can_bus", "can.interface=remote",
-                    "can.channel=ws://127.0.0.1:0/")
+    stack = prepare(tmp_path, "can_bus", "can.interface=remote", "can.channel=ws://127.0.0.1:0/")
     assert stack.starts_can_server

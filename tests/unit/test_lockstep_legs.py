@@ -13,8 +13,9 @@ from exolink.config import load_config
 
 def test_both_legs_walk_assisted_and_one_leg_alone_is_the_same_leg():
     config = load_config()
-    legs = simulate_legs(config, "walk-1.0", duration_s=4, reply_delay_ticks=(1, 2),
-                         oracle_phase=True, seed=2)
+    legs = simulate_legs(
+        config, "walk-1.0", duration_s=4, reply_delay_ticks=(1, 2), oracle_phase=True, seed=2
+    )
     assert set(legs) == {"left", "right"}
     for side, result in legs.items():
         assert "ASSIST" in result.states, side
@@ -24,8 +25,15 @@ def test_both_legs_walk_assisted_and_one_leg_alone_is_the_same_leg():
     assert not np.allclose(legs["left"].ref_nm, legs["right"].ref_nm)
     # The bus delays are drawn once per tick for the commands that leave together, so a
     # leg's run does not depend on whether the other leg runs beside it.
-    alone = simulate(config, "walk-1.0", side="right", duration_s=4, reply_delay_ticks=(1, 2),
-                     oracle_phase=True, seed=2)
+    alone = simulate(
+        config,
+        "walk-1.0",
+        side="right",
+        duration_s=4,
+        reply_delay_ticks=(1, 2),
+        oracle_phase=True,
+        seed=2,
+    )
     np.testing.assert_array_equal(alone.command_nm, legs["right"].command_nm)
     assert alone.states == legs["right"].states
 
@@ -41,7 +49,13 @@ from deploy.lockstep import simulate_legs
 legs = simulate_legs(load_config(None), "walk-1.0", duration_s=0.5)
 print(sorted((side, len(result.t_s)) for side, result in legs.items()))
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=120, check=False, cwd=Path(__file__).resolve().parents[2])
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=Path(__file__).resolve().parents[2],
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "[('left', 500), ('right', 500)]"

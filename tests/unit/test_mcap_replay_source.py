@@ -35,11 +35,19 @@ def _record(path: Path, frames: bool = True) -> list:
         t_ns = 1_000
         for k, sample in enumerate(samples):
             if frames:
-                readings = {ch: (imu.gyro, imu.accel) for ch, imu in sample.imu.items()
-                            if not (k == 7 and ch == ("right", "shank"))}
+                readings = {
+                    ch: (imu.gyro, imu.accel)
+                    for ch, imu in sample.imu.items()
+                    if not (k == 7 and ch == ("right", "shank"))
+                }
                 t_ns += 1
-                core.on_payload(keys.IMU_FRAME, ImuFrame.from_sensors(
-                    sample.t_s + 12.5, readings).encode_with(k + 1, t_ns, t_ns), t_ns)
+                core.on_payload(
+                    keys.IMU_FRAME,
+                    ImuFrame.from_sensors(sample.t_s + 12.5, readings).encode_with(
+                        k + 1, t_ns, t_ns
+                    ),
+                    t_ns,
+                )
             for side, segment in IMU_CHANNELS if not frames else ():
                 if k == 7 and (side, segment) == ("right", "shank"):
                     continue
@@ -47,33 +55,51 @@ def _record(path: Path, frames: bool = True) -> list:
                 key = keys.imu(side, segment)
                 seq[key] = seq.get(key, 0) + 1
                 t_ns += 1
-                core.on_payload(key, ImuSample(side=side, segment=segment,
-                                               sim_time_s=sample.t_s + 12.5, gyro=imu.gyro,
-                                               accel=imu.accel).encode_with(seq[key], t_ns, t_ns),
-                                t_ns)
+                core.on_payload(
+                    key,
+                    ImuSample(
+                        side=side,
+                        segment=segment,
+                        sim_time_s=sample.t_s + 12.5,
+                        gyro=imu.gyro,
+                        accel=imu.accel,
+                    ).encode_with(seq[key], t_ns, t_ns),
+                    t_ns,
+                )
             for side, truth in sample.truth.items():
                 t_ns += 1
-                core.on_payload(keys.truth(side), GaitTruth(
-                    side=side, walking=truth.walking, phase_pct=truth.phase_pct,
-                    knee_angle_rad=truth.knee_angle_rad,
-                    knee_velocity_rad_s=truth.knee_velocity_rad_s,
-                    thigh_angle_rad=truth.thigh_angle_rad, sim_time_s=sample.t_s + 12.5,
-                    stride_index=truth.stride_index,
-                    heel_strike=truth.heel_strike).encode_with(k + 1, t_ns, t_ns), t_ns)
-            core.on_payload(keys.phase("left"), PhaseEstimate(side="left").encode_with(
-                k + 1, t_ns, t_ns), t_ns)
+                core.on_payload(
+                    keys.truth(side),
+                    GaitTruth(
+                        side=side,
+                        walking=truth.walking,
+                        phase_pct=truth.phase_pct,
+                        knee_angle_rad=truth.knee_angle_rad,
+                        knee_velocity_rad_s=truth.knee_velocity_rad_s,
+                        thigh_angle_rad=truth.thigh_angle_rad,
+                        sim_time_s=sample.t_s + 12.5,
+                        stride_index=truth.stride_index,
+                        heel_strike=truth.heel_strike,
+                    ).encode_with(k + 1, t_ns, t_ns),
+                    t_ns,
+                )
+            core.on_payload(
+                keys.phase("left"), PhaseEstimate(side="left").encode_with(k + 1, t_ns, t_ns), t_ns
+            )
         writer.finish()
     return samples
 
 
 def _config(path: Path, **bridge: object) -> ExoConfig:
     return ExoConfig.model_validate(
-        {"imu_bridge": {"source": "mcap", "mcap_path": str(path), **bridge}})
+        {"imu_bridge": {"source": "mcap", "mcap_path": str(path), **bridge}}
+    )
 
 
 @pytest.mark.parametrize("frames", [True, False], ids=["imu-frames", "per-sensor-samples"])
-def test_replays_recorded_samples_in_order_with_monotonic_time(tmp_path: Path,
-                                                               frames: bool) -> None:
+def test_replays_recorded_samples_in_order_with_monotonic_time(
+    tmp_path: Path, frames: bool
+) -> None:
     path = tmp_path / "walk.mcap"
     originals = _record(path, frames)
     source = open_source(_config(path))

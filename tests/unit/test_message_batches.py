@@ -25,8 +25,10 @@ finite = st.floats(-1e3, 1e3, allow_nan=False, width=32)
 
 @given(st.lists(st.tuples(finite, finite, st.integers(0, 2**31)), min_size=1, max_size=40))
 def test_a_batch_decodes_to_exactly_the_messages_put_in(values):
-    items = [TorqueState(side="left", ref_nm=ref, command_nm=cmd).encode_with(
-        seq + k, 10 * k, 5 * k) for k, (ref, cmd, seq) in enumerate(values)]
+    items = [
+        TorqueState(side="left", ref_nm=ref, command_nm=cmd).encode_with(seq + k, 10 * k, 5 * k)
+        for k, (ref, cmd, seq) in enumerate(values)
+    ]
     payload = encode_batch(items, stamp_ns=99)
     assert is_batch(payload)
     assert split_batch(payload) == items
@@ -43,19 +45,24 @@ def test_a_plain_message_is_a_batch_of_one_for_decode_all():
 
 
 def _truths(n: int) -> list[bytes]:
-    return [GaitTruth(side="right", sim_time_s=k * 0.002).encode_with(k + 1, 10 + k, 10 + k)
-            for k in range(n)]
+    return [
+        GaitTruth(side="right", sim_time_s=k * 0.002).encode_with(k + 1, 10 + k, 10 + k)
+        for k in range(n)
+    ]
 
 
-@pytest.mark.parametrize("mangle, reason", [
-    (lambda p: p[:-1], "expected"),
-    (lambda p: p + b"\0", "expected"),
-    (lambda p: p[:26], "shorter"),
-    (lambda p: p[:24] + (77).to_bytes(2, "little") + p[26:], "unknown schema"),
-    (lambda p: p[:26] + (0).to_bytes(2, "little") + p[28:], "count"),
-    (lambda p: p[:26] + (5000).to_bytes(2, "little") + p[28:], "count"),
-    (lambda p: p[:2] + b"\x09" + p[3:], "version"),
-])
+@pytest.mark.parametrize(
+    "mangle, reason",
+    [
+        (lambda p: p[:-1], "expected"),
+        (lambda p: p + b"\0", "expected"),
+        (lambda p: p[:26], "shorter"),
+        (lambda p: p[:24] + (77).to_bytes(2, "little") + p[26:], "unknown schema"),
+        (lambda p: p[:26] + (0).to_bytes(2, "little") + p[28:], "count"),
+        (lambda p: p[:26] + (5000).to_bytes(2, "little") + p[28:], "count"),
+        (lambda p: p[:2] + b"\x09" + p[3:], "version"),
+    ],
+)
 def test_a_broken_batch_is_a_decode_error(mangle, reason):
     with pytest.raises(DecodeError, match=reason):
         decode_all(mangle(encode_batch(_truths(3), 1)))

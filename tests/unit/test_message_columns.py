@@ -23,18 +23,51 @@ from exolink.messages import (
 from exolink.zenoh_session import TopicCounters
 
 EXAMPLES = {
-    PhaseEstimate: PhaseEstimate(side="left", state=GaitState.STANDING, phase_pct=42.5,
-                                 confidence=0.75, sim_time_s=3.25, imu_seq=17, seq=9,
-                                 stamp_ns=123, origin_ns=100),
-    GaitTruth: GaitTruth(side="right", walking=True, phase_pct=12.0, knee_angle_rad=0.3,
-                         knee_velocity_rad_s=-1.5, thigh_angle_rad=0.1, sim_time_s=2.0,
-                         stride_index=4, heel_strike=True, seq=3, stamp_ns=5, origin_ns=5),
-    TorqueState: TorqueState(side="left", motor_id=2, assist_state=AssistState.ASSIST,
-                             error_code=0, inputs=3, sim_time_s=1.5, ref_nm=4.0,
-                             assist_scale=0.5, phase_pct=20.0, command_nm=3.5,
-                             measured_nm=3.4, motor_position_rad=0.2,
-                             motor_velocity_rad_s=0.1, motor_torque_nm=3.3,
-                             temperature_c=30.0, seq=7, stamp_ns=8, origin_ns=6),
+    PhaseEstimate: PhaseEstimate(
+        side="left",
+        state=GaitState.STANDING,
+        phase_pct=42.5,
+        confidence=0.75,
+        sim_time_s=3.25,
+        imu_seq=17,
+        seq=9,
+        stamp_ns=123,
+        origin_ns=100,
+    ),
+    GaitTruth: GaitTruth(
+        side="right",
+        walking=True,
+        phase_pct=12.0,
+        knee_angle_rad=0.3,
+        knee_velocity_rad_s=-1.5,
+        thigh_angle_rad=0.1,
+        sim_time_s=2.0,
+        stride_index=4,
+        heel_strike=True,
+        seq=3,
+        stamp_ns=5,
+        origin_ns=5,
+    ),
+    TorqueState: TorqueState(
+        side="left",
+        motor_id=2,
+        assist_state=AssistState.ASSIST,
+        error_code=0,
+        inputs=3,
+        sim_time_s=1.5,
+        ref_nm=4.0,
+        assist_scale=0.5,
+        phase_pct=20.0,
+        command_nm=3.5,
+        measured_nm=3.4,
+        motor_position_rad=0.2,
+        motor_velocity_rad_s=0.1,
+        motor_torque_nm=3.3,
+        temperature_c=30.0,
+        seq=7,
+        stamp_ns=8,
+        origin_ns=6,
+    ),
 }
 
 
@@ -73,8 +106,9 @@ def test_corrupted_rows_are_judged_as_decode_judges_them(cls, data) -> None:
         if data.draw(st.booleans()):
             # A float field set to a special value, where the byte flips rarely land.
             dtype = column_dtype(cls)
-            name = data.draw(st.sampled_from([n for n in dtype.names
-                                              if dtype.fields[n][0].kind == "f"]))
+            name = data.draw(
+                st.sampled_from([n for n in dtype.names if dtype.fields[n][0].kind == "f"])
+            )
             kind, at = dtype.fields[name][:2]
             value = data.draw(st.sampled_from([math.nan, math.inf, -1.0, 100.0, 1.5, 0.0]))
             struct.pack_into("<f" if kind.itemsize == 4 else "<d", payload, at, value)
@@ -101,8 +135,10 @@ def test_batch_items_takes_a_batch_or_a_single_payload() -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(first=st.lists(st.integers(0, 2**32 - 1), max_size=20),
-       second=st.lists(st.integers(0, 2**32 - 1), max_size=20))
+@given(
+    first=st.lists(st.integers(0, 2**32 - 1), max_size=20),
+    second=st.lists(st.integers(0, 2**32 - 1), max_size=20),
+)
 def test_counting_many_equals_counting_one_by_one(first, second) -> None:
     one, many = TopicCounters(), TopicCounters()
     for seq in first + second:

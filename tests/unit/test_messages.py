@@ -26,18 +26,35 @@ f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 triples = st.tuples(f32, f32, f32)
 
 
-@given(st.sampled_from(["left", "right", "center"]), st.sampled_from(["thigh", "shank", "pelvis"]),
-       st.floats(0, 1e6), triples, triples, st.integers(0, 2**32 - 1), st.integers(0, 2**62))
+@given(
+    st.sampled_from(["left", "right", "center"]),
+    st.sampled_from(["thigh", "shank", "pelvis"]),
+    st.floats(0, 1e6),
+    triples,
+    triples,
+    st.integers(0, 2**32 - 1),
+    st.integers(0, 2**62),
+)
 def test_imu_round_trip(side, segment, t, gyro, accel, seq, stamp):
-    msg = ImuSample(side=side, segment=segment, sim_time_s=t, gyro=gyro, accel=accel,
-                    seq=seq, stamp_ns=stamp, origin_ns=stamp)
+    msg = ImuSample(
+        side=side,
+        segment=segment,
+        sim_time_s=t,
+        gyro=gyro,
+        accel=accel,
+        seq=seq,
+        stamp_ns=stamp,
+        origin_ns=stamp,
+    )
     assert ImuSample.decode(msg.encode()) == msg
     assert decode_any(msg.encode()) == msg
 
 
-@given(st.floats(0, 1e6), st.dictionaries(st.sampled_from(IMU_SENSORS),
-                                          st.tuples(triples, triples)),
-       st.integers(0, 2**32 - 1))
+@given(
+    st.floats(0, 1e6),
+    st.dictionaries(st.sampled_from(IMU_SENSORS), st.tuples(triples, triples)),
+    st.integers(0, 2**32 - 1),
+)
 def test_imu_frame_round_trip_keeps_every_reading_and_every_absence(t, sensors, seq):
     frame = ImuFrame.from_sensors(t, sensors).with_header(seq=seq, stamp_ns=5)
     back = decode_any(frame.encode())
@@ -49,13 +66,29 @@ def test_imu_frame_round_trip_keeps_every_reading_and_every_absence(t, sensors, 
             assert back.reading(*channel) is None
 
 
-@given(st.sampled_from(["left", "right"]), st.integers(1, 127), f32, f32,
-       st.integers(0, 3), st.sampled_from(list(GaitState)))
-def test_torque_state_round_trip_and_its_ref_and_measured_views(side, motor_id, ref, measured,
-                                                                inputs, _state):
-    state = TorqueState(side=side, motor_id=motor_id, ref_nm=ref, measured_nm=measured,
-                        command_nm=ref, inputs=inputs, sim_time_s=2.5, seq=9, stamp_ns=20,
-                        origin_ns=10)
+@given(
+    st.sampled_from(["left", "right"]),
+    st.integers(1, 127),
+    f32,
+    f32,
+    st.integers(0, 3),
+    st.sampled_from(list(GaitState)),
+)
+def test_torque_state_round_trip_and_its_ref_and_measured_views(
+    side, motor_id, ref, measured, inputs, _state
+):
+    state = TorqueState(
+        side=side,
+        motor_id=motor_id,
+        ref_nm=ref,
+        measured_nm=measured,
+        command_nm=ref,
+        inputs=inputs,
+        sim_time_s=2.5,
+        seq=9,
+        stamp_ns=20,
+        origin_ns=10,
+    )
     assert TorqueState.decode(state.encode()) == state
     assert state.as_ref().ref_nm == ref and state.as_ref().origin_ns == 10
     assert state.as_measured().measured_nm == measured and state.as_measured().seq == 9
@@ -81,11 +114,23 @@ def test_imu_frame_decoder_rejects_unknown_sensors_and_bad_time():
         ImuFrame.decode(ImuFrame().encode()[:-1])
 
 
-@given(st.floats(0, 99.98999786376953, width=32), st.floats(0, 1, width=32),
-       st.sampled_from(list(GaitState)))
+@given(
+    st.floats(0, 99.98999786376953, width=32),
+    st.floats(0, 1, width=32),
+    st.sampled_from(list(GaitState)),
+)
 def test_phase_round_trip(phase, confidence, state):
-    msg = PhaseEstimate(side="left", state=state, phase_pct=phase, confidence=confidence,
-                        sim_time_s=1.5, imu_seq=7, seq=3, stamp_ns=11, origin_ns=10)
+    msg = PhaseEstimate(
+        side="left",
+        state=state,
+        phase_pct=phase,
+        confidence=confidence,
+        sim_time_s=1.5,
+        imu_seq=7,
+        seq=3,
+        stamp_ns=11,
+        origin_ns=10,
+    )
     assert PhaseEstimate.decode(msg.encode()) == msg
 
 
@@ -135,13 +180,19 @@ def test_bad_enum_codes_are_decode_errors():
 
 
 def test_status_round_trip_and_rejection():
-    report = StatusReport(service="phase", state="running", seq=2, stamp_ns=5,
-                          counters={"published": 3})
+    report = StatusReport(
+        service="phase", state="running", seq=2, stamp_ns=5, counters={"published": 3}
+    )
     assert StatusReport.decode(report.encode()) == report
-    event = {"kind": "safety", "side": "right", "from_state": "ASSIST", "to_state": "FAULT",
-             "reason": "CAN replies stale", "t_s": 12.5}
-    with_event = StatusReport(service="torque", state="FAULT", seq=3, stamp_ns=6,
-                              events=[event])
+    event = {
+        "kind": "safety",
+        "side": "right",
+        "from_state": "ASSIST",
+        "to_state": "FAULT",
+        "reason": "CAN replies stale",
+        "t_s": 12.5,
+    }
+    with_event = StatusReport(service="torque", state="FAULT", seq=3, stamp_ns=6, events=[event])
     assert StatusReport.decode(with_event.encode()).events == [event]
     for bad in (b"not json", b"{}", b'{"schema": "exo.status", "version": 9}'):
         with pytest.raises(DecodeError):

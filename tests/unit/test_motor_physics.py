@@ -121,9 +121,7 @@ def test_coupling_choice_gives_the_measured_bandwidth() -> None:
 # ----------------------------------------------------------------------------- model
 
 
-def _derivative_from_equations(
-    p: ActuatorParams, x: np.ndarray, u: np.ndarray
-) -> np.ndarray:
+def _derivative_from_equations(p: ActuatorParams, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     # Eq. 3–5 written out term by term, independently of continuous_matrices.
     current, omega_m, theta_m = x
     voltage, theta_h, theta_h_dot = u

@@ -122,9 +122,11 @@ def _torque_loop_ss(p, n, gain, k_c, with_inductance):
     """Eq. 3–5 with V = K(τ_r − τ_a), θ_h = 0, b_c = 0; output τ_a = k_c θ_m / n."""
     J, b, kt, kb, R, L = (p[k] for k in ("J_m", "b_m", "k_t", "k_b", "R", "L"))
     if with_inductance:  # x = [I, θ_m, ω_m]
-        A = [[-R / L, -gain * k_c / (n * L), -kb / L],
-             [0, 0, 1],
-             [kt / J, -k_c / (n**2 * J), -b / J]]
+        A = [
+            [-R / L, -gain * k_c / (n * L), -kb / L],
+            [0, 0, 1],
+            [kt / J, -k_c / (n**2 * J), -b / J],
+        ]
         return control.ss(A, [[gain / L], [0], [0]], [[0, k_c / n, 0]], [[0]])
     A = [[0, 1], [-(kt * gain * k_c / (R * n) + k_c / n**2) / J, -(kt * kb / R + b) / J]]
     return control.ss(A, [[0], [kt * gain / (R * J)]], [[k_c / n, 0]], [[0]])
@@ -164,8 +166,7 @@ def test_eq7_dc_speed_matches_a_free_running_state_space_model():
     for r, n in ((0.039, 9.0), (0.02, 12.0)):
         m, p = _motor(r)
         J, b, kt, kb, R, L = (p[k] for k in ("J_m", "b_m", "k_t", "k_b", "R", "L"))
-        sys = control.ss([[-R / L, -kb / L], [kt / J, -b / J]], [[1 / L], [0]], [[0, 1 / n]],
-                         [[0]])
+        sys = control.ss([[-R / L, -kb / L], [kt / J, -b / J]], [[1 / L], [0]], [[0, 1 / n]], [[0]])
         expected = float(dc_output_speed(m, n))
         assert 48.0 * float(control.dcgain(sys)) == pytest.approx(expected, rel=1e-9)
         final = control.step_response(sys * 48.0, np.linspace(0, 3, 3001)).outputs[-1]
@@ -283,7 +284,8 @@ def test_nominal_design_is_feasible_for_45kg():
     req = requirements_for_mass(45.0, DEFAULT)
     margins = evaluate(DEFAULT, NOMINAL_R, NOMINAL_N).margins(req)
     assert {name: float(margins[name]) >= 0 for name in CONSTRAINTS} == dict.fromkeys(
-        CONSTRAINTS, True)
+        CONSTRAINTS, True
+    )
     # The paper's quoted 30 N·m peak (9 × 3.33) is what the default torque model gives.
     assert float(evaluate(DEFAULT, NOMINAL_R, NOMINAL_N).tau_a_max) == pytest.approx(29.97)
 
@@ -372,8 +374,12 @@ def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path):
     assert by["v_max", 0.8].design.gap_radius_m == pytest.approx(rows[0].design.gap_radius_m)
     out = tmp_path / "s.json"
     buffer = io.StringIO()
-    assert optimize_command("45", out, None, sensitivity_table_wanted=True,
-                            console=Console(file=buffer, width=160)) == 0
+    assert (
+        optimize_command(
+            "45", out, None, sensitivity_table_wanted=True, console=Console(file=buffer, width=160)
+        )
+        == 0
+    )
     table = buffer.getvalue()
     assert "Sensitivity" in table and "knee amp." in table
     payload = json.loads(out.read_text())
@@ -386,16 +392,24 @@ def test_sensitivity_varies_each_input_and_reports_the_active_set(tmp_path):
 # --------------------------------------------------------------------------- CLI
 
 
-@pytest.mark.parametrize("spec, expected", [
-    ("45", [45.0]), ("45:45:1", [45.0]), ("10:100:30", [10.0, 40.0, 70.0, 100.0]),
-    (" 10 : 12 : 0.5 ", [10.0, 10.5, 11.0, 11.5, 12.0]), ("10:100:5", list(range(10, 101, 5))),
-])
+@pytest.mark.parametrize(
+    "spec, expected",
+    [
+        ("45", [45.0]),
+        ("45:45:1", [45.0]),
+        ("10:100:30", [10.0, 40.0, 70.0, 100.0]),
+        (" 10 : 12 : 0.5 ", [10.0, 10.5, 11.0, 11.5, 12.0]),
+        ("10:100:5", list(range(10, 101, 5))),
+    ],
+)
 def test_mass_spec_parsing(spec, expected):
     assert parse_mass_spec(spec).tolist() == pytest.approx(expected)
 
 
-@pytest.mark.parametrize("spec", ["", "abc", "10:20", "10:20:0", "20:10:1", "10:20:-1", "5",
-                                  "1e9", "10:100:5:1", "nan", "45kg"])
+@pytest.mark.parametrize(
+    "spec",
+    ["", "abc", "10:20", "10:20:0", "20:10:1", "10:20:-1", "5", "1e9", "10:100:5:1", "nan", "45kg"],
+)
 def test_bad_mass_spec_is_rejected(spec, capsys):
     with pytest.raises(ConfigError):
         parse_mass_spec(spec)
@@ -415,8 +429,13 @@ def test_cli_writes_json_plot_and_an_actuator_file_the_emulator_loads(tmp_path):
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert optimize_command("45", None, None, act) == 0
     actuator = json.loads(act.read_text())
-    assert set(actuator) == {"gap_radius_m", "gear_ratio", "k_c", "b_c",
-                             *ACTUATOR_FILE_KEYS.values()}
+    assert set(actuator) == {
+        "gap_radius_m",
+        "gear_ratio",
+        "k_c",
+        "b_c",
+        *ACTUATOR_FILE_KEYS.values(),
+    }
     assert optimize_command("40:50:10", None, None, tmp_path / "x.json") == 2
     emulator = pytest.importorskip("services.motor_emul.actuator")
     params = emulator.ActuatorParams.from_json(act)
@@ -464,16 +483,19 @@ def test_queryable_answers_over_loopback_zenoh():
     server_conf = ExoConfig(zenoh=ZenohConfig(listen=[a_ep], connect=[b_ep]))
     client_conf = ExoConfig(zenoh=ZenohConfig(listen=[b_ep], connect=[a_ep]))
     responder = DesignResponder(DEFAULT, cache_size=8)
-    with NodeRuntime("optimizer", server_conf, handle_signals=False) as server, \
-            NodeRuntime("client", client_conf, handle_signals=False) as client:
+    with (
+        NodeRuntime("optimizer", server_conf, handle_signals=False) as server,
+        NodeRuntime("client", client_conf, handle_signals=False) as client,
+    ):
         queryable = server.session.declare_queryable(keys.OPTIMIZER_DESIGN, responder.on_query)
         server.ready()
         assert not client.wait_for_peers(["optimizer"], timeout_s=10)
         replies: dict[str, list] = {}
 
         def ask(params: str) -> None:
-            replies[params] = list(client.session.get(f"{keys.OPTIMIZER_DESIGN}?{params}",
-                                                      timeout=5.0))
+            replies[params] = list(
+                client.session.get(f"{keys.OPTIMIZER_DESIGN}?{params}", timeout=5.0)
+            )
 
         threads = [threading.Thread(target=ask, args=(p,)) for p in ("mass=50", "mass=oops")]
         for thread in threads:

@@ -13,14 +13,37 @@ runner = CliRunner()
 
 
 def test_a_dataset_file_gets_its_own_summary_row(tmp_path) -> None:
-    made = runner.invoke(gait_app, ["generate", "--scenario", "walk-1.0", "--out",
-                                    str(tmp_path / "set"), "--seeds", "3", "--duration", "12"])
+    made = runner.invoke(
+        gait_app,
+        [
+            "generate",
+            "--scenario",
+            "walk-1.0",
+            "--out",
+            str(tmp_path / "set"),
+            "--seeds",
+            "3",
+            "--duration",
+            "12",
+        ],
+    )
     assert made.exit_code == 0, made.output
     (npz,) = sorted((tmp_path / "set").glob("*.npz"))
     report = tmp_path / "r.json"
-    result = runner.invoke(phase_app, ["eval", "--estimator", "stride_timer", "--dataset",
-                                       str(npz), "--report", str(report), "--plot",
-                                       str(tmp_path / "p.png")])
+    result = runner.invoke(
+        phase_app,
+        [
+            "eval",
+            "--estimator",
+            "stride_timer",
+            "--dataset",
+            str(npz),
+            "--report",
+            str(report),
+            "--plot",
+            str(tmp_path / "p.png"),
+        ],
+    )
     assert result.exit_code == 0, result.output
     payload = json.loads(report.read_text())
     row = payload["summary"][npz.stem]["stride_timer"]
@@ -31,8 +54,19 @@ def test_a_dataset_file_gets_its_own_summary_row(tmp_path) -> None:
 
 
 def test_members_of_a_single_network_bundle_beyond_one_are_refused(tmp_path) -> None:
-    result = runner.invoke(phase_app, ["eval", "--estimator", "lstm", "--dataset",
-                                       "synthetic-walk-1.0", "--members", "2", "--report",
-                                       str(tmp_path / "r.json")])
+    result = runner.invoke(
+        phase_app,
+        [
+            "eval",
+            "--estimator",
+            "lstm",
+            "--dataset",
+            "synthetic-walk-1.0",
+            "--members",
+            "2",
+            "--report",
+            str(tmp_path / "r.json"),
+        ],
+    )
     assert result.exit_code == 2
     assert "member" in result.output

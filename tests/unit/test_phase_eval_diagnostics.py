@@ -57,14 +57,14 @@ def test_undefined_truth_and_far_wraps_are_left_out() -> None:
 @settings(max_examples=20, deadline=None)
 @given(start_s=st.floats(0.0, 50.0), no_estimate_s=st.floats(0.05, START_UP_S))
 def test_the_metric_counts_the_start_up_and_the_diagnostic_tells_it_apart(
-        start_s: float, no_estimate_s: float) -> None:
+    start_s: float, no_estimate_s: float
+) -> None:
     t = start_s + np.arange(0.0, 20.0, 1.0 / RATE_HZ)
     truth = sawtooth(t - start_s + 0.4, 1.1)  # the run starts in mid-stride
     estimate = truth.copy()
     estimate[t < start_s + no_estimate_s] = 0.0  # no estimate yet: the held phase
     walking = np.ones(len(t), dtype=bool)
-    trace = LegTrace(t, truth, ~walking, t, estimate, np.zeros(len(t), dtype=bool),
-                     np.ones(len(t)))
+    trace = LegTrace(t, truth, ~walking, t, estimate, np.zeros(len(t), dtype=bool), np.ones(len(t)))
     scored = score([trace])
     assert scored["samples"] == len(t)  # every sample with a defined truth
     assert scored["pearson_r"] < scored["pearson_r_after_start_up"]

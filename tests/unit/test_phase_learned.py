@@ -92,8 +92,12 @@ def test_outputs_are_valid_and_a_corrupt_sample_is_rejected(name: str) -> None:
     out = None
     for i in range(len(arrays["t_s"])):
         for seg in ("thigh", "shank"):
-            out = est.update(float(arrays["t_s"][i]), seg, arrays[f"left_{seg}_gyro"][i],
-                             arrays[f"left_{seg}_accel"][i])
+            out = est.update(
+                float(arrays["t_s"][i]),
+                seg,
+                arrays[f"left_{seg}_gyro"][i],
+                arrays[f"left_{seg}_accel"][i],
+            )
     assert out is not None and 0.0 <= out.phase_pct < 100.0
     t = float(arrays["t_s"][-1]) + 0.002
     est.update(t, "thigh", [math.nan, 0.0, 0.0], [0.0, 9.81, 0.0])
@@ -156,8 +160,9 @@ def test_a_whole_instant_completes_one_started_segment_by_segment() -> None:
     assembler = FrameAssembler(("thigh", "shank"))
     assert assembler.add(0.002, "thigh", (1.0,), (2.0,)) is None
     assert assembler.add(0.004, "shank", (3.0,), (4.0,)) is None
-    frame = assembler.whole(0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,)),
-                                    "pelvis": ((0.0,), (0.0,))})
+    frame = assembler.whole(
+        0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,)), "pelvis": ((0.0,), (0.0,))}
+    )
     assert frame == {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,))}
     assert assembler.dropped == 1  # the incomplete instant before it
     assert assembler.whole(0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,))}) is None

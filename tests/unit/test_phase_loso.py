@@ -18,8 +18,14 @@ from services.phase.train_pipeline import PipelineConfig, run  # noqa: E402
 from services.phase.training import TrainConfig  # noqa: E402
 from services.phase.training_data import REAL_TRIAL_BASE, make_real_trials  # noqa: E402
 
-TINY = dict(max_epochs=1, chunk_frames=60, burn_in_frames=20, cnn_batches_per_epoch=3,
-            cnn_batch_size=64, window_frames=10)
+TINY = dict(
+    max_epochs=1,
+    chunk_frames=60,
+    burn_in_frames=20,
+    cnn_batches_per_epoch=3,
+    cnn_batch_size=64,
+    window_frames=10,
+)
 FILES = ("healthy_young", "healthy_middle", "healthy_old")
 
 
@@ -63,9 +69,15 @@ def test_real_trials_cover_only_defined_phase_and_are_augmented(short_real) -> N
 
 def test_loso_folds_never_train_on_their_held_out_file(short_real, tmp_path) -> None:
     cfg = TrainConfig(model="lstm", **TINY)
-    pipe = PipelineConfig(n_trials=2, trial_duration_s=3.0, mode="loso",
-                          real_files=tuple(str(p) for p in short_real), real_copies=2,
-                          only_held_out=("healthy_middle",), calibrate_trials=1)
+    pipe = PipelineConfig(
+        n_trials=2,
+        trial_duration_s=3.0,
+        mode="loso",
+        real_files=tuple(str(p) for p in short_real),
+        real_copies=2,
+        only_held_out=("healthy_middle",),
+        calibrate_trials=1,
+    )
     summary = run(tmp_path / "out", cfg, pipe, FeatureSpec())
     assert [f["held_out"] for f in summary["folds"]] == ["healthy_middle"]
     path = tmp_path / "out" / "lstm_loso_healthy_middle.npz"
@@ -77,8 +89,10 @@ def test_loso_folds_never_train_on_their_held_out_file(short_real, tmp_path) -> 
     real_used = [t for t in used if t >= REAL_TRIAL_BASE]
     assert real_used and all((t - REAL_TRIAL_BASE) // 100 != held_id for t in real_used)
     assert "output_lag_s" in card["calibration"]
-    assert sorted(card["calibration"]["fitted_on"]["real_train_files"]) == ["healthy_old",
-                                                                             "healthy_young"]
+    assert sorted(card["calibration"]["fitted_on"]["real_train_files"]) == [
+        "healthy_old",
+        "healthy_young",
+    ]
     assert check_never_seen(card, "healthy_middle")["held_out_real_file"] == "healthy_middle"
     with pytest.raises(ConfigError):
         check_never_seen(card, "healthy_young")

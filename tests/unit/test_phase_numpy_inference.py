@@ -34,8 +34,12 @@ def _weights(model: torch.nn.Module) -> dict[str, np.ndarray]:
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14), head=st.sampled_from(
-    ["cossin", "phase"]), scale=st.floats(0.1, 3.0))
+@given(
+    seed=st.integers(0, 10_000),
+    n_inputs=st.integers(1, 14),
+    head=st.sampled_from(["cossin", "phase"]),
+    scale=st.floats(0.1, 3.0),
+)
 def test_streaming_lstm_equals_torch(seed: int, n_inputs: int, head: str, scale: float) -> None:
     torch.manual_seed(seed)
     model = PhaseLSTM(n_inputs, head).eval()
@@ -47,8 +51,12 @@ def test_streaming_lstm_equals_torch(seed: int, n_inputs: int, head: str, scale:
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14),
-       window=st.sampled_from([7, 10, 13, 20]), scale=st.floats(0.1, 3.0))
+@given(
+    seed=st.integers(0, 10_000),
+    n_inputs=st.integers(1, 14),
+    window=st.sampled_from([7, 10, 13, 20]),
+    scale=st.floats(0.1, 3.0),
+)
 def test_window_cnn_equals_torch(seed: int, n_inputs: int, window: int, scale: float) -> None:
     torch.manual_seed(seed)
     model = PhaseCNN(n_inputs, window).eval()
@@ -74,15 +82,21 @@ def test_window_cnn_starts_as_if_the_first_pose_had_been_held(seed: int, window:
     # The next frame enters as in any full window; after reset() the ring refills.
     np.testing.assert_allclose(net.step(moving), held.step(moving), atol=1e-12, rtol=0)
     net.reset()
-    np.testing.assert_allclose(net.step(moving), WindowCNN(_weights(model), window).step(
-        moving), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(
+        net.step(moving), WindowCNN(_weights(model), window).step(moving), atol=1e-12, rtol=0
+    )
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14), members=st.integers(2, 4),
-       head=st.sampled_from(["cossin", "phase"]))
+@given(
+    seed=st.integers(0, 10_000),
+    n_inputs=st.integers(1, 14),
+    members=st.integers(2, 4),
+    head=st.sampled_from(["cossin", "phase"]),
+)
 def test_merged_lstm_ensemble_is_the_mean_of_its_torch_members(
-        seed: int, n_inputs: int, members: int, head: str) -> None:
+    seed: int, n_inputs: int, members: int, head: str
+) -> None:
     torch.manual_seed(seed)
     models = [PhaseLSTM(n_inputs, head).eval() for _ in range(members)]
     x = np.random.default_rng(seed).normal(0.0, 1.5, size=(100, n_inputs))
@@ -96,10 +110,15 @@ def test_merged_lstm_ensemble_is_the_mean_of_its_torch_members(
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 10_000), n_inputs=st.integers(1, 14), members=st.integers(2, 4),
-       window=st.sampled_from([7, 20]))
+@given(
+    seed=st.integers(0, 10_000),
+    n_inputs=st.integers(1, 14),
+    members=st.integers(2, 4),
+    window=st.sampled_from([7, 20]),
+)
 def test_batched_cnn_ensemble_is_the_mean_of_its_torch_members(
-        seed: int, n_inputs: int, members: int, window: int) -> None:
+    seed: int, n_inputs: int, members: int, window: int
+) -> None:
     torch.manual_seed(seed)
     models = [PhaseCNN(n_inputs, window).eval() for _ in range(members)]
     x = np.random.default_rng(seed).normal(0.0, 1.5, size=(40, n_inputs))
@@ -114,11 +133,22 @@ def test_an_ensemble_bundle_round_trips_its_members_best_first(tmp_path) -> None
     from services.phase.training import TrainResult
 
     torch.manual_seed(0)
-    results = [TrainResult(model=PhaseLSTM(8, "cossin"), norm_mean=np.zeros(8),
-                           norm_std=np.ones(8), epochs=1, best_val_loss=0.1 * (k + 1),
-                           stop_reason="test", train_seconds=0.0) for k in range(3)]
-    card = {"architecture": {"model": "lstm", "head": "cossin", "ensemble_members": 3},
-            "features": FeatureSpec().to_dict()}
+    results = [
+        TrainResult(
+            model=PhaseLSTM(8, "cossin"),
+            norm_mean=np.zeros(8),
+            norm_std=np.ones(8),
+            epochs=1,
+            best_val_loss=0.1 * (k + 1),
+            stop_reason="test",
+            train_seconds=0.0,
+        )
+        for k in range(3)
+    ]
+    card = {
+        "architecture": {"model": "lstm", "head": "cossin", "ensemble_members": 3},
+        "features": FeatureSpec().to_dict(),
+    }
     bundle = load_bundle(save_bundle(tmp_path / "e.npz", _bundle_arrays(results), card))
     assert len(bundle.members) == 3
     for k, result in enumerate(results):
@@ -130,8 +160,15 @@ def test_an_ensemble_bundle_round_trips_its_members_best_first(tmp_path) -> None
     with pytest.raises(ConfigError, match="3 member"):
         bundle.first(4)
     # Members trained on different normalisations cannot be averaged.
-    results[1] = TrainResult(model=results[1].model, norm_mean=np.ones(8), norm_std=np.ones(8),
-                             epochs=1, best_val_loss=0.2, stop_reason="test", train_seconds=0.0)
+    results[1] = TrainResult(
+        model=results[1].model,
+        norm_mean=np.ones(8),
+        norm_std=np.ones(8),
+        epochs=1,
+        best_val_loss=0.2,
+        stop_reason="test",
+        train_seconds=0.0,
+    )
     with pytest.raises(ValueError, match="normalisation"):
         _bundle_arrays(results)
 
@@ -144,8 +181,13 @@ def test_streaming_features_equal_vectorised(input_set: str) -> None:
     stream = StreamingFeatures(spec)
     rows = []
     for i in range(len(arrays["t_s"])):
-        frame = {seg: (arrays[f"left_{seg}_gyro"][i].astype(float),
-                       arrays[f"left_{seg}_accel"][i].astype(float)) for seg in spec.segments}
+        frame = {
+            seg: (
+                arrays[f"left_{seg}_gyro"][i].astype(float),
+                arrays[f"left_{seg}_accel"][i].astype(float),
+            )
+            for seg in spec.segments
+        }
         row = stream.update(frame)
         if row is not None:
             rows.append(row)

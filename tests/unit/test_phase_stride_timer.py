@@ -43,7 +43,8 @@ def test_phase_is_time_since_heel_strike_over_mean_stride(stride_s: float) -> No
     t_last, last = outs[-1]
     assert last is not None and not last.standing
     strike = math.floor((t_last - 0.5 * stride_s - delay) / stride_s) * stride_s + (
-        0.5 * stride_s + delay)
+        0.5 * stride_s + delay
+    )
     expected = 100.0 * (t_last - strike) / stride_s
     assert last.phase_pct == pytest.approx(expected, abs=0.3)
     assert last.confidence == 1.0

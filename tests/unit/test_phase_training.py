@@ -20,8 +20,14 @@ from services.phase.training import (  # noqa: E402
 )
 from services.phase.training_data import DEFAULT_SEED_BASE, make_trials, random_scenario  # noqa: E402
 
-TINY = dict(max_epochs=1, chunk_frames=60, burn_in_frames=20, cnn_batches_per_epoch=3,
-            cnn_batch_size=64, window_frames=10)
+TINY = dict(
+    max_epochs=1,
+    chunk_frames=60,
+    burn_in_frames=20,
+    cnn_batches_per_epoch=3,
+    cnn_batch_size=64,
+    window_frames=10,
+)
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +61,10 @@ def test_normalisation_comes_from_training_data_only(tiny_data) -> None:
 def test_bundle_round_trip_keeps_weights_and_card(tiny_data, tmp_path) -> None:
     tr, va, spec = tiny_data
     result = train(tr, va, TrainConfig(**TINY), spec)  # type: ignore[arg-type]
-    card = {"architecture": {"model": "lstm", "head": "cossin", "window_frames": 0},
-            "features": spec.to_dict()}
+    card = {
+        "architecture": {"model": "lstm", "head": "cossin", "window_frames": 0},
+        "features": spec.to_dict(),
+    }
     path = save_bundle(tmp_path / "m.npz", state_arrays(result), card)
     bundle = load_bundle(path)
     assert bundle.kind == "lstm" and bundle.spec == spec
@@ -89,21 +97,27 @@ def test_an_ensemble_keeps_every_restart_best_first_and_its_card_says_so(tmp_pat
     from services.phase.train_pipeline import PipelineConfig, run
 
     cfg = TrainConfig(model="cnn", **TINY)  # type: ignore[arg-type]
-    pipe = PipelineConfig(n_trials=3, trial_duration_s=3.0, restarts=3, ensemble=True,
-                          val_fraction=0.34, calibrate_trials=1)
+    pipe = PipelineConfig(
+        n_trials=3,
+        trial_duration_s=3.0,
+        restarts=3,
+        ensemble=True,
+        val_fraction=0.34,
+        calibrate_trials=1,
+    )
     summary = run(tmp_path / "e.npz", cfg, pipe, FeatureSpec())
     bundle = load_bundle(tmp_path / "e.npz")
     card = bundle.card
     tried = card["training"]["restarts"]
     assert len(bundle.members) == card["architecture"]["ensemble_members"] == 3
     by_loss = sorted(tried, key=lambda r: r["best_validation_loss"])
-    assert card["training"]["ensemble"]["members_torch_seeds"] == [r["torch_seed"]
-                                                                  for r in by_loss]
+    assert card["training"]["ensemble"]["members_torch_seeds"] == [r["torch_seed"] for r in by_loss]
     assert card["training"]["seed"] == by_loss[0]["torch_seed"]
     # Member 0 is the single best network, the one a plain --restarts run keeps.
     best = summary["result"].model.state_dict()
     for name, value in best.items():
         np.testing.assert_array_equal(bundle.members[0][name], value.numpy())
-    assert any(not np.array_equal(bundle.members[0][n], bundle.members[1][n])
-               for n in bundle.members[0])
+    assert any(
+        not np.array_equal(bundle.members[0][n], bundle.members[1][n]) for n in bundle.members[0]
+    )
     assert "output_lag_s" in card["calibration"]

@@ -33,8 +33,19 @@ from exolink.recording.schemas import (
     original_payload,
 )
 
-ROS1_SIZES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "uint32": 4, "int32": 4,
-              "uint64": 8, "int64": 8, "float32": 4, "float64": 8, "bool": 1}
+ROS1_SIZES = {
+    "uint8": 1,
+    "int8": 1,
+    "uint16": 2,
+    "int16": 2,
+    "uint32": 4,
+    "int32": 4,
+    "uint64": 8,
+    "int64": 8,
+    "float32": 4,
+    "float64": 8,
+    "bool": 1,
+}
 
 
 @pytest.mark.parametrize("schema_id", sorted(MESSAGE_TYPES))
@@ -59,27 +70,35 @@ def test_sequence_gaps_restarts_late_starts_and_reorders_are_told_apart() -> Non
     assert (seq.first_seq, seq.gaps, seq.restarts, seq.out_of_order) == (5, 3, 1, 1)
 
 
-def _write(path: Path, chunk_size: int = 4096, fast: bool = True
-           ) -> tuple[FastMcapWriter | Writer, RecordingCore, object]:
+def _write(
+    path: Path, chunk_size: int = 4096, fast: bool = True
+) -> tuple[FastMcapWriter | Writer, RecordingCore, object]:
     """The recorder's writer (or, fast=False, the mcap package's own)."""
     stream = path.open("wb")
     writer: FastMcapWriter | Writer = (
-        FastMcapWriter(stream, chunk_size=chunk_size) if fast
-        else Writer(stream, chunk_size=chunk_size, compression=CompressionType.LZ4))
+        FastMcapWriter(stream, chunk_size=chunk_size)
+        if fast
+        else Writer(stream, chunk_size=chunk_size, compression=CompressionType.LZ4)
+    )
     writer.start(profile="exo")
-    return writer, RecordingCore(writer, can_channel="test", can_names={1: "MIT_COMMAND_1"}), \
-        stream
+    return writer, RecordingCore(writer, can_channel="test", can_names={1: "MIT_COMMAND_1"}), stream
 
 
 def _imu(seq: int) -> bytes:
-    sample = ImuSample(side="left", segment="thigh", sim_time_s=seq / 500,
-                       gyro=(0.1 * seq, math.nan if seq == 3 else -0.2, 1e-7), accel=(9.81, 0, 0))
+    sample = ImuSample(
+        side="left",
+        segment="thigh",
+        sim_time_s=seq / 500,
+        gyro=(0.1 * seq, math.nan if seq == 3 else -0.2, 1e-7),
+        accel=(9.81, 0, 0),
+    )
     return sample.encode_with(seq, 1_000 + seq, 900 + seq)
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["fast-writer", "mcap-writer"])
 def test_recorded_payloads_come_back_bit_identical_and_undecodable_ones_are_kept(
-        tmp_path: Path, fast: bool) -> None:
+    tmp_path: Path, fast: bool
+) -> None:
     path = tmp_path / "r.mcap"
     writer, core, stream = _write(path, fast=fast)
     payloads = [(keys.imu("left", "thigh"), _imu(n)) for n in range(1, 201)]
@@ -97,7 +116,10 @@ def test_recorded_payloads_come_back_bit_identical_and_undecodable_ones_are_kept
     assert math.isnan(decode_any(back[201].data).phase_pct)  # type: ignore[attr-defined]
     frame = back[-1].json()
     assert (frame["arbitration_id"], frame["data_hex"], frame["name"]) == (
-        1, "0001020304050607", "MIT_COMMAND_1")
+        1,
+        "0001020304050607",
+        "MIT_COMMAND_1",
+    )
     result = validate(path)
     assert result["ok"], result["problems"]
     assert result["topics"][keys.imu("left", "thigh")]["last_seq"] == 200
@@ -156,8 +178,7 @@ def test_raw_payload_schema_round_trips() -> None:
     assert original_payload(RAW_SCHEMA_NAME, raw_message(b"\x00\xffabc")) == b"\x00\xffabc"
 
 
-def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(
-        tmp_path: Path) -> None:
+def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(tmp_path: Path) -> None:
     path = tmp_path / "stop.mcap"
     writer, core, stream = _write(path)
     # 500 Hz truth per leg: walking, a stand from 8.0 s to 10.0 s, walking again.
@@ -165,8 +186,12 @@ def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(
         t = n / 500
         walking = not 8.0 <= t < 10.0
         for side in ("left", "right"):
-            message = GaitTruth(side=side, sim_time_s=t, walking=walking,
-                                phase_pct=(t * 100) % 100 if walking else math.nan)
+            message = GaitTruth(
+                side=side,
+                sim_time_s=t,
+                walking=walking,
+                phase_pct=(t * 100) % 100 if walking else math.nan,
+            )
             core.on_payload(keys.truth(side), message.encode_with(n, n, n), n)
     writer.finish()
     stream.close()  # type: ignore[attr-defined]

@@ -70,10 +70,16 @@ def test_a_source_whose_module_fails_to_import_is_not_available(monkeypatch) -> 
         sources.source_class("misnamed")
 
 
-@pytest.mark.parametrize("override", [
-    "imu_bridge.source=teleport", "imu_bridge.replay_speed=0", "imu_bridge.replay_speed=-1",
-    "imu_bridge.live_timeout_s=0", "imu_bridge.csv_pathh=x.csv",
-])
+@pytest.mark.parametrize(
+    "override",
+    [
+        "imu_bridge.source=teleport",
+        "imu_bridge.replay_speed=0",
+        "imu_bridge.replay_speed=-1",
+        "imu_bridge.live_timeout_s=0",
+        "imu_bridge.csv_pathh=x.csv",
+    ],
+)
 def test_bad_bridge_config_is_rejected(override: str) -> None:
     with pytest.raises(ConfigError):
         load_config(overrides=[override])
@@ -86,8 +92,9 @@ def test_bridge_config_defaults_keep_the_synthetic_real_time_stream() -> None:
 
 
 def test_synthetic_source_from_config_is_the_seeded_model() -> None:
-    cfg = load_config(overrides=["imu_bridge.seed=5", "imu_bridge.speed_mps=1.2",
-                                 "imu_bridge.rate_hz=250"])
+    cfg = load_config(
+        overrides=["imu_bridge.seed=5", "imu_bridge.speed_mps=1.2", "imu_bridge.rate_hz=250"]
+    )
     source = sources.open_source(cfg)
     assert isinstance(source, sources.ImuSource)
     assert source.rate_hz == 250.0 and source.self_paced is False
@@ -97,8 +104,11 @@ def test_synthetic_source_from_config_is_the_seeded_model() -> None:
 
 
 def test_scenario_drives_the_synthetic_source_and_its_seed() -> None:
-    sc = scenario([{"t": 1.0, "action": "stop", "duration_s": 1.0}], seed=9,
-                  gait={"speed_mps": 1.3, "pattern": "crouch"})
+    sc = scenario(
+        [{"t": 1.0, "action": "stop", "duration_s": 1.0}],
+        seed=9,
+        gait={"speed_mps": 1.3, "pattern": "crouch"},
+    )
     source = sources.open_source(load_config(), sc)
     assert source.inner.seed == 9 and source.inner.params.pattern == "crouch"
     walking = [source.step().truth["left"].walking for _ in range(2000)]
@@ -122,9 +132,13 @@ def test_csv_and_live_need_their_inputs() -> None:
 
 def test_live_source_from_config_reads_a_file(tmp_path) -> None:
     path = tmp_path / "imu.txt"
-    path.write_bytes(b"".join(format_line(ImuReading(0.01 * k, side, seg, (0.0, 0.0, 0.1 * k),
-                                                     (0.0, 9.81, 0.0)))
-                              for k in range(3) for side, seg in SENSORS))
+    path.write_bytes(
+        b"".join(
+            format_line(ImuReading(0.01 * k, side, seg, (0.0, 0.0, 0.1 * k), (0.0, 9.81, 0.0)))
+            for k in range(3)
+            for side, seg in SENSORS
+        )
+    )
     cfg = load_config(overrides=["imu_bridge.source=live", f"imu_bridge.live_port={path}"])
     source = sources.open_source(cfg)
     try:
@@ -139,32 +153,69 @@ def test_live_source_from_config_reads_a_file(tmp_path) -> None:
 
 
 # --- scenario fault events ----------------------------------------------------------------
-@pytest.mark.parametrize("event", [
-    {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "thigh", "duration_s": 1.0},
-    {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "thigh", "fault": "nan"},
-    {"t": 1.0, "action": "imu_fault", "side": "center", "segment": "thigh", "fault": "nan",
-     "duration_s": 1.0},
-    {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "knee", "fault": "nan",
-     "duration_s": 1.0},
-    {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "thigh", "fault": "melt",
-     "duration_s": 1.0},
-    {"t": 1.0, "action": "speed", "value": 1.0, "fault": "nan"},
-])
+@pytest.mark.parametrize(
+    "event",
+    [
+        {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "thigh", "duration_s": 1.0},
+        {"t": 1.0, "action": "imu_fault", "side": "left", "segment": "thigh", "fault": "nan"},
+        {
+            "t": 1.0,
+            "action": "imu_fault",
+            "side": "center",
+            "segment": "thigh",
+            "fault": "nan",
+            "duration_s": 1.0,
+        },
+        {
+            "t": 1.0,
+            "action": "imu_fault",
+            "side": "left",
+            "segment": "knee",
+            "fault": "nan",
+            "duration_s": 1.0,
+        },
+        {
+            "t": 1.0,
+            "action": "imu_fault",
+            "side": "left",
+            "segment": "thigh",
+            "fault": "melt",
+            "duration_s": 1.0,
+        },
+        {"t": 1.0, "action": "speed", "value": 1.0, "fault": "nan"},
+    ],
+)
 def test_invalid_fault_events_are_rejected(event: dict) -> None:
     with pytest.raises(ValueError):
         scenario([event])
 
 
 def test_fault_events_become_sensor_faults_in_time_order() -> None:
-    sc = scenario([
-        {"t": 3.0, "action": "imu_fault", "side": "center", "segment": "pelvis",
-         "fault": "spike", "duration_s": 0.5},
-        {"t": 1.0, "action": "imu_fault", "side": "right", "segment": "shank",
-         "fault": "dropout", "duration_s": 0.2},
-        {"t": 2.0, "action": "stop", "duration_s": 1.0},
-    ])
-    assert faults_from_scenario(sc) == [SensorFault(1.0, "right", "shank", "dropout", 0.2),
-                                        SensorFault(3.0, "center", "pelvis", "spike", 0.5)]
+    sc = scenario(
+        [
+            {
+                "t": 3.0,
+                "action": "imu_fault",
+                "side": "center",
+                "segment": "pelvis",
+                "fault": "spike",
+                "duration_s": 0.5,
+            },
+            {
+                "t": 1.0,
+                "action": "imu_fault",
+                "side": "right",
+                "segment": "shank",
+                "fault": "dropout",
+                "duration_s": 0.2,
+            },
+            {"t": 2.0, "action": "stop", "duration_s": 1.0},
+        ]
+    )
+    assert faults_from_scenario(sc) == [
+        SensorFault(1.0, "right", "shank", "dropout", 0.2),
+        SensorFault(3.0, "center", "pelvis", "spike", 0.5),
+    ]
     assert [e.action for e in sc.gait_events()] == ["stop"]  # faults are not gait commands
     assert faults_from_scenario(None) == []
 
@@ -210,8 +261,9 @@ def test_each_fault_does_what_it_says_in_its_window_only() -> None:
     # untouched sensors and everything outside the windows are bit-identical
     outside = ~(window(0.2, 1.0) | window(0.4, 0.4) | window(0.5, 0.6) | window(1.0, 0.25))
     for side, segment in SENSORS:
-        np.testing.assert_array_equal(got[f"{side}_{segment}_gyro"][outside],
-                                      clean[f"{side}_{segment}_gyro"][outside])
+        np.testing.assert_array_equal(
+            got[f"{side}_{segment}_gyro"][outside], clean[f"{side}_{segment}_gyro"][outside]
+        )
 
 
 def test_faults_never_touch_ground_truth() -> None:
@@ -225,7 +277,8 @@ def test_streaming_and_array_injection_agree() -> None:
     rate = 500.0
     streamed = as_arrays(faulty_stream(seed=3))
     batch = SensorFaultInjector(FAULTS, rate, 3).apply_arrays(
-        generate(GaitParams(), 800 / rate, rate, seed=1))
+        generate(GaitParams(), 800 / rate, rate, seed=1)
+    )
     for key, value in streamed.items():
         np.testing.assert_array_equal(value, batch[key], err_msg=key)
 
@@ -245,10 +298,16 @@ def test_fault_draws_are_reproducible_and_seeded() -> None:
     assert not np.array_equal(a, c)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"side": "left", "segment": "pelvis"}, {"kind": "melt"}, {"duration_s": 0.0},
-    {"t_s": -1.0}, {"duration_s": math.inf},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"side": "left", "segment": "pelvis"},
+        {"kind": "melt"},
+        {"duration_s": 0.0},
+        {"t_s": -1.0},
+        {"duration_s": math.inf},
+    ],
+)
 def test_invalid_faults_raise_config_error(kwargs: dict) -> None:
     base = {"t_s": 1.0, "side": "left", "segment": "thigh", "kind": "nan", "duration_s": 1.0}
     with pytest.raises(ConfigError):
@@ -256,8 +315,18 @@ def test_invalid_faults_raise_config_error(kwargs: dict) -> None:
 
 
 def test_open_source_applies_the_scenario_faults() -> None:
-    sc = scenario([{"t": 0.1, "action": "imu_fault", "side": "left", "segment": "thigh",
-                    "fault": "dropout", "duration_s": 0.1}])
+    sc = scenario(
+        [
+            {
+                "t": 0.1,
+                "action": "imu_fault",
+                "side": "left",
+                "segment": "thigh",
+                "fault": "dropout",
+                "duration_s": 0.1,
+            }
+        ]
+    )
     source = sources.open_source(load_config(), sc)
     assert isinstance(source, sources.FaultInjectingSource)
     present = [("left", "thigh") in source.step().imu for _ in range(150)]
@@ -265,8 +334,11 @@ def test_open_source_applies_the_scenario_faults() -> None:
 
 
 # --- live driver --------------------------------------------------------------------------
-READINGS = [ImuReading(0.002 * k, side, seg, (0.1 * k, -0.2, 0.3), (1.0, 9.81, -0.5 * k))
-            for k in range(4) for side, seg in SENSORS]
+READINGS = [
+    ImuReading(0.002 * k, side, seg, (0.1 * k, -0.2, 0.3), (1.0, 9.81, -0.5 * k))
+    for k in range(4)
+    for side, seg in SENSORS
+]
 
 
 def stream_of(readings: list[ImuReading], *, with_checksum: bool = True) -> io.BytesIO:
@@ -288,14 +360,17 @@ def test_checksum_is_the_xor_of_the_payload() -> None:
     assert parse_line(payload + b"\r\n") == READINGS[0]  # checksum optional, CRLF fine
 
 
-@pytest.mark.parametrize("line", [
-    b"0.1,left,thigh,1,2,3,4,5",                     # 8 fields
-    b"0.1,left,thigh,1,2,x,4,5,6",                  # not a number
-    b"0.1,left,thigh,1,2,3,4,5,inf",                # infinite
-    b"0.1,left,thigh,1,2,3,4,5,6*00",               # wrong checksum
-    b"0.1,left,thigh,1,2,3,4,5,6*zz",               # not hex
-    b"0.1,left,th\xffigh,1,2,3,4,5,6",              # not ASCII
-])
+@pytest.mark.parametrize(
+    "line",
+    [
+        b"0.1,left,thigh,1,2,3,4,5",  # 8 fields
+        b"0.1,left,thigh,1,2,x,4,5,6",  # not a number
+        b"0.1,left,thigh,1,2,3,4,5,inf",  # infinite
+        b"0.1,left,thigh,1,2,3,4,5,6*00",  # wrong checksum
+        b"0.1,left,thigh,1,2,3,4,5,6*zz",  # not hex
+        b"0.1,left,th\xffigh,1,2,3,4,5,6",  # not ASCII
+    ],
+)
 def test_malformed_lines_raise_decode_error(line: bytes) -> None:
     with pytest.raises(DecodeError):
         parse_line(line)
@@ -303,14 +378,21 @@ def test_malformed_lines_raise_decode_error(line: bytes) -> None:
 
 def test_driver_skips_and_counts_malformed_and_unknown_sensors_or_is_strict() -> None:
     good = format_line(READINGS[0])
-    data = (b"# a comment\n\n" + b"garbage\n" + b"0.0,left,knee,1,2,3,4,5,6\n" + good
-            + b"nan,left,thigh,1,2,3,4,5,6\n")
+    data = (
+        b"# a comment\n\n"
+        + b"garbage\n"
+        + b"0.0,left,knee,1,2,3,4,5,6\n"
+        + good
+        + b"nan,left,thigh,1,2,3,4,5,6\n"
+    )
     with SerialLineImuDriver(io.BytesIO(data)) as driver:
         assert driver.read() == READINGS[0]
         assert driver.read() is None
         assert driver.malformed == 3
-    with SerialLineImuDriver(io.BytesIO(data), skip_malformed=False) as strict, \
-            pytest.raises(DecodeError):
+    with (
+        SerialLineImuDriver(io.BytesIO(data), skip_malformed=False) as strict,
+        pytest.raises(DecodeError),
+    ):
         strict.read()
 
 
@@ -321,9 +403,11 @@ def test_nan_channels_pass_through_as_fault_markers() -> None:
 
 
 def test_device_time_must_not_go_backwards_per_sensor() -> None:
-    lines = [ImuReading(0.2, "left", "thigh", (0, 0, 0), (0, 9.8, 0)),
-             ImuReading(0.1, "right", "thigh", (0, 0, 0), (0, 9.8, 0)),  # other sensor: fine
-             ImuReading(0.1, "left", "thigh", (0, 0, 0), (0, 9.8, 0))]
+    lines = [
+        ImuReading(0.2, "left", "thigh", (0, 0, 0), (0, 9.8, 0)),
+        ImuReading(0.1, "right", "thigh", (0, 0, 0), (0, 9.8, 0)),  # other sensor: fine
+        ImuReading(0.1, "left", "thigh", (0, 0, 0), (0, 9.8, 0)),
+    ]
     with SerialLineImuDriver(stream_of(lines), skip_malformed=False) as driver:
         driver.read()
         driver.read()

@@ -36,11 +36,15 @@ def as_arrays(samples) -> dict[str, np.ndarray]:
         out[f"{side}_{segment}_gyro"] = np.array([s.imu[(side, segment)].gyro for s in samples])
         out[f"{side}_{segment}_accel"] = np.array([s.imu[(side, segment)].accel for s in samples])
     for side in SIDES:
-        for field, key in (("phase_pct", "phase_pct"), ("walking", "walking"),
-                           ("stride_index", "stride_index"), ("heel_strike", "heel_strike"),
-                           ("knee_angle_rad", "knee_angle_rad"),
-                           ("knee_velocity_rad_s", "knee_velocity_rad_s"),
-                           ("thigh_angle_rad", "thigh_angle_rad")):
+        for field, key in (
+            ("phase_pct", "phase_pct"),
+            ("walking", "walking"),
+            ("stride_index", "stride_index"),
+            ("heel_strike", "heel_strike"),
+            ("knee_angle_rad", "knee_angle_rad"),
+            ("knee_velocity_rad_s", "knee_velocity_rad_s"),
+            ("thigh_angle_rad", "thigh_angle_rad"),
+        ):
             out[f"{side}_{key}"] = np.array([getattr(s.truth[side], field) for s in samples])
     return out
 
@@ -118,14 +122,16 @@ def test_sample_fields_are_plain_python_values() -> None:
 
 
 # --- ground-truth phase -------------------------------------------------------------------
-scenario = st.fixed_dictionaries({
-    "speed": st.floats(0.3, 2.0),
-    "height": st.floats(0.9, 2.0),
-    "pattern": st.sampled_from(["normal", "crouch"]),
-    "seed": st.integers(0, 2**31),
-    "stop_at": st.floats(1.0, 6.0),
-    "stop_for": st.floats(1.0, 3.0),
-})
+scenario = st.fixed_dictionaries(
+    {
+        "speed": st.floats(0.3, 2.0),
+        "height": st.floats(0.9, 2.0),
+        "pattern": st.sampled_from(["normal", "crouch"]),
+        "seed": st.integers(0, 2**31),
+        "stop_at": st.floats(1.0, 6.0),
+        "stop_for": st.floats(1.0, 3.0),
+    }
+)
 
 
 @settings(max_examples=25, deadline=None)
@@ -303,8 +309,9 @@ def test_gyro_integrates_back_to_the_segment_angles(pattern) -> None:
 @pytest.fixture(scope="module")
 def fine_walk():
     """1 kHz walk with a stop and a speed change, error-free, plus the source for geometry."""
-    src = SyntheticGaitSource(GaitParams(speed_mps=1.2), 1000.0, 1, STOP_AND_SPEED,
-                              imu_errors=IDEAL)
+    src = SyntheticGaitSource(
+        GaitParams(speed_mps=1.2), 1000.0, 1, STOP_AND_SPEED, imu_errors=IDEAL
+    )
     return src, src.step_many(8000)
 
 
@@ -346,14 +353,20 @@ def test_accelerometer_matches_the_motion_of_its_mounting_point(fine_walk, senso
 
 
 def test_noise_and_bias_statistics_match_the_error_model() -> None:
-    model = ImuErrorModel(gyro_noise_rad_s=0.01, accel_noise_m_s2=0.1, gyro_bias_rad_s=0.02,
-                          accel_bias_m_s2=0.0, misalignment_deg=0.0)
+    model = ImuErrorModel(
+        gyro_noise_rad_s=0.01,
+        accel_noise_m_s2=0.1,
+        gyro_bias_rad_s=0.02,
+        accel_bias_m_s2=0.0,
+        misalignment_deg=0.0,
+    )
     src = SyntheticGaitSource(GaitParams(speed_mps=0.0), 500.0, 3, imu_errors=model)
     d = src.step_many(5000)
     for key in SENSORS:
         gyro = d[f"{key[0]}_{key[1]}_gyro"]
-        np.testing.assert_allclose(gyro.mean(axis=0), src.sensor_errors[key].gyro_bias,
-                                   atol=4 * 0.01 / math.sqrt(5000))
+        np.testing.assert_allclose(
+            gyro.mean(axis=0), src.sensor_errors[key].gyro_bias, atol=4 * 0.01 / math.sqrt(5000)
+        )
         np.testing.assert_allclose(gyro.std(axis=0), 0.01, rtol=0.05)
         np.testing.assert_allclose(d[f"{key[0]}_{key[1]}_accel"].std(axis=0), 0.1, rtol=0.05)
     biases = [src.sensor_errors[k].gyro_bias for k in SENSORS]
@@ -374,8 +387,10 @@ def test_crouch_walks_with_more_knee_flexion() -> None:
         lambda: SyntheticGaitSource(GaitParams(), seed=-1),
         lambda: SyntheticGaitSource(GaitParams(), seed=1.5),  # type: ignore[arg-type]
         lambda: SyntheticGaitSource({"speed_mps": 1.0}),  # type: ignore[arg-type]
-        lambda: SyntheticGaitSource(GaitParams(), timeline=[GaitCommand(3, "stop", duration_s=1),
-                                                            GaitCommand(1, "stop", duration_s=1)]),
+        lambda: SyntheticGaitSource(
+            GaitParams(),
+            timeline=[GaitCommand(3, "stop", duration_s=1), GaitCommand(1, "stop", duration_s=1)],
+        ),
         lambda: GaitCommand(1.0, "speed"),
         lambda: GaitCommand(1.0, "speed", value=3.0),
         lambda: GaitCommand(1.0, "speed", value=1.0, duration_s=2.0),
@@ -418,9 +433,16 @@ def test_step_block_gives_exactly_the_samples_of_step() -> None:
         assert a.imu == b.imu
         for side in a.truth:
             x, y = a.truth[side], b.truth[side]
-            assert (x.walking, x.stride_index, x.heel_strike) == (y.walking, y.stride_index,
-                                                                  y.heel_strike)
+            assert (x.walking, x.stride_index, x.heel_strike) == (
+                y.walking,
+                y.stride_index,
+                y.heel_strike,
+            )
             assert (x.knee_angle_rad, x.knee_velocity_rad_s, x.thigh_angle_rad) == (
-                y.knee_angle_rad, y.knee_velocity_rad_s, y.thigh_angle_rad)
-            assert x.phase_pct == y.phase_pct or (x.phase_pct != x.phase_pct
-                                                  and y.phase_pct != y.phase_pct)
+                y.knee_angle_rad,
+                y.knee_velocity_rad_s,
+                y.thigh_angle_rad,
+            )
+            assert x.phase_pct == y.phase_pct or (
+                x.phase_pct != x.phase_pct and y.phase_pct != y.phase_pct
+            )

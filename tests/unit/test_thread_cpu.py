@@ -9,12 +9,9 @@ from deploy.thread_cpu import main, process_name, thread_times
 
 def test_services_recorder_and_launcher_are_named_and_strangers_are_not():
     python = "/usr/bin/python3"
-    assert process_name([python, "-m", "deploy.cli", "run", "torque", "--config", "c"]) == \
-        "torque"
-    assert process_name([python, "-m", "deploy.cli", "record", "--out", "r.mcap"]) == \
-        "recorder"
-    assert process_name([python, "/venv/bin/exo", "up", "--scenario", "walk-1.0"]) == \
-        "launcher"
+    assert process_name([python, "-m", "deploy.cli", "run", "torque", "--config", "c"]) == "torque"
+    assert process_name([python, "-m", "deploy.cli", "record", "--out", "r.mcap"]) == "recorder"
+    assert process_name([python, "/venv/bin/exo", "up", "--scenario", "walk-1.0"]) == "launcher"
     assert process_name([python, "-m", "http.server"]) is None
     assert process_name([]) is None
 

@@ -68,9 +68,15 @@ def test_a_tick_too_late_moves_earlier_and_a_miss_raises_the_margin():
     assert aligner.margin_s == pytest.approx(margin + aligner.miss_step_s)
 
 
-@pytest.mark.parametrize("settings_", [dict(period_s=0.0), dict(period_s=1e-3, margin_s=0.6e-3),
-                                       dict(period_s=1e-3, min_margin_s=0.0),
-                                       dict(period_s=1e-3, margin_s=0.05e-3)])
+@pytest.mark.parametrize(
+    "settings_",
+    [
+        dict(period_s=0.0),
+        dict(period_s=1e-3, margin_s=0.6e-3),
+        dict(period_s=1e-3, min_margin_s=0.0),
+        dict(period_s=1e-3, margin_s=0.05e-3),
+    ],
+)
 def test_impossible_settings_are_refused(settings_):
     with pytest.raises(ConfigError):
         TickAligner(**settings_)
@@ -86,9 +92,11 @@ def test_a_paced_loop_moves_its_later_deadlines_by_at_most_half_a_period():
 
 # --- EstimateWait ------------------------------------------------------------------
 
+
 def _waiter(budget_us: int = 300) -> EstimateWait:
-    return EstimateWait(estimate_period_ns=2_000_000, tick_period_ns=1_000_000,
-                        budget_ns=budget_us * 1000)
+    return EstimateWait(
+        estimate_period_ns=2_000_000, tick_period_ns=1_000_000, budget_ns=budget_us * 1000
+    )
 
 
 def test_nothing_is_waited_for_before_the_first_estimate_or_with_no_budget():
@@ -101,11 +109,11 @@ def test_nothing_is_waited_for_before_the_first_estimate_or_with_no_budget():
 def test_a_tick_waits_only_for_an_estimate_due_within_its_window():
     waiter = _waiter()
     waiter.taken([10_000_000])  # the next one is expected at 12.0 ms
-    assert waiter.deadline_ns(11_000_000) is None          # not due: 1 ms early
-    assert waiter.deadline_ns(11_600_000) is None          # due only after the budget
-    assert waiter.deadline_ns(11_800_000) == 12_100_000    # due within the budget
-    assert waiter.deadline_ns(12_150_000) == 12_450_000    # due, a little late
-    assert waiter.deadline_ns(13_100_000) is None          # over a tick late: stalled
+    assert waiter.deadline_ns(11_000_000) is None  # not due: 1 ms early
+    assert waiter.deadline_ns(11_600_000) is None  # due only after the budget
+    assert waiter.deadline_ns(11_800_000) == 12_100_000  # due within the budget
+    assert waiter.deadline_ns(12_150_000) == 12_450_000  # due, a little late
+    assert waiter.deadline_ns(13_100_000) is None  # over a tick late: stalled
 
 
 def test_the_newest_stamp_moves_the_expectation_on():

@@ -27,21 +27,42 @@ class Harness:
         self.now = 0.0
         self.ctl.enable(self.now)
 
-    def tick(self, *, phase: float | None = 20.0, state: GaitState = GaitState.WALKING,
-             phase_age: float = 0.0, reply_at: float | None = None, error: int | None = 0,
-             sensor: float = 0.0, confidence: float = 1.0, dt: float = DT,
-             phase_at: float | None = None):
+    def tick(
+        self,
+        *,
+        phase: float | None = 20.0,
+        state: GaitState = GaitState.WALKING,
+        phase_age: float = 0.0,
+        reply_at: float | None = None,
+        error: int | None = 0,
+        sensor: float = 0.0,
+        confidence: float = 1.0,
+        dt: float = DT,
+        phase_at: float | None = None,
+    ):
         """One control tick ``dt`` after the last; the driver's reply and the sensor
         reading arrive with it unless ``reply_at`` (absolute) says when they last did."""
         self.now += dt
-        est = None if phase is None else PhaseEstimate(phase_pct=phase, state=state,
-                                                       confidence=confidence)
+        est = (
+            None
+            if phase is None
+            else PhaseEstimate(phase_pct=phase, state=state, confidence=confidence)
+        )
         received = self.now if reply_at is None else reply_at
-        return self.ctl.step(self.now, dt, LegInputs(
-            phase=est, phase_received_s=None if est is None
-            else (self.now - phase_age if phase_at is None else phase_at),
-            sensor_torque_nm=sensor, sensor_received_s=received,
-            reply=reply(error), reply_received_s=received))
+        return self.ctl.step(
+            self.now,
+            dt,
+            LegInputs(
+                phase=est,
+                phase_received_s=None
+                if est is None
+                else (self.now - phase_age if phase_at is None else phase_at),
+                sensor_torque_nm=sensor,
+                sensor_received_s=received,
+                reply=reply(error),
+                reply_received_s=received,
+            ),
+        )
 
     def to_assist(self) -> None:
         for _ in range(5):
@@ -100,8 +121,9 @@ def test_stale_replies_fault_and_leave_motor_mode():
     assert all(o.command_nm == 0.0 and o.action == BusAction.NONE for o in later)
 
 
-@pytest.mark.parametrize("code", [MitError.OVER_TEMPERATURE, MitError.OVER_CURRENT,
-                                  MitError.ENCODER])
+@pytest.mark.parametrize(
+    "code", [MitError.OVER_TEMPERATURE, MitError.OVER_CURRENT, MitError.ENCODER]
+)
 def test_driver_error_codes_fault(code):
     h = Harness()
     h.to_assist()
@@ -126,7 +148,8 @@ def test_an_error_code_the_protocol_does_not_define_faults_by_number(code):
     out = h.tick(error=code)
     assert h.ctl.state == S.FAULT and out.command_nm == 0.0
     assert h.ctl.safety.events[-1].reason == (
-        f"driver error code {code} (not an MIT-mode error code)")
+        f"driver error code {code} (not an MIT-mode error code)"
+    )
 
 
 def test_standing_fades_assistance_out():
@@ -158,8 +181,18 @@ def test_disable_fades_then_exits_motor_mode():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(0, 99.9), st.floats(0, 0.05), st.floats(-40, 40),
-                          st.sampled_from(list(GaitState))), min_size=1, max_size=60))
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0, 99.9),
+            st.floats(0, 0.05),
+            st.floats(-40, 40),
+            st.sampled_from(list(GaitState)),
+        ),
+        min_size=1,
+        max_size=60,
+    )
+)
 def test_torque_only_in_assist_and_always_within_limits(ticks):
     h = Harness(max_torque_nm=10.0)
     for phase, age, sensor, state in ticks:
@@ -223,10 +256,19 @@ def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
     for _ in range(300):
         h.tick(phase=12.0)
     h.now += DT
-    out = h.ctl.step(h.now, DT, LegInputs(
-        phase=PhaseEstimate(phase_pct=12.0), phase_received_s=h.now,
-        sensor_torque_nm=0.0, sensor_received_s=h.now, reply=reply(),
-        reply_received_s=h.now, phase_source_alive=False))
+    out = h.ctl.step(
+        h.now,
+        DT,
+        LegInputs(
+            phase=PhaseEstimate(phase_pct=12.0),
+            phase_received_s=h.now,
+            sensor_torque_nm=0.0,
+            sensor_received_s=h.now,
+            reply=reply(),
+            reply_received_s=h.now,
+            phase_source_alive=False,
+        ),
+    )
     assert out.command_nm == 0.0 and h.ctl.state == S.STANDBY
     assert h.ctl.safety.events[-1].reason == "phase source gone"
 
@@ -234,12 +276,21 @@ def test_losing_the_phase_service_zeroes_torque_before_the_timeout():
 def test_every_torque_setting_reaches_the_controller():
     from exolink.config import load_config
 
-    overrides = {"peak_assist_nm": 6.0, "max_torque_nm": 11.0, "max_rate_nm_per_s": 900.0,
-                 "phase_timeout_s": 0.02, "can_reply_timeout_s": 0.012,
-                 "can_fault_timeout_s": 0.3, "fade_time_s": 0.4, "kp": 0.7, "ki": 150.0,
-                 "kd": 0.001}
-    params = ControllerParams.from_config(load_config(
-        overrides=[f"torque.{k}={v}" for k, v in overrides.items()]).torque)
+    overrides = {
+        "peak_assist_nm": 6.0,
+        "max_torque_nm": 11.0,
+        "max_rate_nm_per_s": 900.0,
+        "phase_timeout_s": 0.02,
+        "can_reply_timeout_s": 0.012,
+        "can_fault_timeout_s": 0.3,
+        "fade_time_s": 0.4,
+        "kp": 0.7,
+        "ki": 150.0,
+        "kd": 0.001,
+    }
+    params = ControllerParams.from_config(
+        load_config(overrides=[f"torque.{k}={v}" for k, v in overrides.items()]).torque
+    )
     assert (params.peak_assist_nm, params.max_torque_nm, params.max_rate_nm_per_s) == (6, 11, 900)
     assert (params.phase_timeout_s, params.reply_timeout_s) == (0.02, 0.012)
     assert params.reply_fault_timeout_s == 0.3 and params.fade_time_s == 0.4

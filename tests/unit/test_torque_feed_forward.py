@@ -52,10 +52,19 @@ def _run(params: ControllerParams, states: list[GaitState]) -> list[float]:
     commands, t = [], 0.0
     for state in [GaitState.WALKING] * 10 + states:
         t += 1e-3
-        out = ctl.step(t, 1e-3, LegInputs(
-            phase=PhaseEstimate(phase_pct=12.0, state=state), phase_received_s=t,
-            sensor_torque_nm=0.0, sensor_received_s=t, reply=reply, reply_received_s=t,
-            output_velocity_rad_s=4.0))
+        out = ctl.step(
+            t,
+            1e-3,
+            LegInputs(
+                phase=PhaseEstimate(phase_pct=12.0, state=state),
+                phase_received_s=t,
+                sensor_torque_nm=0.0,
+                sensor_received_s=t,
+                reply=reply,
+                reply_received_s=t,
+                output_velocity_rad_s=4.0,
+            ),
+        )
         commands.append(out.command_nm)
     return commands
 
@@ -63,10 +72,17 @@ def _run(params: ControllerParams, states: list[GaitState]) -> list[float]:
 def test_feed_forward_scales_with_the_fade():
     states = [GaitState.WALKING] * 400 + [GaitState.STANDING] * 200
     # No feedback, so the two differ by the feed-forward alone.
-    plain = ControllerParams(fade_time_s=0.1, velocity_ff_nms_per_rad=0.0, kp=0.0, ki=0.0,
-                             max_rate_nm_per_s=1e6)
-    fed = ControllerParams(fade_time_s=0.1, velocity_ff_nms_per_rad=0.81, kp=0.0, ki=0.0,
-                           coupling_stiffness_nm_per_rad=K_C, max_rate_nm_per_s=1e6)
+    plain = ControllerParams(
+        fade_time_s=0.1, velocity_ff_nms_per_rad=0.0, kp=0.0, ki=0.0, max_rate_nm_per_s=1e6
+    )
+    fed = ControllerParams(
+        fade_time_s=0.1,
+        velocity_ff_nms_per_rad=0.81,
+        kp=0.0,
+        ki=0.0,
+        coupling_stiffness_nm_per_rad=K_C,
+        max_rate_nm_per_s=1e6,
+    )
     a, b = _run(plain, states), _run(fed, states)
     assert b[400] - a[400] == pytest.approx(0.81 * 4.0, rel=1e-3)  # fully assisting
     assert b[-1] == a[-1]  # faded out: the feed-forward adds nothing
@@ -85,13 +101,19 @@ def test_calibration_waits_for_the_torque_sensor():
         ctl.step(t, 1e-3, LegInputs(reply=reply, reply_received_s=t))
     assert ctl.state == AssistState.CALIBRATING
     t += 1e-3
-    ctl.step(t, 1e-3, LegInputs(reply=reply, reply_received_s=t, sensor_torque_nm=0.0,
-                                sensor_received_s=t))
+    ctl.step(
+        t,
+        1e-3,
+        LegInputs(reply=reply, reply_received_s=t, sensor_torque_nm=0.0, sensor_received_s=t),
+    )
     assert ctl.state == AssistState.STANDBY
     for _ in range(5):
         t += 1e-3
-        ctl.step(t, 1e-3, LegInputs(reply=reply, reply_received_s=t, sensor_torque_nm=0.0,
-                                    sensor_received_s=t))
+        ctl.step(
+            t,
+            1e-3,
+            LegInputs(reply=reply, reply_received_s=t, sensor_torque_nm=0.0, sensor_received_s=t),
+        )
     assert ctl.state == AssistState.STANDBY
 
 
@@ -110,10 +132,12 @@ def test_a_missing_torque_sensor_faults_calibration():
 def test_feed_forward_lowers_tracking_error_and_stays_stable_with_bus_jitter():
     """Lock-step chain at 2 m/s with the true phase (the torque loop alone), 2-5 ms of
     reply delay: the feed-forward must help, not destabilise."""
+
     def error(*overrides: str) -> float:
         config = load_config(overrides=list(overrides))
-        return simulate(config, "walk-2.0", duration_s=5, reply_delay_ticks=(2, 5),
-                        oracle_phase=True).tracking_error_pct()
+        return simulate(
+            config, "walk-2.0", duration_s=5, reply_delay_ticks=(2, 5), oracle_phase=True
+        ).tracking_error_pct()
 
     without = error("torque.velocity_ff_nms_per_rad=0", "torque.inertia_ff_kgm2=0")
     with_ff = error()

@@ -11,8 +11,9 @@ def walking(phase_pct: float, t_s: float) -> PhaseEstimate:
     return PhaseEstimate(phase_pct=phase_pct, state=GaitState.WALKING, sim_time_s=t_s)
 
 
-def fed(rate_pct_s: float, n: int = 200, dt: float = 0.002) -> tuple[PhaseExtrapolator,
-                                                                     PhaseEstimate]:
+def fed(
+    rate_pct_s: float, n: int = 200, dt: float = 0.002
+) -> tuple[PhaseExtrapolator, PhaseEstimate]:
     ex = PhaseExtrapolator(max_horizon_s=0.030)
     est = walking(0.0, 0.0)
     for i in range(n):
@@ -27,8 +28,11 @@ def test_the_cadence_is_learnt_from_the_estimates_own_sample_times(rate):
     assert abs(ex.rate_pct_s - rate) < 1e-6 * rate
 
 
-@given(st.floats(min_value=30.0, max_value=240.0), st.floats(min_value=0.0, max_value=0.1),
-       st.floats(min_value=0.0, max_value=99.99))
+@given(
+    st.floats(min_value=30.0, max_value=240.0),
+    st.floats(min_value=0.0, max_value=0.1),
+    st.floats(min_value=0.0, max_value=99.99),
+)
 def test_advances_by_the_age_up_to_the_horizon_and_stays_in_range(rate, age, phase):
     ex, _ = fed(rate)
     out = ex.phase_at(walking(phase, 1.0), age)

@@ -22,12 +22,21 @@ class Leg:
 
     def tick(self, knee: float = 0.3, walking: bool = True):
         self.t += 1e-3
-        return self.ctl.step(self.t, 1e-3, LegInputs(
-            phase=PhaseEstimate(phase_pct=20.0,
-                                state=GaitState.WALKING if walking else GaitState.STANDING),
-            phase_received_s=self.t, sensor_torque_nm=0.0, sensor_received_s=self.t,
-            reply=MitReply(1, knee, 0.0, 0.0, 30), reply_received_s=self.t,
-            knee_flexion_rad=knee))
+        return self.ctl.step(
+            self.t,
+            1e-3,
+            LegInputs(
+                phase=PhaseEstimate(
+                    phase_pct=20.0, state=GaitState.WALKING if walking else GaitState.STANDING
+                ),
+                phase_received_s=self.t,
+                sensor_torque_nm=0.0,
+                sensor_received_s=self.t,
+                reply=MitReply(1, knee, 0.0, 0.0, 30),
+                reply_received_s=self.t,
+                knee_flexion_rad=knee,
+            ),
+        )
 
 
 def test_knee_outside_its_range_faults_and_zeroes():
@@ -71,8 +80,9 @@ def test_a_fault_must_be_reset_before_enable():
     assert leg.ctl.state == S.CALIBRATING
 
 
-@pytest.mark.parametrize("parameters", ["action=explode", "side=middle", "action", "x=1",
-                                        "action=enable&side=left"])
+@pytest.mark.parametrize(
+    "parameters", ["action=explode", "side=middle", "action", "x=1", "action=enable&side=left"]
+)
 def test_bad_requests_are_refused_with_a_reason(parameters):
     leg = Leg()
     with pytest.raises(ControlRequestError):
