@@ -97,58 +97,78 @@ def connects_to(me: str, peers: list[str]) -> list[str]:
     return [name for name in order[order.index(me) + 1 :] if name in peers]
 
 
-def acl_for(identity: str) -> dict[str, Any]:
-    """The ``access_control`` section of ``identity``'s session (deny by default)."""
-    if identity not in IDENTITIES:
-        raise ValueError(f"unknown identity {identity!r}; known: {', '.join(IDENTITIES)}")
-    rules: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    # Every link: only the stack's processes can open one (usrpwd), and a link this
-    # session opened goes to an endpoint the launcher named.
-    subjects: list[dict[str, Any]] = [{"id": "stack", "link_protocols": ["tcp"]}]
+class _AccessRules:
+    """An ``access_control`` section being built: subjects, rules, and the policies
+    that tie each rule to the subjects it binds."""
 
-    def allow(
-        rule_id: str, subject: str, flows: list[str], messages: list[str], key_exprs: list[str]
+    def __init__(self, subjects: list[dict[str, Any]] | None = None) -> None:
+        self.subjects: list[dict[str, Any]] = list(subjects or [])
+        self._rules: list[dict[str, Any]] = []
+        self._policies: list[dict[str, Any]] = []
+
+    def user(self, name: str) -> None:
+        self.subjects.append({"id": name, "usernames": [name]})
+
+    def rule(
+        self,
+        permission: str,
+        rule_id: str,
+        who: list[str],
+        flows: list[str],
+        messages: list[str],
+        key_exprs: list[str],
     ) -> None:
-        rules.append(
+        self._rules.append(
             {
                 "id": rule_id,
-                "permission": "allow",
+                "permission": permission,
                 "flows": flows,
                 "messages": messages,
                 "key_exprs": key_exprs,
             }
         )
-        policies.append({"rules": [rule_id], "subjects": [subject]})
+        self._policies.append({"rules": [rule_id], "subjects": who})
 
+    def section(self, default_permission: str) -> dict[str, Any]:
+        return {
+            "enabled": True,
+            "default_permission": default_permission,
+            "rules": self._rules,
+            "subjects": self.subjects,
+            "policies": self._policies,
+        }
+
+
+def _owned_topics(name: str) -> list[str]:
+    return [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
+
+
+def acl_for(identity: str) -> dict[str, Any]:
+    """The ``access_control`` section of ``identity``'s session (deny by default)."""
+    if identity not in IDENTITIES:
+        raise ValueError(f"unknown identity {identity!r}; known: {', '.join(IDENTITIES)}")
+    # Every link: only the stack's processes can open one (usrpwd), and a link this
+    # session opened goes to an endpoint the launcher named.
+    acl = _AccessRules([{"id": "stack", "link_protocols": ["tcp"]}])
     root = f"{keys.ROOT}/**"
-    allow(
+    acl.rule(
+        "allow",
         "declarations",
-        "stack",
+        ["stack"],
         ["ingress", "egress"],
         [*_DECLARATIONS, "liveliness_token", "reply"],
         [root],
     )
-    allow("open-queries", "stack", ["ingress"], ["query"], _OPEN_QUERIES)
-    allow("send-anything", "stack", ["egress"], ["put", "delete", "query"], [root])
+    acl.rule("allow", "open-queries", ["stack"], ["ingress"], ["query"], _OPEN_QUERIES)
+    acl.rule("allow", "send-anything", ["stack"], ["egress"], ["put", "delete", "query"], [root])
     for name in (*SERVICE_TOPICS, *OBSERVERS):
-        subjects.append({"id": name, "usernames": [name]})
-        allow(
-            f"{name}-publishes",
-            name,
-            ["ingress"],
-            ["put"],
-            [*SERVICE_TOPICS.get(name, ()), keys.status(name)],
-        )
-    subjects.append({"id": OPERATOR, "usernames": [OPERATOR]})
-    allow("operator-commands", OPERATOR, ["ingress"], ["query"], [keys.TORQUE_CONTROL])
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
+        acl.user(name)
+        acl.rule("allow", f"{name}-publishes", [name], ["ingress"], ["put"], _owned_topics(name))
+    acl.user(OPERATOR)
+    acl.rule(
+        "allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL]
+    )
+    return acl.section("deny")
 
 
 def observer_acl() -> dict[str, Any]:
@@ -161,33 +181,13 @@ def observer_acl() -> dict[str, Any]:
     observers too, the chain lost its phase more often while a recorder was stopped
     and resumed (docs/performance.md, change 21), and an observer acts on nothing.
     """
-    owned = {
-        name: [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
-        for name in (*SERVICE_TOPICS, *OBSERVERS)
-    }
-    subjects: list[dict[str, Any]] = []
-    rules: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    for name in (*SERVICE_TOPICS, *OBSERVERS, OPERATOR):
-        foreign = [key for other, topics in owned.items() if other != name for key in topics]
-        subjects.append({"id": name, "usernames": [name]})
-        rules.append(
-            {
-                "id": f"{name}-not-others",
-                "permission": "deny",
-                "flows": ["ingress"],
-                "messages": ["put", "delete"],
-                "key_exprs": foreign,
-            }
-        )
-        policies.append({"rules": [f"{name}-not-others"], "subjects": [name]})
-    return {
-        "enabled": True,
-        "default_permission": "allow",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
+    owners = (*SERVICE_TOPICS, *OBSERVERS)
+    acl = _AccessRules()
+    for name in (*owners, OPERATOR):
+        foreign = [key for other in owners if other != name for key in _owned_topics(other)]
+        acl.user(name)
+        acl.rule("deny", f"{name}-not-others", [name], ["ingress"], ["put", "delete"], foreign)
+    return acl.section("allow")
 
 
 def router_acl() -> dict[str, Any]:
@@ -200,46 +200,37 @@ def router_acl() -> dict[str, Any]:
     under its own name (a token is how torque sees that its phase source lives). Deny
     by default; what the router forwards to its clients is not restricted.
     """
-    rules: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = [{"id": name, "usernames": [name]} for name in IDENTITIES]
+    acl = _AccessRules()
+    for name in IDENTITIES:
+        acl.user(name)
     everyone = list(IDENTITIES)
-
-    def allow(
-        rule_id: str, who: list[str], flows: list[str], messages: list[str], key_exprs: list[str]
-    ) -> None:
-        rules.append(
-            {
-                "id": rule_id,
-                "permission": "allow",
-                "flows": flows,
-                "messages": messages,
-                "key_exprs": key_exprs,
-            }
-        )
-        policies.append({"rules": [rule_id], "subjects": who})
-
     root = f"{keys.ROOT}/**"
-    allow("declarations", everyone, ["ingress", "egress"], [*_DECLARATIONS, "reply"], [root])
-    allow("open-queries", everyone, ["ingress"], ["query"], _OPEN_QUERIES)
-    allow("deliver", everyone, ["egress"], ["put", "delete", "query", "liveliness_token"], [root])
+    acl.rule(
+        "allow", "declarations", everyone, ["ingress", "egress"], [*_DECLARATIONS, "reply"], [root]
+    )
+    acl.rule("allow", "open-queries", everyone, ["ingress"], ["query"], _OPEN_QUERIES)
+    acl.rule(
+        "allow",
+        "deliver",
+        everyone,
+        ["egress"],
+        ["put", "delete", "query", "liveliness_token"],
+        [root],
+    )
     for name in (*SERVICE_TOPICS, *OBSERVERS):
-        allow(
-            f"{name}-publishes",
+        acl.rule("allow", f"{name}-publishes", [name], ["ingress"], ["put"], _owned_topics(name))
+        acl.rule(
+            "allow",
+            f"{name}-is-alive",
             [name],
             ["ingress"],
-            ["put"],
-            [*SERVICE_TOPICS.get(name, ()), keys.status(name)],
+            ["liveliness_token"],
+            [keys.alive(name)],
         )
-        allow(f"{name}-is-alive", [name], ["ingress"], ["liveliness_token"], [keys.alive(name)])
-    allow("operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL])
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
+    acl.rule(
+        "allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL]
+    )
+    return acl.section("deny")
 
 
 def write_credentials(run_dir: Path) -> Path:

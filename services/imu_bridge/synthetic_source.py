@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from types import ModuleType
 
 import numpy as np
@@ -339,21 +339,8 @@ class SyntheticGaitSource:
             key: (a[f"{key[0]}_{key[1]}_gyro"].tolist(), a[f"{key[0]}_{key[1]}_accel"].tolist())
             for key in SENSORS
         }
-        legs = {
-            side: [
-                a[f"{side}_{name}"].tolist()
-                for name in (
-                    "phase_pct",
-                    "knee_angle_rad",
-                    "knee_velocity_rad_s",
-                    "thigh_angle_rad",
-                    "walking",
-                    "stride_index",
-                    "heel_strike",
-                )
-            ]
-            for side in SIDES
-        }
+        # One column per LegTruth field, in its order (step_many names them alike).
+        legs = {side: [a[f"{side}_{f.name}"].tolist() for f in fields(LegTruth)] for side in SIDES}
         index, t, speed = a["index"].tolist(), a["t_s"].tolist(), a["speed_mps"].tolist()
         return [
             GaitSample(
