@@ -3,6 +3,7 @@ FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY exolink ./exolink
+COPY gaitsim ./gaitsim
 COPY services ./services
 COPY deploy ./deploy
 # A failed install fails the build; nothing is hidden behind `|| true`.

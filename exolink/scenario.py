@@ -17,7 +17,7 @@ A scenario is a small YAML file::
 
 Gait actions (``speed``, ``stop``) are executed by imu_bridge's gait source on the
 simulation clock, and so are sensor faults (``imu_fault``: dropout, stuck, spike or nan on
-one sensor for ``duration_s``; services/imu_bridge/sensor_faults.py); ``can_fault`` (an
+one sensor for ``duration_s``; gaitsim/sensor_faults.py); ``can_fault`` (an
 emulated-driver fault: ``fault`` one of exolink.config.CAN_FAULT_KINDS, ``value``,
 ``duration_s``, optional ``side``) is executed by motor_emul on the same simulation clock,
 mapped from its own clock through the knee playback offset; ``kill`` (SIGKILL) and

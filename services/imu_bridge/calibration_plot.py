@@ -25,10 +25,10 @@ import numpy as np
 
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
-from services.imu_bridge.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS
-from services.imu_bridge.imu_synthesis import ImuErrorModel
+from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS
+from gaitsim.imu_synthesis import ImuErrorModel
+from gaitsim.synthetic_source import GaitParams, generate
 from services.imu_bridge.sources import scenario_gait
-from services.imu_bridge.synthetic_source import GaitParams, generate
 
 JOINTS = ("thigh", "shank", "knee")
 LABELS = {"thigh": "thigh pitch", "shank": "shank pitch", "knee": "knee flexion"}

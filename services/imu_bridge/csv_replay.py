@@ -59,7 +59,7 @@ from scipy.interpolate import CubicSpline
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
-from services.imu_bridge.gait_model import (
+from gaitsim.gait_model import (
     CADENCE_INTERCEPT_HZ,
     CADENCE_SLOPE_HZ_PER_MPS,
     REFERENCE_HEIGHT_M,
@@ -70,7 +70,7 @@ from services.imu_bridge.gait_model import (
     jet_mul,
     smoothstep5,
 )
-from services.imu_bridge.imu_synthesis import (
+from gaitsim.imu_synthesis import (
     SENSORS,
     ImuErrorModel,
     ImuMounting,
@@ -78,14 +78,14 @@ from services.imu_bridge.imu_synthesis import (
     draw_sensor_errors,
     sagittal_readings,
 )
-from services.imu_bridge.sources import reject_gait_events, resolve_seed
-from services.imu_bridge.synthetic_source import (
+from gaitsim.synthetic_source import (
     RATE_RANGE_HZ,
     SIDES,
     GaitSample,
     LegTruth,
     SegmentImu,
 )
+from services.imu_bridge.sources import reject_gait_events, resolve_seed
 
 HipClock = Literal["thighs", "contacts", "still"]
 

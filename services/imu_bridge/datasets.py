@@ -39,10 +39,10 @@ import numpy as np
 
 from exolink.errors import ConfigError
 from exolink.scenario import BUILTIN_DIR, Scenario, load_scenario
-from services.imu_bridge.imu_synthesis import SENSORS, ImuErrorModel, ImuMounting
-from services.imu_bridge.sensor_faults import SensorFaultInjector, faults_from_scenario
+from gaitsim.imu_synthesis import SENSORS, ImuErrorModel, ImuMounting
+from gaitsim.sensor_faults import SensorFaultInjector, faults_from_scenario
+from gaitsim.synthetic_source import SyntheticGaitSource
 from services.imu_bridge.sources import scenario_gait
-from services.imu_bridge.synthetic_source import SyntheticGaitSource
 
 FORMAT = "exo-gait-dataset/1"
 MANIFEST = "manifest.json"

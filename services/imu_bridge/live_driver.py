@@ -42,9 +42,9 @@ from typing import BinaryIO, Final
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError, DecodeError, ExoError, StaleDataError
 from exolink.scenario import Scenario
-from services.imu_bridge.imu_synthesis import IDENTITY, SENSORS, Matrix3
+from gaitsim.imu_synthesis import IDENTITY, SENSORS, Matrix3
+from gaitsim.synthetic_source import GaitSample, SegmentImu
 from services.imu_bridge.sources import reject_gait_events
-from services.imu_bridge.synthetic_source import GaitSample, SegmentImu
 
 log = logging.getLogger("exo.imu_bridge.live")
 

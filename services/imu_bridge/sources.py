@@ -32,9 +32,9 @@ from typing import Protocol, runtime_checkable
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
-from services.imu_bridge.scenario_timeline import GaitCommand
-from services.imu_bridge.sensor_faults import SensorFaultInjector, faults_from_scenario
-from services.imu_bridge.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource
+from gaitsim.scenario_timeline import GaitCommand
+from gaitsim.sensor_faults import SensorFaultInjector, faults_from_scenario
+from gaitsim.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource
 
 ENTRY_POINT_GROUP = "exo.imu_sources"
 

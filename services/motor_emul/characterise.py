@@ -21,8 +21,8 @@ import numpy as np
 
 from exolink import can_codec as cc
 from exolink.errors import ConfigError
-from services.imu_bridge.gait_model import GaitParams
-from services.imu_bridge.synthetic_source import SyntheticGaitSource
+from gaitsim.gait_model import GaitParams
+from gaitsim.synthetic_source import SyntheticGaitSource
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore
 from services.motor_emul.physics import ActuatorPhysics

@@ -10,6 +10,9 @@ import pytest
 
 from exolink.config import load_config
 from exolink.errors import ConfigError
+from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
+from gaitsim.imu_synthesis import SENSORS, ImuErrorModel
+from gaitsim.synthetic_source import GaitParams, generate
 from services.imu_bridge import sources
 from services.imu_bridge.calibration_plot import compare
 from services.imu_bridge.csv_replay import (
@@ -20,9 +23,6 @@ from services.imu_bridge.csv_replay import (
     speed_from_stride_frequency,
     thigh_crossings,
 )
-from services.imu_bridge.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
-from services.imu_bridge.imu_synthesis import SENSORS, ImuErrorModel
-from services.imu_bridge.synthetic_source import GaitParams, generate
 
 IDEAL = ImuErrorModel.ideal()
 SYNTH_MAP = {

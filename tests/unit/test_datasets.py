@@ -12,6 +12,8 @@ from typer.testing import CliRunner
 
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
+from gaitsim.imu_synthesis import SENSORS
+from gaitsim.synthetic_source import generate
 from services.imu_bridge.cli import gait_app, parse_seeds
 from services.imu_bridge.datasets import (
     FORMAT,
@@ -20,9 +22,7 @@ from services.imu_bridge.datasets import (
     load_manifest,
     write_dataset,
 )
-from services.imu_bridge.imu_synthesis import SENSORS
 from services.imu_bridge.sources import scenario_gait
-from services.imu_bridge.synthetic_source import generate
 
 runner = CliRunner()
 

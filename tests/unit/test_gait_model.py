@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exolink.errors import ConfigError
-from services.imu_bridge import gait_model as gm
-from services.imu_bridge.synthetic_source import GaitParams, ImuErrorModel, generate
+from gaitsim import gait_model as gm
+from gaitsim.synthetic_source import GaitParams, ImuErrorModel, generate
 
 
 def shared_dir() -> Path:

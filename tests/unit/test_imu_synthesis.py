@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exolink.errors import ConfigError
-from services.imu_bridge.gait_model import BodySegments, G
-from services.imu_bridge.imu_synthesis import (
+from gaitsim.gait_model import BodySegments, G
+from gaitsim.imu_synthesis import (
     SENSORS,
     ImuErrorModel,
     ImuMounting,

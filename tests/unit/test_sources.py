@@ -13,8 +13,15 @@ import pytest
 from exolink.config import load_config
 from exolink.errors import ConfigError, DecodeError, ExoError, StaleDataError
 from exolink.scenario import Scenario
+from gaitsim.imu_synthesis import SENSORS, rotation_about_axis
+from gaitsim.sensor_faults import (
+    SPIKE_PROBABILITY,
+    SensorFault,
+    SensorFaultInjector,
+    faults_from_scenario,
+)
+from gaitsim.synthetic_source import GaitParams, SyntheticGaitSource, generate
 from services.imu_bridge import sources
-from services.imu_bridge.imu_synthesis import SENSORS, rotation_about_axis
 from services.imu_bridge.live_driver import (
     ImuReading,
     LiveImuSource,
@@ -24,13 +31,6 @@ from services.imu_bridge.live_driver import (
     open_port,
     parse_line,
 )
-from services.imu_bridge.sensor_faults import (
-    SPIKE_PROBABILITY,
-    SensorFault,
-    SensorFaultInjector,
-    faults_from_scenario,
-)
-from services.imu_bridge.synthetic_source import GaitParams, SyntheticGaitSource, generate
 
 
 def scenario(events: list[dict], **extra: object) -> Scenario:

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exolink.errors import ConfigError
-from services.imu_bridge.gait_model import G, stride_frequency_hz
-from services.imu_bridge.synthetic_source import (
+from gaitsim.gait_model import G, stride_frequency_hz
+from gaitsim.synthetic_source import (
     SENSORS,
     GaitCommand,
     GaitParams,

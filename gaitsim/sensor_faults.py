@@ -31,8 +31,8 @@ import numpy as np
 
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
-from services.imu_bridge.imu_synthesis import SENSORS
-from services.imu_bridge.synthetic_source import GaitSample, SegmentImu
+from gaitsim.imu_synthesis import SENSORS
+from gaitsim.synthetic_source import GaitSample, SegmentImu
 
 FaultKind = Literal["dropout", "stuck", "spike", "nan"]
 FAULT_KINDS: tuple[str, ...] = get_args(FaultKind)

@@ -10,7 +10,7 @@ Ground truth per leg (``LegTruth``):
 - ``phase_pct``: 0 at that leg's heel strike, linear in time to its next heel strike, from
   the actual (seeded, varied) stride times; NaN while standing.
 - ``walking``: False from the heel strike after which the limb comes to rest until its first
-  heel strike after the restart (see services/imu_bridge/scenario_timeline.py for the exact
+  heel strike after the restart (see gaitsim/scenario_timeline.py for the exact
   stop semantics). A stop of ``duration_s`` therefore shows as ``walking=False`` for about
   ``duration_s`` + one stride: the last step decelerates (≤ 0.5 s) and the first step after
   standing re-accelerates before the first true heel strike.
@@ -33,7 +33,7 @@ from types import ModuleType
 import numpy as np
 
 from exolink.errors import ConfigError
-from services.imu_bridge.gait_model import (
+from gaitsim.gait_model import (
     PATTERNS,
     BodySegments,
     GaitParams,
@@ -48,7 +48,7 @@ from services.imu_bridge.gait_model import (
     pelvis_pitch,
     phase_curves,
 )
-from services.imu_bridge.imu_synthesis import (
+from gaitsim.imu_synthesis import (
     SENSORS,
     ImuErrorModel,
     ImuMounting,
@@ -57,7 +57,7 @@ from services.imu_bridge.imu_synthesis import (
     draw_sensor_errors,
     sagittal_readings,
 )
-from services.imu_bridge.scenario_timeline import (
+from gaitsim.scenario_timeline import (
     GaitCommand,
     GaitPlanner,
     Segment,

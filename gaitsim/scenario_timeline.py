@@ -46,7 +46,7 @@ from typing import Literal
 import numpy as np
 
 from exolink.errors import ConfigError, ExoError
-from services.imu_bridge.gait_model import (
+from gaitsim.gait_model import (
     PATTERNS,
     SPEED_RANGE_MPS,
     GaitParams,

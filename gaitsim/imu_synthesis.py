@@ -33,7 +33,7 @@ from types import ModuleType
 import numpy as np
 
 from exolink.errors import ConfigError
-from services.imu_bridge.gait_model import BodySegments, G, Jet, Num
+from gaitsim.gait_model import BodySegments, G, Jet, Num
 
 Vec3 = tuple[Num, Num, Num]
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
