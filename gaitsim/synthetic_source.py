@@ -33,6 +33,7 @@ from types import ModuleType
 import numpy as np
 
 from exolink.errors import ConfigError
+from exolink.scenario import Scenario
 from gaitsim.gait_model import (
     PATTERNS,
     BodySegments,
@@ -389,3 +390,21 @@ def generate(
         params, rate_hz, seed, timeline, imu_errors=imu_errors, mounting=mounting
     )
     return source.step_many(max(1, round(duration_s * rate_hz)))
+
+
+def scenario_gait(scenario: Scenario) -> tuple[GaitParams, list[GaitCommand]]:
+    """The synthetic walker and command timeline a scenario describes."""
+    gait = scenario.gait
+    params = GaitParams(
+        speed_mps=gait.speed_mps, height_m=gait.height_m, mass_kg=gait.mass_kg, pattern=gait.pattern
+    )
+    timeline = [
+        GaitCommand(
+            t_s=e.t,
+            action=e.action,
+            value=e.value,  # type: ignore[arg-type]
+            duration_s=e.duration_s,
+        )
+        for e in scenario.gait_events()
+    ]
+    return params, timeline

@@ -27,8 +27,7 @@ from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
 from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS
 from gaitsim.imu_synthesis import ImuErrorModel
-from gaitsim.synthetic_source import GaitParams, generate
-from services.imu_bridge.sources import scenario_gait
+from gaitsim.synthetic_source import GaitParams, generate, scenario_gait
 
 JOINTS = ("thigh", "shank", "knee")
 LABELS = {"thigh": "thigh pitch", "shank": "shank pitch", "knee": "knee flexion"}

@@ -66,7 +66,7 @@ def generate(
     rate: Annotated[float, typer.Option(help="Sample rate [Hz].")] = 500.0,
 ) -> None:
     """Write training/test sets of a scenario as compressed .npz with a JSON manifest."""
-    from services.imu_bridge.datasets import write_dataset
+    from gaitsim.datasets import write_dataset
 
     try:
         seed_list = parse_seeds(seeds) if seeds is not None else None

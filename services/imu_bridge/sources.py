@@ -32,9 +32,8 @@ from typing import Protocol, runtime_checkable
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
-from gaitsim.scenario_timeline import GaitCommand
 from gaitsim.sensor_faults import SensorFaultInjector, faults_from_scenario
-from gaitsim.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource
+from gaitsim.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource, scenario_gait
 
 ENTRY_POINT_GROUP = "exo.imu_sources"
 
@@ -119,24 +118,6 @@ def reject_gait_events(name: str, scenario: Scenario | None) -> None:
             f"scenario {scenario.name!r} commands the gait (speed/stop events), which the "
             f"{name!r} IMU source cannot execute; use source 'synthetic'"
         )
-
-
-def scenario_gait(scenario: Scenario) -> tuple[GaitParams, list[GaitCommand]]:
-    """The synthetic walker and command timeline a scenario describes."""
-    gait = scenario.gait
-    params = GaitParams(
-        speed_mps=gait.speed_mps, height_m=gait.height_m, mass_kg=gait.mass_kg, pattern=gait.pattern
-    )
-    timeline = [
-        GaitCommand(
-            t_s=e.t,
-            action=e.action,
-            value=e.value,  # type: ignore[arg-type]
-            duration_s=e.duration_s,
-        )
-        for e in scenario.gait_events()
-    ]
-    return params, timeline
 
 
 class SyntheticImuSource:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from exolink.scenario import load_scenario
-from services.imu_bridge.datasets import generate_arrays
+from gaitsim.datasets import generate_arrays
 from services.phase.estimators import create_estimator
 
 ESTIMATORS = ("oscillator", "stride_timer", "lstm", "cnn")

@@ -24,7 +24,7 @@ import numpy as np
 
 from exolink.metrics import circular_rmse_pct, pearson_r, stop_detection
 from exolink.scenario import load_scenario
-from services.imu_bridge.datasets import generate_arrays, load_dataset
+from gaitsim.datasets import generate_arrays, load_dataset
 from services.phase.estimators import LegPhaseEstimator
 
 SIDES = ("left", "right")

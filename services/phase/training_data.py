@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from exolink.scenario import GaitSettings, Scenario, ScenarioEvent
+from gaitsim.datasets import generate_arrays
 from gaitsim.imu_synthesis import ImuErrorModel, ImuMounting
-from services.imu_bridge.datasets import generate_arrays
 from services.phase.features import FeatureSpec, frame_sample_index, leg_features
 
 DEFAULT_SEED_BASE = 10_000

@@ -12,17 +12,16 @@ from typer.testing import CliRunner
 
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
-from gaitsim.imu_synthesis import SENSORS
-from gaitsim.synthetic_source import generate
-from services.imu_bridge.cli import gait_app, parse_seeds
-from services.imu_bridge.datasets import (
+from gaitsim.datasets import (
     FORMAT,
     generate_arrays,
     load_dataset,
     load_manifest,
     write_dataset,
 )
-from services.imu_bridge.sources import scenario_gait
+from gaitsim.imu_synthesis import SENSORS
+from gaitsim.synthetic_source import generate, scenario_gait
+from services.imu_bridge.cli import gait_app, parse_seeds
 
 runner = CliRunner()
 

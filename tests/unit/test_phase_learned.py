@@ -11,7 +11,7 @@ import pytest
 from exolink.config import PhaseConfig
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
-from services.imu_bridge.datasets import generate_arrays
+from gaitsim.datasets import generate_arrays
 from services.phase.estimators import REGISTRY, create_estimator
 from services.phase.evaluation import run_leg, score
 from services.phase.learned_estimator import FrameAssembler

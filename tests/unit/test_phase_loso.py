@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 
 from exolink.errors import ConfigError  # noqa: E402
 from exolink.scenario import load_scenario  # noqa: E402
-from services.imu_bridge.datasets import generate_arrays  # noqa: E402
+from gaitsim.datasets import generate_arrays  # noqa: E402
 from services.phase.evaluation import check_never_seen, run_leg  # noqa: E402
 from services.phase.features import FeatureSpec  # noqa: E402
 from services.phase.learned_estimator import LearnedPhaseEstimator  # noqa: E402

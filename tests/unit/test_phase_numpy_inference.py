@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from exolink.errors import ConfigError  # noqa: E402
 from exolink.scenario import load_scenario  # noqa: E402
-from services.imu_bridge.datasets import generate_arrays  # noqa: E402
+from gaitsim.datasets import generate_arrays  # noqa: E402
 from services.phase.features import (  # noqa: E402
     INPUT_SETS,
     FeatureSpec,

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
-from services.imu_bridge.datasets import generate_arrays
+from gaitsim.datasets import generate_arrays
 from services.phase.evaluation import run_leg, score
 from services.phase.stride_timer import StrideTimerEstimator, StrideTimerParams
 

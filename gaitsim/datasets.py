@@ -41,8 +41,7 @@ from exolink.errors import ConfigError
 from exolink.scenario import BUILTIN_DIR, Scenario, load_scenario
 from gaitsim.imu_synthesis import SENSORS, ImuErrorModel, ImuMounting
 from gaitsim.sensor_faults import SensorFaultInjector, faults_from_scenario
-from gaitsim.synthetic_source import SyntheticGaitSource
-from services.imu_bridge.sources import scenario_gait
+from gaitsim.synthetic_source import SyntheticGaitSource, scenario_gait
 
 FORMAT = "exo-gait-dataset/1"
 MANIFEST = "manifest.json"
@@ -146,7 +145,7 @@ def _provenance(scenario_ref: str | Path, command: Sequence[str] | None) -> dict
     except metadata.PackageNotFoundError:
         version = None
     return {
-        "generator": "services.imu_bridge.datasets",
+        "generator": "gaitsim.datasets",
         "package_version": version,
         "python": platform.python_version(),
         "numpy": np.__version__,
