@@ -29,6 +29,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from exolink.knee_moment_profile import normalised_knee_moment
 from services.optimizer.model import (
     FloatArray,
     KneeTrajectory,
@@ -36,7 +37,6 @@ from services.optimizer.model import (
     peak_knee_moment,
     scale_motor,
 )
-from services.torque.knee_moment_profile import normalised_knee_moment
 
 #: Fraction of Eq. 2's peak knee moment the exoskeleton assists (§3.3.1: 30 %).
 ASSIST_FRACTION = 0.3

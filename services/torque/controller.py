@@ -24,10 +24,10 @@ from exolink.can_codec import (
     encode_command,
 )
 from exolink.errors import ConfigError
+from exolink.knee_moment_profile import reference_torque
 from exolink.messages import AssistState, GaitState, PhaseEstimate
 from services.torque.command_limits import CommandLimiter
 from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
-from services.torque.knee_moment_profile import reference_torque
 from services.torque.phase_extrapolation import PhaseExtrapolator
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine

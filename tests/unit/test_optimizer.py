@@ -18,6 +18,7 @@ from rich.console import Console
 from exolink import keys
 from exolink.config import ExoConfig, OptimizerConfig, ZenohConfig
 from exolink.errors import ConfigError
+from exolink.knee_moment_profile import normalised_knee_moment
 from exolink.node import NodeRuntime
 from services.optimizer.cli import optimize_command, parse_mass_spec
 from services.optimizer.constraints import (
@@ -52,7 +53,6 @@ from services.optimizer.node import (
 from services.optimizer.report import ACTUATOR_FILE_KEYS, EMULATOR_K_C_NM_PER_RAD
 from services.optimizer.sensitivity import sensitivity
 from services.optimizer.solver import evaluate_grid, optimize_mass, sweep
-from services.torque.knee_moment_profile import normalised_knee_moment
 from tests.conftest import free_port, wait_until
 
 DEFAULT = DesignSettings()

@@ -10,8 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exolink.errors import ConfigError, SafetyError
-from services.torque.command_limits import CommandLimiter, LimitedCommand
-from services.torque.knee_moment_profile import (
+from exolink.knee_moment_profile import (
     KNEE_MOMENT_BUMPS,
     InvalidPhaseError,
     bump_sum,
@@ -19,6 +18,7 @@ from services.torque.knee_moment_profile import (
     plot_profile,
     reference_torque,
 )
+from services.torque.command_limits import CommandLimiter, LimitedCommand
 from services.torque.pid import PidController
 
 GRID = np.linspace(0.0, 100.0, 100_001)
