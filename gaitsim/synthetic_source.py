@@ -32,6 +32,7 @@ from types import ModuleType
 
 import numpy as np
 
+from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
 from gaitsim.gait_model import (
@@ -408,3 +409,19 @@ def scenario_gait(scenario: Scenario) -> tuple[GaitParams, list[GaitCommand]]:
         for e in scenario.gait_events()
     ]
     return params, timeline
+
+
+def resolve_seed(config: ExoConfig, scenario: Scenario | None) -> int:
+    """imu_bridge.seed if set, else the scenario's seed, else run.seed."""
+    if config.imu_bridge.seed is not None:
+        return config.imu_bridge.seed
+    return scenario.seed if scenario is not None else config.run.seed
+
+
+def reject_gait_events(name: str, scenario: Scenario | None) -> None:
+    """A recorded or live walk cannot obey speed/stop commands: fail instead of ignoring."""
+    if scenario is not None and scenario.gait_events():
+        raise ConfigError(
+            f"scenario {scenario.name!r} commands the gait (speed/stop events), which the "
+            f"{name!r} IMU source cannot execute; use source 'synthetic'"
+        )

@@ -43,8 +43,7 @@ from exolink.config import ExoConfig
 from exolink.errors import ConfigError, DecodeError, ExoError, StaleDataError
 from exolink.scenario import Scenario
 from gaitsim.imu_synthesis import IDENTITY, SENSORS, Matrix3
-from gaitsim.synthetic_source import GaitSample, SegmentImu
-from services.imu_bridge.sources import reject_gait_events
+from gaitsim.synthetic_source import GaitSample, SegmentImu, reject_gait_events
 
 log = logging.getLogger("exo.imu_bridge.live")
 

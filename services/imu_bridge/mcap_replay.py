@@ -25,8 +25,7 @@ from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.messages import IMU_SENSORS, GaitTruth, ImuFrame, ImuSample
 from exolink.scenario import Scenario
-from gaitsim.synthetic_source import GaitSample, LegTruth, SegmentImu
-from services.imu_bridge.sources import reject_gait_events
+from gaitsim.synthetic_source import GaitSample, LegTruth, SegmentImu, reject_gait_events
 
 
 @dataclass

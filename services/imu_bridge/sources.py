@@ -8,7 +8,7 @@ paces, publishes and stops; which source runs is configuration (``imu_bridge.sou
 name       class                                                 what it is
 ========== ==================================================== ===========================
 synthetic  ``sources.SyntheticImuSource``                        the seeded gait model
-csv        ``csv_replay.CsvReplaySource``                        a recorded walk, replayed
+csv        ``gaitsim.csv_replay.CsvReplaySource``                a recorded walk, replayed
 live       ``live_driver.LiveImuSource``                         real IMUs via a driver
 mcap       ``mcap_replay.McapReplaySource``                      an ``exo record`` MCAP
 ========== ==================================================== ===========================
@@ -33,13 +33,19 @@ from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.scenario import Scenario
 from gaitsim.sensor_faults import SensorFaultInjector, faults_from_scenario
-from gaitsim.synthetic_source import GaitParams, GaitSample, SyntheticGaitSource, scenario_gait
+from gaitsim.synthetic_source import (
+    GaitParams,
+    GaitSample,
+    SyntheticGaitSource,
+    resolve_seed,
+    scenario_gait,
+)
 
 ENTRY_POINT_GROUP = "exo.imu_sources"
 
 SOURCES: dict[str, tuple[str, str]] = {
     "synthetic": ("services.imu_bridge.sources", "SyntheticImuSource"),
-    "csv": ("services.imu_bridge.csv_replay", "CsvReplaySource"),
+    "csv": ("gaitsim.csv_replay", "CsvReplaySource"),
     "live": ("services.imu_bridge.live_driver", "LiveImuSource"),
     "mcap": ("services.imu_bridge.mcap_replay", "McapReplaySource"),
 }
@@ -94,13 +100,6 @@ def source_class(name: str) -> type[ImuSourceFactory]:
         ) from exc
 
 
-def resolve_seed(config: ExoConfig, scenario: Scenario | None) -> int:
-    """imu_bridge.seed if set, else the scenario's seed, else run.seed."""
-    if config.imu_bridge.seed is not None:
-        return config.imu_bridge.seed
-    return scenario.seed if scenario is not None else config.run.seed
-
-
 def open_source(config: ExoConfig, scenario: Scenario | None = None) -> ImuSource:
     """Build the configured source, with the scenario's sensor faults applied."""
     source = source_class(config.imu_bridge.source).from_config(config, scenario)
@@ -109,15 +108,6 @@ def open_source(config: ExoConfig, scenario: Scenario | None = None) -> ImuSourc
         injector = SensorFaultInjector(faults, source.rate_hz, resolve_seed(config, scenario))
         source = FaultInjectingSource(source, injector)
     return source
-
-
-def reject_gait_events(name: str, scenario: Scenario | None) -> None:
-    """A recorded or live walk cannot obey speed/stop commands: fail instead of ignoring."""
-    if scenario is not None and scenario.gait_events():
-        raise ConfigError(
-            f"scenario {scenario.name!r} commands the gait (speed/stop events), which the "
-            f"{name!r} IMU source cannot execute; use source 'synthetic'"
-        )
 
 
 class SyntheticImuSource:

@@ -171,7 +171,7 @@ def synthetic_arrays(scenario: str, seed: int) -> dict[str, np.ndarray]:
 
 
 def real_arrays(path: Path, seed: int = 0) -> dict[str, np.ndarray]:
-    from services.imu_bridge.csv_replay import CsvReplaySource
+    from gaitsim.csv_replay import CsvReplaySource
 
     return CsvReplaySource(path, rate_hz=500.0, seed=seed, hip_clock=REAL_HIP_CLOCK).arrays()
 

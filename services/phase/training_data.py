@@ -192,7 +192,7 @@ def real_trial_arrays(
     """One augmented 500 Hz replay of a real recording (copy ``copy``)."""
     import tempfile
 
-    from services.imu_bridge.csv_replay import CsvReplaySource
+    from gaitsim.csv_replay import CsvReplaySource
     from services.phase.evaluation import REAL_HIP_CLOCK
 
     if not augment:

@@ -10,12 +10,7 @@ import pytest
 
 from exolink.config import load_config
 from exolink.errors import ConfigError
-from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
-from gaitsim.imu_synthesis import SENSORS, ImuErrorModel
-from gaitsim.synthetic_source import GaitParams, generate
-from services.imu_bridge import sources
-from services.imu_bridge.calibration_plot import compare
-from services.imu_bridge.csv_replay import (
+from gaitsim.csv_replay import (
     GAIT_REAL_COLUMNS,
     THIGH_CROSSING_STEP_FRACTION,
     ColumnMap,
@@ -23,6 +18,11 @@ from services.imu_bridge.csv_replay import (
     speed_from_stride_frequency,
     thigh_crossings,
 )
+from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
+from gaitsim.imu_synthesis import SENSORS, ImuErrorModel
+from gaitsim.synthetic_source import GaitParams, generate
+from services.imu_bridge import sources
+from services.imu_bridge.calibration_plot import compare
 
 IDEAL = ImuErrorModel.ideal()
 SYNTH_MAP = {

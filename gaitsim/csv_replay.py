@@ -84,8 +84,9 @@ from gaitsim.synthetic_source import (
     GaitSample,
     LegTruth,
     SegmentImu,
+    reject_gait_events,
+    resolve_seed,
 )
-from services.imu_bridge.sources import reject_gait_events, resolve_seed
 
 HipClock = Literal["thighs", "contacts", "still"]
 
