@@ -5,6 +5,7 @@ COPY pyproject.toml README.md ./
 COPY exolink ./exolink
 COPY gaitsim ./gaitsim
 COPY services ./services
+COPY offline ./offline
 COPY deploy ./deploy
 # A failed install fails the build; nothing is hidden behind `|| true`.
 RUN pip install --no-cache-dir .

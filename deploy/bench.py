@@ -72,7 +72,7 @@ def bench_can_codec(n: int) -> dict[str, Any]:
 
 def bench_phase(quick: bool) -> dict[str, Any]:
     """Every estimator through its live ``update()`` path, batch 1 (services/phase/bench)."""
-    from services.phase.bench import bench_phase_inference
+    from offline.phase.bench import bench_phase_inference
 
     result = bench_phase_inference(quick=quick)
     # Flatten to the table's {label: {p50_us, p99_us}} shape; keep the full detail too.
@@ -145,7 +145,7 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
     bandwidth of the emulated actuator, and its unpowered backdrive torque."""
     from deploy.torque_bench import closed_loop_bandwidth, slew_limited_bandwidth_hz
     from exolink.config import load_config
-    from services.motor_emul.characterise import backdrive_rms, torque_chirp_bandwidth
+    from offline.motor_emul.characterise import backdrive_rms, torque_chirp_bandwidth
 
     config = load_config()
     duration = 4.0 if quick else 8.0

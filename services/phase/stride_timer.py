@@ -4,7 +4,7 @@ phase = (time since the last heel strike) / (mean of the last ``strides_averaged
 times). Heel strike is detected on the shank: after a swing (pitch rate above
 ``swing_rate_rad_s``) the rate falls through zero as the shank stops swinging forward, and
 the heel lands ``heel_strike_delay_s`` later (16 ms: the median in the synthetic training
-walks, services/phase/training_data.py; the real recordings were not used for it).
+walks, offline/phase/training_data.py; the real recordings were not used for it).
 
 It cannot know a stride is shorter or longer than the average until it ends, and it only
 learns of a stop when the expected heel strike is overdue (``stop_factor`` × the mean

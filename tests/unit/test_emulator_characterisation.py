@@ -12,13 +12,13 @@ import math
 import numpy as np
 import pytest
 
-from services.motor_emul.actuator import ActuatorParams
-from services.motor_emul.characterise import (
+from offline.motor_emul.characterise import (
     backdrive_rms,
     eq6_closed_loop,
     eq6_transfer_function,
     torque_chirp_bandwidth,
 )
+from services.motor_emul.actuator import ActuatorParams
 
 NOMINAL = ActuatorParams.from_table3()
 

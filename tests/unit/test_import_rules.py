@@ -35,7 +35,7 @@ def test_the_tree_keeps_every_contract():
 
 
 def test_a_core_that_imports_zenoh_breaks_its_contract(tmp_path):
-    for package in ("exolink", "gaitsim", "services", "deploy"):
+    for package in ("exolink", "gaitsim", "services", "offline", "deploy"):
         shutil.copytree(
             REPO / package,
             tmp_path / package,

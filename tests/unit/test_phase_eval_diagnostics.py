@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exolink.metrics import pearson_r
-from services.phase.evaluation import (
+from offline.phase.evaluation import (
     START_UP_S,
     LegTrace,
     mean_phase_offset_pct,

@@ -12,8 +12,8 @@ from exolink.config import PhaseConfig
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
 from gaitsim.datasets import generate_arrays
+from offline.phase.evaluation import run_leg, score
 from services.phase.estimators import REGISTRY, create_estimator
-from services.phase.evaluation import run_leg, score
 from services.phase.learned_estimator import FrameAssembler
 from services.phase.model_bundle import default_path, load_bundle
 
@@ -108,7 +108,7 @@ def test_outputs_are_valid_and_a_corrupt_sample_is_rejected(name: str) -> None:
 @pytest.mark.parametrize("name", NETWORKS)
 def test_real_recording_never_seen_in_training(name: str, shared) -> None:
     """healthy_young through the leave-one-subject-out model that never saw it."""
-    from services.phase.evaluation import check_never_seen, loso_bundle_path, real_arrays
+    from offline.phase.evaluation import check_never_seen, loso_bundle_path, real_arrays
     from services.phase.model_bundle import WEIGHTS_DIR
 
     path = shared / "data" / "gait-real" / "healthy_young.csv"
@@ -125,7 +125,7 @@ def test_real_recording_never_seen_in_training(name: str, shared) -> None:
 
 @pytest.mark.parametrize("name", NETWORKS)
 def test_committed_default_never_saw_the_file_it_holds_out(name: str) -> None:
-    from services.phase.evaluation import check_never_seen
+    from offline.phase.evaluation import check_never_seen
 
     card = load_bundle(default_path(name)).card
     held = card["loso"]["held_out_real_file"]

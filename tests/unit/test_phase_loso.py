@@ -10,13 +10,13 @@ torch = pytest.importorskip("torch")
 from exolink.errors import ConfigError  # noqa: E402
 from exolink.scenario import load_scenario  # noqa: E402
 from gaitsim.datasets import generate_arrays  # noqa: E402
-from services.phase.evaluation import check_never_seen, run_leg  # noqa: E402
+from offline.phase.evaluation import check_never_seen, run_leg  # noqa: E402
+from offline.phase.train_pipeline import PipelineConfig, run  # noqa: E402
+from offline.phase.training import TrainConfig  # noqa: E402
+from offline.phase.training_data import REAL_TRIAL_BASE, make_real_trials  # noqa: E402
 from services.phase.features import FeatureSpec  # noqa: E402
 from services.phase.learned_estimator import LearnedPhaseEstimator  # noqa: E402
 from services.phase.model_bundle import default_path, load_bundle  # noqa: E402
-from services.phase.train_pipeline import PipelineConfig, run  # noqa: E402
-from services.phase.training import TrainConfig  # noqa: E402
-from services.phase.training_data import REAL_TRIAL_BASE, make_real_trials  # noqa: E402
 
 TINY = dict(
     max_epochs=1,

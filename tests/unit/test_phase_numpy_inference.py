@@ -13,6 +13,8 @@ torch = pytest.importorskip("torch")
 from exolink.errors import ConfigError  # noqa: E402
 from exolink.scenario import load_scenario  # noqa: E402
 from gaitsim.datasets import generate_arrays  # noqa: E402
+from offline.phase.models import PhaseCNN, PhaseLSTM  # noqa: E402
+from offline.phase.torch_reference import raw_outputs  # noqa: E402
 from services.phase.features import (  # noqa: E402
     INPUT_SETS,
     FeatureSpec,
@@ -20,13 +22,11 @@ from services.phase.features import (  # noqa: E402
     leg_features,
 )
 from services.phase.model_bundle import load_bundle, save_bundle  # noqa: E402
-from services.phase.models import PhaseCNN, PhaseLSTM  # noqa: E402
 from services.phase.numpy_models import (  # noqa: E402
     StreamingLSTM,
     WindowCNN,
     merge_lstm_members,
 )
-from services.phase.torch_reference import raw_outputs  # noqa: E402
 
 
 def _weights(model: torch.nn.Module) -> dict[str, np.ndarray]:
@@ -129,8 +129,8 @@ def test_batched_cnn_ensemble_is_the_mean_of_its_torch_members(
 
 
 def test_an_ensemble_bundle_round_trips_its_members_best_first(tmp_path) -> None:
-    from services.phase.train_pipeline import _bundle_arrays
-    from services.phase.training import TrainResult
+    from offline.phase.train_pipeline import _bundle_arrays
+    from offline.phase.training import TrainResult
 
     torch.manual_seed(0)
     results = [

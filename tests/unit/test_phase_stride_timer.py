@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from exolink.errors import ConfigError
 from exolink.scenario import load_scenario
 from gaitsim.datasets import generate_arrays
-from services.phase.evaluation import run_leg, score
+from offline.phase.evaluation import run_leg, score
 from services.phase.stride_timer import StrideTimerEstimator, StrideTimerParams
 
 RATE_HZ = 500.0

@@ -8,17 +8,17 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from exolink.errors import ConfigError  # noqa: E402
-from services.phase.evaluation import EVAL_SEEDS  # noqa: E402
-from services.phase.features import FeatureSpec  # noqa: E402
-from services.phase.model_bundle import load_bundle, save_bundle  # noqa: E402
-from services.phase.training import (  # noqa: E402
+from offline.phase.evaluation import EVAL_SEEDS  # noqa: E402
+from offline.phase.training import (  # noqa: E402
     TrainConfig,
     folds,
     split_trials,
     state_arrays,
     train,
 )
-from services.phase.training_data import DEFAULT_SEED_BASE, make_trials, random_scenario  # noqa: E402
+from offline.phase.training_data import DEFAULT_SEED_BASE, make_trials, random_scenario  # noqa: E402
+from services.phase.features import FeatureSpec  # noqa: E402
+from services.phase.model_bundle import load_bundle, save_bundle  # noqa: E402
 
 TINY = dict(
     max_epochs=1,
@@ -94,7 +94,7 @@ def test_config_rejects_the_impossible() -> None:
 
 
 def test_an_ensemble_keeps_every_restart_best_first_and_its_card_says_so(tmp_path) -> None:
-    from services.phase.train_pipeline import PipelineConfig, run
+    from offline.phase.train_pipeline import PipelineConfig, run
 
     cfg = TrainConfig(model="cnn", **TINY)  # type: ignore[arg-type]
     pipe = PipelineConfig(

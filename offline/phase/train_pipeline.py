@@ -11,9 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.phase.features import FeatureSpec
-from services.phase.model_bundle import save_bundle
-from services.phase.training import (
+from offline.phase.training import (
     Progress,
     TrainConfig,
     TrainResult,
@@ -23,7 +21,7 @@ from services.phase.training import (
     state_arrays,
     train,
 )
-from services.phase.training_data import (
+from offline.phase.training_data import (
     DEFAULT_SEED_BASE,
     REAL_TRIAL_BASE,
     Sequence,
@@ -32,6 +30,8 @@ from services.phase.training_data import (
     real_trial_arrays,
     trial_arrays,
 )
+from services.phase.features import FeatureSpec
+from services.phase.model_bundle import save_bundle
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ def fold_score(
     """Pearson r / circular RMSE of the torch model (or the ensemble of several: outputs
     averaged) on held-out sequences (frame level)."""
     from exolink.metrics import circular_rmse_pct, pearson_r
-    from services.phase.torch_reference import predict_ensemble
+    from offline.phase.torch_reference import predict_ensemble
 
     members = result if isinstance(result, list) else [result]
     est, tru = [], []
@@ -94,11 +94,11 @@ def calibrate(
     real_paths: Iterable[Path] = (),
 ) -> dict[str, Any]:
     """Fit the output lag of a saved bundle on training data only and store it in its card
-    (services/phase/calibration.py): the first ``calibrate_trials`` synthetic training
+    (offline/phase/calibration.py): the first ``calibrate_trials`` synthetic training
     trials plus the un-warped first copy of each real training file."""
     import json
 
-    from services.phase.calibration import fit_output_lag
+    from offline.phase.calibration import fit_output_lag
     from services.phase.model_bundle import load_bundle
 
     bundle = load_bundle(path)
@@ -234,7 +234,7 @@ def _synthetic_data_text(pipe: PipelineConfig) -> str:
     return (
         f"{pipe.n_trials} augmented synthetic trials of "
         f"{pipe.trial_duration_s:g} s from "
-        "services.phase.training_data.random_scenario (children to adults, "
+        "offline.phase.training_data.random_scenario (children to adults, "
         "0.3-2.0 m/s, normal and crouch gait, abrupt stops, speed changes), "
         f"scenario seeds {pipe.seed_base}..{pipe.seed_base + pipe.n_trials - 1}"
     )
@@ -256,7 +256,7 @@ def run_loso(
     on_fold: Callable[[int, int, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Leave one real recording out: per file, train on synthetic + the other files."""
-    from services.phase.evaluation import REAL_HIP_CLOCK
+    from offline.phase.evaluation import REAL_HIP_CLOCK
 
     paths = [Path(p) for p in pipe.real_files]
     if len(paths) < 2:

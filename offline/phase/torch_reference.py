@@ -8,8 +8,8 @@ import math
 import numpy as np
 import torch
 
-from services.phase.models import PhaseCNN, PhaseLSTM
-from services.phase.training import TrainConfig, TrainResult
+from offline.phase.models import PhaseCNN, PhaseLSTM
+from offline.phase.training import TrainConfig, TrainResult
 
 
 def raw_outputs(model: torch.nn.Module, x: np.ndarray) -> np.ndarray:

@@ -79,10 +79,10 @@ def train_cmd(
     ``--mode loso`` trains one model per real recording, on the synthetic corpus plus the
     other recordings, and saves it as ``{model}_loso_{held-out stem}.npz`` in ``--out``
     (a directory; default the committed weights directory)."""
+    from offline.phase.train_pipeline import PipelineConfig, run
+    from offline.phase.training import TrainConfig
     from services.phase.features import FeatureSpec
     from services.phase.model_bundle import default_path
-    from services.phase.train_pipeline import PipelineConfig, run
-    from services.phase.training import TrainConfig
 
     try:
         if restarts < 1:
@@ -104,7 +104,7 @@ def train_cmd(
         )
         real_files: tuple[str, ...] = ()
         if mode == "loso":
-            from services.phase.evaluation import REAL_DIR
+            from offline.phase.evaluation import REAL_DIR
 
             directory = real_dir if real_dir is not None else REAL_DIR
             real_files = tuple(str(p) for p in sorted(directory.glob("*.csv")))
@@ -190,8 +190,8 @@ def calibrate_cmd(
     """Fit a bundle's output lag on its own training data (card) and store it in the card.
 
     ``exo phase train`` does this itself; this re-fits an existing bundle."""
+    from offline.phase.train_pipeline import PipelineConfig, calibrate
     from services.phase.model_bundle import default_path, load_bundle
-    from services.phase.train_pipeline import PipelineConfig, calibrate
 
     path = weights if weights is not None else default_path(model)
     try:
@@ -200,7 +200,7 @@ def calibrate_cmd(
         raise typer.BadParameter(str(exc)) from exc
     training = card["training"]
     real = card.get("loso", {}).get("real_training_files", [])
-    from services.phase.evaluation import REAL_DIR
+    from offline.phase.evaluation import REAL_DIR
 
     pipe = PipelineConfig(calibrate_trials=trials)
     fit = calibrate(
@@ -265,9 +265,8 @@ def eval_cmd(
 
     Every real-recording figure of the LSTM / CNN comes from a model whose card shows that
     the recording was not in its training data (checked; the report lists the bundle)."""
-    from services.phase.estimators import create_estimator
-    from services.phase.eval_report import plot_stop, summary_rows, write_json
-    from services.phase.evaluation import (
+    from offline.phase.eval_report import plot_stop, summary_rows, write_json
+    from offline.phase.evaluation import (
         EVAL_SEEDS,
         REAL_HIP_CLOCK,
         check_never_seen,
@@ -275,6 +274,7 @@ def eval_cmd(
         loso_bundle_path,
         resolve_dataset,
     )
+    from services.phase.estimators import create_estimator
     from services.phase.model_bundle import WEIGHTS_DIR, default_path, load_bundle
 
     names = _parse_estimators(estimator)

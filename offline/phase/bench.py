@@ -76,7 +76,7 @@ def _torch_lstm_step(steps: int) -> dict[str, float] | None:
     try:
         import torch
 
-        from services.phase.models import PhaseLSTM
+        from offline.phase.models import PhaseLSTM
     except ImportError:
         return None
     torch.set_num_threads(1)

@@ -193,7 +193,7 @@ def real_trial_arrays(
     import tempfile
 
     from gaitsim.csv_replay import CsvReplaySource
-    from services.phase.evaluation import REAL_HIP_CLOCK
+    from offline.phase.evaluation import REAL_HIP_CLOCK
 
     if not augment:
         return CsvReplaySource(

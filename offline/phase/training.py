@@ -32,9 +32,9 @@ import torch
 from torch import nn
 
 from exolink.errors import ConfigError
+from offline.phase.models import PhaseCNN, PhaseLSTM
+from offline.phase.training_data import Sequence
 from services.phase.features import FeatureSpec
-from services.phase.models import PhaseCNN, PhaseLSTM
-from services.phase.training_data import Sequence
 
 # progress(epoch, train_loss, val_loss, best_val)
 Progress = Callable[[int, float, float, float], None]

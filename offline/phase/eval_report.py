@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from exolink.metrics import json_safe
-from services.phase.evaluation import STEADY, LegTrace, pooled
+from offline.phase.evaluation import STEADY, LegTrace, pooled
 
 # The acceptance targets on Pearson r.
 TARGETS: dict[str, dict[str, float]] = {

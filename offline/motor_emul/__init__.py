@@ -1,0 +1,1 @@
+"""Characterising the emulated actuator (bandwidth, backdrive) as the paper measured it."""

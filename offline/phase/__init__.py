@@ -1,0 +1,1 @@
+"""Training, evaluating and calibrating the phase estimators (``exo phase``)."""
