@@ -380,8 +380,8 @@ def _register_subcommands(argv: list[str]) -> None:
     from deploy.compose_secrets import compose_app
     from deploy.eval_cli import eval_app
     from deploy.torque_cli import torque_app
+    from offline.gait.cli import gait_app
     from offline.phase.cli import phase_app
-    from services.imu_bridge.cli import gait_app
 
     app.add_typer(gait_app, name="gait", help="Gait datasets and calibration against real data.")
     app.add_typer(can_app, name="can", help="CAN bus tools (decoded live view).")

@@ -21,8 +21,8 @@ from gaitsim.csv_replay import (
 from gaitsim.gait_model import REFERENCE_HEIGHT_M, REFERENCE_SPEED_MPS, G
 from gaitsim.imu_synthesis import SENSORS, ImuErrorModel
 from gaitsim.synthetic_source import GaitParams, generate
+from offline.gait.calibration_plot import compare
 from services.imu_bridge import sources
-from services.imu_bridge.calibration_plot import compare
 
 IDEAL = ImuErrorModel.ideal()
 SYNTH_MAP = {

@@ -21,7 +21,7 @@ from gaitsim.datasets import (
 )
 from gaitsim.imu_synthesis import SENSORS
 from gaitsim.synthetic_source import generate, scenario_gait
-from services.imu_bridge.cli import gait_app, parse_seeds
+from offline.gait.cli import gait_app, parse_seeds
 
 runner = CliRunner()
 

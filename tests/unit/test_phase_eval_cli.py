@@ -6,8 +6,8 @@ import json
 
 from typer.testing import CliRunner
 
+from offline.gait.cli import gait_app
 from offline.phase.cli import phase_app
-from services.imu_bridge.cli import gait_app
 
 runner = CliRunner()
 

@@ -1,7 +1,7 @@
 """``exo gait ...``: datasets from scenarios and the synthetic-vs-real comparison figure.
 
 Wired into the ``exo`` app by ``app.add_typer(gait_app, name="gait")`` (deploy/cli.py);
-also runnable alone as ``python -m services.imu_bridge.cli``.
+also runnable alone as ``python -m offline.gait.cli``.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def compare_real(
     duration: Annotated[float, typer.Option(help="Seconds of synthetic walking.")] = 60.0,
 ) -> None:
     """Plot synthetic vs real mean gait curves with Pearson r (and the crouch pattern)."""
-    from services.imu_bridge.calibration_plot import (
+    from offline.gait.calibration_plot import (
         JOINTS,
         compare,
         gait_real_dir,
