@@ -97,8 +97,9 @@ ROWS_WHERE_TORQUE_LIVES = [
 ]
 
 
-# The stack's own rare stall, still open (docs/performance.md, "What is left": one of
-# 17-131 ms per few minutes of running). A run that had one may be repeated once; the
+# The host's rare stall (docs/performance.md, round 5: one of 10-131 ms per few minutes
+# of running, seen at the same moments by an idle real-time witness above the chain).
+# A run that had one may be repeated once; the
 # repeat is judged like any run, so a reaction that is slow by itself still fails.
 OWN_RARE_STALL_MS = 50.0
 

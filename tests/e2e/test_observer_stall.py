@@ -106,9 +106,10 @@ def _drop_outs(report: dict) -> list[dict]:
     ]
 
 
-# Tracking bound of this 20-s run: the paper's best figure. The stack's own rare stall
-# (one of 17-125 ms per 5-10 min of running, not yet explained; docs/performance.md,
-# "What is left") can take one leg of a 20-s run to 2.4 % wherever it falls; the 2.0 %
+# Tracking bound of this 20-s run: the paper's best figure. The host's rare stall (one
+# of 10-125 ms per 5-10 min of running: this VM's kernel does not preempt itself, and
+# its hypervisor takes the CPUs now and then; docs/performance.md, round 5) can take
+# one leg of a 20-s run to 2.4 % wherever it falls; the 2.0 %
 # goal is judged on the 60-s runs there. What this test pins on the stopped recorder
 # is the stall window below.
 TRACKING_BOUND_PCT = 3.0
