@@ -27,6 +27,7 @@ The paths inside the configs are where the containers see the files (``--mount``
 
 from __future__ import annotations
 
+import copy
 import datetime
 import ipaddress
 import json
@@ -234,7 +235,7 @@ def write_compose_secrets(
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"cannot read the compose base config {base_config}: {exc}") from exc
     for service in SERVICE_TOPICS:
-        tree = json.loads(json.dumps(base))
+        tree = copy.deepcopy(base)
         tree["zenoh"] = {
             **(tree.get("zenoh") or {}),
             "mode": "client",

@@ -316,10 +316,11 @@ def main(config: ExoConfig) -> int:
                         )
                 reader.foreign_frames.clear()
             phase_feed.drain(on_phase)
-            taken_at_ns = tick_ns
+            waited_for_estimates = False
             if waiter is not None and not fresh_stamps_ns:
                 deadline_ns = waiter.deadline_ns(tick_ns)
                 if deadline_ns is not None:
+                    waited_for_estimates = True
                     taken_at_ns = _wait_for_estimates(
                         phase_feed, on_phase, fresh_stamps_ns, len(sides), deadline_ns
                     )
@@ -333,7 +334,7 @@ def main(config: ExoConfig) -> int:
                 if aligner is not None:
                     # An estimate the wait caught would have gone to the next tick: the
                     # aligner is told so, and steers as it would without the wait.
-                    late_ns = 0 if taken_at_ns == tick_ns else round(period_s * 1e9)
+                    late_ns = round(period_s * 1e9) if waited_for_estimates else 0
                     loop.shift(
                         sum(
                             aligner.observe((tick_ns + late_ns - stamp) * 1e-9)
