@@ -268,8 +268,12 @@ def main(config: ExoConfig) -> int:
         rt.state = "CALIBRATING"
         safety_events: list[dict[str, object]] = []
 
+        # The launcher's events carry wall time; so does each transition, so a reader
+        # can tell a drop-out mid-walk from the one the end of the stream brings.
+        wall_minus_monotonic_s = time.time() - time.monotonic()
+
         def on_transition(event: SafetyEvent) -> None:
-            safety_events.append(asdict(event))
+            safety_events.append({**asdict(event), "t_wall_s": event.t_s + wall_minus_monotonic_s})
             log.info("safety: %s", safety_events[-1])
             rt.publish_event({"kind": "safety", **safety_events[-1]})
 

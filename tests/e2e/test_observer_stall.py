@@ -93,16 +93,30 @@ def test_the_torque_loop_is_not_held_up_by_the_stopped_recorder(stalled_recorder
     assert report["can"]["timeouts"] <= 2, (report["can"], outside_load(report))
 
 
+# From the IMU source closing its session to the launcher seeing the process gone.
+SOURCE_CLOSING_S = 0.5
+
+
 def _drop_outs(report: dict) -> list[dict]:
-    """ASSIST → STANDBY transitions during the walk (the stream's end makes the last
-    estimate stale about 0.3 s before the launcher disables the legs: not counted)."""
-    events = report["torque"]["safety_events"]
-    disabled = [e["t_s"] for e in events if e["reason"] == "disable requested"]
-    end_s = min(disabled) - 1.0 if disabled else float("inf")
+    """ASSIST → STANDBY transitions during the walk.
+
+    The stream's end drops both legs: "phase source gone" as the IMU source closes its
+    session, a few ms before the launcher sees it exit ("stream finished"). The legs
+    are disabled only after phase has stopped too, however long that takes on a loaded
+    machine, so the walk is judged up to the stream's end on the wall clock both stamp.
+    """
+    finished = [
+        e["t_wall_s"]
+        for e in report["events"]
+        if e["service"] == "imu_bridge" and e["event"] == "stream finished"
+    ]
+    assert finished, report["events"]
     return [
         e
-        for e in events
-        if e["from_state"] == "ASSIST" and e["to_state"] == "STANDBY" and e["t_s"] < end_s
+        for e in report["torque"]["safety_events"]
+        if e["from_state"] == "ASSIST"
+        and e["to_state"] == "STANDBY"
+        and e["t_wall_s"] < finished[0] - SOURCE_CLOSING_S
     ]
 
 
