@@ -262,7 +262,8 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
 def bench_full_chain(
     duration_s: float, estimator: str = "oscillator", rt_throttling: str = "keep"
 ) -> dict[str, Any]:
-    from deploy.launcher import UpOptions, up
+    from deploy.launch.stack import UpOptions
+    from deploy.launch.up import up
 
     with tempfile.TemporaryDirectory() as tmp:
         report, code = up(

@@ -28,7 +28,7 @@ import can
 import numpy as np
 import psutil
 
-from deploy.launcher import free_ports, wait_for_port
+from deploy.launch.endpoints import free_ports, wait_for_port
 from exolink.can_bus import CAN_SERVERS, remote_channel_url, remote_server_command
 
 ROOT = Path(__file__).resolve().parent.parent

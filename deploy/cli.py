@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from deploy.rt_throttling import RtThrottlingMode
+from deploy.launch.rt_throttling import RtThrottlingMode
 from exolink.config import load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
@@ -139,8 +139,8 @@ def up(
     ] = True,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
-    from deploy.launcher import UpOptions
-    from deploy.launcher import up as bring_up
+    from deploy.launch.stack import UpOptions
+    from deploy.launch.up import up as bring_up
 
     configure_logging("launcher")
     options = UpOptions(

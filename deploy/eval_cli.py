@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from deploy.rt_throttling import RtThrottlingMode
+from deploy.launch.rt_throttling import RtThrottlingMode
 from exolink.errors import ExoError
 
 eval_app = typer.Typer(no_args_is_help=True, help="System-level evaluations (figures + JSON).")

@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from deploy.launcher import SIGNALS_FILE, UpOptions, up
+from deploy.launch.stack import UpOptions
+from deploy.launch.up import SIGNALS_FILE, up
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.config import load_config
 from exolink.errors import ConfigError

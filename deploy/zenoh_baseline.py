@@ -116,7 +116,7 @@ def measure(
     authenticates with a fresh credential and applies its identity's rules."""
     import psutil
 
-    from deploy.launcher import free_ports
+    from deploy.launch.endpoints import free_ports
     from exolink.access import write_credentials
 
     if not (0 < seconds <= 600 and 0 < rate_hz <= 10_000 and STAMP.size <= payload_bytes <= 65_000):

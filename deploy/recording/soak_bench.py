@@ -8,7 +8,7 @@ command/reply/sensor frames) for ``--duration`` seconds with the recorder, and w
 lagged), ``exo check``'s validation of the file, and the host-timing section of
 the report (a shared VM's CPU steal shows there).
 
-Beside the stack runs the host stall witness (``deploy.host_witness``): one idle
+Beside the stack runs the host stall witness (``deploy.launch.host_witness``): one idle
 real-time sleeper per CPU, above every stage. ``stall_attribution`` lines the torque
 loop's worst lateness up with what the witnesses saw at that moment: a witness as late
 as the loop means the host (hypervisor or kernel) stopped that CPU, none means the
@@ -26,10 +26,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deploy.host_witness import WitnessRun, matching_events
+from deploy.launch.host_witness import WitnessRun, matching_events
+from deploy.launch.rt_throttling import RtThrottlingMode
 from deploy.recording.trace import trace
 from deploy.recording.validate import validate
-from deploy.rt_throttling import RtThrottlingMode
 
 
 def run(

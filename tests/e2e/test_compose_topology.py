@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from deploy.compose_secrets import CAN_ENV, service_config_name, write_compose_secrets
-from deploy.launcher import free_ports
+from deploy.launch.endpoints import free_ports
 from exolink import keys
 from exolink.access import read_password
 from exolink.config import ZenohConfig

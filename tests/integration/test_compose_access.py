@@ -16,7 +16,7 @@ import yaml
 import zenoh
 
 from deploy.compose_secrets import write_compose_secrets
-from deploy.launcher import free_ports
+from deploy.launch.endpoints import free_ports
 from exolink import keys
 from exolink.access import CREDENTIALS_FILE, IDENTITIES, read_password
 from exolink.config import ZenohConfig, load_config

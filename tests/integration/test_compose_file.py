@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from deploy.compose_secrets import DEFAULT_MOUNT, DEFAULT_ROUTER_ENDPOINT, router_config
-from deploy.launcher import Topology
+from deploy.launch.topology import TOPOLOGY_PATH, Topology
 from exolink.can_bus import CAN_SERVERS
 from exolink.config import load_config
 
@@ -45,7 +45,7 @@ def test_docker_compose_config_accepts_it():
 
 
 def test_compose_runs_the_same_services_as_the_topology(compose):
-    topology = yaml.safe_load((DEPLOY / "topology.yaml").read_text())
+    topology = yaml.safe_load((TOPOLOGY_PATH).read_text())
     names = {entry["name"] for entry in topology["services"]}
     assert names <= set(compose["services"])
     for name in names:
@@ -56,7 +56,7 @@ def test_compose_runs_the_same_services_as_the_topology(compose):
 
 def test_compose_pins_the_services_as_the_topology_does(compose):
     layout = Topology.load().cpus
-    for entry in yaml.safe_load((DEPLOY / "topology.yaml").read_text())["services"]:
+    for entry in yaml.safe_load((TOPOLOGY_PATH).read_text())["services"]:
         cpuset = compose["services"][entry["name"]].get("cpuset")
         expected = layout.get(entry["name"])
         assert cpuset == (",".join(map(str, expected)) if expected else None), entry["name"]
@@ -85,7 +85,7 @@ def test_compose_stays_on_loopback(compose):
 
 
 def test_each_container_mounts_only_its_own_secrets(compose):
-    for name in yaml.safe_load((DEPLOY / "topology.yaml").read_text())["services"]:
+    for name in yaml.safe_load((TOPOLOGY_PATH).read_text())["services"]:
         service = compose["services"][name["name"]]
         mounts = sorted(volume.split(":")[0] for volume in service["volumes"])
         assert mounts == sorted(

@@ -18,7 +18,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from deploy.launcher import free_ports
+from deploy.launch.endpoints import free_ports
 from exolink.config import ExoConfig, ZenohConfig, dump_config
 from tests.conftest import wait_until
 

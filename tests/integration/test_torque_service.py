@@ -24,7 +24,7 @@ from pathlib import Path
 import can
 import pytest
 
-from deploy.launcher import free_ports, mesh
+from deploy.launch.endpoints import free_ports, mesh
 from exolink import keys
 from exolink.can_codec import AK80_9_V1, decode_command
 from exolink.config import ZenohConfig, dump_config, load_config

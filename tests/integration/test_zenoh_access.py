@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from deploy.launcher import free_ports
+from deploy.launch.endpoints import free_ports
 from exolink import keys
 from exolink.access import read_password, write_credentials
 from exolink.config import ZenohConfig

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from deploy.launcher import TOPOLOGY_PATH, Topology, pin_threads
+from deploy.launch.realtime import pin_threads
+from deploy.launch.topology import TOPOLOGY_PATH, Topology
 from exolink.errors import ConfigError
 
 

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from deploy.host_load import (
+from deploy.launch.host_load import (
     CpuTimes,
     foreign_load,
     outside_cpu_s,

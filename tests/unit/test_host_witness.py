@@ -6,7 +6,7 @@ import subprocess
 import sys
 import time
 
-from deploy.host_witness import cpu_steal_ticks, matching_events
+from deploy.launch.host_witness import cpu_steal_ticks, matching_events
 from deploy.recording.soak_bench import _attribute
 
 PROC_STAT = """cpu  10 0 5 100 0 0 1 7 0 0
@@ -52,7 +52,7 @@ def test_a_short_watch_counts_every_period():
     # In a child: the watch pins its thread and raises it to SCHED_FIFO.
     cpu = sorted(os.sched_getaffinity(0))[0]
     code = (
-        f"import json; from deploy.host_witness import watch_cpu; "
+        f"import json; from deploy.launch.host_witness import watch_cpu; "
         f"print(json.dumps(watch_cpu({cpu}, 0.3, 0.01, 0.5, priority=40)))"
     )
     result = json.loads(
@@ -71,7 +71,7 @@ def test_the_command_stops_on_sigint_and_still_writes_its_figures(tmp_path):
         [
             sys.executable,
             "-m",
-            "deploy.host_witness",
+            "deploy.launch.host_witness",
             "--duration",
             "60",
             "--out",

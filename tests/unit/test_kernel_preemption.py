@@ -6,7 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from deploy.kernel_preemption import kernel_preemption, parse_cmdline, parse_config, parse_debugfs
+from deploy.launch.kernel_preemption import (
+    kernel_preemption,
+    parse_cmdline,
+    parse_config,
+    parse_debugfs,
+)
 
 
 def _root(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from deploy.launcher import wait_for_stream
+from deploy.launch.stack import wait_for_stream
 
 
 def test_a_monitor_that_sees_the_stream_late_is_waited_for_while_the_bridge_runs() -> None:

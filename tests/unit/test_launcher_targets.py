@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.launcher import LaunchError, Stack, UpOptions
+from deploy.launch.stack import LaunchError, Stack, UpOptions
 
 
 def scenario(tmp_path: Path, target: str) -> str:

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.rt_throttling import RtThrottling
+from deploy.launch.rt_throttling import RtThrottling
 
 
 def _host(tmp_path: Path, runtime: str) -> RtThrottling:

@@ -1,6 +1,6 @@
 """Host stall witness: is a late real-time loop the stack's doing or the host's?
 
-    python -m deploy.host_witness --duration 600 --out witness.json
+    python -m deploy.launch.host_witness --duration 600 --out witness.json
 
 One process per CPU, pinned to it, runs SCHED_FIFO above every stage of the chain
 (topology.yaml's levels top out at 30, the launcher's supervising thread at 31) and
@@ -150,7 +150,7 @@ class WitnessRun:
             [
                 sys.executable,
                 "-m",
-                "deploy.host_witness",
+                "deploy.launch.host_witness",
                 "--duration",
                 str(duration_s),
                 "--out",

@@ -10,15 +10,10 @@ report JSON of CONTRACTS.md from the services' own statistics and the monitor.
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import json
 import logging
 import os
-import resource
 import secrets
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -28,19 +23,26 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
-import numpy as np
 import psutil
-import yaml
 
 from deploy.can_relay.server import SECRET_ENV as CAN_SECRET_ENV
-from deploy.host_load import read_cpu_times, read_process_times
-from deploy.kernel_preemption import kernel_preemption
-from deploy.monitor import Monitor
-from deploy.report import build_report
-from deploy.rt_throttling import RtThrottling
-from exolink import keys
-from exolink.access import GUARDED, OBSERVERS, connects_to, read_password, write_credentials
-from exolink.can_bus import public_channel, remote_server_command
+from deploy.launch.endpoints import free_ports, mesh, port_is_free, wait_for_port
+from deploy.launch.host_load import read_cpu_times, read_process_times
+from deploy.launch.kernel_preemption import kernel_preemption
+from deploy.launch.monitor import Monitor
+from deploy.launch.processes import ManagedProcess, process_cpu_s
+from deploy.launch.realtime import (
+    ZENOH_IO_THREADS,
+    lower_priority,
+    pin_threads,
+    renice,
+    request_realtime,
+    threads,
+)
+from deploy.launch.rt_throttling import RtThrottling
+from deploy.launch.topology import CAN_BUS, MONITOR, RECORDER, Topology
+from exolink.access import write_credentials
+from exolink.can_bus import remote_server_command
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
 from exolink.can_loopback import live_clients
 from exolink.config import ExoConfig, ZenohConfig, dump_config, load_config
@@ -49,9 +51,8 @@ from exolink.scenario import Scenario, load_scenario
 
 log = logging.getLogger("exo.launcher")
 
-TOPOLOGY_PATH = Path(__file__).resolve().parent / "topology.yaml"
+
 STARTUP_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 15.0  # above a node's flush to a slow reader (exolink.node)
 
 
 class LaunchError(ExoError):
@@ -89,165 +90,7 @@ def wait_for_stream(
     return None
 
 
-RECORDER = "recorder"
-CAN_BUS = "can_bus"  # the CAN bus server's name in logs, reports and scenario events
-MONITOR = "monitor"
 RECORDER_STOP_TIMEOUT_S = 60.0
-
-
-@dataclass
-class Topology:
-    services: list[str]
-    stop_order: list[str]
-    can_channel: str
-    realtime: dict[str, int] = field(default_factory=dict)
-    # The launcher's monitor: SCHED_FIFO level of its Zenoh I/O threads, or a nice
-    # value for the whole process (topology.yaml says why).
-    monitor_realtime: int | None = None
-    monitor_nice: int | None = None
-    # The recorder's nice value when it is not real-time (topology.yaml says why).
-    recorder_nice: int | None = None
-    # Which server for python-can's remote interface (exolink.can_bus.CAN_SERVERS).
-    can_server: str = "exo-relay"
-    # CPU layout: the CPUs each process's threads may run on (``cpus:``), by service
-    # name, ``monitor`` (the launcher) and ``recorder``; topology.yaml says why.
-    cpus: dict[str, tuple[int, ...]] = field(default_factory=dict)
-
-    @classmethod
-    def load(cls, path: Path = TOPOLOGY_PATH) -> Topology:
-        tree = yaml.safe_load(path.read_text())
-        services = [entry["name"] for entry in tree["services"]]
-        stop_order = list(tree.get("stop_order", list(reversed(services))))
-        if sorted(stop_order) != sorted(services):
-            raise ConfigError(f"{path}: stop_order must list every service exactly once")
-        realtime = {
-            entry["name"]: int(entry["realtime"])
-            for entry in tree["services"]
-            if entry.get("realtime")
-        }
-        if tree["can_bus"].get("realtime"):
-            realtime["can_bus"] = int(tree["can_bus"]["realtime"])
-        # The recorder (exo up --record) is not a service of the topology, but it is
-        # scheduled like one; see topology.yaml.
-        if (tree.get("recorder") or {}).get("realtime"):
-            realtime["recorder"] = int(tree["recorder"]["realtime"])
-        monitor = tree.get("monitor") or {}
-        recorder = tree.get("recorder") or {}
-        cpus = {
-            entry["name"]: _cpu_list(path, entry["name"], entry["cpus"])
-            for entry in tree["services"]
-            if entry.get("cpus") is not None
-        }
-        for name, section in (
-            ("can_bus", tree["can_bus"]),
-            (MONITOR, monitor),
-            (RECORDER, recorder),
-        ):
-            if section.get("cpus") is not None:
-                cpus[name] = _cpu_list(path, name, section["cpus"])
-        return cls(
-            services,
-            stop_order,
-            tree["can_bus"]["channel"],
-            realtime,
-            int(monitor["realtime"]) if monitor.get("realtime") else None,
-            int(monitor["nice"]) if monitor.get("nice") is not None else None,
-            int(recorder["nice"]) if recorder.get("nice") is not None else None,
-            str(tree["can_bus"].get("server", "exo-relay")),
-            cpus,
-        )
-
-    def cpu_layout(self, available: set[int]) -> dict[str, tuple[int, ...]]:
-        """The layout to apply on a host whose usable CPUs are ``available``: all of
-        it, or nothing when the host lacks a CPU it names (a layout cut to fit would
-        put the whole chain on one CPU)."""
-        named = {cpu for cpus in self.cpus.values() for cpu in cpus}
-        return dict(self.cpus) if named <= available else {}
-
-
-def _cpu_list(path: Path, name: str, value: Any) -> tuple[int, ...]:
-    if (
-        not isinstance(value, list)
-        or not value
-        or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in value)
-    ):
-        raise ConfigError(
-            f"{path}: {name}.cpus must be a non-empty list of CPU numbers, got {value!r}"
-        )
-    return tuple(sorted(set(value)))
-
-
-def pin_threads(pid: int, cpus: tuple[int, ...]) -> bool:
-    """Restrict every thread of ``pid`` to ``cpus``; threads started later inherit it."""
-    try:
-        for tid in _threads(pid):
-            os.sched_setaffinity(tid, cpus)
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-def _threads(pid: int) -> list[int]:
-    try:
-        return [int(tid) for tid in os.listdir(f"/proc/{pid}/task")]
-    except OSError:
-        return [pid]
-
-
-# Zenoh's runtime threads (tokio workers): rx-N, tx-N, acc-N, net-N, app-N.
-ZENOH_IO_THREADS = ("rx-", "tx-", "acc-", "net-", "app-")
-
-
-def _thread_name(pid: int, tid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
-    except OSError:
-        return ""
-
-
-def request_realtime(pid: int, priority: int, only_prefixes: tuple[str, ...] | None = None) -> str:
-    """Ask for SCHED_FIFO; return what the process got ("fifo", "nice" or "normal").
-
-    Linux schedules threads, not processes: every existing thread (Zenoh's, the CAN
-    reader's) is raised too, or the loop would wait on threads it outranks. With
-    ``only_prefixes``, only the threads whose names start so are raised.
-    """
-    try:
-        for tid in _threads(pid):
-            if only_prefixes is None or _thread_name(pid, tid).startswith(only_prefixes):
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-        return "fifo"
-    except (PermissionError, OSError, AttributeError):
-        pass
-    try:
-        os.setpriority(os.PRIO_PROCESS, pid, -5)
-        return "nice"
-    except (PermissionError, OSError):
-        return "normal"
-
-
-def _renice(
-    pid: int, nice: int, only_prefixes: tuple[str, ...], also: tuple[int | None, ...] = ()
-) -> str:
-    """Threads of ``pid`` named ``only_prefixes…``, and the ``also`` thread ids, at
-    ``nice`` (Linux keeps a nice value per thread; others in the process, such as an
-    embedding program's worker pools, keep theirs)."""
-    try:
-        for tid in _threads(pid):
-            if tid in also or _thread_name(pid, tid).startswith(only_prefixes):
-                os.setpriority(os.PRIO_PROCESS, tid, nice)
-    except (PermissionError, OSError) as exc:
-        log.warning("could not renice process %d to %d: %s", pid, nice, exc)
-        return "normal"
-    return f"nice {nice}"
-
-
-def lower_priority(tid: int, priority: int) -> None:
-    """Move one consumer thread below its process's I/O threads."""
-    try:
-        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as exc:  # the thread may have ended
-        log.debug("could not reset scheduling of %d: %s", tid, exc)
 
 
 def _dump_private(config: ExoConfig, path: Path) -> None:
@@ -303,184 +146,6 @@ class UpOptions:
     # exo up --no-pin-cpus: leave every process free to run on any CPU (topology.yaml's
     # ``cpus:`` layout is applied otherwise, where the host has those CPUs).
     pin_cpus: bool = True
-
-
-_PR_SET_PDEATHSIG = 1
-
-
-def _hang_up_when_the_launcher_dies() -> None:
-    """In the child before exec: SIGHUP when the launcher's thread that started it dies.
-
-    A SIGKILLed launcher cleans up nothing, and each service in its own session would
-    otherwise run on unsupervised; on SIGHUP a service stops at once (NodeRuntime), the
-    torque service with a hard zero (docs/safety.md, the kill matrix). Linux only; where
-    prctl is missing the services simply do not get the signal.
-    """
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGHUP, 0, 0, 0)
-        if os.getppid() == 1:  # the launcher died before prctl took effect
-            os.kill(os.getpid(), signal.SIGHUP)
-    except (OSError, AttributeError):
-        pass
-
-
-@dataclass
-class ManagedProcess:
-    name: str
-    argv: list[str]
-    log_path: Path
-    popen: subprocess.Popen[bytes] | None = None
-    killed_by_scenario: bool = False
-    forced: bool = False
-    started_s: float = 0.0
-    cpu_s: float | None = None
-    wall_s: float | None = None
-    scheduling: str = "normal"
-
-    def start(self, env: dict[str, str]) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        logfile = self.log_path.open("wb")
-        self.popen = subprocess.Popen(
-            self.argv,
-            stdout=logfile,
-            stderr=subprocess.STDOUT,
-            env=env,
-            start_new_session=True,
-            preexec_fn=_hang_up_when_the_launcher_dies,
-        )
-        logfile.close()
-        self.started_s = time.monotonic()
-
-    @property
-    def returncode(self) -> int | None:
-        if self.popen is None:
-            return None
-        self._reap()
-        # Not popen.poll(): it would reap a child that exits just now without its usage.
-        return self.popen.returncode
-
-    def _reap(self) -> None:
-        """Collect an exited child with its resource usage, so a service that ends by
-        itself (imu_bridge at the end of the scenario) still reports its CPU time."""
-        popen = self.popen
-        if popen is None or popen.returncode is not None:
-            return
-        try:
-            pid, status, usage = os.wait4(popen.pid, os.WNOHANG)
-        except ChildProcessError:
-            popen.poll()  # reaped elsewhere: let Popen settle its return code
-            return
-        if pid == 0:
-            return
-        popen.returncode = os.waitstatus_to_exitcode(status)
-        self.cpu_s = usage.ru_utime + usage.ru_stime
-        self.wall_s = time.monotonic() - self.started_s
-
-    def _wait(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while self.returncode is None:
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.01)
-        return True
-
-    def send_signal(self, signum: int) -> None:
-        if self.popen is not None and self.returncode is None:
-            self.popen.send_signal(signum)
-
-    def stop(self, signum: int = signal.SIGTERM, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        if self.popen is None:
-            return -1
-        if self.returncode is None:
-            self._sample_usage()
-            self.popen.send_signal(signum)
-            if not self._wait(timeout_s):
-                log.error(
-                    "%s ignored %s for %.0f s; killing it",
-                    self.name,
-                    signal.Signals(signum).name,
-                    timeout_s,
-                )
-                self.forced = True
-                self.popen.kill()
-                self._wait(10.0)
-                if self.popen.returncode is None:
-                    self.popen.wait()
-        return self.popen.returncode
-
-    def _sample_usage(self) -> None:
-        """CPU seconds used so far: tells a user which service loads the machine."""
-        try:
-            times = psutil.Process(self.popen.pid).cpu_times()  # type: ignore[union-attr]
-        except psutil.Error:
-            return
-        self.cpu_s = times.user + times.system
-        self.wall_s = time.monotonic() - self.started_s
-
-
-def process_cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
-
-
-def free_ports(count: int) -> list[int]:
-    """Distinct free TCP ports on 127.0.0.1 (held open together so they differ)."""
-    sockets = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            sockets.append(s)
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
-
-
-def port_is_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        # As the CAN server does: a port in TIME_WAIT from the previous run is free.
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        return True
-
-
-def wait_for_port(port: int, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
-        time.sleep(0.05)
-    return False
-
-
-def mesh(endpoints: dict[str, str], me: str, credentials: Path | None = None) -> ZenohConfig:
-    """Each peer listens on its own loopback port; every pair is linked once, opened by
-    the side exolink/access.py names (publishers open links to their consumers, so each
-    consumer authenticates its sources). With ``credentials`` (the run's file), the
-    session presents ``me``'s identity, takes only peers with a run credential, and, if
-    it is a consumer of topics (``GUARDED``), applies its identity's access rules."""
-    peers = [name for name in endpoints if name != me]
-    settings: dict[str, Any] = {}
-    if credentials is not None:
-        settings = {
-            "identity": me,
-            "password": read_password(credentials.parent, me),
-            "dictionary_file": str(credentials),
-            "access_control": me in GUARDED or me in OBSERVERS,
-        }
-    return ZenohConfig(
-        mode="peer",
-        listen=[endpoints[me]],
-        connect=[endpoints[name] for name in connects_to(me, peers)],
-        **settings,
-    )
 
 
 def _default_run_dir(scenario: str) -> Path:
@@ -805,9 +470,7 @@ class Stack:
             # (the monitor's included).
             lower_priority(recorder.popen.pid, self._chain_floor() - 5)
         elif recorder is not None and recorder.popen and self.topology.recorder_nice is not None:
-            recorder.scheduling = _renice(
-                recorder.popen.pid, self.topology.recorder_nice, ("",), ()
-            )
+            recorder.scheduling = renice(recorder.popen.pid, self.topology.recorder_nice, ("",), ())
         self._raise_supervising_thread()
         # The monitor (this process) stays off the real-time levels, niced (the default)
         # or with only its Zenoh I/O threads raised: as a whole real-time process it
@@ -820,7 +483,7 @@ class Stack:
         elif self.topology.monitor_nice is not None:
             # Its Zenoh I/O threads (which drain the chain's links to it) and its
             # consumer; the rest of this process (e.g. `exo bench`'s own) is left alone.
-            self.launcher_scheduling = _renice(
+            self.launcher_scheduling = renice(
                 os.getpid(), self.topology.monitor_nice, ZENOH_IO_THREADS, (self.monitor.drain_tid,)
             )
         # imu_bridge waits for the monitor too, so the report sees every sample.
@@ -939,7 +602,7 @@ class Stack:
         self._resume_due(time.monotonic(), everything=True)  # a stopped process ignores TERM
         time.sleep(0.2)  # let the last samples of the stream drain through the chain
         if self.launcher_scheduling in ("fifo", "fifo-io"):
-            for tid in _threads(os.getpid()):
+            for tid in threads(os.getpid()):
                 try:
                     os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
                 except OSError as exc:  # a thread may have ended meanwhile
@@ -976,85 +639,3 @@ class Stack:
                 self.can_server.stop(signal.SIGKILL, timeout_s=2.0)
         finally:
             self.rt_throttling.restore()
-
-
-def _read_stats(stats_dir: Path) -> dict[str, dict[str, Any]]:
-    stats = {}
-    for path in stats_dir.glob("*.json"):
-        try:
-            stats[path.stem] = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            log.error("cannot read %s: %s", path, exc)
-    return stats
-
-
-SIGNALS_FILE = "signals.npz"
-
-
-def _save_signals(stack: Stack) -> Path:
-    """The monitor's per-leg series (truth, phase, torque), for plots and evaluations:
-    ``{side}/{name}`` arrays, e.g. ``right/torque_ref`` (deploy/torque_eval.py reads it)."""
-    assert stack.monitor is not None
-    arrays = {
-        f"{side}/{name}": values
-        for side in keys.LEG_SIDES
-        for name, values in stack.monitor.arrays(side).items()
-    }
-    path = stack.run_dir / SIGNALS_FILE
-    np.savez_compressed(path, **arrays)
-    return path
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
-def _already_stopping(signum: int, frame: object) -> None:
-    log.warning("already stopping; signal %d ignored", signum)
-
-
-def _shield_the_stop() -> None:
-    """Once the stack is stopping, another SIGTERM must not cut the stop or the report short."""
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _already_stopping)
-
-
-def up(options: UpOptions) -> tuple[dict[str, Any], int]:
-    """Bring the stack up, run the scenario, bring it down; return (report, exit code)."""
-    # SIGTERM (docker stop, a supervisor, kill) takes Ctrl-C's path: every service is
-    # stopped, the report written, and the host's RT limit put back.
-    if threading.current_thread() is not threading.main_thread():
-        return _up(options)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        return _up(options)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _up(options: UpOptions) -> tuple[dict[str, Any], int]:
-    with Stack(options) as stack:
-        print(f"run directory: {stack.run_dir}")
-        print(
-            f"CAN bus: interface={stack.can_interface} channel={public_channel(stack.can_channel)}"
-        )
-        print(f"zenoh monitor endpoint: {stack.monitor_zenoh.listen[0]}", flush=True)
-        try:
-            stack.start()
-            stack.run_scenario()
-        except KeyboardInterrupt:
-            stack.aborted = "interrupted"
-        _shield_the_stop()
-        codes = stack.stop()
-        stats = _read_stats(stack.run_dir / "stats")
-        assert stack.monitor is not None
-        report = build_report(stack, codes, stats)
-        report.setdefault("paths", {})["signals"] = str(_save_signals(stack))
-    report_path = options.report or stack.run_dir / "report.json"
-    report_path.parent.mkdir(parents=True, exist_ok=True)
-    report_path.write_text(json.dumps(report, indent=2))
-    report.setdefault("paths", {})["report"] = str(report_path)
-    clean = stack.aborted is None and all(
-        code == 0 or stack.processes[name].killed_by_scenario for name, code in codes.items()
-    )
-    return report, 0 if clean else 1

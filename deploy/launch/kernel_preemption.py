@@ -6,7 +6,7 @@ fault, writeback, freeing memory) runs only when that kernel path returns or rea
 one of its explicit rescheduling points. SCHED_FIFO does not help: priority decides who
 runs next, not when the kernel lets go. On this project's VM (``Dynamic Preempt: none``)
 the soaks' rare 10-125 ms stalls were seen at the same moments by an idle real-time
-witness above every stage (``deploy.host_witness``), with no steal time: the CPU was
+witness above every stage (``deploy.launch.host_witness``), with no steal time: the CPU was
 held by the kernel. ``full`` (``preempt=full`` on the kernel command line of a
 PREEMPT_DYNAMIC kernel) or a PREEMPT_RT kernel bounds that wait (docs/torque.md, "Host
 setup").

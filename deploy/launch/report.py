@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deploy.host_load import foreign_load, outside_cpu_s, read_cpu_times, read_process_times
+from deploy.launch.host_load import foreign_load, outside_cpu_s, read_cpu_times, read_process_times
 from exolink import keys
 from exolink.can_bus import public_channel
 from exolink.metrics import (
@@ -20,7 +20,7 @@ from exolink.metrics import (
 )
 
 if TYPE_CHECKING:
-    from deploy.launcher import Stack
+    from deploy.launch.stack import Stack
 
 
 def _phase_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
