@@ -286,10 +286,11 @@ def bench(
     rt_throttling: RtThrottlingOption = RtThrottlingMode.KEEP,
 ) -> None:
     """The benchmark suite: codec, messages, estimators, emulator, optimizer, full chain."""
-    from deploy.bench import run_benchmarks
+    from deploy.bench.output import write_json
+    from deploy.bench.suite import run_benchmarks
 
     results = run_benchmarks(quick=quick, console=console, rt_throttling=rt_throttling.value)
-    out.write_text(json.dumps(results, indent=2))
+    write_json(results, out)
     console.print(f"benchmarks written to {out}")
 
 

@@ -3,7 +3,7 @@
 For each walking speed it brings the whole stack up (real processes, real buses, the
 chosen phase estimator), walks the ``walk-{speed}`` scenario and takes Eq. 14 from the
 run's own report. Then it measures the closed-loop torque bandwidth at 16 N·m and the
-unpowered backdrive torque (deploy/torque_bench.py, offline/motor_emul/characterise.py),
+unpowered backdrive torque (deploy/bench/torque_bandwidth.py, offline/motor_emul/characterise.py),
 and writes one JSON table and one figure: tracking error per speed next to the paper's,
 and reference against measured torque over a few strides at each speed.
 """
@@ -153,7 +153,7 @@ def evaluate(
 
 
 def _bench(overrides: Sequence[str]) -> dict[str, Any]:
-    from deploy.torque_bench import closed_loop_bandwidth, slew_limited_bandwidth_hz
+    from deploy.bench.torque_bandwidth import closed_loop_bandwidth, slew_limited_bandwidth_hz
     from offline.motor_emul.characterise import backdrive_rms
 
     config = load_config(overrides=list(overrides))

@@ -10,7 +10,7 @@ needs almost no CPU, so a late wake-up here means that nothing at that priority 
 run on that CPU: either the hypervisor held the virtual CPU (its steal grows) or the
 kernel itself ran with preemption off (steal flat). When the torque loop's worst
 lateness lines up with a witness event, the stall was the host's; when no witness saw
-anything, it was the stack's (or its priorities'). ``deploy.recording.soak_bench``
+anything, it was the stack's (or its priorities'). ``deploy.bench.soak``
 runs it beside every soak.
 
 Steal is counted in clock ticks (10 ms at the usual USER_HZ of 100): a short host

@@ -2,7 +2,7 @@
 
 import pytest
 
-from deploy.zenoh_baseline import measure
+from deploy.bench.zenoh_baseline import measure
 
 pytestmark = pytest.mark.integration
 

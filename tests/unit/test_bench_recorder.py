@@ -2,7 +2,7 @@
 
 import pytest
 
-from deploy.bench import STACK_CAN_FRAMES_PER_S, STACK_ZENOH_MSGS_PER_S, bench_recorder
+from deploy.bench.suite import STACK_CAN_FRAMES_PER_S, STACK_ZENOH_MSGS_PER_S, bench_recorder
 
 
 def test_recorder_bench_records_the_stack_mix_without_gaps():
@@ -14,7 +14,7 @@ def test_recorder_bench_records_the_stack_mix_without_gaps():
 
 
 def test_cpu_per_unit_of_work_from_a_report():
-    from deploy.bench import cpu_per_unit
+    from deploy.bench.suite import cpu_per_unit
 
     report = {
         "duration_s": 10.0,

@@ -6,8 +6,8 @@ import subprocess
 import sys
 import time
 
+from deploy.bench.soak import _attribute
 from deploy.launch.host_witness import cpu_steal_ticks, matching_events
-from deploy.recording.soak_bench import _attribute
 
 PROC_STAT = """cpu  10 0 5 100 0 0 1 7 0 0
 cpu0 5 0 2 50 0 0 1 3 0 0

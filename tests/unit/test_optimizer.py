@@ -308,7 +308,7 @@ def test_infeasible_requirements_name_the_constraint():
 
 
 def test_full_sweep_gives_a_refined_feasible_design_per_mass():
-    # Speed is measured by `exo bench` (deploy/bench.py times this very sweep), not here.
+    # Speed is measured by `exo bench` (deploy/bench/suite.py times this very sweep), not here.
     masses = np.arange(10.0, 100.5, 1.0)
     designs = sweep(masses)
     assert len(designs) == 91 and all(d.feasible and d.refined for d in designs)

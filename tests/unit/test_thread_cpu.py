@@ -1,10 +1,10 @@
-"""deploy/thread_cpu: which processes of the machine are the stack's, and what they are."""
+"""deploy/bench/thread_cpu: which processes of the machine are the stack's, and what they are."""
 
 import os
 
 import pytest
 
-from deploy.thread_cpu import main, process_name, thread_times
+from deploy.bench.thread_cpu import main, process_name, thread_times
 
 
 def test_services_recorder_and_launcher_are_named_and_strangers_are_not():

@@ -2,7 +2,7 @@
 
 import pytest
 
-from deploy.torque_bench import closed_loop_bandwidth, slew_limited_bandwidth_hz
+from deploy.bench.torque_bandwidth import closed_loop_bandwidth, slew_limited_bandwidth_hz
 from exolink.config import load_config
 
 

@@ -141,9 +141,9 @@ def bench_optimizer() -> dict[str, Any]:
 
 
 def bench_torque_loop(quick: bool) -> dict[str, Any]:
-    """Closed-loop bandwidth at 16 N·m (deploy/torque_bench.py), the open-loop torque-mode
+    """Closed-loop bandwidth at 16 N·m (deploy/bench/torque_bandwidth.py), the open-loop torque-mode
     bandwidth of the emulated actuator, and its unpowered backdrive torque."""
-    from deploy.torque_bench import closed_loop_bandwidth, slew_limited_bandwidth_hz
+    from deploy.bench.torque_bandwidth import closed_loop_bandwidth, slew_limited_bandwidth_hz
     from exolink.config import load_config
     from offline.motor_emul.characterise import backdrive_rms, torque_chirp_bandwidth
 
@@ -318,7 +318,7 @@ def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
 
 
 def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
-    from deploy.zenoh_baseline import measure
+    from deploy.bench.zenoh_baseline import measure
     from exolink.messages import ImuFrame
 
     size = len(ImuFrame().encode())  # the chain's first hop carries IMU frames

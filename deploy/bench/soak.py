@@ -1,6 +1,6 @@
 """Soak benchmark: a long full-stack ``exo up --record`` run, then the recording checked.
 
-    python -m deploy.recording.soak_bench --duration 600 --out runs/soak
+    python -m deploy.bench.soak --duration 600 --out runs/soak
 
 runs ``walk-1.0`` with both legs (IMU frames at 500 Hz, torque 1 kHz per leg, CAN
 command/reply/sensor frames) for ``--duration`` seconds with the recorder, and writes
@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from deploy.bench.output import emit
 from deploy.launch.host_witness import WitnessRun, matching_events
 from deploy.launch.rt_throttling import RtThrottlingMode
 from deploy.recording.trace import trace
@@ -147,23 +148,17 @@ def main() -> None:
         default=RtThrottlingMode.KEEP.value,
         help="as exo up --rt-throttling (docs/torque.md, 'Host setup')",
     )
+    parser.add_argument(
+        "--json", action="store_true", help="print the JSON instead of the table of figures"
+    )
     args = parser.parse_args()
     result = run(args.duration, args.out, args.scenario, args.rt_throttling)
-    print(
-        json.dumps(
-            {
-                k: result[k]
-                for k in (
-                    "exo_up_exit_code",
-                    "recording",
-                    "check",
-                    "messages_dropped",
-                    "stall_attribution",
-                )
-            },
-            indent=2,
-        )
-    )
+    summary = {
+        k: result[k]
+        for k in ("exo_up_exit_code", "recording", "check", "messages_dropped", "stall_attribution")
+    }
+    # soak.json (written by run) is the whole result; this is its summary.
+    emit(summary, title=f"recording soak, {args.duration:.0f} s", as_json=args.json)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """CPU and latency of a CAN server for python-can's remote interface, at the stack's load.
 
-    python -m deploy.can_server_bench [--server exo-relay|python-can-remote|both]
+    python -m deploy.bench.can_server [--server exo-relay|python-can-remote|both]
                                       [--duration 20] [--rate 1000] [--listeners 1]
 
 Starts the server on a free loopback port, then, as the stack does, an "actuator"
@@ -16,7 +16,6 @@ handle in ``finally``. Not a unit test: it takes real time, on a noisy host.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import threading
@@ -28,6 +27,7 @@ import can
 import numpy as np
 import psutil
 
+from deploy.bench.output import add_output_options, emit
 from deploy.launch.endpoints import free_ports, wait_for_port
 from exolink.can_bus import CAN_SERVERS, remote_channel_url, remote_server_command
 
@@ -147,7 +147,7 @@ def bench_server(server: str, duration_s: float, rate_hz: float, listeners: int)
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        "python -m deploy.can_server_bench",
+        "python -m deploy.bench.can_server",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--listeners", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=None)
+    add_output_options(parser)
     args = parser.parse_args(argv)
     if not (0 < args.duration <= 3600 and 0 < args.rate <= 5000 and 0 <= args.listeners <= 8):
         parser.error("need 0 < duration <= 3600 s, 0 < rate <= 5000 Hz and 0-8 listeners")
@@ -164,10 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(results) == 2 and results[0]["server_cpu_s"]:
         ratio = results[1]["server_cpu_s"] / results[0]["server_cpu_s"]
         results.append({"cpu_ratio_stock_over_relay": round(ratio, 2)})
-    text = json.dumps(results, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
+    emit(results, title="CAN bus server", out=args.out, as_json=args.json)
     return 0
 
 

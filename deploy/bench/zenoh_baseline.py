@@ -1,6 +1,6 @@
 """A bare 3-hop Zenoh relay in Python: the floor the full chain's latency is judged by.
 
-    python -m deploy.zenoh_baseline [--seconds 10] [--rate 500] [--payload 80]
+    python -m deploy.bench.zenoh_baseline [--seconds 10] [--rate 500] [--payload 80]
 
 Four processes on 127.0.0.1 (multicast scouting off, explicit endpoints): a source
 publishes ``--payload``-byte samples at ``--rate`` Hz, two relays each take a sample
@@ -30,6 +30,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from deploy.bench.output import add_output_options, emit
 
 STAMP = struct.Struct("<q")
 # The chain's own keys, published by the identities that own them, so that with access
@@ -123,7 +125,7 @@ def measure(
         raise ValueError("seconds in (0, 600], rate in (0, 10 kHz], payload 8 B-65 kB")
     ports = free_ports(3)
     endpoint = [f"tcp/127.0.0.1:{port}" for port in ports]
-    python = [sys.executable, "-m", "deploy.zenoh_baseline"]
+    python = [sys.executable, "-m", "deploy.bench.zenoh_baseline"]
     procs: list[subprocess.Popen[bytes]] = []
     cpu_s = 0.0
     with tempfile.TemporaryDirectory() as tmp:
@@ -242,12 +244,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="every session authenticates and applies the stack's rules",
     )
+    add_output_options(parser)
     args = parser.parse_args(argv)
     try:
         result = measure(args.seconds, args.rate, args.payload, access_control=args.access_control)
     except ValueError as exc:
         parser.error(str(exc))
-    print(json.dumps(result, indent=2))
+    emit(result, title="3-hop Zenoh baseline", out=args.out, as_json=args.json)
     return 0
 
 

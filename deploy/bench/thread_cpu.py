@@ -1,6 +1,6 @@
 """CPU per process and per thread of a running stack, over a window, from /proc.
 
-    python -m deploy.thread_cpu --seconds 15 [--threads 25]
+    python -m deploy.bench.thread_cpu --seconds 15 [--threads 25]
 
 Run it while ``exo up`` streams. It samples every thread's utime + stime twice and
 prints the difference as a percentage of one core: per service (``exo run NAME``,

@@ -1,6 +1,6 @@
 """Real-time pacing benchmark of the motor emulator node behind a real CAN bus.
 
-    python -m deploy.emulator_bench --duration 600 [--rate 1000] [--out FILE]
+    python -m deploy.bench.emulator --duration 600 [--rate 1000] [--out FILE]
 
 Starts, in a temporary directory, a python-can-remote server on 127.0.0.1, and the
 emulator node as its own process (``python -m deploy.cli run motor_emul --config FILE``,
@@ -33,6 +33,7 @@ import can
 import numpy as np
 import yaml
 
+from deploy.bench.output import add_output_options, emit
 from exolink import can_codec as cc
 from exolink.can_bus import remote_channel_url, remote_server_command
 from exolink.errors import ExoError
@@ -262,15 +263,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--miss-after", type=float, default=0.1, help="a reply later than this (s) counts as missed"
     )
-    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    add_output_options(parser)
     args = parser.parse_args(argv)
     if not (0 < args.duration <= 24 * 3600 and 0 < args.rate <= 5000):
         parser.error("need 0 < duration <= 86400 s and 0 < rate <= 5000 Hz")
     result = run_bench(args.duration, args.rate, args.miss_after)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
+    emit(result, title="motor emulator pacing", out=args.out, as_json=args.json)
     return 0
 
 
