@@ -5,16 +5,16 @@ from __future__ import annotations
 import importlib
 import json
 import logging
-import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from deploy.launch.rt_throttling import RtThrottlingMode
+from deploy.profiling import run_profiled
 from exolink.config import load_config
 from exolink.errors import ConfigError, ExoError
 from exolink.node import configure_logging
@@ -78,31 +78,11 @@ def run(
     configure_logging(name)
     module = importlib.import_module(SERVICES[name])
     try:
-        code = _run_profiled(name, module.main, cfg)
+        code = run_profiled(name, module.main, cfg)
     except ExoError as exc:
         logging.getLogger(f"exo.{name}").error("%s failed: %s", name, exc)
         raise typer.Exit(1) from exc
     raise typer.Exit(code)
-
-
-def _run_profiled(name: str, main: Any, cfg: Any) -> int:
-    """Run a service's main; with ``EXO_PROFILE_DIR`` set, under cProfile (its main
-    thread, CPU time), the statistics written to ``{dir}/{service}.pstats`` at exit
-    (docs/performance.md: a deterministic profile of where a loop's time goes)."""
-    directory = os.environ.get("EXO_PROFILE_DIR")
-    if not directory:
-        return main(cfg)
-    import cProfile
-    import time
-
-    # The thread's CPU clock, not the wall: time spent preempted, or waiting for the
-    # GIL or a socket, is not the loop's work.
-    profiler = cProfile.Profile(time.thread_time)
-    try:
-        return profiler.runcall(main, cfg)
-    finally:
-        Path(directory).mkdir(parents=True, exist_ok=True)
-        profiler.dump_stats(str(Path(directory) / f"{name}.pstats"))
 
 
 @app.command()
@@ -378,8 +358,8 @@ def _register_subcommands(argv: list[str]) -> None:
     if len(argv) > 1 and argv[1] == "run":
         return
     from deploy.can_tools import can_app
-    from deploy.compose_secrets import compose_app
-    from deploy.eval_cli import eval_app
+    from deploy.compose.provision import compose_app
+    from deploy.evaluation.cli import eval_app
     from deploy.torque_cli import torque_app
     from offline.gait.cli import gait_app
     from offline.phase.cli import phase_app

@@ -1,4 +1,4 @@
-# The same topology as deploy/topology.yaml, for docker-compose.
+# The same topology as deploy/launch/topology.yaml, for docker-compose.
 # Every container uses the host network and binds 127.0.0.1 only: no bridge
 # network, no multicast, nothing reachable from outside the machine.
 #

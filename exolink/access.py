@@ -71,7 +71,7 @@ CONNECT_ORDER = (
 # In a run directory: every identity's ``user:password``, the listeners' dictionary
 # (zenoh's format), readable by the run's user only.
 CREDENTIALS_FILE = "zenoh-credentials.txt"
-# In the compose bring-up's secrets directory (deploy/compose_secrets.py): the CA that
+# In the compose bring-up's secrets directory (deploy/compose/provision.py): the CA that
 # signed its router's TLS certificate.
 CA_CERTIFICATE_FILE = "tls/ca.pem"
 

@@ -250,7 +250,7 @@ class TorqueConfig(StrictModel):
     # host does not end a session; at most 1 s of an unanswered actuator.
     can_fault_timeout_s: float = Field(default=0.250, gt=0, le=1.0)
     fade_time_s: float = Field(default=0.3, gt=0, le=5.0)
-    # Tuned in the lock-step simulator (deploy/lockstep.py) against the emulator for
+    # Tuned in the lock-step simulator (offline/lockstep.py) against the emulator for
     # robustness to 1-5 ms of reply jitter, not for the best case (docs/torque.md).
     # Non-negative: a negative gain turns the torque loop into positive feedback.
     kp: float = Field(default=0.5, ge=0, le=10)

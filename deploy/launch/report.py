@@ -173,7 +173,7 @@ def _cpu_section(stack: Stack) -> dict[str, Any]:
         "stack_cpu_s": total,
         "wall_s": wall_s,
         "stack_cpu_cores": total / wall_s if total is not None and wall_s > 0 else None,
-        # Load from outside the stack over the same span (deploy/host_load.py).
+        # Load from outside the stack over the same span (deploy/launch/host_load.py).
         "host": foreign_load(
             stack.host_cpu_at_start,
             read_cpu_times(),

@@ -141,7 +141,7 @@ class UpOptions:
     rerun: bool = False
     rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
     # exo up --rt-throttling off: lift the kernel's real-time runtime limit for the run
-    # (deploy/rt_throttling.py); "keep" leaves the host as it is.
+    # (deploy/launch/rt_throttling.py); "keep" leaves the host as it is.
     rt_throttling: str = "keep"
     # exo up --no-pin-cpus: leave every process free to run on any CPU (topology.yaml's
     # ``cpus:`` layout is applied otherwise, where the host has those CPUs).

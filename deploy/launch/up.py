@@ -34,7 +34,7 @@ SIGNALS_FILE = "signals.npz"
 
 def _save_signals(stack: Stack) -> Path:
     """The monitor's per-leg series (truth, phase, torque), for plots and evaluations:
-    ``{side}/{name}`` arrays, e.g. ``right/torque_ref`` (deploy/torque_eval.py reads it)."""
+    ``{side}/{name}`` arrays, e.g. ``right/torque_ref`` (deploy/evaluation/torque.py reads it)."""
     assert stack.monitor is not None
     arrays = {
         f"{side}/{name}": values

@@ -142,9 +142,9 @@ def record(
             duration_s=duration,
             key_expr=key_expr,
         )
-        from deploy.cli import _run_profiled
+        from deploy.profiling import run_profiled
 
-        code = _run_profiled("recorder", lambda c: run_recorder(c, options), cfg)
+        code = run_profiled("recorder", lambda c: run_recorder(c, options), cfg)
     except (ExoError, ValueError) as exc:
         raise _fail(str(exc), 1) from exc
     raise typer.Exit(code)

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from deploy.compose_secrets import CAN_ENV, service_config_name, write_compose_secrets
+from deploy.compose.provision import CAN_ENV, service_config_name, write_compose_secrets
 from deploy.launch.endpoints import free_ports
 from exolink import keys
 from exolink.access import read_password

@@ -15,7 +15,7 @@ import pytest
 import yaml
 import zenoh
 
-from deploy.compose_secrets import write_compose_secrets
+from deploy.compose.provision import write_compose_secrets
 from deploy.launch.endpoints import free_ports
 from exolink import keys
 from exolink.access import CREDENTIALS_FILE, IDENTITIES, read_password

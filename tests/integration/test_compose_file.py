@@ -11,7 +11,7 @@ import jsonschema
 import pytest
 import yaml
 
-from deploy.compose_secrets import DEFAULT_MOUNT, DEFAULT_ROUTER_ENDPOINT, router_config
+from deploy.compose.provision import DEFAULT_MOUNT, DEFAULT_ROUTER_ENDPOINT, router_config
 from deploy.launch.topology import TOPOLOGY_PATH, Topology
 from exolink.can_bus import CAN_SERVERS
 from exolink.config import load_config

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from deploy.lockstep import simulate
 from exolink.config import load_config
 from exolink.firmware import ranges_for_firmware
+from offline.lockstep import simulate
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore
 from services.optimizer.cli import optimize_command

@@ -361,7 +361,7 @@ def test_scenario_can_fault_events_validate_and_release_on_the_simulation_clock(
 
 
 def test_lockstep_simulation_with_configured_silence_faults() -> None:
-    from deploy.lockstep import simulate
+    from offline.lockstep import simulate
 
     config = ExoConfig()
     config.motor_emul.faults = [CanFaultConfig(kind="silence", start_s=1.0, duration_s=1.0)]

@@ -1,4 +1,4 @@
-"""deploy/host_load: the host's load from outside the stack, from /proc/stat."""
+"""deploy/launch/host_load: the host's load from outside the stack, from /proc/stat."""
 
 import os
 

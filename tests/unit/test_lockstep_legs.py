@@ -1,5 +1,5 @@
 """The lock-step simulator drives both legs through one emulator and one bus, as the
-stack does (deploy.lockstep.simulate_legs)."""
+stack does (offline.lockstep.simulate_legs)."""
 
 import subprocess
 import sys
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.lockstep import simulate, simulate_legs
 from exolink.config import load_config
+from offline.lockstep import simulate, simulate_legs
 
 
 def test_both_legs_walk_assisted_and_one_leg_alone_is_the_same_leg():
@@ -45,7 +45,7 @@ import sys
 for name in ("zenoh", "can", "can_remote", "rerun"):
     sys.modules[name] = None
 from exolink.config import load_config
-from deploy.lockstep import simulate_legs
+from offline.lockstep import simulate_legs
 legs = simulate_legs(load_config(None), "walk-1.0", duration_s=0.5)
 print(sorted((side, len(result.t_s)) for side, result in legs.items()))
 """

@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deploy.lockstep import simulate
 from exolink.can_codec import MitReply
 from exolink.config import load_config
 from exolink.messages import AssistState, GaitState, PhaseEstimate
+from offline.lockstep import simulate
 from services.torque.controller import ControllerParams, LegController, LegInputs
 from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
 

@@ -1,8 +1,8 @@
 """The distributed loop on a host that freezes the torque process now and then
-(deploy.lockstep's stall model): assistance must survive the freezes."""
+(offline.lockstep's stall model): assistance must survive the freezes."""
 
-from deploy.lockstep import simulate
 from exolink.config import load_config
+from offline.lockstep import simulate
 
 
 def test_freezes_longer_than_the_phase_timeout_do_not_drop_assistance():

@@ -41,7 +41,7 @@ def torque(
 ) -> None:
     """Tracking error (Eq. 14) at four speeds in the distributed loop, next to the paper's
     Fig. 9B, plus the closed-loop bandwidth at 16 N m and the backdrive torque."""
-    from deploy.torque_eval import evaluate
+    from deploy.evaluation.torque import evaluate
 
     try:
         speed_list = [float(s) for s in speeds.split(",") if s.strip()]

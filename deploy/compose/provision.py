@@ -56,7 +56,7 @@ from exolink.access import (
 from exolink.config import load_config
 from exolink.errors import ConfigError
 
-COMPOSE_DIR = Path(__file__).resolve().parent / "compose"
+COMPOSE_DIR = Path(__file__).resolve().parent
 BASE_CONFIG = COMPOSE_DIR / "service-base.yaml"
 DEFAULT_OUT = COMPOSE_DIR / "secrets"
 DEFAULT_MOUNT = "/secrets"
