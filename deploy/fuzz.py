@@ -44,13 +44,16 @@ from deploy.can_relay.core import (
 )
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
+    REPLY_ARBITRATION_ID,
     MitCommand,
     MitReply,
+    MotorCommandFrame,
     TorqueSensorReading,
     classify_frame,
     encode_command,
     encode_reply,
     encode_torque_sensor,
+    torque_sensor_arbitration_id,
 )
 from exolink.can_loopback import (
     CONTROL,
@@ -75,8 +78,8 @@ from exolink.messages import (
     encode_batch,
 )
 from exolink.scenario import load_scenario
-from services.torque import user_control
-from services.torque.controller import BusAction, ControllerParams, LegController, LegInputs
+from services.torque.controller import ControllerParams
+from services.torque.core import TorqueCore
 
 HANG_S = 2.0
 MAX_RANDOM_BYTES = 300
@@ -242,9 +245,8 @@ def _relay_seeds() -> list[bytes]:
 
 
 def _torque_control(data: bytes) -> None:
-    params = ControllerParams()
-    controllers = {side: LegController(side, params) for side in ("left", "right")}
-    ok, payload = user_control.handle(data.decode("utf-8", "replace"), controllers, 1.0)
+    core = TorqueCore(ControllerParams(), {"right": 1, "left": 2}, -1, _RANGES[0])
+    ok, payload = core.control(data.decode("utf-8", "replace"), 1.0)
     tree = json.loads(payload)
     if not isinstance(tree, dict) or ok == ("error" in tree):
         raise AssertionError(f"control answer {payload!r} does not say what happened")
@@ -357,25 +359,38 @@ def _mcap_seeds() -> list[bytes]:
 
 
 def _controller(data: bytes) -> None:
-    """Bytes drive one leg's controller tick by tick: phase estimates, driver replies
-    and torque readings all from the input. Only ASSIST may command torque, and never
-    beyond the limits."""
+    """Bytes drive the torque service's core tick by tick, as its bus and phase feed
+    would: driver replies, torque-sensor frames, frames on any id with any flags, and
+    phase estimates, all from the input. What it puts on the bus is decoded: only in
+    ASSIST may a command carry torque, never beyond the limits, never faster than the
+    rate limit."""
     params = ControllerParams()
-    leg = LegController("right", params)
-    leg.enable(0.0)
-    now, previous = 0.0, 0.0
     ranges = _RANGES[0]
+    core = TorqueCore(params, {"right": 1}, 1, ranges)
+    core.enable(0.0)
+    now, previous = 0.0, 0.0
     for k in range(0, len(data) - 11, 12):
         chunk = data[k : k + 12]
         dt = 0.001 * (1 + chunk[0] % 4)
         now += dt
         flags = chunk[1]
-        reply = None
+        frames: list[tuple[int, int, bytes, float]] = []
         if flags & 1:
-            with contextlib.suppress(CanProtocolError):
-                decoded = classify_frame(1, chunk[4:12], ranges)
-                reply = decoded if isinstance(decoded, MitReply) else None
-        sensor = struct.unpack_from("<f", chunk, 2 + (flags & 2))[0] if flags & 4 else None
+            frames.append((REPLY_ARBITRATION_ID, 0, chunk[4:12], now))
+        if flags & 4:
+            # Any torque of ±32 N·m, or, with bit 1, the raw bytes of a broken frame.
+            torque_nm = struct.unpack_from("<h", chunk, 2)[0] / 1000
+            sensor = (
+                chunk[4:12]
+                if flags & 2
+                else encode_torque_sensor(TorqueSensorReading(1, torque_nm))
+            )
+            frames.append((torque_sensor_arbitration_id(1), 0, sensor, now))
+        if flags & 32:
+            # Any id, any flags, any length: foreign, malformed or unknown frames.
+            arbitration_id = chunk[2] | (chunk[3] & 0x07) << 8
+            frames.append((arbitration_id, chunk[3] >> 3 & 0x07, chunk[4 : 4 + chunk[0] % 9], now))
+        core.receive(now, frames)
         phase = None
         if flags & 8:
             with contextlib.suppress(DecodeError):
@@ -385,28 +400,32 @@ def _controller(data: bytes) -> None:
                     state=GaitState(chunk[4] % 3),
                 )
                 phase.validate()
-        out = leg.step(
+        sent = core.step(
             now,
             dt,
-            LegInputs(
-                phase=phase,
-                phase_received_s=now if phase is not None else None,
-                sensor_torque_nm=sensor,
-                sensor_received_s=now if sensor is not None else None,
-                reply=reply,
-                reply_received_s=now if reply is not None else None,
-                output_velocity_rad_s=reply.velocity if reply else None,
-                knee_flexion_rad=reply.position if reply else None,
-                phase_source_alive=bool(flags & 16),
-            ),
+            {"right": (phase, now) if phase is not None else None},
+            phase_source_alive=bool(flags & 16),
         )
-        command = out.command_nm if out.action == BusAction.COMMAND else 0.0
-        if not math.isfinite(command) or abs(command) > params.max_torque_nm + 1e-9:
+        (state,) = core.states
+        command = 0.0
+        for _, frame in sent:
+            decoded = classify_frame(1, frame, ranges)
+            if isinstance(decoded, MotorCommandFrame):
+                command = decoded.command.t_ff
+        core.sent(0)
+        # The wire's 12-bit torque field truncates toward its minimum: what the firmware
+        # reads is the command to within one step of it (a negative one up to a step
+        # larger), and zero is a step's fraction away from 0.0.
+        step = (ranges.t_max - ranges.t_min) / 4095
+        if not math.isfinite(command) or abs(command) > params.max_torque_nm + step:
             raise AssertionError(f"command {command} beyond ±{params.max_torque_nm} N·m")
-        if command != 0.0 and out.state != AssistState.ASSIST:
-            raise AssertionError(f"command {command} N·m in {out.state.name}")
+        if abs(command) > step and state != AssistState.ASSIST:
+            raise AssertionError(f"command {command} N·m in {state.name}")
         # Dropping to zero is immediate by design (stale phase, faults); rising is not.
-        if command != 0.0 and abs(command - previous) > params.max_rate_nm_per_s * dt + 1e-6:
+        if (
+            abs(command) > step
+            and abs(command - previous) > params.max_rate_nm_per_s * dt + 2 * step
+        ):
             raise AssertionError(
                 f"torque step {command - previous:+.3f} N·m in {dt * 1e3:.0f}"
                 " ms, beyond the rate limit"
@@ -416,8 +435,9 @@ def _controller(data: bytes) -> None:
 
 def _controller_seeds() -> list[bytes]:
     reply = encode_reply(MitReply(1, 0.3, 0.5, 1.0, 30, 0), _RANGES[0])
-    walking = bytes((0, 31, 50, 250, 0, 0, 0, 0, 0, 0, 0, 0))
-    healthy = bytes((0, 31, 50, 250)) + reply
+    # Flags 29: a reply, a sensor reading, a walking phase estimate, a live source.
+    walking = bytes((0, 29, 50, 250, 0, 0, 0, 0, 0, 0, 0, 0))
+    healthy = bytes((0, 29, 50, 250)) + reply
     return [healthy * 200, (healthy * 50 + walking * 10) * 3]
 
 

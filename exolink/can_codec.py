@@ -26,6 +26,12 @@ from typing import NamedTuple
 
 from exolink.errors import CanProtocolError
 
+# A CAN frame as a bus hands it over without a python-can Message: (arbitration id,
+# flags, data, time stamp). The flag bits are those of exo-loopback's datagram header;
+# 0 is a classic data frame with a standard id, the only kind the MIT protocol uses.
+RawFrame = tuple[int, int, bytes, float]
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
+
 DLC = 8
 MAX_MOTOR_ID = 0x7F
 REPLY_ARBITRATION_ID = 0x000

@@ -44,14 +44,15 @@ from typing import Any
 import can
 from can import BusABC, Message
 
+from exolink.can_codec import BRS, ERROR, ESI, EXTENDED, FD, REMOTE, RawFrame
+
 log = logging.getLogger(__name__)
 
 INTERFACE_NAME = "exo-loopback"
 MAGIC = b"EXC1"
 HEADER = struct.Struct("<4sIdIBB")
 _CLASSIC8 = struct.Struct("<4sIdIBB8s")
-# Flag bits of the header.
-EXTENDED, REMOTE, ERROR, FD, BRS, ESI = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20
+# Flag bits of the header: those of a raw frame (exolink.can_codec).
 CONTROL = 0x80  # not a frame: HELLO (dlc 0) or BYE (dlc 1)
 _FRAME_FLAGS = EXTENDED | REMOTE | ERROR | FD | BRS | ESI
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
@@ -183,7 +184,6 @@ _INF = float("inf")
 # ERROR, FD, BRS and ESI bits, 0 for a classic data frame with a standard id (a remote
 # frame, which has no data, carries its dlc in bits 8-15). A Message costs its maker
 # several µs, four times per control tick (docs/performance.md).
-RawFrame = tuple[int, int, bytes, float]
 
 
 def raw_of(msg: Message) -> RawFrame:

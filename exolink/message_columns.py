@@ -107,7 +107,16 @@ def _torque_valid(rows: np.ndarray) -> np.ndarray:
     return (
         np.isin(rows["assist_state"], [int(s) for s in AssistState])
         & (rows["side"] < _CENTER)
-        & (rows["inputs"] <= int(TorqueInputs.REPLY | TorqueInputs.SENSOR))
+        & (rows["inputs"] & (0xFF ^ TorqueInputs.ALL) == 0)
+        # A stale bit only beside its measurement's bit (TorqueState.validate).
+        & ~(
+            (rows["inputs"] & TorqueInputs.REPLY_STALE > 0)
+            & (rows["inputs"] & TorqueInputs.REPLY == 0)
+        )
+        & ~(
+            (rows["inputs"] & TorqueInputs.SENSOR_STALE > 0)
+            & (rows["inputs"] & TorqueInputs.SENSOR == 0)
+        )
         & _finite(rows, "command_nm", "ref_nm", "assist_scale", "sim_time_s")
     )
 
@@ -136,7 +145,7 @@ def decode_columns(cls: type[Message], items: bytes) -> tuple[np.ndarray, np.nda
     rows = np.frombuffer(items, dtype=dtype)
     valid = (
         (rows["schema_id"] == cls.SCHEMA_ID)
-        & (rows["version"] == cls.VERSION)
+        & np.isin(rows["version"], (cls.VERSION, *cls.READS_VERSIONS))
         & _VALIDATORS[cls](rows)
     )
     return rows, valid

@@ -76,6 +76,9 @@ class Message:
 
     SCHEMA_ID: ClassVar[int] = 0
     VERSION: ClassVar[int] = 1
+    # Older versions whose body this class still reads (the same layout, less meaning):
+    # recordings made before a version change stay readable.
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = ()
     _BODY: ClassVar[struct.Struct]
 
     seq: int = field(default=0, kw_only=True)
@@ -119,7 +122,7 @@ class Message:
         schema_id, version, flags, seq, stamp_ns, origin_ns = HEADER.unpack_from(payload)
         if schema_id != cls.SCHEMA_ID:
             raise DecodeError(f"{cls.__name__}: schema id {schema_id}, expected {cls.SCHEMA_ID}")
-        if version != cls.VERSION:
+        if version != cls.VERSION and version not in cls.READS_VERSIONS:
             raise DecodeError(f"{cls.__name__}: unsupported version {version}")
         header = {"seq": seq, "stamp_ns": stamp_ns, "origin_ns": origin_ns, "flags": flags}
         try:
@@ -475,6 +478,11 @@ class TorqueInputs:
 
     REPLY = 1  # a motor reply (position, velocity, motor torque, temperature, error)
     SENSOR = 2  # a torque-sensor reading (measured_nm)
+    # Version 2: the tick had it, but it is older than the reply timeout
+    # (torque.can_reply_timeout_s), so the controller no longer acts on it.
+    REPLY_STALE = 4
+    SENSOR_STALE = 8
+    ALL = REPLY | SENSOR | REPLY_STALE | SENSOR_STALE
 
 
 @dataclass(frozen=True, slots=True)
@@ -485,10 +493,14 @@ class TorqueState(Message):
     ``stamp_ns`` is the send time of the tick's CAN command and ``origin_ns`` that of the
     IMU frame behind the phase it used, so ``stamp_ns - origin_ns`` of the first state
     after each new estimate is the report's IMU→CAN latency. A measurement the tick did
-    not have is 0.0 with its bit clear in ``inputs`` (:class:`TorqueInputs`).
+    not have is 0.0 with its bit clear in ``inputs``; one it had but too old to act on
+    has its stale bit set (:class:`TorqueInputs`).
     """
 
     SCHEMA_ID: ClassVar[int] = 7
+    # 2: the stale bits of ``inputs``; a version-1 state never sets them.
+    VERSION: ClassVar[int] = 2
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = (1,)
     _BODY: ClassVar[struct.Struct] = struct.Struct("<BBBBBdfffffffff")
 
     side: str = "right"
@@ -550,8 +562,13 @@ class TorqueState(Message):
     def validate(self) -> None:
         for name in ("command_nm", "ref_nm", "assist_scale", "sim_time_s"):
             _require_finite(name, getattr(self, name))
-        if self.inputs > TorqueInputs.REPLY | TorqueInputs.SENSOR:
+        if self.inputs & ~TorqueInputs.ALL:
             raise DecodeError(f"inputs {self.inputs:#x} has unknown bits")
+        stale_without_value = (
+            self.inputs & TorqueInputs.REPLY_STALE and not self.inputs & TorqueInputs.REPLY
+        ) or (self.inputs & TorqueInputs.SENSOR_STALE and not self.inputs & TorqueInputs.SENSOR)
+        if stale_without_value:
+            raise DecodeError(f"inputs {self.inputs:#x}: stale, yet missing")
         if self.side == "center":
             raise DecodeError("torque states are per leg")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import TYPE_CHECKING
 
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
@@ -23,6 +22,7 @@ from exolink.can_codec import (
     MitReply,
     encode_command,
 )
+from exolink.config import TorqueConfig
 from exolink.errors import ConfigError
 from exolink.knee_moment_profile import reference_torque
 from exolink.messages import AssistState, GaitState, PhaseEstimate
@@ -31,9 +31,6 @@ from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForwar
 from services.torque.phase_extrapolation import PhaseExtrapolator
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine
-
-if TYPE_CHECKING:
-    from exolink.config import TorqueConfig
 
 S = AssistState
 
@@ -62,68 +59,58 @@ def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes |
     return None
 
 
+# The defaults of every setting the torque config also has are that config's own
+# (exolink.config.TorqueConfig): one source, so a controller built without a config
+# behaves as the service does.
+_CONFIG = TorqueConfig()
+
+
 @dataclass(frozen=True, slots=True)
 class ControllerParams:
-    peak_assist_nm: float = 7.5
-    max_torque_nm: float = 12.0
-    max_rate_nm_per_s: float = 2500.0
-    phase_timeout_s: float = 0.016
-    reply_timeout_s: float = 0.030
-    reply_fault_timeout_s: float = 0.250
-    fade_time_s: float = 0.3
+    peak_assist_nm: float = _CONFIG.peak_assist_nm
+    max_torque_nm: float = _CONFIG.max_torque_nm
+    max_rate_nm_per_s: float = _CONFIG.max_rate_nm_per_s
+    phase_timeout_s: float = _CONFIG.phase_timeout_s
+    can_reply_timeout_s: float = _CONFIG.can_reply_timeout_s
+    can_fault_timeout_s: float = _CONFIG.can_fault_timeout_s
+    fade_time_s: float = _CONFIG.fade_time_s
+    # The knee's range of motion from the encoder (flexion positive, 0 where the leg was
+    # zeroed, extended): outside it the exo is mis-mounted or the wearer is hurt — FAULT.
+    knee_min_rad: float = _CONFIG.knee_min_rad
+    knee_max_rad: float = _CONFIG.knee_max_rad
+    kp: float = _CONFIG.kp
+    ki: float = _CONFIG.ki
+    kd: float = _CONFIG.kd
+    # Drag the actuator adds at its output, n²·b_m (N·m per rad/s of knee velocity), fed
+    # forward from the wearer's knee velocity; 0 turns it off (services/torque/feed_forward).
+    velocity_ff_nms_per_rad: float = _CONFIG.velocity_ff_nms_per_rad
+    # Reflected rotor inertia n²·J_m (kg·m²), fed forward from the difference of that
+    # knee velocity; small next to the drag.
+    inertia_ff_kgm2: float = _CONFIG.inertia_ff_kgm2
+    velocity_ff_cutoff_hz: float = _CONFIG.velocity_ff_cutoff_hz
+    # k_c, to take the coupling's deflection rate out of the encoder velocity.
+    coupling_stiffness_nm_per_rad: float = _CONFIG.coupling_stiffness_nm_per_rad
+    # Advance the phase estimate by its age at the wearer's cadence before Eq. 13
+    # (services/torque/phase_extrapolation); never by more than phase_timeout_s.
+    phase_extrapolation: bool = _CONFIG.phase_extrapolation
+    # The controller's own constants, no setting of the service.
     min_confidence: float = 0.3
     calibration_timeout_s: float = 10.0
     max_feedback_dt_s: float = 0.005
     enter_retry_s: float = 0.020
-    # The knee's range of motion from the encoder (flexion positive, 0 where the leg was
-    # zeroed, extended): outside it the exo is mis-mounted or the wearer is hurt — FAULT.
-    knee_min_rad: float = -0.35
-    knee_max_rad: float = 2.1
-    kp: float = 0.5
-    ki: float = 200.0
-    kd: float = 0.0
-    # Drag the actuator adds at its output, n²·b_m (N·m per rad/s of knee velocity), fed
-    # forward from the wearer's knee velocity; 0 turns it off (services/torque/feed_forward).
-    velocity_ff_nms_per_rad: float = 0.0
-    # Reflected rotor inertia n²·J_m (kg·m²), fed forward from the difference of that
-    # knee velocity; small next to the drag (TorqueConfig sets both from the actuator).
-    inertia_ff_kgm2: float = 0.0
-    velocity_ff_cutoff_hz: float = 20.0
-    # k_c, to take the coupling's deflection rate out of the encoder velocity.
-    coupling_stiffness_nm_per_rad: float = 0.0
-    # Advance the phase estimate by its age at the wearer's cadence before Eq. 13
-    # (services/torque/phase_extrapolation); never by more than phase_timeout_s.
-    phase_extrapolation: bool = True
 
     @classmethod
     def from_config(cls, t: TorqueConfig) -> ControllerParams:
-        """The controller's share of the torque service's config."""
-        return cls(
-            peak_assist_nm=t.peak_assist_nm,
-            max_torque_nm=t.max_torque_nm,
-            max_rate_nm_per_s=t.max_rate_nm_per_s,
-            phase_timeout_s=t.phase_timeout_s,
-            reply_timeout_s=t.can_reply_timeout_s,
-            reply_fault_timeout_s=t.can_fault_timeout_s,
-            fade_time_s=t.fade_time_s,
-            kp=t.kp,
-            ki=t.ki,
-            kd=t.kd,
-            velocity_ff_nms_per_rad=t.velocity_ff_nms_per_rad,
-            inertia_ff_kgm2=t.inertia_ff_kgm2,
-            velocity_ff_cutoff_hz=t.velocity_ff_cutoff_hz,
-            coupling_stiffness_nm_per_rad=t.coupling_stiffness_nm_per_rad,
-            knee_min_rad=t.knee_min_rad,
-            knee_max_rad=t.knee_max_rad,
-            phase_extrapolation=t.phase_extrapolation,
-        )
+        """The controller's share of the torque service's config: the fields of the same
+        name."""
+        return cls(**{name: getattr(t, name) for name in _CONFIGURED})
 
     def __post_init__(self) -> None:
         if not 0 <= self.peak_assist_nm <= self.max_torque_nm:
             raise ConfigError("peak assistance must lie in [0, max_torque_nm]")
         for name in (
             "phase_timeout_s",
-            "reply_timeout_s",
+            "can_reply_timeout_s",
             "fade_time_s",
             "max_rate_nm_per_s",
             "enter_retry_s",
@@ -134,8 +121,13 @@ class ControllerParams:
             raise ConfigError("feed-forward gains must be >= 0")
         if not self.knee_min_rad < self.knee_max_rad:
             raise ConfigError("knee_min_rad must be below knee_max_rad")
-        if self.reply_fault_timeout_s < self.reply_timeout_s:
-            raise ConfigError("reply_fault_timeout_s must be at least reply_timeout_s")
+        if self.can_fault_timeout_s < self.can_reply_timeout_s:
+            raise ConfigError("can_fault_timeout_s must be at least can_reply_timeout_s")
+
+
+_CONFIGURED = tuple(
+    name for name in ControllerParams.__dataclass_fields__ if name in TorqueConfig.model_fields
+)
 
 
 # Per-tick values: slots without frozen (a frozen init is twice as slow, built 2000
@@ -465,13 +457,13 @@ class LegController:
                 f"knee angle {knee:.2f} rad outside "
                 f"[{self.params.knee_min_rad}, {self.params.knee_max_rad}]",
             )
-        elif silence > self.params.reply_fault_timeout_s:
+        elif silence > self.params.can_fault_timeout_s:
             late_reply = pending is not None and reply_s < pending
             self.safety.fault(now_s, "CAN replies stale" if late_reply else "torque sensor stale")
         fresh = (
             inputs.reply is not None
             and inputs.sensor_torque_nm is not None
-            and silence <= self.params.reply_timeout_s
+            and silence <= self.params.can_reply_timeout_s
         )
         if not fresh or self.safety.state == S.FAULT:
             self.limiter.force_zero()

@@ -115,7 +115,7 @@ def test_stale_replies_fault_and_leave_motor_mode():
     outs = [h.tick(reply_at=silent_from) for _ in range(300)]
     faulted = next(i for i, o in enumerate(outs) if o.action == BusAction.EXIT_MOTOR_MODE)
     # The first unanswered command went out one tick after the last reply.
-    assert faulted * DT == pytest.approx(h.params.reply_fault_timeout_s, abs=2 * DT)
+    assert faulted * DT == pytest.approx(h.params.can_fault_timeout_s, abs=2 * DT)
     assert h.ctl.state == S.FAULT
     later = [h.tick() for _ in range(50)]
     assert all(o.command_nm == 0.0 and o.action == BusAction.NONE for o in later)
@@ -216,7 +216,7 @@ def test_transition_table_is_enforced():
 
 
 def test_a_late_reply_zeroes_the_tick_and_only_lasting_silence_faults():
-    h = Harness(reply_timeout_s=0.010, reply_fault_timeout_s=0.050)
+    h = Harness(can_reply_timeout_s=0.010, can_fault_timeout_s=0.050)
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
@@ -232,7 +232,7 @@ def test_a_late_reply_zeroes_the_tick_and_only_lasting_silence_faults():
 def test_a_descheduled_loop_does_not_blame_the_driver():
     """The host stalls the control loop for 30 ms: no command went out, so the driver
     owed no reply, and the first tick after the stall still assists."""
-    h = Harness(reply_timeout_s=0.010, reply_fault_timeout_s=0.020)
+    h = Harness(can_reply_timeout_s=0.010, can_fault_timeout_s=0.020)
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
@@ -292,8 +292,8 @@ def test_every_torque_setting_reaches_the_controller():
         load_config(overrides=[f"torque.{k}={v}" for k, v in overrides.items()]).torque
     )
     assert (params.peak_assist_nm, params.max_torque_nm, params.max_rate_nm_per_s) == (6, 11, 900)
-    assert (params.phase_timeout_s, params.reply_timeout_s) == (0.02, 0.012)
-    assert params.reply_fault_timeout_s == 0.3 and params.fade_time_s == 0.4
+    assert (params.phase_timeout_s, params.can_reply_timeout_s) == (0.02, 0.012)
+    assert params.can_fault_timeout_s == 0.3 and params.fade_time_s == 0.4
     assert (params.kp, params.ki, params.kd) == (0.7, 150.0, 0.001)
 
 
@@ -301,7 +301,7 @@ def test_a_frozen_process_reads_the_waiting_phase_before_judging_it_stale():
     """The host froze the whole torque process for 40 ms (longer than the 30 ms phase
     timeout): the estimates sent meanwhile are read one tick after it resumes. The loop
     stays in ASSIST, and still drops to STANDBY if no estimate follows."""
-    h = Harness(phase_timeout_s=0.030, reply_timeout_s=0.010, reply_fault_timeout_s=0.5)
+    h = Harness(phase_timeout_s=0.030, can_reply_timeout_s=0.010, can_fault_timeout_s=0.5)
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
@@ -319,7 +319,7 @@ def test_a_frozen_process_reads_the_waiting_phase_before_judging_it_stale():
 
 
 def test_an_estimate_older_than_two_timeouts_is_stale_even_after_a_freeze():
-    h = Harness(phase_timeout_s=0.030, reply_fault_timeout_s=0.5)
+    h = Harness(phase_timeout_s=0.030, can_fault_timeout_s=0.5)
     h.to_assist()
     for _ in range(300):
         h.tick(phase=12.0)
