@@ -65,7 +65,7 @@ from exolink.can_loopback import (
 )
 from exolink.config import load_config
 from exolink.errors import CanProtocolError, ConfigError, DecodeError
-from exolink.firmware import FIRMWARE_RANGES
+from exolink.firmware_variants import FIRMWARE_RANGES
 from exolink.messages import (
     AssistState,
     GaitState,

@@ -1,8 +1,10 @@
 """One exception tree for the whole project.
 
-Errors say whose fault it was: ``Local*`` errors are our own misuse (bad config,
-illegal transition), ``Remote*``/``Decode*`` errors come from a peer (a malformed
-payload or CAN frame). Builtin bases are kept so callers can catch them naturally.
+Every error of the project is an :class:`ExoError`, so one ``except`` catches them
+all. Each class says whose fault it was: :class:`ConfigError` the user's settings,
+:class:`DecodeError` (and :class:`CanProtocolError`) a peer's malformed payload or
+frame, :class:`SafetyError` a guard that refused an action. Builtin bases are kept
+(``ValueError``, ``TimeoutError``) so callers can catch them naturally.
 """
 
 from __future__ import annotations

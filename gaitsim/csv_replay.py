@@ -1,47 +1,13 @@
 """Replay a recorded walk (segment angles in a CSV) as a five-IMU gait stream.
 
-A recording gives thigh and shank pitch per side (and optionally knee flexion, heel
-contact, phase and a pelvis/lumbar angle). The IMU signals a sensor on those segments
-would have measured are synthesised from the angles with the same rigid-body functions as
-the synthetic source (``imu_synthesis.sagittal_readings`` + ``SensorModel``, frames as in
-docs/frames.md):
-
-1. Each angle column becomes a C² cubic spline (``scipy.interpolate.CubicSpline``) through
-   the recorded samples; it is evaluated on the bridge's grid ``t = t0 + k / rate_hz``, and
-   its analytic first and second derivatives are the angular velocity (gyro) and the
-   angular acceleration (tangential accelerometer term). Nothing is finite-differenced.
-   The gait-real files are already smooth (a 15 Hz zero-phase low-pass would change the
-   angles by < 0.1°), so no filter is applied.
-2. The hip is approximated as in the synthetic model (``gait_model.hip_kinematics``),
-   driven by a step clock that comes from the angles alone (``hip_clock="thighs"``, the
-   default): the clock is a cubic spline through the instants where the two thighs cross
-   (left and right pitch equal, each less its mean over the file), one step per crossing,
-   placed :data:`THIGH_CROSSING_STEP_FRACTION` of a step after the heel strike, which is
-   where the synthetic walker's thighs cross. The speed is the cadence law inverted at the
-   mean step frequency for ``height_m``, and the walking envelope ramps 0 → 1 → 0
-   (quintic, one mean step) between the first and last clock knot. The hip must not be
-   timed by the heel-contact column: the hip's acceleration reaches every accelerometer,
-   so a clock through the labelled heel strikes would hand a phase estimator the very
-   event it is scored on. ``hip_clock="contacts"`` (a spline through the heel strikes, as
-   the synthetic model itself is timed) remains for replays that are not evaluations;
-   ``"still"`` keeps the hip at rest. With fewer than three knots the hip is still.
-3. Pelvis pitch comes from the mapped column (gait-real: minus lumbar flexion, since our
-   pelvis pitch is positive for a posterior tilt) or is 0.
-4. Sensor errors (misalignment, bias, noise) follow ``ImuErrorModel`` (default: the same
-   magnitudes as the synthetic source), seeded.
-
-Ground truth per leg: phase from the file's phase column (linear interpolation of the
-unwrapped phase between two defined samples; NaN elsewhere, i.e. outside complete
-strides, → ``walking=False``), else from heel strikes; heel strikes are rising edges of the
-contact column (the first sample ≥ ``contact_threshold`` after one below it), else phase
-wraps; knee angle from the knee column, else thigh − shank. ``heel_strike`` is True on the
-first output sample at or after each heel strike, ``stride_index`` counts heel strikes
-(−1 before the first). ``speed_mps`` is the cadence-law estimate times the envelope.
-
-Output is the synthetic source's :class:`GaitSample` (``step()``) or the same arrays as
-``synthetic_source.generate()`` (``arrays()``). With ``loop=True`` the recording starts over
-when it ends: sample times keep increasing, stride indices keep counting, and the signals
-jump at the seam (the end of a recording is not its beginning).
+The IMU signals that sensors on the recorded segments would have measured are
+synthesised from the angles with the synthetic source's rigid-body model: each angle
+column becomes a cubic spline whose analytic derivatives give gyro and tangential
+acceleration (nothing is finite-differenced). The hip is timed from the thighs'
+crossings, never from the labelled heel strikes, so an evaluated estimator is not
+handed the event it is scored on. Ground truth comes from the file's phase or contact
+columns. Output is the synthetic source's :class:`GaitSample`, or its arrays.
+docs/gait.md, "CSV replay", gives each step, the ground truth and the column map.
 """
 
 from __future__ import annotations
@@ -542,6 +508,9 @@ class CsvReplaySource:
     @property
     def index(self) -> int:
         return self._k
+
+    def close(self) -> None:
+        """The file was read whole when the source was made: nothing is held open."""
 
     def step(self) -> GaitSample | None:
         """Sample k at t_s = k / rate_hz; None after one pass unless ``loop``."""

@@ -19,7 +19,7 @@ import numpy as np
 
 from exolink.can_codec import MitReply, TorqueSensorReading, classify_frame
 from exolink.config import ExoConfig
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from exolink.messages import GaitState, PhaseEstimate
 from exolink.scenario import Scenario, load_scenario
 from services.imu_bridge.sources import open_source

@@ -27,7 +27,7 @@ import numpy as np
 
 from exolink.can_codec import MitReply, TorqueSensorReading, classify_frame
 from exolink.config import ExoConfig, load_config
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from offline.motor_emul.characterise import BandwidthResult, bandwidth_from_chirp
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore

@@ -94,6 +94,9 @@ class McapReplaySource:
         reject_gait_events("mcap", scenario)
         return cls(load_samples(path), loop=bridge.loop)
 
+    def close(self) -> None:
+        """The recording was read whole at start-up: nothing is held open."""
+
     def step(self) -> GaitSample | None:
         k = self._k
         passes, i = divmod(k, len(self._slots))

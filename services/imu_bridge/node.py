@@ -52,9 +52,7 @@ def main(config: ExoConfig) -> int:
     try:
         return _stream(config, scenario, source, duration_s)
     finally:
-        close = getattr(source, "close", None)
-        if close is not None:
-            close()
+        source.close()
 
 
 def _stream(

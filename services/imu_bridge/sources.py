@@ -60,12 +60,16 @@ class ImuSource(Protocol):
       pace it again.
     - ``step()``: the next sample, with non-decreasing ``t_s`` (strictly increasing for
       the built-in sources), or None at the end of the stream.
+    - ``close()``: release what the source holds (a serial port, a file); the node calls
+      it once, however the stream ended. Sources that hold nothing do nothing.
     """
 
     rate_hz: float
     self_paced: bool
 
     def step(self) -> GaitSample | None: ...
+
+    def close(self) -> None: ...
 
 
 class ImuSourceFactory(Protocol):
@@ -102,7 +106,16 @@ def source_class(name: str) -> type[ImuSourceFactory]:
 
 def open_source(config: ExoConfig, scenario: Scenario | None = None) -> ImuSource:
     """Build the configured source, with the scenario's sensor faults applied."""
-    source = source_class(config.imu_bridge.source).from_config(config, scenario)
+    name = config.imu_bridge.source
+    source = source_class(name).from_config(config, scenario)
+    missing = [what for what in ("step", "close") if not callable(getattr(source, what, None))] + [
+        what for what in ("rate_hz", "self_paced") if not hasattr(source, what)
+    ]
+    if missing:
+        raise ConfigError(
+            f"IMU source {name!r} ({type(source).__name__}) lacks {', '.join(missing)} "
+            "of the ImuSource protocol (services/imu_bridge/sources.py)"
+        )
     faults = faults_from_scenario(scenario)
     if faults:
         injector = SensorFaultInjector(faults, source.rate_hz, resolve_seed(config, scenario))
@@ -141,6 +154,9 @@ class SyntheticImuSource:
         """The next n samples at once (offline users: the lock-step simulator)."""
         return self.inner.step_block(n)
 
+    def close(self) -> None:
+        """A model holds nothing to release."""
+
 
 class FaultInjectingSource:
     """Any source, with a :class:`SensorFaultInjector` applied to every sample."""
@@ -156,6 +172,4 @@ class FaultInjectingSource:
         return None if sample is None else self.injector.apply(sample)
 
     def close(self) -> None:
-        close = getattr(self.inner, "close", None)
-        if close is not None:
-            close()
+        self.inner.close()

@@ -33,7 +33,7 @@ from exolink.can_bus import (
 )
 from exolink.can_loopback import ERROR, EXTENDED, REMOTE
 from exolink.config import ExoConfig
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from exolink.messages import SIDES, GaitTruth
 from exolink.node import NodeRuntime
 from exolink.scenario import load_scenario

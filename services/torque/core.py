@@ -262,7 +262,9 @@ class TorqueCore:
                 # The previous reply has not arrived yet (it may still come).
                 link.replies_after_next_command += 1
             link.awaiting_reply = True
-            if link.unanswered_since_s is None:
+            # Only torque commands are owed a reply within the timeout: the motor-mode
+            # handshake has its own retries and deadline (LegController._calibrate).
+            if link.unanswered_since_s is None and d.out.action == BusAction.COMMAND:
                 link.unanswered_since_s = self._now_s
             link.commands_sent += 1
             phase = d.phase

@@ -31,7 +31,7 @@ from exolink.can_bus import (
 from exolink.can_codec import RawFrame
 from exolink.clock import PacedLoop
 from exolink.config import ExoConfig
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from exolink.messages import PhaseEstimate, TorqueState
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import (

@@ -14,13 +14,14 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from exolink.errors import DecodeError
 from services.torque.controller import LegController
 
 ACTIONS = ("enable", "disable", "reset", "status")
 
 
-class ControlRequestError(ValueError):
-    """A control query that cannot be acted on; the message goes back to the querier."""
+class ControlRequestError(DecodeError):
+    """A peer's control query that cannot be acted on; the message goes back to it."""
 
 
 @dataclass

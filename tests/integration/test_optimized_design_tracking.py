@@ -20,7 +20,7 @@ import pytest
 from rich.console import Console
 
 from exolink.config import load_config
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from offline.lockstep import simulate
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore

@@ -495,3 +495,28 @@ def test_live_source_drops_late_readings() -> None:
     assert all(f.imu[("left", "thigh")].gyro[0] != 9.0 for f in frames)
     assert np.all(np.diff([f.t_s for f in frames]) > 0)
     assert source.late >= 1
+
+
+class SourceWithoutClose:
+    """A source written before ``close`` was part of the ImuSource protocol."""
+
+    rate_hz = 200.0
+    self_paced = False
+
+    @classmethod
+    def from_config(cls, config, scenario):
+        return cls()
+
+    def step(self):
+        return None
+
+
+def test_a_source_without_close_is_refused_with_what_it_lacks(monkeypatch) -> None:
+    monkeypatch.setitem(sources.SOURCES, "synthetic", (__name__, "SourceWithoutClose"))
+    with pytest.raises(ConfigError, match=r"'synthetic' \(SourceWithoutClose\) lacks close"):
+        sources.open_source(load_config(None, []))
+
+
+def test_every_builtin_source_has_close() -> None:
+    for name in sources.SOURCES:
+        assert callable(getattr(sources.source_class(name), "close", None)), name

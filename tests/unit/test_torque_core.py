@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from exolink.can_codec import ENTER_MOTOR_MODE, EXTENDED, SET_ZERO
 from exolink.config import ExoConfig
-from exolink.firmware import ranges_for_firmware
+from exolink.firmware_variants import ranges_for_firmware
 from exolink.messages import AssistState, GaitState, PhaseEstimate, TorqueInputs, TorqueState
 from services.motor_emul.core import MotorEmulatorCore
 from services.torque.core import TorqueCore
