@@ -4,10 +4,10 @@ Why: Linux lets SCHED_FIFO threads use at most ``sched_rt_runtime_us`` of every
 ``sched_rt_period_us`` (950 ms of 1 s by default) and then stops them all so that
 normal tasks can run. On a host whose cores the real-time chain nearly fills (two
 vCPUs), the limit is reached and every real-time thread of the stack freezes at once
-for up to 50 ms (the torque loop's worst lateness was 44-66 ms in every such run;
-docs/torque.md, "Host setup"). ``exo up --rt-throttling off`` writes -1 for the run
-and puts the previous value back when the stack is down; it needs root, never happens
-by default, and the report records what the run had.
+for up to 50 ms (docs/torque.md, "Host setup", has the measurements).
+``exo up --rt-throttling off`` writes -1 for the run and puts the previous value back
+when the stack is down; it needs root, never happens by default, and the report
+records what the run had.
 """
 
 from __future__ import annotations

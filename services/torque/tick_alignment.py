@@ -15,12 +15,10 @@ adapts to the transport's tail: up a step at each miss, down a little at each hi
 about ``hit_step_s / (hit_step_s + miss_step_s)`` of the estimates miss (10 % by
 default) and pay one period more.
 
-Why 10 %: on this project's machine the transport from the phase service's send to the
-torque loop's queue has a long tail (2 % of estimates take over 0.5 ms). Aiming at 1 %
-misses pushed the margin to half a period and gave the median estimate back the wait it
-had unaligned; at 10 % the margin settles near 0.15 ms and the median IMU→CAN latency of
-a bilateral walk fell from 1.37 to 0.62 ms, its p99 rising from 1.53 to 1.67 ms
-(docs/performance.md, change 24).
+Why 10 %: the transport from the phase service to the torque loop has a long tail, and
+aiming at far fewer misses pushes the margin towards half a period, which gives the
+median estimate back the wait it had unaligned (docs/performance.md, change 24, has
+the measurements).
 """
 
 from __future__ import annotations
