@@ -101,6 +101,12 @@ def describe_command(data: bytes) -> str:
 
 
 class TorqueCore:
+    """Both legs' conversation with their motors and torque sensors.
+
+    ``motor_ids`` maps each driven side to its motor id, in the order the legs step;
+    ``mounting_sign`` turns the controllers' assistance frame (extension positive) into
+    the actuator's."""
+
     def __init__(
         self,
         params: ControllerParams,
