@@ -140,7 +140,11 @@ class ImuBridgeConfig(StrictModel):
     # through the same IMU synthesis, a live IMU through services/imu_bridge/live_driver,
     # or the IMU topics of an MCAP recording made by `exo record` (mcap_replay.py).
     source: Literal["synthetic", "csv", "live", "mcap"] = "synthetic"
-    rate_hz: float = Field(default=500.0, gt=0, le=2000)
+    # 200 Hz: the learned estimators step at 100 Hz whatever the IMU rate, and every frame
+    # costs the bridge, the phase service and each reader a wake-up (docs/performance.md,
+    # change 28); the gait-real recordings are 200 Hz too. Learned estimators need a
+    # whole multiple of their 100 Hz.
+    rate_hz: float = Field(default=200.0, gt=0, le=2000)
     # Pacing: 1.0 streams in real time, 2.0 twice as fast. as_fast_as_possible skips pacing
     # altogether (offline replays only: subscribers must keep up). A live source is paced
     # by its hardware and ignores both.
@@ -192,7 +196,7 @@ class PhaseConfig(StrictModel):
     # validation loss first; 1 = the single best network, cheapest). None = all of them.
     model_members: int | None = Field(default=None, ge=1)
     # IMU frames waiting for the estimation thread (services/phase/node.py); when it is
-    # full the oldest gives way. 4096 is 8 s at 500 Hz: a hiccup or a fast replay loses
+    # full the oldest gives way. 4096 is 20 s at 200 Hz: a hiccup or a fast replay loses
     # nothing. 1 keeps only the newest frame (docs/phase.md says what that costs).
     frame_queue: int = Field(default=4096, ge=1, le=65536)
 
@@ -227,8 +231,8 @@ class TorqueConfig(StrictModel):
     # 30 N·m ceiling in 1.5 ms, i.e. no rate limit at 1 kHz.
     max_rate_nm_per_s: float = Field(default=2500.0, gt=0, le=20000)
     # Stale-phase deadline. A killed phase service is caught sooner, through its
-    # liveliness token; this bound covers a live but silent or stalled one: 16 ms (8
-    # estimates at 500 Hz), so a frozen estimator's last estimate stops driving the
+    # liveliness token; this bound covers a live but silent or stalled one: 16 ms (3
+    # estimates at 200 Hz, 8 at 500), so a frozen estimator's last estimate stops driving the
     # motor within 20 ms (docs/safety.md, the kill matrix; it was 30 ms). At most
     # 200 ms: a fifth of a stride at 1 Hz cadence, an estimate that old is a different
     # moment of the gait.

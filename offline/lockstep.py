@@ -147,7 +147,10 @@ def simulate_legs(
             TruthPhase()
             if oracle_phase
             else create_estimator(
-                config.phase.estimator, config.phase.model_path, config.phase.model_members
+                config.phase.estimator,
+                config.phase.model_path,
+                config.phase.model_members,
+                imu_rate_hz=source.rate_hz,
             ),
             config.torque.motor_ids[side],
         )

@@ -2,7 +2,7 @@
 
     python -m deploy.bench.soak --duration 600 --out runs/soak
 
-runs ``walk-1.0`` with both legs (IMU frames at 500 Hz, torque 1 kHz per leg, CAN
+runs ``walk-1.0`` with both legs (IMU frames at 200 Hz, torque 1 kHz per leg, CAN
 command/reply/sensor frames) for ``--duration`` seconds with the recorder, and writes
 ``soak.json``: the recorder's own figures (messages, sequence gaps, bytes, write rate, how far it
 lagged), ``exo check``'s validation of the file, and the host-timing section of

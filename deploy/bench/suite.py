@@ -19,6 +19,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from exolink.config import ImuBridgeConfig
+
 
 def time_calls(fn: Callable[[], object], iterations: int, warmup: int = 200) -> dict[str, float]:
     for _ in range(warmup):
@@ -169,9 +171,10 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
 
 
 # The full stack's traffic per second at the default rates (walk-1.0, both legs, torque
-# 1 kHz): one IMU frame, 2 truth and 2 phase topics at 500 Hz, one TorqueState per
-# leg at 1 kHz, and per command a command, a reply and a torque-sensor CAN frame.
-STACK_ZENOH_MSGS_PER_S = 5 * 500 + 2 * 1000
+# 1 kHz): one IMU frame, 2 truth and 2 phase topics at the IMU rate, one TorqueState per
+# leg at 1 kHz, and per command a command, a reply and a torque-sensor CAN frame (the
+# truths and torque states leave in batches, so this bounds the recorder from above).
+STACK_ZENOH_MSGS_PER_S = 5 * round(ImuBridgeConfig().rate_hz) + 2 * 1000
 STACK_CAN_FRAMES_PER_S = 2 * 3 * 1000
 
 

@@ -10,6 +10,7 @@ With a dashboard it also subscribes to the IMU frames.
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -47,7 +48,9 @@ log = logging.getLogger("exo.monitor")
 # control chain runs on.
 WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/state", "exo/status/*")
 DASHBOARD_KEYS = (keys.IMU_FRAME,)
-IMU_DASHBOARD_DECIMATION = 5  # 500 Hz → 100 Hz on the IMU panels
+# The IMU panels draw a frame per 10 ms of simulation time, whatever the stream's rate.
+IMU_DASHBOARD_PERIOD_S = 0.01
+_SIM_TIME = struct.Struct("<d")  # the first field of an ImuFrame's body
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
 DRAIN_BATCH = 256  # samples per key per round of the monitor's consumer
@@ -107,7 +110,7 @@ class Monitor:
         self._lock = threading.Lock()
         self._malformed_log = RateLimitedLog(log)
         self._dashboard: DashboardSink | None = None
-        self._imu_seen: dict[str, int] = {}
+        self._imu_next_drawn_s = -float("inf")
         # Raw item payloads per stream key, decoded in bulk (`_columns`).
         self._raw: dict[str, list[bytes]] = {}
         if rerun_path is not None or rerun_url is not None:
@@ -210,13 +213,16 @@ class Monitor:
         if key == keys.IMU_FRAME and self._dashboard is not None:
             # IMU frames are here only for the dashboard: count every one from its
             # header, decode only the ones the dashboard draws.
-            if len(payload) < HEADER_SIZE:
+            if len(payload) < HEADER_SIZE + _SIM_TIME.size:
                 self.counters.count_malformed(key)
                 return
             self.counters.count_received(key, HEADER.unpack_from(payload)[3])
-            n = self._imu_seen.get(key, 0)
-            self._imu_seen[key] = n + 1
-            if n % IMU_DASHBOARD_DECIMATION == 0:
+            sim_time_s = _SIM_TIME.unpack_from(payload, HEADER_SIZE)[0]
+            due = self._imu_next_drawn_s
+            # A time before the last drawn one is a new run (or garbage, which decoding
+            # drops): draw it and start over from there.
+            if sim_time_s >= due or sim_time_s < due - 2 * IMU_DASHBOARD_PERIOD_S:
+                self._imu_next_drawn_s = sim_time_s + IMU_DASHBOARD_PERIOD_S
                 try:
                     self._dashboard.on_message(decode_any(payload))
                 except DecodeError:

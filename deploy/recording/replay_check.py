@@ -47,10 +47,11 @@ def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]
     publishers: dict[str, CollectingPublisher] = {}
     for side in config.phase.sides:
         model_path = getattr(config.phase, "model_path", None)
-        estimator = (
-            create_estimator(config.phase.estimator, model_path)
-            if model_path
-            else create_estimator(config.phase.estimator)
+        estimator = create_estimator(
+            config.phase.estimator,
+            model_path or None,
+            config.phase.model_members,
+            imu_rate_hz=config.imu_bridge.rate_hz,
         )
         publishers[side] = CollectingPublisher()
         pipelines.append(LegPipeline(side, estimator, publishers[side]))  # type: ignore[arg-type]

@@ -38,10 +38,15 @@ LEARNED = ("lstm", "cnn")
 
 
 def create_estimator(
-    name: str, model_path: str | None = None, members: int | None = None
+    name: str,
+    model_path: str | None = None,
+    members: int | None = None,
+    imu_rate_hz: float | None = None,
 ) -> LegPhaseEstimator:
     """A fresh estimator; ``model_path`` selects other weights for a learned one, and
-    ``members`` runs only the first N networks of an ensemble bundle."""
+    ``members`` runs only the first N networks of an ensemble bundle. ``imu_rate_hz`` is
+    the rate of the samples it will take (None: the rate a learned model was trained
+    from); the other estimators work from the samples' timestamps."""
     try:
         module_name, class_name = REGISTRY[name]
     except KeyError:
@@ -52,7 +57,7 @@ def create_estimator(
         raise ConfigError(f"phase estimator {name!r} is not available: {exc}") from exc
     factory = getattr(module, class_name)
     if name in LEARNED:
-        return factory(model_path, members)
+        return factory(model_path, members, imu_rate_hz)
     if model_path is not None or members is not None:
         raise ConfigError(f"phase estimator {name!r} takes no model_path or members")
     return factory()

@@ -11,7 +11,7 @@ and evaluation sets from dataset arrays, the streaming one runs in the live esti
   trapezoidal gyro integral blended with the accelerometer tilt, crossover
   ``cutoff_hz``). A causal model cannot integrate a gyro for ever without drift; the
   filter hands it a drift-free absolute pitch, which places the leg on its phase portrait.
-* **Decimation.** The models run at ``rate_hz / decimation`` (100 Hz at 500 Hz IMUs): rates
+* **Decimation.** The models run at ``rate_hz / decimation`` (100 Hz; 500 / 5, 200 / 2): rates
   and forces are averaged over the block (an anti-alias boxcar), the pitch is the value
   at the block's last sample. A 1-s stride is then 100 model steps, which keeps training
   sequences short; the estimator extrapolates the phase between model steps.
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -102,6 +102,21 @@ class FeatureSpec:
     @property
     def model_rate_hz(self) -> float:
         return self.rate_hz / self.decimation
+
+    def at_input_rate(self, rate_hz: float) -> FeatureSpec:
+        """The same model inputs from IMUs at ``rate_hz``: the model's rate and the
+        filter's crossover stay, the block average spans the same time. The IMU rate
+        must be a whole multiple of the model's rate (100 Hz: 100, 200, 300 … Hz)."""
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ConfigError(f"IMU rate must be > 0 Hz, got {rate_hz}")
+        decimation = round(rate_hz / self.model_rate_hz)
+        if decimation < 1 or abs(decimation * self.model_rate_hz - rate_hz) > 1e-6 * rate_hz:
+            raise ConfigError(
+                f"IMU rate {rate_hz:g} Hz is not a whole multiple of the phase model's "
+                f"{self.model_rate_hz:g} Hz; set imu_bridge.rate_hz to one "
+                f"(e.g. {2 * self.model_rate_hz:g} or {5 * self.model_rate_hz:g})"
+            )
+        return replace(self, rate_hz=float(rate_hz), decimation=decimation)
 
     @property
     def filter_weight(self) -> float:

@@ -4,7 +4,7 @@
    :class:`FrameAssembler` emits one frame when every required segment of one instant is
    in. A segment missing at an instant (dropout) drops that frame; a non-finite reading
    gives the held phase with confidence 0.
-2. **Features and network** run every ``decimation`` frames (100 Hz at 500 Hz IMUs): one
+2. **Features and network** run at the model's rate (100 Hz: every 2nd frame at 200 Hz IMUs): one
    streaming LSTM step with carried state, or one CNN pass over its window.
 3. **Per sample** the phase is the last network phase advanced at the current phase rate
    (an average of the network's own phase increments), so every input sample gets an
@@ -38,7 +38,7 @@ class FrameAssembler:
     """Collects one reading per segment at one timestamp.
 
     The segments are separate subscriptions (own threads), so the thigh of t+k may arrive
-    before the shank of t. Up to ``max_pending`` instants (0.5 s at 500 Hz) wait for their
+    before the shank of t. Up to ``max_pending`` instants (0.5 s at 500 Hz, 1.25 s at 200) wait for their
     other segments; an instant still incomplete when it falls out of that window, or older
     than the last frame emitted, is dropped (counted in ``dropped``), so frames always come
     out in time order.
@@ -104,7 +104,14 @@ def _finite(frame: dict[str, tuple[Sequence[float], Sequence[float]]]) -> bool:
 class LearnedPhaseEstimator:
     """LegPhaseEstimator over a trained LSTM or CNN bundle."""
 
-    def __init__(self, bundle: ModelBundle, output_lag_s: float | None = None) -> None:
+    def __init__(
+        self,
+        bundle: ModelBundle,
+        output_lag_s: float | None = None,
+        imu_rate_hz: float | None = None,
+    ) -> None:
+        """``imu_rate_hz``: the rate the samples come at, when it is not the one the
+        model was trained from (the features are then built for it: FeatureSpec.at_input_rate)."""
         self.bundle = bundle
         # Reported phase = the network's phase extrapolated to t − lag (calibration.py;
         # fitted on training data and stored in the model card, 0 for older cards).
@@ -115,7 +122,8 @@ class LearnedPhaseEstimator:
         )
         self.required_segments = bundle.spec.segments
         self._assembler = FrameAssembler(self.required_segments)
-        self._features = StreamingFeatures(bundle.spec)
+        spec = bundle.spec if imu_rate_hz is None else bundle.spec.at_input_rate(imu_rate_hz)
+        self._features = StreamingFeatures(spec)
         self._net = bundle.network()
         self._mean = bundle.norm_mean
         self._inv_std = 1.0 / bundle.norm_std
@@ -214,12 +222,22 @@ def _load(kind: str, path: str | Path | None, members: int | None) -> ModelBundl
 class LstmEstimator(LearnedPhaseEstimator):
     """The committed LSTM (services/phase/weights/lstm.npz) unless a path is given."""
 
-    def __init__(self, path: str | Path | None = None, members: int | None = None) -> None:
-        super().__init__(_load("lstm", path, members))
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        members: int | None = None,
+        imu_rate_hz: float | None = None,
+    ) -> None:
+        super().__init__(_load("lstm", path, members), imu_rate_hz=imu_rate_hz)
 
 
 class CnnEstimator(LearnedPhaseEstimator):
     """The committed CNN (services/phase/weights/cnn.npz) unless a path is given."""
 
-    def __init__(self, path: str | Path | None = None, members: int | None = None) -> None:
-        super().__init__(_load("cnn", path, members))
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        members: int | None = None,
+        imu_rate_hz: float | None = None,
+    ) -> None:
+        super().__init__(_load("cnn", path, members), imu_rate_hz=imu_rate_hz)

@@ -21,6 +21,7 @@ from exolink.messages import GaitState, ImuFrame, PhaseEstimate
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import TypedPublisher
 from services.phase.estimators import LegPhaseEstimator, create_estimator
+from services.phase.imu_rate import ImuRateCheck
 
 log = logging.getLogger("exo.phase")
 
@@ -75,13 +76,19 @@ def main(config: ExoConfig) -> int:
         pipelines = []
         for side in config.phase.sides:
             estimator = create_estimator(
-                config.phase.estimator, config.phase.model_path, config.phase.model_members
+                config.phase.estimator,
+                config.phase.model_path,
+                config.phase.model_members,
+                imu_rate_hz=config.imu_bridge.rate_hz,
             )
             pipelines.append(
                 LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
             )
 
+        rate_check = ImuRateCheck(config.imu_bridge.rate_hz)
+
         def on_frame(frame: ImuFrame) -> None:
+            rate_check.observe(frame.seq, frame.sim_time_s)
             for pipeline in pipelines:
                 pipeline.on_frame(frame)
 

@@ -1,6 +1,6 @@
 """The newest phase estimate, projected to the control tick's own time.
 
-The torque loop runs at 1 kHz on estimates that arrive at 500 Hz and a few ms late;
+The torque loop runs at 1 kHz on estimates that arrive at the IMU rate (200 Hz) and a few ms late;
 after the host deschedules the loop, the newest estimate it holds can be 20 ms old
 (2 % of a stride at 1 m/s, up to 1 N·m of reference error on the profile's steep
 flanks). Advancing the estimate by its age at the wearer's cadence keeps Eq. 13's

@@ -1,6 +1,6 @@
 """Places the torque loop's ticks just after the phase estimates arrive (pure).
 
-Why: the loop takes the phase in at its tick. Its 1 kHz ticks and the 500 Hz IMU frames
+Why: the loop takes the phase in at its tick. Its 1 kHz ticks and the IMU frames (200 Hz)
 run on independent schedules, so an estimate waits for the next tick anywhere between
 0 and a whole period: half a millisecond of IMU→CAN latency on average, for nothing.
 Both schedules are paced on one monotonic clock, so their offset stays put once set: the

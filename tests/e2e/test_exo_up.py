@@ -12,6 +12,7 @@ import psutil
 import pytest
 
 from exolink.can_codec import AK80_9_V1
+from exolink.config import ExoConfig
 from tests.conftest import unique_can_channel, wait_until
 from tests.e2e.can_trace import exo_up_with_trace
 
@@ -20,6 +21,7 @@ pytestmark = pytest.mark.e2e
 EXO = [sys.executable, "-m", "deploy.cli"]
 ENV = dict(os.environ)
 KILL_TO_ZERO_S = 0.020
+IMU_RATE_HZ = ExoConfig().imu_bridge.rate_hz  # the stream these runs make
 
 
 def run_exo_up(tmp_path: Path, *args: str, timeout: float = 180) -> tuple[dict, str]:
@@ -57,7 +59,7 @@ def stalled_run(report: dict) -> bool:
     stalled = (torque_loop.get("max_lateness_ms") or 0.0) > 100.0
     emulator = (report.get("can") or {}).get("emulator") or {}
     frozen = (emulator.get("max_frame_backlog_ms") or 0.0) > 100.0
-    return stalled or frozen or overruns > 0.02 * report["duration_s"] * 500
+    return stalled or frozen or overruns > 0.02 * report["duration_s"] * IMU_RATE_HZ
 
 
 def outside_load_is_high(report: dict) -> bool:
@@ -119,7 +121,7 @@ def test_no_message_lost_or_malformed(walk_run):
     where = {k: messages.get(k) for k in ("gaps_seen_by", "unreceived_per_topic")}
     assert messages["dropped"] == 0, (where, report["timing"])
     assert messages["malformed"] == 0
-    assert report["messages"]["published"]["exo/imu"] >= 0.99 * 15 * 500
+    assert report["messages"]["published"]["exo/imu"] >= 0.99 * 15 * IMU_RATE_HZ
 
 
 def outside_load(report: dict) -> str:
@@ -143,7 +145,7 @@ def skip_if_starved(report: dict) -> None:
         overruns = report["timing"]["imu_overruns"]
         pytest.skip(
             f"host could not keep real time in two runs: {overruns} IMU deadline "
-            f"overruns in {report['duration_s'] * 500:.0f} samples; "
+            f"overruns in {report['duration_s'] * IMU_RATE_HZ:.0f} samples; "
             f"{outside_load(report)}"
         )
 
@@ -172,8 +174,8 @@ def test_latency_is_measured_per_sample(walk_run):
     latency = report["latency_ms"]
     # Every right-leg phase estimate either led to a CAN command (and has a latency)
     # or was superseded by a newer one before the next control tick.
-    assert latency["samples"] + latency["superseded_samples"] >= 0.95 * 15 * 500
-    assert latency["samples"] >= 0.5 * 15 * 500
+    assert latency["samples"] + latency["superseded_samples"] >= 0.95 * 15 * IMU_RATE_HZ
+    assert latency["samples"] >= 0.5 * 15 * IMU_RATE_HZ
     assert 0 < latency["imu_to_can_p50"] <= latency["imu_to_can_p99"] < 50
 
 

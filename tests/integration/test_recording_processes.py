@@ -33,6 +33,7 @@ pytestmark = pytest.mark.integration
 
 EXO = [sys.executable, "-m", "deploy.cli"]
 REPO = Path(__file__).resolve().parents[2]
+IMU_RATE_HZ = round(ExoConfig().imu_bridge.rate_hz)  # the stream the tests record
 
 
 class Processes:
@@ -193,7 +194,7 @@ def test_offline_rerun_of_the_estimator_reproduces_phase_bit_for_bit(live_record
     config = ExoConfig()
     config.phase.estimator = SINGLE_KEY_ESTIMATOR
     rerun = offline_phase(out, config)
-    assert len(recorded) == 2 * 4 * 500
+    assert len(recorded) == 2 * 4 * IMU_RATE_HZ
     assert rerun == recorded
 
 
@@ -279,7 +280,7 @@ def test_trace_reports_the_imu_to_phase_hop(live_recording) -> None:
         [*EXO, "trace", str(out), "--json"], capture_output=True, text=True, timeout=60, check=True
     )
     hops = json.loads(result.stdout)["hops_ms"]
-    assert hops["imu_to_phase"]["count"] == 2 * 4 * 500
+    assert hops["imu_to_phase"]["count"] == 2 * 4 * IMU_RATE_HZ
     assert 0 < hops["imu_to_phase"]["p50"] <= hops["imu_to_phase"]["p99"] < 1000
     assert hops["imu_to_can"]["count"] == 0  # no torque service in this recording
 
@@ -312,7 +313,7 @@ def test_convert_to_rrd_verifies_and_csv_has_every_row(live_recording, tmp_path)
     lines = (csv_dir / "exo_imu.csv").read_text().splitlines()
     assert lines[0].startswith("log_time_ns,")
     assert "right_thigh_gyro_0" in lines[0].split(",")
-    assert len(lines) == 1 + 4 * 500
+    assert len(lines) == 1 + 4 * IMU_RATE_HZ
 
 
 def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> None:
@@ -518,5 +519,5 @@ def test_a_recording_with_a_duration_ends_while_the_stack_streams_on(tmp_path, p
         ).stdout
     )
     assert check["ok"], check["problems"]
-    # 2 s of a 500 Hz stream (the stream starts once the recorder is up), and not more.
-    assert 500 <= check["topics"][keys.IMU_FRAME]["messages"] <= 1_300
+    # 2 s of the stream (it starts once the recorder is up), and not more.
+    assert IMU_RATE_HZ <= check["topics"][keys.IMU_FRAME]["messages"] <= 2.6 * IMU_RATE_HZ

@@ -18,6 +18,7 @@ from services.imu_bridge.node import IMU_CHANNELS
 from services.imu_bridge.sources import SyntheticImuSource, open_source
 
 N = 300
+RATE_HZ = ExoConfig().imu_bridge.rate_hz  # what _record records at
 
 
 def _record(path: Path, frames: bool = True) -> list:
@@ -103,7 +104,7 @@ def test_replays_recorded_samples_in_order_with_monotonic_time(
     path = tmp_path / "walk.mcap"
     originals = _record(path, frames)
     source = open_source(_config(path))
-    assert source.rate_hz == pytest.approx(500.0)
+    assert source.rate_hz == pytest.approx(RATE_HZ)
     replayed = []
     while (sample := source.step()) is not None:
         replayed.append(sample)
@@ -133,7 +134,7 @@ def test_loop_keeps_time_increasing(tmp_path: Path) -> None:
     source = open_source(_config(path, loop=True))
     times = [source.step().t_s for _ in range(2 * N + 5)]  # type: ignore[union-attr]
     assert np.all(np.diff(times) > 0)
-    assert times[N] == pytest.approx(N / 500.0)
+    assert times[N] == pytest.approx(N / RATE_HZ)
 
 
 def test_missing_recording_is_a_config_error(tmp_path: Path) -> None:

@@ -167,3 +167,27 @@ def test_a_whole_instant_completes_one_started_segment_by_segment() -> None:
     assert assembler.dropped == 1  # the incomplete instant before it
     assert assembler.whole(0.004, {"thigh": ((5.0,), (6.0,)), "shank": ((7.0,), (8.0,))}) is None
     assert assembler.dropped == 3  # as add would count each of its two segments
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_the_network_runs_at_its_own_rate_from_200_hz_imus(name: str) -> None:
+    """The committed model (trained from 500 Hz frames) takes 200 Hz frames at the same
+    100 Hz model rate and tracks as well (the stack's default IMU rate is 200 Hz)."""
+    arrays = generate_arrays(load_scenario("abrupt-stop"), seed=7, duration_s=13.0, rate_hz=200.0)
+    legs = [
+        run_leg(create_estimator(name, imu_rate_hz=200.0), arrays, side)
+        for side in ("left", "right")
+    ]
+    s = score(legs)
+    assert s["pearson_r"] is not None and s["pearson_r"] > 0.95, s
+    assert s["stops"] == 2 and s["stops_missed"] == 0, s
+
+
+def test_an_imu_rate_the_model_rate_does_not_divide_is_refused_clearly() -> None:
+    spec = load_bundle(default_path("lstm")).spec
+    assert spec.at_input_rate(200.0).decimation == 2
+    assert spec.at_input_rate(200.0).model_rate_hz == spec.model_rate_hz
+    with pytest.raises(ConfigError, match="250 Hz is not a whole multiple .* 100 Hz"):
+        create_estimator("lstm", imu_rate_hz=250.0)
+    with pytest.raises(ConfigError, match="must be > 0"):
+        spec.at_input_rate(float("nan"))

@@ -327,7 +327,7 @@ def test_open_source_applies_the_scenario_faults() -> None:
             }
         ]
     )
-    source = sources.open_source(load_config(), sc)
+    source = sources.open_source(load_config(overrides=["imu_bridge.rate_hz=500"]), sc)
     assert isinstance(source, sources.FaultInjectingSource)
     present = [("left", "thigh") in source.step().imu for _ in range(150)]
     assert present == [True] * 50 + [False] * 50 + [True] * 50
