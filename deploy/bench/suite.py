@@ -174,7 +174,8 @@ def bench_torque_loop(quick: bool) -> dict[str, Any]:
 # 1 kHz): one IMU frame, 2 truth and 2 phase topics at the IMU rate, one TorqueState per
 # leg at 1 kHz, and per command a command, a reply and a torque-sensor CAN frame (the
 # truths and torque states leave in batches, so this bounds the recorder from above).
-STACK_ZENOH_MSGS_PER_S = 5 * round(ImuBridgeConfig().rate_hz) + 2 * 1000
+IMU_RATE_HZ = ImuBridgeConfig().rate_hz
+STACK_ZENOH_MSGS_PER_S = 5 * round(IMU_RATE_HZ) + 2 * 1000
 STACK_CAN_FRAMES_PER_S = 2 * 3 * 1000
 
 
@@ -217,9 +218,10 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
 
     # Encoding belongs to the publishers: prepare the traffic before timing.
     traffic: list[tuple[str, bytes] | CanFrameIn] = []
+    imu_every = round(1000 / IMU_RATE_HZ)  # torque ticks per IMU frame
     for tick in range(ticks):
         now = 1_000_000 * tick
-        if tick % 2 == 0:
+        if tick % imu_every == 0:
             traffic += [(k, payload(k, m, now)) for k, m in per_imu_tick]
         traffic += [(k, payload(k, m, now)) for k, m in per_torque_tick]
         for motor in (1, 2):
@@ -302,7 +304,9 @@ def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
     loop = report.get("timing", {}).get("torque_loop") or {}
     legs = len(report.get("torque", {}).get("per_side") or {}) or None
     ticks = loop.get("ticks")
-    frames = report.get("duration_s", 0) * 500 or None  # IMU frames of the run
+    # The IMU frames of the run: as published, else as many as the default rate makes.
+    published = (report.get("messages") or {}).get("published") or {}
+    frames = published.get("exo/imu") or report.get("duration_s", 0) * IMU_RATE_HZ or None
     can = report.get("can", {})
     can_frames = (can.get("commands_sent") or 0) + 2 * (can.get("replies_received") or 0)
 
@@ -328,8 +332,8 @@ def bench_zenoh_baseline(seconds: float) -> dict[str, Any]:
     # The stack's sessions authenticate and apply access rules (exolink/access.py), so
     # the relay the chain is judged by does too; the open relay beside it is what the
     # access control costs.
-    guarded = measure(seconds, 500.0, size, access_control=True)
-    open_ = measure(seconds, 500.0, size, access_control=False)
+    guarded = measure(seconds, IMU_RATE_HZ, size, access_control=True)  # the chain's rate
+    open_ = measure(seconds, IMU_RATE_HZ, size, access_control=False)
     cost: dict[str, Any] = {}
     if guarded.get("cpu_us_per_sample") and open_.get("cpu_us_per_sample"):
         cost["cpu_us_per_sample"] = guarded["cpu_us_per_sample"] - open_["cpu_us_per_sample"]

@@ -38,10 +38,10 @@ class FrameAssembler:
     """Collects one reading per segment at one timestamp.
 
     The segments are separate subscriptions (own threads), so the thigh of t+k may arrive
-    before the shank of t. Up to ``max_pending`` instants (0.5 s at 500 Hz, 1.25 s at 200) wait for their
-    other segments; an instant still incomplete when it falls out of that window, or older
-    than the last frame emitted, is dropped (counted in ``dropped``), so frames always come
-    out in time order.
+    before the shank of t. Up to ``max_pending`` instants (1.25 s at 200 Hz) wait for
+    their other segments; an instant still incomplete when it falls out of that window,
+    or older than the last frame emitted, is dropped (counted in ``dropped``), so frames
+    always come out in time order.
     """
 
     def __init__(self, segments: Sequence[str], max_pending: int = 250) -> None:
