@@ -219,25 +219,27 @@ def _load(kind: str, path: str | Path | None, members: int | None) -> ModelBundl
     return bundle if members is None else bundle.first(members)
 
 
-class LstmEstimator(LearnedPhaseEstimator):
+class _CommittedModel(LearnedPhaseEstimator):
+    """A learned estimator over the committed bundle of its ``KIND`` unless a path is given."""
+
+    KIND: str
+
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        members: int | None = None,
+        imu_rate_hz: float | None = None,
+    ) -> None:
+        super().__init__(_load(self.KIND, path, members), imu_rate_hz=imu_rate_hz)
+
+
+class LstmEstimator(_CommittedModel):
     """The committed LSTM (services/phase/weights/lstm.npz) unless a path is given."""
 
-    def __init__(
-        self,
-        path: str | Path | None = None,
-        members: int | None = None,
-        imu_rate_hz: float | None = None,
-    ) -> None:
-        super().__init__(_load("lstm", path, members), imu_rate_hz=imu_rate_hz)
+    KIND = "lstm"
 
 
-class CnnEstimator(LearnedPhaseEstimator):
+class CnnEstimator(_CommittedModel):
     """The committed CNN (services/phase/weights/cnn.npz) unless a path is given."""
 
-    def __init__(
-        self,
-        path: str | Path | None = None,
-        members: int | None = None,
-        imu_rate_hz: float | None = None,
-    ) -> None:
-        super().__init__(_load("cnn", path, members), imu_rate_hz=imu_rate_hz)
+    KIND = "cnn"
