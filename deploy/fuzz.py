@@ -48,6 +48,7 @@ from exolink.can_codec import (
     MitCommand,
     MitReply,
     MotorCommandFrame,
+    RawFrame,
     TorqueSensorReading,
     classify_frame,
     encode_command,
@@ -374,7 +375,7 @@ def _controller(data: bytes) -> None:
         dt = 0.001 * (1 + chunk[0] % 4)
         now += dt
         flags = chunk[1]
-        frames: list[tuple[int, int, bytes, float]] = []
+        frames: list[RawFrame] = []
         if flags & 1:
             frames.append((REPLY_ARBITRATION_ID, 0, chunk[4:12], now))
         if flags & 4:

@@ -24,7 +24,7 @@ from exolink.messages import GaitState, PhaseEstimate
 from exolink.scenario import Scenario, load_scenario
 from services.imu_bridge.sources import open_source
 from services.motor_emul.core import MotorEmulatorCore
-from services.phase.estimators import create_estimator
+from services.phase.estimators import configured_estimator
 from services.torque.controller import ControllerParams, LegController, LegInputs, frame_for
 
 
@@ -144,14 +144,7 @@ def simulate_legs(
         _Leg(
             side,
             LegController(side, params),
-            TruthPhase()
-            if oracle_phase
-            else create_estimator(
-                config.phase.estimator,
-                config.phase.model_path,
-                config.phase.model_members,
-                imu_rate_hz=source.rate_hz,
-            ),
+            TruthPhase() if oracle_phase else configured_estimator(config.phase, source.rate_hz),
             config.torque.motor_ids[side],
         )
         for side in sides

@@ -31,7 +31,7 @@ from deploy.bench.output import add_output_options, emit
 from deploy.launch.endpoints import free_ports, wait_for_port
 from exolink.can_bus import CAN_SERVERS, remote_channel_url, remote_server_command
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 COMMAND_ID, REPLY_ID, SENSOR_ID = 0x001, 0x000, 0x101
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,22 +33,17 @@ import numpy as np
 import yaml
 
 from deploy.bench.output import add_output_options, emit
+from deploy.launch.endpoints import free_ports
 from exolink import can_codec as cc
 from exolink.can_bus import remote_channel_url, remote_server_command
 from exolink.errors import ExoError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 STARTUP_TIMEOUT_S = 60.0
 
 
 class BenchError(ExoError, RuntimeError):
     """The benchmark could not set up or run its processes."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _connect(url: str, deadline: float) -> can.BusABC:
@@ -177,9 +171,9 @@ def run_bench(
     server = emulator = None
     with tempfile.TemporaryDirectory(prefix="exo-emulator-bench-") as tmp:
         directory = Path(tmp)
-        can_port = free_port()
+        can_port, zenoh_port = free_ports(2)
         url = remote_channel_url(can_port)
-        config = write_config(directory, url, free_port())
+        config = write_config(directory, url, zenoh_port)
         log = (directory / "emulator.log").open("wb")
         try:
             server = subprocess.Popen(

@@ -62,6 +62,27 @@ STREAM_TYPES: dict[str, type[Message]] = {
 }
 
 
+class SimTimeGate:
+    """Lets one frame through per ``period_s`` of simulation time, whatever the
+    stream's rate. A time well before the last one let through is a new run: it passes,
+    and the count starts over from it."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._next_s = -float("inf")
+
+    # Sample times are k / rate in floats: a frame a rounding error short of the
+    # period is on time.
+    TOLERANCE_S = 1e-6
+
+    def due(self, sim_time_s: float) -> bool:
+        next_s = self._next_s
+        if sim_time_s >= next_s - self.TOLERANCE_S or sim_time_s < next_s - 2 * self.period_s:
+            self._next_s = sim_time_s + self.period_s
+            return True
+        return False
+
+
 @dataclass
 class LegSeries:
     truth_t: list[float] = field(default_factory=list)
@@ -110,7 +131,7 @@ class Monitor:
         self._lock = threading.Lock()
         self._malformed_log = RateLimitedLog(log)
         self._dashboard: DashboardSink | None = None
-        self._imu_next_drawn_s = -float("inf")
+        self._imu_gate = SimTimeGate(IMU_DASHBOARD_PERIOD_S)
         # Raw item payloads per stream key, decoded in bulk (`_columns`).
         self._raw: dict[str, list[bytes]] = {}
         if rerun_path is not None or rerun_url is not None:
@@ -217,12 +238,7 @@ class Monitor:
                 self.counters.count_malformed(key)
                 return
             self.counters.count_received(key, HEADER.unpack_from(payload)[3])
-            sim_time_s = _SIM_TIME.unpack_from(payload, HEADER_SIZE)[0]
-            due = self._imu_next_drawn_s
-            # A time before the last drawn one is a new run (or garbage, which decoding
-            # drops): draw it and start over from there.
-            if sim_time_s >= due or sim_time_s < due - 2 * IMU_DASHBOARD_PERIOD_S:
-                self._imu_next_drawn_s = sim_time_s + IMU_DASHBOARD_PERIOD_S
+            if self._imu_gate.due(_SIM_TIME.unpack_from(payload, HEADER_SIZE)[0]):
                 try:
                     self._dashboard.on_message(decode_any(payload))
                 except DecodeError:

@@ -11,14 +11,8 @@ import yaml
 from exolink.errors import ConfigError
 
 TOPOLOGY_PATH = Path(__file__).resolve().parent / "topology.yaml"
-
-
 RECORDER = "recorder"
-
-
 CAN_BUS = "can_bus"  # the CAN bus server's name in logs, reports and scenario events
-
-
 MONITOR = "monitor"
 
 

@@ -40,19 +40,13 @@ class CollectingPublisher:
 
 def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]:
     """{(side, imu_seq): phase_signature} from re-running the estimator on ``path``."""
-    from services.phase.estimators import create_estimator
+    from services.phase.estimators import configured_estimator
     from services.phase.node import LegPipeline
 
     pipelines: list[Any] = []
     publishers: dict[str, CollectingPublisher] = {}
     for side in config.phase.sides:
-        model_path = getattr(config.phase, "model_path", None)
-        estimator = create_estimator(
-            config.phase.estimator,
-            model_path or None,
-            config.phase.model_members,
-            imu_rate_hz=config.imu_bridge.rate_hz,
-        )
+        estimator = configured_estimator(config.phase, config.imu_bridge.rate_hz)
         publishers[side] = CollectingPublisher()
         pipelines.append(LegPipeline(side, estimator, publishers[side]))  # type: ignore[arg-type]
     for msg in iter_messages(path, tolerant=True):

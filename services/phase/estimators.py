@@ -11,6 +11,7 @@ import importlib
 from collections.abc import Sequence
 from typing import Protocol
 
+from exolink.config import PhaseConfig
 from exolink.errors import ConfigError
 from services.phase.oscillator import PhaseOutput
 
@@ -61,3 +62,8 @@ def create_estimator(
     if model_path is not None or members is not None:
         raise ConfigError(f"phase estimator {name!r} takes no model_path or members")
     return factory()
+
+
+def configured_estimator(phase: PhaseConfig, imu_rate_hz: float) -> LegPhaseEstimator:
+    """The estimator the phase service runs for its config, fed at ``imu_rate_hz``."""
+    return create_estimator(phase.estimator, phase.model_path, phase.model_members, imu_rate_hz)

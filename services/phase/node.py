@@ -20,7 +20,7 @@ from exolink.config import ExoConfig
 from exolink.messages import GaitState, ImuFrame, PhaseEstimate
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import TypedPublisher
-from services.phase.estimators import LegPhaseEstimator, create_estimator
+from services.phase.estimators import LegPhaseEstimator, configured_estimator
 from services.phase.imu_rate import ImuRateCheck
 
 log = logging.getLogger("exo.phase")
@@ -75,12 +75,7 @@ def main(config: ExoConfig) -> int:
     with NodeRuntime("phase", config) as rt:
         pipelines = []
         for side in config.phase.sides:
-            estimator = create_estimator(
-                config.phase.estimator,
-                config.phase.model_path,
-                config.phase.model_members,
-                imu_rate_hz=config.imu_bridge.rate_hz,
-            )
+            estimator = configured_estimator(config.phase, config.imu_bridge.rate_hz)
             pipelines.append(
                 LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
             )
