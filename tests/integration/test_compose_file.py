@@ -11,7 +11,12 @@ import jsonschema
 import pytest
 import yaml
 
-from deploy.compose.provision import DEFAULT_MOUNT, DEFAULT_ROUTER_ENDPOINT, router_config
+from deploy.compose.provision import (
+    DEFAULT_MOUNT,
+    DEFAULT_ROUTER_ENDPOINT,
+    router_config,
+    write_compose_secrets,
+)
 from deploy.launch.topology import TOPOLOGY_PATH, Topology
 from exolink.can_bus import CAN_SERVERS
 from exolink.config import load_config
@@ -33,15 +38,25 @@ def test_compose_file_matches_the_compose_schema(compose):
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
-def test_docker_compose_config_accepts_it():
+def test_docker_compose_config_accepts_it_with_fresh_secrets(tmp_path):
+    # The file names the secrets `exo compose secrets` writes; a copy of the deploy
+    # folder gets its own, so the check neither needs nor touches a user's secrets.
+    deploy = tmp_path / "deploy"
+    deploy.mkdir()
+    shutil.copy(COMPOSE, deploy / COMPOSE.name)
+    write_compose_secrets(deploy / "compose" / "secrets")
     result = subprocess.run(
-        ["docker-compose", "-f", str(COMPOSE), "config", "-q"],
+        ["docker-compose", "-f", str(deploy / COMPOSE.name), "config"],
         capture_output=True,
         text=True,
         timeout=60,
         check=False,
     )
     assert result.returncode == 0, result.stderr
+    resolved = yaml.safe_load(result.stdout)
+    assert set(resolved["services"]) == set(yaml.safe_load(COMPOSE.read_text())["services"])
+    # The CAN server's env file was found and read: its variables reach the service.
+    assert resolved["services"]["can-bus"].get("environment"), resolved["services"]["can-bus"]
 
 
 def test_compose_runs_the_same_services_as_the_topology(compose):
