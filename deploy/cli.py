@@ -362,6 +362,7 @@ def _register_subcommands(argv: list[str]) -> None:
     from deploy.evaluation.cli import eval_app
     from deploy.torque_cli import torque_app
     from offline.gait.cli import gait_app
+    from offline.motor_emul.cli import emulator_app
     from offline.phase.cli import phase_app
 
     app.add_typer(gait_app, name="gait", help="Gait datasets and calibration against real data.")
@@ -370,6 +371,9 @@ def _register_subcommands(argv: list[str]) -> None:
     app.add_typer(torque_app, name="torque", help="Enable, disable or reset a running torque loop.")
     app.add_typer(phase_app, name="phase", help="Gait-phase estimators: train, evaluate.")
     app.add_typer(compose_app, name="compose", help="The docker-compose bring-up's secrets.")
+    app.add_typer(
+        emulator_app, name="emulator", help="Actuator profiles: list, characterise, calibrate."
+    )
     from deploy.recording.cli import register as register_recording
 
     register_recording(app)

@@ -24,6 +24,7 @@ from pydantic import (
 )
 
 from exolink.access import IDENTITIES
+from exolink.actuator_profile import DEFAULT_PROFILE, ActuatorProfile, load_profile
 from exolink.can_codec import MAX_MOTOR_ID
 from exolink.errors import ConfigError
 
@@ -363,13 +364,18 @@ class MotorEmulConfig(StrictModel):
     # The driver zeroes its current when commands stop this long (the AK80-9 firmware's
     # CAN timeout); at most 0.5 s.
     watchdog_s: float = Field(default=0.050, gt=0, le=0.5)
-    # A JSON file written by ActuatorParams.to_json; None means Table 3 at r_g 0.039 m, n 9.
+    # The actuator emulated: a shipped profile by name (exolink/actuator_profiles: table3,
+    # zhang2023-measured) or a profile file that `exo emulator calibrate` wrote.
+    actuator_profile: str = DEFAULT_PROFILE
+    # A bare parameter file written by ActuatorParams.to_json; it replaces the profile's
+    # parameters (the profile's firmware settings stay).
     actuator_file: str | None = None
-    # Human-exo coupling (Eq. 5) overrides; None keeps the actuator's (k_c 172, b_c 0).
+    # Human-exo coupling (Eq. 5) overrides; None keeps the actuator's (table3: k_c 172, b_c 0).
     k_c_nm_per_rad: float | None = Field(default=None, ge=0)
     b_c_nms_per_rad: float | None = Field(default=None, ge=0)
     physics_dt_s: float = Field(default=50e-6, gt=0, le=1e-3)
-    current_loop_bandwidth_hz: float = Field(default=1000.0, gt=0)
+    # The driver's PI current loop; None takes the profile's (1 kHz in both shipped ones).
+    current_loop_bandwidth_hz: float | None = Field(default=None, gt=0)
     over_temperature_c: float = Field(default=100.0, gt=25)
     torque_noise_std_nm: float = Field(default=0.02, ge=0)
     # How long the emulator waits for a frame before it advances on its own. The physics
@@ -389,6 +395,20 @@ class MotorEmulConfig(StrictModel):
     def _unique_motor_ids(self) -> MotorEmulConfig:
         _check_motor_ids("motor_emul", self.motor_ids)
         return self
+
+    @field_validator("actuator_profile")
+    @classmethod
+    def _known_profile(cls, value: str) -> str:
+        load_profile(value)  # a clear error at load time, not when the emulator starts
+        return value
+
+    def profile(self) -> ActuatorProfile:
+        return load_profile(self.actuator_profile)
+
+    def firmware_current_loop_hz(self) -> float:
+        if self.current_loop_bandwidth_hz is not None:
+            return self.current_loop_bandwidth_hz
+        return self.profile().firmware.get("current_loop_bandwidth_hz", 1000.0)
 
 
 class OptimizerConfig(StrictModel):

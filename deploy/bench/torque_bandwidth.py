@@ -29,8 +29,9 @@ from exolink.can_codec import MitReply, TorqueSensorReading, classify_frame
 from exolink.config import ExoConfig, load_config
 from exolink.firmware_variants import ranges_for_firmware
 from offline.motor_emul.characterise import BandwidthResult, bandwidth_from_chirp
-from services.motor_emul.actuator import ActuatorParams
+from services.motor_emul.actuator import actuator_from_config
 from services.motor_emul.core import MotorEmulatorCore
+from services.motor_emul.firmware import FirmwareConfig
 from services.motor_emul.torque_sensor import TorqueSensorSpec
 from services.torque.controller import (
     BusAction,
@@ -94,14 +95,7 @@ def closed_loop_bandwidth(
         max_rate_nm_per_s=max_rate_nm_per_s,
         peak_assist_nm=min(config.torque.peak_assist_nm, BENCH_MAX_TORQUE_NM),
     )
-    actuator = (
-        ActuatorParams.from_json(config.motor_emul.actuator_file)
-        if config.motor_emul.actuator_file
-        else ActuatorParams.from_table3()
-    )
-    actuator = actuator.with_coupling(
-        config.motor_emul.k_c_nm_per_rad, config.motor_emul.b_c_nms_per_rad
-    )
+    actuator = actuator_from_config(config.motor_emul)
     actuator = dataclasses.replace(actuator, i_max_a=actuator.tau_m_max_nm / actuator.k_t)
     ranges = ranges_for_firmware(config.can.firmware)
     emulator = MotorEmulatorCore(
@@ -110,6 +104,9 @@ def closed_loop_bandwidth(
         ranges=ranges,
         seed=seed,
         sensor_spec=TorqueSensorSpec(noise_std_nm=config.motor_emul.torque_noise_std_nm),
+        firmware_config=FirmwareConfig(
+            current_loop_bandwidth_hz=config.motor_emul.firmware_current_loop_hz()
+        ),
     )
     emulator.set_human_knee("right", 0.0, 0.0)
     controller = LegController("right", params)

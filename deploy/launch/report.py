@@ -217,6 +217,10 @@ def build_report(
         },
         "phase": _phase_section(stack, stats),
         "torque": _torque_section(stack, torque_stats),
+        "actuator": {
+            "profile": stack.base.motor_emul.actuator_profile,
+            "actuator_file": stack.base.motor_emul.actuator_file,
+        },
         "latency_ms": {
             "imu_to_can_p50": latency.get("p50"),
             "imu_to_can_p99": latency.get("p99"),

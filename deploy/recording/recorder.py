@@ -179,6 +179,7 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
                 "config": config.model_dump_json(),
                 "key_expr": options.key_expr,
                 "can_channel": config.can.channel,
+                "actuator_profile": config.motor_emul.actuator_profile,
             },
         )
         rt.ready()

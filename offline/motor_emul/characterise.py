@@ -25,6 +25,7 @@ from gaitsim.gait_model import GaitParams
 from gaitsim.synthetic_source import SyntheticGaitSource
 from services.motor_emul.actuator import ActuatorParams
 from services.motor_emul.core import MotorEmulatorCore
+from services.motor_emul.firmware import FirmwareConfig
 from services.motor_emul.physics import ActuatorPhysics
 from services.motor_emul.torque_sensor import TorqueSensorSpec
 
@@ -136,11 +137,14 @@ def torque_chirp_bandwidth(
     f1_hz: float = 120.0,
     duration_s: float = 6.0,
     command_rate_hz: float = 4000.0,
+    firmware_config: FirmwareConfig | None = None,
 ) -> BandwidthResult:
     """−3 dB bandwidth of τ_a/t_ff from a logarithmic chirp sent as MIT frames (open loop:
     the firmware's current loop only, no torque feedback)."""
     params = params or ActuatorParams.from_table3()
-    core = MotorEmulatorCore({"right": 1}, params, sensor_spec=QUIET)
+    core = MotorEmulatorCore(
+        {"right": 1}, params, sensor_spec=QUIET, firmware_config=firmware_config
+    )
     core.set_human_knee(1, 0.0, 0.0)
     core.handle_frame(0.0, 1, cc.ENTER_MOTOR_MODE)
     motor = core.motor(1)
@@ -259,3 +263,50 @@ def backdrive_rms(
         duration_s=t_end - t_start,
         knee_velocity_rms_rad_s=float(np.sqrt(np.mean(np.square(velocities)))),
     )
+
+
+# ----------------------------------------------------------------------------- step
+
+
+def torque_step_rise_time(
+    params: ActuatorParams | None = None,
+    amplitude_nm: float = 5.0,
+    duration_s: float = 0.1,
+    command_rate_hz: float = 4000.0,
+    firmware_config: FirmwareConfig | None = None,
+) -> float:
+    """10–90 % rise time (s) of τ_a after a t_ff step of ``amplitude_nm`` sent as MIT
+    frames, output locked (θ_h = 0): the actuator in torque mode, no torque feedback.
+    The final value is τ_a's mean over the last fifth of ``duration_s``."""
+    params = params or ActuatorParams.from_table3()
+    core = MotorEmulatorCore(
+        {"right": 1}, params, sensor_spec=QUIET, firmware_config=firmware_config
+    )
+    core.set_human_knee(1, 0.0, 0.0)
+    core.handle_frame(0.0, 1, cc.ENTER_MOTOR_MODE)
+    motor = core.motor(1)
+    frame = cc.encode_command(cc.MitCommand(0.0, 0.0, 0.0, 0.0, amplitude_nm), core.ranges)
+    n = round(duration_s * command_rate_hz)
+    t = np.arange(1, n + 1) / command_rate_hz
+    measured = np.empty(n)
+    for i in range(n):
+        core.handle_frame(float(t[i]), 1, frame)
+        measured[i] = motor.tau_a_nm(core.time_s)
+    final = float(np.mean(measured[-max(1, n // 5) :]))
+    if not abs(final) > 1e-9:
+        raise ConfigError("the torque step produced no output torque")
+    normalised = measured / final
+    rise_10 = float(np.interp(0.1, *_first_crossing(normalised, t, 0.1)))
+    rise_90 = float(np.interp(0.9, *_first_crossing(normalised, t, 0.9)))
+    return rise_90 - rise_10
+
+
+def _first_crossing(values: np.ndarray, t: np.ndarray, level: float) -> tuple[list, list]:
+    # The two samples around the first crossing of ``level``, as np.interp's (xp, fp).
+    above = np.nonzero(values >= level)[0]
+    if above.size == 0:
+        raise ConfigError(f"the torque step never reached {level:.0%} of its final value")
+    j = int(above[0])
+    if j == 0:
+        return [values[0] - 1e-12, values[0]], [t[0], t[0]]
+    return [values[j - 1], values[j]], [t[j - 1], t[j]]

@@ -28,6 +28,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
+from exolink.actuator_profile import ActuatorProfile
+from exolink.config import MotorEmulConfig
 from exolink.errors import ConfigError
 
 TABLE3_GAP_RADIUS_M = 0.039
@@ -102,6 +104,37 @@ class ActuatorParams:
             k_c=float(k_c),
             b_c=float(b_c),
         )
+
+    @classmethod
+    def from_profile(
+        cls,
+        profile: ActuatorProfile,
+        gap_radius_m: float | None = None,
+        gear_ratio: float | None = None,
+    ) -> ActuatorParams:
+        """The profile's actuator, optionally scaled to another gap radius with Table 3's
+        laws (relative to the profile's own r_g) and fitted with another gear ratio."""
+        reference = cls(**profile.parameters)
+        if gap_radius_m is None:
+            scaled = reference
+        else:
+            if not (isinstance(gap_radius_m, int | float) and gap_radius_m > 0):
+                raise ConfigError(f"gap radius must be > 0, got {gap_radius_m!r}")
+            s = gap_radius_m / reference.gap_radius_m
+            scaled = replace(
+                reference,
+                gap_radius_m=float(gap_radius_m),
+                j_m=reference.j_m * s**3,
+                k_t=reference.k_t * s,
+                k_b=reference.k_b / s,
+                r_ohm=reference.r_ohm / s,
+                l_h=reference.l_h / s,
+                i_max_a=reference.i_max_a * s,
+                tau_m_nominal_nm=reference.tau_m_nominal_nm * s**2,
+                tau_m_max_nm=reference.tau_m_max_nm * s**2,
+                motor_mass_kg=reference.motor_mass_kg * s,
+            )
+        return scaled if gear_ratio is None else replace(scaled, gear_ratio=float(gear_ratio))
 
     def with_coupling(self, k_c: float | None = None, b_c: float | None = None) -> ActuatorParams:
         """A copy with the wearable coupling replaced (None keeps the current value)."""
@@ -192,3 +225,13 @@ def structural_damping_ratio(params: ActuatorParams) -> float:
         raise ConfigError("damping ratio is undefined without transmission stiffness k_c")
     damping = params.output_damping + params.b_c
     return damping / (2.0 * math.sqrt(params.k_c * params.output_inertia))
+
+
+def actuator_from_config(config: MotorEmulConfig) -> ActuatorParams:
+    """The emulated actuator: the configured profile, or a bare parameter file in its
+    place, then the coupling overrides."""
+    if config.actuator_file is not None:
+        params = ActuatorParams.from_json(config.actuator_file)
+    else:
+        params = ActuatorParams.from_profile(config.profile())
+    return params.with_coupling(config.k_c_nm_per_rad, config.b_c_nms_per_rad)

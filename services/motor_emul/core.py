@@ -35,7 +35,7 @@ from exolink.can_codec import (
 )
 from exolink.config import MotorEmulConfig
 from exolink.errors import CanProtocolError, ConfigError, ExoError
-from services.motor_emul.actuator import ActuatorParams
+from services.motor_emul.actuator import ActuatorParams, actuator_from_config
 from services.motor_emul.faults import CanFault, FaultInjector
 from services.motor_emul.firmware import FirmwareConfig, FirmwareMode, MitFirmware
 from services.motor_emul.physics import ActuatorPhysics
@@ -175,14 +175,10 @@ class MotorEmulatorCore:
     def from_config(
         cls, config: MotorEmulConfig, ranges: MitRanges, *, t0_s: float = 0.0, seed: int = 0
     ) -> MotorEmulatorCore:
-        if config.actuator_file is not None:
-            params = ActuatorParams.from_json(config.actuator_file)
-        else:
-            params = ActuatorParams.from_table3()
-        params = params.with_coupling(config.k_c_nm_per_rad, config.b_c_nms_per_rad)
+        params = actuator_from_config(config)
         firmware_config = FirmwareConfig(
             watchdog_s=config.watchdog_s,
-            current_loop_bandwidth_hz=config.current_loop_bandwidth_hz,
+            current_loop_bandwidth_hz=config.firmware_current_loop_hz(),
             over_temperature_c=config.over_temperature_c,
         )
         return cls(
