@@ -24,7 +24,7 @@ from exolink.errors import ConfigError
 from gaitsim.gait_model import GaitParams
 from gaitsim.synthetic_source import SyntheticGaitSource
 from services.motor_emul.actuator import ActuatorParams
-from services.motor_emul.core import MotorEmulatorCore
+from services.motor_emul.core import EmulatedMotor, MotorEmulatorCore
 from services.motor_emul.firmware import FirmwareConfig
 from services.motor_emul.physics import ActuatorPhysics
 from services.motor_emul.torque_sensor import TorqueSensorSpec
@@ -130,6 +130,18 @@ class BandwidthResult:
     peak_command_nm: float  # largest torque the firmware actually commanded
 
 
+def _locked_output_in_motor_mode(
+    params: ActuatorParams, firmware_config: FirmwareConfig | None
+) -> tuple[MotorEmulatorCore, EmulatedMotor]:
+    """One noiseless actuator on the bench: output locked (θ_h = 0), in motor mode."""
+    core = MotorEmulatorCore(
+        {"right": 1}, params, sensor_spec=QUIET, firmware_config=firmware_config
+    )
+    core.set_human_knee(1, 0.0, 0.0)
+    core.handle_frame(0.0, 1, cc.ENTER_MOTOR_MODE)
+    return core, core.motor(1)
+
+
 def torque_chirp_bandwidth(
     params: ActuatorParams | None = None,
     amplitude_nm: float = 16.0,
@@ -142,12 +154,7 @@ def torque_chirp_bandwidth(
     """−3 dB bandwidth of τ_a/t_ff from a logarithmic chirp sent as MIT frames (open loop:
     the firmware's current loop only, no torque feedback)."""
     params = params or ActuatorParams.from_table3()
-    core = MotorEmulatorCore(
-        {"right": 1}, params, sensor_spec=QUIET, firmware_config=firmware_config
-    )
-    core.set_human_knee(1, 0.0, 0.0)
-    core.handle_frame(0.0, 1, cc.ENTER_MOTOR_MODE)
-    motor = core.motor(1)
+    core, motor = _locked_output_in_motor_mode(params, firmware_config)
     n = round(duration_s * command_rate_hz)
     t = np.arange(1, n + 1) / command_rate_hz
     k = math.log(f1_hz / f0_hz) / duration_s
@@ -279,12 +286,7 @@ def torque_step_rise_time(
     frames, output locked (θ_h = 0): the actuator in torque mode, no torque feedback.
     The final value is τ_a's mean over the last fifth of ``duration_s``."""
     params = params or ActuatorParams.from_table3()
-    core = MotorEmulatorCore(
-        {"right": 1}, params, sensor_spec=QUIET, firmware_config=firmware_config
-    )
-    core.set_human_knee(1, 0.0, 0.0)
-    core.handle_frame(0.0, 1, cc.ENTER_MOTOR_MODE)
-    motor = core.motor(1)
+    core, motor = _locked_output_in_motor_mode(params, firmware_config)
     frame = cc.encode_command(cc.MitCommand(0.0, 0.0, 0.0, 0.0, amplitude_nm), core.ranges)
     n = round(duration_s * command_rate_hz)
     t = np.arange(1, n + 1) / command_rate_hz
