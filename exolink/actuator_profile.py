@@ -10,12 +10,16 @@ A profile file is JSON::
     {"name": "...", "description": "...",
      "parameters": {"gap_radius_m": 0.039, "gear_ratio": 9.0, "j_m": ..., ...},
      "firmware": {"current_loop_bandwidth_hz": 1000.0},          (optional)
+     "controller": {"kp": 0.5, "ki": 200.0, "kd": 0.0},            (optional)
      "provenance": {...}}                                        (optional, free form)
 
 ``parameters`` holds every field of the emulator's ``ActuatorParams`` (SI units) at the
-profile's own gap radius and gear ratio. ``provenance`` says where the numbers came
-from: "as printed" for ``table3``, or the targets file, the fitted parameters with
-their sensitivities and the residuals for a profile ``exo emulator calibrate`` wrote.
+profile's own gap radius and gear ratio. ``controller`` holds the torque loop's PID
+gains tuned for this actuator, which the torque service uses unless its config sets its
+own: the device decides which gains are stable, and a profile without them would leave
+a user with an oscillating loop. ``provenance`` says where the numbers came from: "as
+printed" for ``table3``, or the targets file, the fitted parameters with their
+sensitivities and the residuals for a profile ``exo emulator calibrate`` wrote.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ PARAMETER_NAMES = (
 # Damping and stiffness may be zero; every other parameter is a positive magnitude.
 MAY_BE_ZERO = frozenset({"b_m", "k_c", "b_c"})
 FIRMWARE_NAMES = ("current_loop_bandwidth_hz",)
+CONTROLLER_NAMES = ("kp", "ki", "kd")
+# The gains tuned on table3 (docs/torque.md), for a profile without a controller section.
+TABLE3_GAINS = {"kp": 0.5, "ki": 200.0, "kd": 0.0}
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,7 @@ class ActuatorProfile:
     firmware: dict[str, float] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     source: str = ""  # the file it was read from
+    controller: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         where = f"actuator profile {self.name!r}" + (f" ({self.source})" if self.source else "")
@@ -72,6 +80,14 @@ class ActuatorProfile:
         for key, value in self.firmware.items():
             if not (_is_number(value) and value > 0):
                 raise ConfigError(f"{where}: firmware {key} must be a number > 0, got {value!r}")
+        unknown = sorted(set(self.controller) - set(CONTROLLER_NAMES))
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown controller keys {unknown}; known {CONTROLLER_NAMES}"
+            )
+        for key, value in self.controller.items():
+            if not (_is_number(value) and value >= 0):
+                raise ConfigError(f"{where}: controller {key} must be a number >= 0, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -81,6 +97,8 @@ class ActuatorProfile:
         }
         if self.firmware:
             out["firmware"] = dict(self.firmware)
+        if self.controller:
+            out["controller"] = dict(self.controller)
         if self.provenance:
             out["provenance"] = self.provenance
         return out
@@ -96,6 +114,7 @@ class ActuatorProfile:
             dict(self.firmware),
             dict(self.provenance),
             self.source,
+            dict(self.controller),
         )
 
 
@@ -127,7 +146,7 @@ def profile_from_dict(raw: object, source: str = "") -> ActuatorProfile:
     where = f"actuator profile {source}" if source else "actuator profile"
     if not isinstance(raw, dict):
         raise ConfigError(f"{where} must hold a JSON object")
-    allowed = {"name", "description", "parameters", "firmware", "provenance"}
+    allowed = {"name", "description", "parameters", "firmware", "controller", "provenance"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise ConfigError(f"{where}: unknown keys {unknown}; allowed {sorted(allowed)}")
@@ -136,9 +155,10 @@ def profile_from_dict(raw: object, source: str = "") -> ActuatorProfile:
     if not isinstance(raw.get("parameters"), dict):
         raise ConfigError(f"{where} needs a 'parameters' object")
     firmware = raw.get("firmware", {})
+    controller = raw.get("controller", {})
     provenance = raw.get("provenance", {})
-    if not isinstance(firmware, dict) or not isinstance(provenance, dict):
-        raise ConfigError(f"{where}: 'firmware' and 'provenance' must be objects")
+    if not all(isinstance(part, dict) for part in (firmware, controller, provenance)):
+        raise ConfigError(f"{where}: 'firmware', 'controller' and 'provenance' must be objects")
     return ActuatorProfile(
         name=raw["name"],
         description=str(raw.get("description", "")),
@@ -146,6 +166,7 @@ def profile_from_dict(raw: object, source: str = "") -> ActuatorProfile:
         firmware=dict(firmware),
         provenance=dict(provenance),
         source=source,
+        controller=dict(controller),
     )
 
 

@@ -24,7 +24,13 @@ from pydantic import (
 )
 
 from exolink.access import IDENTITIES
-from exolink.actuator_profile import DEFAULT_PROFILE, ActuatorProfile, load_profile
+from exolink.actuator_profile import (
+    DEFAULT_PROFILE,
+    TABLE3_GAINS,
+    ActuatorProfile,
+    check_parameters,
+    load_profile,
+)
 from exolink.can_codec import MAX_MOTOR_ID
 from exolink.errors import ConfigError
 
@@ -258,17 +264,20 @@ class TorqueConfig(StrictModel):
     # Tuned in the lock-step simulator (offline/lockstep.py) against the emulator for
     # robustness to 1-5 ms of reply jitter, not for the best case (docs/torque.md).
     # Non-negative: a negative gain turns the torque loop into positive feedback.
-    kp: float = Field(default=0.5, ge=0, le=10)
-    ki: float = Field(default=200.0, ge=0, le=5000)
-    kd: float = Field(default=0.0, ge=0, le=1)
+    # None takes the gains tuned for the actuator (its profile's "controller" section;
+    # table3: kp 0.5, ki 200, kd 0; zhang2023-measured: 0.03, 100, 0.002, docs/can.md).
+    kp: float | None = Field(default=None, ge=0, le=10)
+    ki: float | None = Field(default=None, ge=0, le=5000)
+    kd: float | None = Field(default=None, ge=0, le=1)
     # Feed-forward of the actuator's own drag n²·b_m and inertia n²·J_m, driven by the
-    # wearer's knee velocity θ̇_2 − τ̇_a/k_c (services/torque/feed_forward.py). Defaults:
-    # Table 3's motor at n = 9 (b_m 0.01, J_m 8.05e-6) and k_c 172, i.e. the emulator's
-    # actuator; set them from your actuator's file (docs/torque.md), 0 turns them off.
-    velocity_ff_nms_per_rad: float = Field(default=0.81, ge=0, le=10)
-    inertia_ff_kgm2: float = Field(default=0.00065, ge=0, le=0.1)
+    # wearer's knee velocity θ̇_2 − τ̇_a/k_c (services/torque/feed_forward.py). None takes
+    # each from the actuator (motor_emul.actuator_profile, or its actuator_file and k_c
+    # override): n²·b_m, n²·J_m and k_c (table3: 0.81, 6.52e-4, 172). A number replaces
+    # it; 0 turns that term off (docs/torque.md).
+    velocity_ff_nms_per_rad: float | None = Field(default=None, ge=0, le=10)
+    inertia_ff_kgm2: float | None = Field(default=None, ge=0, le=0.1)
     velocity_ff_cutoff_hz: float = Field(default=20.0, gt=0, le=500)
-    coupling_stiffness_nm_per_rad: float = Field(default=172.0, ge=0, le=10000)
+    coupling_stiffness_nm_per_rad: float | None = Field(default=None, ge=0, le=10000)
     # Advance each phase estimate by its age at the wearer's cadence (≤ phase_timeout_s).
     phase_extrapolation: bool = True
     # Knee range of motion from the encoder (flexion positive, 0 = zeroed extended):
@@ -405,6 +414,27 @@ class MotorEmulConfig(StrictModel):
     def profile(self) -> ActuatorProfile:
         return load_profile(self.actuator_profile)
 
+    def actuator_parameters(self) -> dict[str, float]:
+        """The emulated actuator's parameters (ActuatorParams fields): the profile's, or
+        the bare parameter file's in their place, with the coupling overrides."""
+        if self.actuator_file is not None:
+            path = Path(self.actuator_file)
+            try:
+                raw = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"cannot read actuator file {path}: {exc}") from exc
+            if not isinstance(raw, dict):
+                raise ConfigError(f"actuator file {path} must hold a JSON object")
+            check_parameters(raw, f"actuator file {path}")
+            parameters = dict(raw)
+        else:
+            parameters = dict(self.profile().parameters)
+        if self.k_c_nm_per_rad is not None:
+            parameters["k_c"] = float(self.k_c_nm_per_rad)
+        if self.b_c_nms_per_rad is not None:
+            parameters["b_c"] = float(self.b_c_nms_per_rad)
+        return parameters
+
     def firmware_current_loop_hz(self) -> float:
         if self.current_loop_bandwidth_hz is not None:
             return self.current_loop_bandwidth_hz
@@ -434,6 +464,31 @@ class ExoConfig(StrictModel):
     torque: TorqueConfig = Field(default_factory=TorqueConfig)
     motor_emul: MotorEmulConfig = Field(default_factory=MotorEmulConfig)
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
+
+    @model_validator(mode="after")
+    def _feed_forward_from_the_actuator(self) -> ExoConfig:
+        torque = self.torque
+        if None in (torque.kp, torque.ki, torque.kd):
+            # A bare actuator file carries no tuning of its own: table3's gains apply.
+            tuned = {} if self.motor_emul.actuator_file else self.motor_emul.profile().controller
+            gains = {**TABLE3_GAINS, **tuned}
+            for name in ("kp", "ki", "kd"):
+                if getattr(torque, name) is None:
+                    setattr(torque, name, float(gains[name]))
+        if None in (
+            torque.velocity_ff_nms_per_rad,
+            torque.inertia_ff_kgm2,
+            torque.coupling_stiffness_nm_per_rad,
+        ):
+            p = self.motor_emul.actuator_parameters()
+            n2 = p["gear_ratio"] ** 2
+            if torque.velocity_ff_nms_per_rad is None:
+                torque.velocity_ff_nms_per_rad = n2 * p["b_m"]
+            if torque.inertia_ff_kgm2 is None:
+                torque.inertia_ff_kgm2 = n2 * p["j_m"]
+            if torque.coupling_stiffness_nm_per_rad is None:
+                torque.coupling_stiffness_nm_per_rad = p["k_c"]
+        return self
 
     @model_validator(mode="after")
     def _torque_and_emulator_agree(self) -> ExoConfig:

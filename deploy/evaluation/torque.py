@@ -155,12 +155,15 @@ def evaluate(
 def _bench(overrides: Sequence[str]) -> dict[str, Any]:
     from deploy.bench.torque_bandwidth import closed_loop_bandwidth, slew_limited_bandwidth_hz
     from offline.motor_emul.characterise import backdrive_rms
+    from services.motor_emul.actuator import ActuatorParams, actuator_from_config
 
     config = load_config(overrides=list(overrides))
     closed = closed_loop_bandwidth(config)
     wearing = closed_loop_bandwidth(config, max_rate_nm_per_s=config.torque.max_rate_nm_per_s)
-    backdrive = backdrive_rms()
+    actuator: ActuatorParams = actuator_from_config(config.motor_emul)
+    backdrive = backdrive_rms(actuator)
     return {
+        "actuator_profile": config.motor_emul.actuator_profile,
         **{k: v for k, v in closed.to_dict().items() if k != "gain_curve"},
         "with_wearing_rate_limit_hz": wearing.result.bandwidth_hz,
         "slew_limit_hz": slew_limited_bandwidth_hz(16.0, config.torque.max_rate_nm_per_s),

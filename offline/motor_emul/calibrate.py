@@ -118,6 +118,9 @@ class Targets(BaseModel):
     targets: list[Target] = Field(min_length=1)
     # Largest relative residual a reached target may keep.
     tolerance: float = Field(default=0.01, gt=0, lt=0.5)
+    # The torque loop's gains tuned for the device (kp, ki, kd), copied into the profile;
+    # without them the torque service uses table3's, which may not suit the fitted plant.
+    controller: dict[str, float] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _consistent(self) -> Targets:
@@ -333,6 +336,7 @@ def calibrate(
         description=targets.description,
         parameters={k: fitted_values[k] for k in base.parameters},
         firmware={"current_loop_bandwidth_hz": fitted_values["current_loop_bandwidth_hz"]},
+        controller=dict(targets.controller),
         provenance=_provenance(
             targets,
             f"{targets_file or '<targets>'} --out {out_file or '<profile>'}",

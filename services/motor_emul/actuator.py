@@ -230,8 +230,4 @@ def structural_damping_ratio(params: ActuatorParams) -> float:
 def actuator_from_config(config: MotorEmulConfig) -> ActuatorParams:
     """The emulated actuator: the configured profile, or a bare parameter file in its
     place, then the coupling overrides."""
-    if config.actuator_file is not None:
-        params = ActuatorParams.from_json(config.actuator_file)
-    else:
-        params = ActuatorParams.from_profile(config.profile())
-    return params.with_coupling(config.k_c_nm_per_rad, config.b_c_nms_per_rad)
+    return ActuatorParams(**config.actuator_parameters())

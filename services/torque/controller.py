@@ -22,7 +22,7 @@ from exolink.can_codec import (
     MitReply,
     encode_command,
 )
-from exolink.config import TorqueConfig
+from exolink.config import ExoConfig, TorqueConfig
 from exolink.errors import ConfigError
 from exolink.knee_moment_profile import reference_torque
 from exolink.messages import AssistState, GaitState, PhaseEstimate
@@ -60,9 +60,9 @@ def frame_for(action: BusAction, torque_nm: float, ranges: MitRanges) -> bytes |
 
 
 # The defaults of every setting the torque config also has are that config's own
-# (exolink.config.TorqueConfig): one source, so a controller built without a config
-# behaves as the service does.
-_CONFIG = TorqueConfig()
+# (exolink.config.TorqueConfig, with its feed-forward taken from the default actuator
+# profile): one source, so a controller built without a config behaves as the service does.
+_CONFIG = ExoConfig().torque
 
 
 @dataclass(frozen=True, slots=True)

@@ -234,3 +234,58 @@ def test_the_cli_says_why_a_targets_file_is_bad(tmp_path: Path):
     assert result.exit_code == 2
     assert "cannot read targets file" in result.output
     assert not (tmp_path / "o.json").exists()
+
+
+def test_the_torque_loop_takes_its_gains_and_feed_forward_from_the_profile(tmp_path: Path):
+    table3 = load_config().torque
+    assert (table3.kp, table3.ki, table3.kd) == (0.5, 200.0, 0.0)
+    assert table3.velocity_ff_nms_per_rad == pytest.approx(81 * 0.01)
+    assert table3.coupling_stiffness_nm_per_rad == 172.0
+    config = load_config(overrides=["motor_emul.actuator_profile=zhang2023-measured"])
+    profile = load_profile("zhang2023-measured")
+    p = profile.parameters
+    assert {k: getattr(config.torque, k) for k in ("kp", "ki", "kd")} == profile.controller
+    assert config.torque.velocity_ff_nms_per_rad == pytest.approx(81 * p["b_m"])
+    assert config.torque.inertia_ff_kgm2 == pytest.approx(81 * p["j_m"])
+    assert config.torque.coupling_stiffness_nm_per_rad == p["k_c"]
+    # A setting given explicitly wins, including 0 (the term off).
+    mine = load_config(
+        overrides=[
+            "motor_emul.actuator_profile=zhang2023-measured",
+            "torque.ki=42",
+            "torque.velocity_ff_nms_per_rad=0",
+        ]
+    ).torque
+    assert mine.ki == 42.0 and mine.kp == profile.controller["kp"]
+    assert mine.velocity_ff_nms_per_rad == 0.0
+    # A bare parameter file brings its own feed-forward but no tuning: table3's gains.
+    bare = tmp_path / "bare.json"
+    ActuatorParams.from_profile(profile).to_json(bare)
+    from_file = load_config(overrides=[f"motor_emul.actuator_file={bare}"]).torque
+    assert (from_file.kp, from_file.ki) == (0.5, 200.0)
+    assert from_file.coupling_stiffness_nm_per_rad == p["k_c"]
+
+
+def test_a_profile_with_unknown_controller_gains_is_refused():
+    raw = json.loads((PROFILE_DIR / "table3.json").read_text())
+    raw["controller"]["kq"] = 1.0
+    with pytest.raises(ConfigError, match="unknown controller keys \\['kq'\\]"):
+        profile_from_dict(raw, "mine.json")
+
+
+def _worst_tracking(overrides: list[str]) -> float:
+    from offline.lockstep import simulate_legs
+
+    legs = simulate_legs(load_config(overrides=overrides), "walk-1.0", duration_s=10.0)
+    assert set(legs) == {"left", "right"}
+    return max(leg.tracking_error_pct() for leg in legs.values())
+
+
+def test_lockstep_on_the_measured_profile_tracks_with_the_profiles_own_gains():
+    assert _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured"]) < 2.5
+
+
+def test_lockstep_on_the_measured_profile_oscillates_with_table3s_gains():
+    # Why a profile carries its gains: table3's are unstable on the lightly damped plant.
+    table3_gains = ["torque.kp=0.5", "torque.ki=200", "torque.kd=0"]
+    assert _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured", *table3_gains]) > 50
