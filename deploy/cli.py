@@ -241,16 +241,47 @@ def optimize(
             "optimizer (the Eq. 8 calibration).",
         ),
     ] = "emulator",
+    actuator_profile: Annotated[
+        str | None,
+        typer.Option(
+            "--actuator-profile",
+            help="Reference motor from an actuator profile (table3, zhang2023-measured, "
+            "or a file) instead of Table 3.",
+        ),
+    ] = None,
+    backdrive_model: Annotated[
+        str,
+        typer.Option(
+            "--backdrive-model",
+            help="paper (Eq. 9, terminals shorted) or emulator (winding open, as the "
+            "emulator and the power-off measurement).",
+        ),
+    ] = "paper",
 ) -> None:
     """Actuator optimisation: lightest motor and gear ratio meeting Eq. 1's constraints."""
+    from exolink.actuator_profile import load_profile
+    from exolink.errors import ConfigError
     from services.optimizer.cli import optimize_command
+    from services.optimizer.constraints import DesignSettings
+    from services.optimizer.model import TABLE3_MOTOR, motor_from_profile
 
+    try:
+        motor = (
+            motor_from_profile(load_profile(actuator_profile).parameters)
+            if actuator_profile
+            else TABLE3_MOTOR
+        )
+        settings = DesignSettings(motor=motor, backdrive_model=backdrive_model)  # type: ignore[arg-type]
+    except ConfigError as exc:
+        Console(stderr=True).print(f"[bold red]error:[/] {exc}")
+        raise typer.Exit(2) from None
     raise typer.Exit(
         optimize_command(
             mass,
             out,
             plot,
             emit_actuator,
+            settings=settings,
             objective=objective,
             max_actuator_mass_kg=max_actuator_mass,
             sensitivity_table_wanted=sensitivity,

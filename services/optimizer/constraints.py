@@ -21,6 +21,7 @@ from services.optimizer.model import (
     NOMINAL_GEAR_RATIO,
     NORMATIVE_KNEE_FLEXION,
     TABLE3_MOTOR,
+    BackdriveModel,
     FloatArray,
     KneeTrajectory,
     MotorParams,
@@ -61,6 +62,9 @@ class DesignSettings:
     calibration_gear_ratio: float = NOMINAL_GEAR_RATIO
     trajectory: KneeTrajectory = NORMATIVE_KNEE_FLEXION
     backdrive_metric: BackdriveMetric = "rms"
+    # paper: Eq. 9 as written (terminals shorted); emulator: the winding open, as the
+    # emulator's unpowered driver and the paper's power-off measurement (docs/optimizer.md).
+    backdrive_model: BackdriveModel = "paper"
     torque_limit: TorqueLimit = "tau_m_max"
     omega_req: float = 10.7  # rad/s
     omega_n_req_hz: float = 20.0
@@ -98,6 +102,10 @@ class DesignSettings:
         if self.backdrive_metric not in ("rms", "peak"):
             raise ConfigError(
                 f"backdrive_metric must be 'rms' or 'peak', got {self.backdrive_metric!r}"
+            )
+        if self.backdrive_model not in ("paper", "emulator"):
+            raise ConfigError(
+                f"backdrive_model must be 'paper' or 'emulator', got {self.backdrive_model!r}"
             )
         if self.torque_limit not in ("tau_m_max", "current"):
             raise ConfigError(
@@ -187,7 +195,9 @@ def backdrive_torque(
     """Unpowered backdrive torque (Eq. 9) under the knee trajectory, steady state [N·m]."""
     r, n = np.broadcast_arrays(np.asarray(gap_radius_m, float), np.asarray(gear_ratio, float))
     m = scale_motor(settings.motor, r)
-    harmonics = backdrive_harmonics(m, n, settings.stiffness, settings.trajectory)
+    harmonics = backdrive_harmonics(
+        m, n, settings.stiffness, settings.trajectory, settings.backdrive_model
+    )
     if (metric or settings.backdrive_metric) == "rms":
         return backdrive_rms(harmonics)
     return backdrive_peak(harmonics, settings.peak_samples)

@@ -13,7 +13,9 @@ numbers rather than "fix" them, because the paper's results were computed from t
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -209,18 +211,48 @@ def calibrate_stiffness(
     return omega**2 * gear_ratio**2 * m.R * m.J_m / (m.R + controller_gain * m.k_t * gear_ratio)
 
 
-def backdrive_gain(
-    m: ScaledMotor, gear_ratio: ArrayLike, k_c: float, angular_frequency: ArrayLike
-) -> ComplexArray:
-    """Eq. 9, τ_b/θ_h at s = jω with V = 0 (motor terminals shorted through R).
+BackdriveModel = Literal["paper", "emulator"]
 
-    −k_c·X / (X + R·k_c) with X = n²·s·(J_m·R·s + R·b_m + k_b·k_t): the reflected rotor
-    impedance in series with the wearable stiffness.
+
+def backdrive_gain(
+    m: ScaledMotor,
+    gear_ratio: ArrayLike,
+    k_c: float,
+    angular_frequency: ArrayLike,
+    model: BackdriveModel = "paper",
+) -> ComplexArray:
+    """Eq. 9, τ_b/θ_h at s = jω, unpowered.
+
+    ``paper``: V = 0, the terminals shorted through R, as Eq. 9 is written:
+    −k_c·X / (X + R·k_c) with X = n²·s·(J_m·R·s + R·b_m + k_b·k_t), the reflected rotor
+    impedance in series with the wearable stiffness. ``emulator``: the winding open
+    (I ≡ 0), as the emulator's unpowered driver and the paper's power-off measurement:
+    the back-EMF drives no current, so the k_b·k_t term goes.
     """
     n = np.asarray(gear_ratio, dtype=float)
     s = 1j * np.asarray(angular_frequency, dtype=float)
-    x = n**2 * s * (m.J_m * m.R * s + electrical_damping(m))
+    damping = electrical_damping(m) if model == "paper" else m.R * m.b_m
+    x = n**2 * s * (m.J_m * m.R * s + damping)
     return -k_c * x / (x + m.R * k_c)
+
+
+def motor_from_profile(parameters: Mapping[str, float]) -> MotorParams:
+    """An actuator profile's motor (exolink/actuator_profiles) as the optimizer's reference."""
+    p = parameters
+    return MotorParams(
+        gap_radius_m=p["gap_radius_m"],
+        J_m=p["j_m"],
+        b_m=p["b_m"],
+        k_t=p["k_t"],
+        k_b=p["k_b"],
+        R=p["r_ohm"],
+        L=p["l_h"],
+        V_max=p["v_max"],
+        I_max=p["i_max_a"],
+        tau_m_nominal=p["tau_m_nominal_nm"],
+        tau_m_max=p["tau_m_max_nm"],
+        mass_kg=p["motor_mass_kg"],
+    )
 
 
 # --------------------------------------------------------------------------- knee input
@@ -300,7 +332,11 @@ NORMATIVE_KNEE_FLEXION = KneeTrajectory(
 
 
 def backdrive_harmonics(
-    m: ScaledMotor, gear_ratio: ArrayLike, k_c: float, trajectory: KneeTrajectory
+    m: ScaledMotor,
+    gear_ratio: ArrayLike,
+    k_c: float,
+    trajectory: KneeTrajectory,
+    model: BackdriveModel = "paper",
 ) -> ComplexArray:
     """Steady-state complex amplitude of τ_b for each harmonic: shape (..., harmonics).
 
@@ -311,7 +347,7 @@ def backdrive_harmonics(
         return np.asarray(a, dtype=float)[..., None]
 
     scaled = ScaledMotor(**{f.name: expand(getattr(m, f.name)) for f in fields(ScaledMotor)})
-    gain = backdrive_gain(scaled, expand(gear_ratio), k_c, trajectory.angular_frequencies)
+    gain = backdrive_gain(scaled, expand(gear_ratio), k_c, trajectory.angular_frequencies, model)
     return (
         gain
         * np.asarray(trajectory.amplitudes_rad)

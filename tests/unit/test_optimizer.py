@@ -520,3 +520,25 @@ def test_the_node_loads_its_solver_only_when_a_design_is_asked_for():
     assert ok and json.loads(payload)["body_mass_kg"] == 45.0
     assert lazy.responder() is lazy.responder()  # built once
     assert lazy.metrics()["solver_loaded"] is True and lazy.metrics()["answered"] == 1
+
+
+def test_the_emulator_backdrive_model_drops_only_the_electrical_damping():
+    from exolink.actuator_profile import load_profile
+    from services.optimizer.model import TABLE3_MOTOR, motor_from_profile, scale_motor
+
+    assert motor_from_profile(load_profile("table3").parameters) == TABLE3_MOTOR
+    m = scale_motor(TABLE3_MOTOR, 0.039)
+    n, k_c = 9.0, 172.0
+    w = 2 * np.pi * np.array([1.0, 3.0, 10.0])
+    s = 1j * w
+    # Winding open: the rotor's own inertia and damping in series with k_c.
+    rotor = n**2 * s * (TABLE3_MOTOR.J_m * s + TABLE3_MOTOR.b_m)
+    expected = -k_c * rotor / (rotor + k_c)
+    assert np.allclose(backdrive_gain(m, n, k_c, w, "emulator"), expected, rtol=1e-12)
+    # Shorted (Eq. 9 as written) is larger by the back-EMF's damping.
+    assert np.all(np.abs(backdrive_gain(m, n, k_c, w)) > np.abs(expected))
+
+
+def test_the_backdrive_model_setting_is_checked():
+    with pytest.raises(ConfigError, match="backdrive_model"):
+        DesignSettings(backdrive_model="wet")  # type: ignore[arg-type]
