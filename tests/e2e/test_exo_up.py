@@ -269,6 +269,14 @@ def test_a_service_failing_at_start_up_aborts_the_run_with_its_log(tmp_path):
             f"can.channel={unique_can_channel()}",
             "--set",
             f"motor_emul.actuator_file={tmp_path / 'missing.json'}",
+            # Given explicitly, the feed-forward does not need the actuator's file at
+            # config load: the missing file is found by the emulator as it starts.
+            "--set",
+            "torque.velocity_ff_nms_per_rad=0.81",
+            "--set",
+            "torque.inertia_ff_kgm2=0.00065",
+            "--set",
+            "torque.coupling_stiffness_nm_per_rad=172",
         ],
         capture_output=True,
         text=True,

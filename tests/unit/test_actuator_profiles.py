@@ -289,3 +289,9 @@ def test_lockstep_on_the_measured_profile_oscillates_with_table3s_gains():
     # Why a profile carries its gains: table3's are unstable on the lightly damped plant.
     table3_gains = ["torque.kp=0.5", "torque.ki=200", "torque.kd=0"]
     assert _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured", *table3_gains]) > 50
+
+
+def test_a_missing_actuator_file_fails_when_the_config_loads(tmp_path: Path):
+    # The torque loop's feed-forward is read off the file, so nothing starts without it.
+    with pytest.raises(ConfigError, match="cannot read actuator file"):
+        load_config(overrides=[f"motor_emul.actuator_file={tmp_path / 'missing.json'}"])
