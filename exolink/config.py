@@ -277,6 +277,10 @@ class TorqueConfig(StrictModel):
     velocity_ff_nms_per_rad: float | None = Field(default=None, ge=0, le=10)
     inertia_ff_kgm2: float | None = Field(default=None, ge=0, le=0.1)
     velocity_ff_cutoff_hz: float = Field(default=20.0, gt=0, le=500)
+    # Feed-forward of the reference's own dynamics through the coupling,
+    # (n²J_m·τ̈_ref + n²b_m·τ̇_ref)/k_c, from the same three settings (feed_forward.py).
+    reference_ff: bool = True
+    reference_ff_cutoff_hz: float = Field(default=40.0, gt=0, le=500)
     coupling_stiffness_nm_per_rad: float | None = Field(default=None, ge=0, le=10000)
     # Advance each phase estimate by its age at the wearer's cadence (≤ phase_timeout_s).
     phase_extrapolation: bool = True

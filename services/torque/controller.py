@@ -27,7 +27,11 @@ from exolink.errors import ConfigError
 from exolink.knee_moment_profile import reference_torque
 from exolink.messages import AssistState, GaitState, PhaseEstimate
 from services.torque.command_limits import CommandLimiter
-from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
+from services.torque.feed_forward import (
+    FeedForwardParams,
+    KneeMotionFeedForward,
+    ReferenceDynamicsFeedForward,
+)
 from services.torque.phase_extrapolation import PhaseExtrapolator
 from services.torque.pid import PidController
 from services.torque.safety import SafetyStateMachine
@@ -90,6 +94,9 @@ class ControllerParams:
     velocity_ff_cutoff_hz: float = _CONFIG.velocity_ff_cutoff_hz
     # k_c, to take the coupling's deflection rate out of the encoder velocity.
     coupling_stiffness_nm_per_rad: float = _CONFIG.coupling_stiffness_nm_per_rad
+    # The reference's own dynamics through the coupling, fed forward (feed_forward.py).
+    reference_ff: bool = _CONFIG.reference_ff
+    reference_ff_cutoff_hz: float = _CONFIG.reference_ff_cutoff_hz
     # Advance the phase estimate by its age at the wearer's cadence before Eq. 13
     # (services/torque/phase_extrapolation); never by more than phase_timeout_s.
     phase_extrapolation: bool = _CONFIG.phase_extrapolation
@@ -210,6 +217,12 @@ class LegController:
                 params.coupling_stiffness_nm_per_rad,
                 params.velocity_ff_cutoff_hz,
             )
+        )
+        self.reference_ff = ReferenceDynamicsFeedForward(
+            params.inertia_ff_kgm2 if params.reference_ff else 0.0,
+            params.velocity_ff_nms_per_rad if params.reference_ff else 0.0,
+            params.coupling_stiffness_nm_per_rad,
+            params.reference_ff_cutoff_hz,
         )
 
     @property
@@ -402,12 +415,16 @@ class LegController:
                 else self._correction
             )
         requested = ref + self._correction + self._feed_forward(inputs) * scale
+        if self.reference_ff.enabled:
+            # ref is already faded: its dynamics need no second scaling.
+            requested += self.reference_ff.update(dt_s, ref)
         return self.limiter.apply(dt_s, requested).torque_nm
 
     # --- helpers ------------------------------------------------------------
     def _reset_feedback(self) -> None:
         self.pid.reset()
         self._correction = 0.0
+        self.reference_ff.reset()
 
     def _feed_forward(self, inputs: LegInputs) -> float:
         """Scaled by the fade by the caller, so a faded leg gets no feed-forward."""

@@ -90,3 +90,44 @@ class KneeMotionFeedForward:
             self.params.drag_nms_per_rad * self._human_velocity
             + self.params.inertia_kgm2 * self._acceleration
         )
+
+
+class ReferenceDynamicsFeedForward:
+    """The torque it takes to move the rotor through the coupling's deflection.
+
+    To make τ_a follow τ_ref the output must lead the knee by τ_ref/k_c, so the rotor
+    needs n²J_m·τ̈_ref/k_c + n²b_m·τ̇_ref/k_c on top of τ_ref (Eq. 3–5 with the knee's
+    own motion left to KneeMotionFeedForward). It is computed from the reference alone,
+    never from a measurement, so it shapes the command without touching the loop's
+    stability. On a soft coupling (zhang2023-measured: k_c 24.4, a 30.8 Hz mode with
+    ζ 0.32) it is what keeps the mode from amplifying the reference's fast parts.
+    The derivatives are taken of the reference each tick and low-passed at ``cutoff_hz``.
+    """
+
+    def __init__(
+        self, inertia_kgm2: float, drag_nms_per_rad: float, k_c: float, cutoff_hz: float
+    ) -> None:
+        self._inertia_gain = inertia_kgm2 / k_c if k_c > 0 else 0.0
+        self._drag_gain = drag_nms_per_rad / k_c if k_c > 0 else 0.0
+        self._omega = 2.0 * math.pi * cutoff_hz
+        self.reset()
+
+    @property
+    def enabled(self) -> bool:
+        return self._inertia_gain > 0 or self._drag_gain > 0
+
+    def reset(self) -> None:
+        self._last_ref: float | None = None
+        self._rate = 0.0
+        self._acceleration = 0.0
+
+    def update(self, dt_s: float, ref_nm: float) -> float:
+        if self._last_ref is None or dt_s <= 0:
+            self._last_ref = ref_nm
+            return 0.0
+        blend = 1.0 - math.exp(-self._omega * dt_s)
+        rate = self._rate + blend * ((ref_nm - self._last_ref) / dt_s - self._rate)
+        self._acceleration += blend * ((rate - self._rate) / dt_s - self._acceleration)
+        self._rate = rate
+        self._last_ref = ref_nm
+        return self._inertia_gain * self._acceleration + self._drag_gain * self._rate

@@ -16,7 +16,8 @@ def test_closed_loop_bandwidth_at_16_nm_is_at_least_40_hz():
 
 def test_the_feedback_loop_raises_the_bandwidth_over_the_open_loop_plant():
     open_loop = closed_loop_bandwidth(
-        load_config(overrides=["torque.kp=0", "torque.ki=0"]), duration_s=4.0
+        load_config(overrides=["torque.kp=0", "torque.ki=0", "torque.reference_ff=false"]),
+        duration_s=4.0,
     )
     closed = closed_loop_bandwidth(duration_s=4.0)
     assert closed.result.bandwidth_hz > 1.2 * open_loop.result.bandwidth_hz

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from exolink.can_codec import MitReply
 from exolink.config import load_config
 from exolink.messages import AssistState, GaitState, PhaseEstimate
-from offline.lockstep import simulate
+from offline.lockstep import simulate, simulate_legs
 from services.torque.controller import ControllerParams, LegController, LegInputs
 from services.torque.feed_forward import FeedForwardParams, KneeMotionFeedForward
 
@@ -71,11 +71,18 @@ def _run(params: ControllerParams, states: list[GaitState]) -> list[float]:
 
 def test_feed_forward_scales_with_the_fade():
     states = [GaitState.WALKING] * 400 + [GaitState.STANDING] * 200
-    # No feedback, so the two differ by the feed-forward alone.
+    # No feedback, so the two differ by the knee-motion feed-forward alone (the
+    # reference's own feed-forward, which the drag setting also scales, is off in both).
     plain = ControllerParams(
-        fade_time_s=0.1, velocity_ff_nms_per_rad=0.0, kp=0.0, ki=0.0, max_rate_nm_per_s=1e6
+        fade_time_s=0.1,
+        velocity_ff_nms_per_rad=0.0,
+        kp=0.0,
+        ki=0.0,
+        max_rate_nm_per_s=1e6,
+        reference_ff=False,
     )
     fed = ControllerParams(
+        reference_ff=False,
         fade_time_s=0.1,
         velocity_ff_nms_per_rad=0.81,
         kp=0.0,
@@ -143,3 +150,43 @@ def test_feed_forward_lowers_tracking_error_and_stays_stable_with_bus_jitter():
     with_ff = error()
     assert with_ff < 0.75 * without, (with_ff, without)
     assert with_ff < 4.0
+
+
+def test_the_reference_dynamics_feed_forward_is_the_rotor_moved_through_the_coupling():
+    from services.torque.feed_forward import ReferenceDynamicsFeedForward
+
+    inertia, drag, k_c = 6.52e-4, 0.082, 24.4
+    ff = ReferenceDynamicsFeedForward(inertia, drag, k_c, cutoff_hz=200.0)
+    dt, f, amplitude = 1e-3, 2.0, 5.0
+    w = 2 * math.pi * f
+    out = []
+    for i in range(3000):
+        t = i * dt
+        out.append((t, ff.update(dt, amplitude * math.sin(w * t))))
+    # After the filters settle, the term is (J·τ̈ + b·τ̇)/k_c of the sine, lagging by the
+    # filters' phase (≈ 2·atan(f/fc) = 1.1° at 2 Hz): compare the amplitudes.
+    late = [v for t, v in out if t > 1.0]
+    expected = amplitude * math.hypot(drag * w, inertia * w * w) / k_c
+    assert max(late) == pytest.approx(expected, rel=0.02)
+    # Reset: the next reference starts from no history, so no step in the derivative.
+    ff.reset()
+    assert ff.update(dt, 100.0) == 0.0
+    # No coupling stiffness, or the term turned off: nothing fed forward.
+    assert not ReferenceDynamicsFeedForward(inertia, drag, 0.0, 40.0).enabled
+    assert not ReferenceDynamicsFeedForward(0.0, 0.0, k_c, 40.0).enabled
+
+
+def test_the_reference_dynamics_feed_forward_lowers_tracking_error_on_the_soft_coupling():
+    measured = ["motor_emul.actuator_profile=zhang2023-measured"]
+
+    def error(*overrides: str) -> float:
+        legs = simulate_legs(
+            load_config(overrides=[*measured, *overrides]),
+            "walk-2.0",
+            duration_s=10.0,
+            reply_delay_ticks=(1, 1),
+        )
+        return max(leg.tracking_error_pct() for leg in legs.values())
+
+    with_it, without = error(), error("torque.reference_ff=false")
+    assert with_it < 0.8 * without, (with_it, without)
