@@ -77,11 +77,17 @@ def torque(
             f"{row['speed_mps']:.1f}",
             "—" if err is None else f"{err:.2f}",
             f"{row['paper_pct']:.1f}",
-            "yes" if row["meets_3pct"] else "no",
+            "FAULT" if row.get("faults") else "yes" if row["meets_3pct"] else "no",
             "—" if row["phase_pearson_r"] is None else f"{row['phase_pearson_r']:.3f}",
             "—" if row["imu_to_can_p99_ms"] is None else f"{row['imu_to_can_p99_ms']:.1f}",
         )
     console.print(view)
+    for row in table["speeds"]:
+        for fault in row.get("faults", []):
+            console.print(
+                f"[bold red]{row['speed_mps']:.1f} m/s: FAULT[/] ({fault}); its tracking "
+                "covers only the time before"
+            )
     if "bandwidth" in table:
         bw = table["bandwidth"]
         console.print(

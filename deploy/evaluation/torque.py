@@ -43,13 +43,28 @@ class SpeedResult:
     def tracking_pct(self) -> float | None:
         return self.report["torque"]["rms_error_pct_of_peak"]
 
+    @property
+    def faults(self) -> list[str]:
+        """Why a leg latched FAULT during the run: its tracking then covers only the
+        time before, and the run does not meet anything."""
+        return [
+            f"{event['side']}: {event['reason']}"
+            for event in self.report["torque"].get("safety_events", [])
+            if event.get("to_state") == "FAULT"
+        ]
+
     def row(self) -> dict[str, Any]:
         torque, latency = self.report["torque"], self.report["latency_ms"]
         return {
             "speed_mps": self.speed_mps,
             "rms_error_pct_of_peak": self.tracking_pct,
             "paper_pct": PAPER_TRACKING_PCT.get(self.speed_mps),
-            "meets_3pct": self.tracking_pct is not None and self.tracking_pct <= TARGET_PCT,
+            "meets_3pct": (
+                self.tracking_pct is not None
+                and self.tracking_pct <= TARGET_PCT
+                and not self.faults
+            ),
+            "faults": self.faults,
             "peak_desired_nm": torque["peak_desired_nm"],
             "max_abs_command_nm": torque["max_abs_command_nm"],
             "per_side": torque.get("per_side", {}),

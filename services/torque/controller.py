@@ -463,7 +463,7 @@ class LegController:
         if pending is not None and min(reply_s, sensor_s) >= pending:
             pending = self._unanswered_since_s = None
         silence = 0.0 if pending is None else now_s - pending
-        knee = inputs.knee_flexion_rad
+        knee = self._wearer_knee_rad(inputs)
         # error None: the 6-byte reply of the mini-cheetah firmware reports no errors.
         error = None if inputs.reply is None else inputs.reply.error
         if error is not None and error != MitError.NONE:
@@ -485,6 +485,18 @@ class LegController:
         if not fresh or self.safety.state == S.FAULT:
             self.limiter.force_zero()
         return fresh and self.safety.state != S.FAULT
+
+    def _wearer_knee_rad(self, inputs: LegInputs) -> float | None:
+        """The wearer's knee flexion: the encoder's output angle less the coupling's
+        deflection, θ_h = θ_2 − τ_a/k_c (Eq. 5). The range check is about the wearer's
+        joint; on a soft coupling (zhang2023-measured, k_c 24.4) the exo leads the knee
+        by 0.3 rad at 7.5 N m, and the encoder alone would read a hyperextension."""
+        knee = inputs.knee_flexion_rad
+        k_c = self.params.coupling_stiffness_nm_per_rad
+        if knee is None or inputs.sensor_torque_nm is None or k_c <= 0:
+            return knee
+        # The sensor reads in the assistance frame, extension positive: flexion is −τ.
+        return knee + inputs.sensor_torque_nm / k_c
 
     def _calibrate(self, now_s: float, inputs: LegInputs) -> LegOutput:
         started = self._calibration_started_s if self._calibration_started_s is not None else now_s

@@ -273,22 +273,30 @@ def test_a_profile_with_unknown_controller_gains_is_refused():
         profile_from_dict(raw, "mine.json")
 
 
-def _worst_tracking(overrides: list[str]) -> float:
+def _worst_tracking(overrides: list[str], scenario: str = "walk-1.0") -> tuple[float, bool]:
     from offline.lockstep import simulate_legs
 
-    legs = simulate_legs(load_config(overrides=overrides), "walk-1.0", duration_s=10.0)
+    legs = simulate_legs(load_config(overrides=overrides), scenario, duration_s=10.0)
     assert set(legs) == {"left", "right"}
-    return max(leg.tracking_error_pct() for leg in legs.values())
+    faulted = any("FAULT" in leg.states for leg in legs.values())
+    return max(leg.tracking_error_pct() for leg in legs.values()), faulted
 
 
-def test_lockstep_on_the_measured_profile_tracks_with_the_profiles_own_gains():
-    assert _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured"]) < 2.5
+@pytest.mark.parametrize("scenario", ["walk-1.0", "walk-2.0"])
+def test_lockstep_on_the_measured_profile_tracks_with_the_profiles_own_gains(scenario):
+    # At 2.0 m/s the soft coupling puts the exo 0.3 rad ahead of the knee: the range
+    # check must judge the wearer's knee, or the legs FAULT (tracking then covers only
+    # the time before the fault, so a FAULT fails this test whatever the figure).
+    error, faulted = _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured"], scenario)
+    assert not faulted
+    assert error < 2.0
 
 
 def test_lockstep_on_the_measured_profile_oscillates_with_table3s_gains():
     # Why a profile carries its gains: table3's are unstable on the lightly damped plant.
     table3_gains = ["torque.kp=0.5", "torque.ki=200", "torque.kd=0"]
-    assert _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured", *table3_gains]) > 50
+    error, _ = _worst_tracking(["motor_emul.actuator_profile=zhang2023-measured", *table3_gains])
+    assert error > 50
 
 
 def test_a_missing_actuator_file_fails_when_the_config_loads(tmp_path: Path):

@@ -15,12 +15,12 @@ S = AssistState
 
 
 class Leg:
-    def __init__(self) -> None:
-        self.ctl = LegController("right", ControllerParams(fade_time_s=0.02))
+    def __init__(self, **params: float) -> None:
+        self.ctl = LegController("right", ControllerParams(fade_time_s=0.02, **params))
         self.ctl.enable(0.0)
         self.t = 0.0
 
-    def tick(self, knee: float = 0.3, walking: bool = True):
+    def tick(self, knee: float = 0.3, walking: bool = True, sensor_nm: float = 0.0):
         self.t += 1e-3
         return self.ctl.step(
             self.t,
@@ -30,7 +30,7 @@ class Leg:
                     phase_pct=20.0, state=GaitState.WALKING if walking else GaitState.STANDING
                 ),
                 phase_received_s=self.t,
-                sensor_torque_nm=0.0,
+                sensor_torque_nm=sensor_nm,
                 sensor_received_s=self.t,
                 reply=MitReply(1, knee, 0.0, 0.0, 30),
                 reply_received_s=self.t,
@@ -47,6 +47,21 @@ def test_knee_outside_its_range_faults_and_zeroes():
     out = leg.tick(knee=2.4)
     assert leg.ctl.state == S.FAULT and out.command_nm == 0.0
     assert "knee angle 2.40 rad outside" in leg.ctl.safety.events[-1].reason
+
+
+def test_the_range_check_judges_the_wearers_knee_not_the_coupling_s_deflection():
+    # A soft coupling (zhang2023-measured, k_c 24.4): 7.5 N m of extension torque puts the
+    # exo 0.31 rad ahead of the knee, so the encoder reads -0.4 rad while the knee is at
+    # -0.09, inside the range.
+    leg = Leg(coupling_stiffness_nm_per_rad=24.4)
+    for _ in range(10):
+        leg.tick()
+    leg.tick(knee=-0.40, sensor_nm=7.5)
+    assert leg.ctl.state == S.ASSIST
+    # The same encoder reading with no torque is the knee itself: hyperextended.
+    leg.tick(knee=-0.40, sensor_nm=0.0)
+    assert leg.ctl.state == S.FAULT
+    assert "knee angle -0.40 rad outside" in leg.ctl.safety.events[-1].reason
 
 
 def test_disable_fades_out_then_enable_recalibrates_without_rezeroing():
