@@ -33,7 +33,7 @@ from typing import Any
 from exolink.errors import ConfigError
 
 PROFILE_DIR = Path(__file__).resolve().parent / "actuator_profiles"
-DEFAULT_PROFILE = "table3"
+DEFAULT_PROFILE = "zhang2023-measured"
 
 # Every field of services.motor_emul.actuator.ActuatorParams, in its order.
 PARAMETER_NAMES = (

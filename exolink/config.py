@@ -371,7 +371,8 @@ class CanFaultConfig(StrictModel):
 
 
 class MotorEmulConfig(StrictModel):
-    """The emulated actuators (services/motor_emul); defaults are the paper's Table 3 motor."""
+    """The emulated actuators (services/motor_emul); the default actuator is the measured
+    twin of the paper's (zhang2023-measured: Table 3 with b_m and k_c fitted)."""
 
     motor_ids: dict[Side, int] = Field(default_factory=lambda: {"right": 1, "left": 2})
     # The driver zeroes its current when commands stop this long (the AK80-9 firmware's

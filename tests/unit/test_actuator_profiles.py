@@ -237,7 +237,7 @@ def test_the_cli_says_why_a_targets_file_is_bad(tmp_path: Path):
 
 
 def test_the_torque_loop_takes_its_gains_and_feed_forward_from_the_profile(tmp_path: Path):
-    table3 = load_config().torque
+    table3 = load_config(overrides=["motor_emul.actuator_profile=table3"]).torque
     assert (table3.kp, table3.ki, table3.kd) == (0.5, 200.0, 0.0)
     assert table3.velocity_ff_nms_per_rad == pytest.approx(81 * 0.01)
     assert table3.coupling_stiffness_nm_per_rad == 172.0
@@ -258,6 +258,7 @@ def test_the_torque_loop_takes_its_gains_and_feed_forward_from_the_profile(tmp_p
     ).torque
     assert mine.ki == 42.0 and mine.kp == profile.controller["kp"]
     assert mine.velocity_ff_nms_per_rad == 0.0
+    assert load_config().motor_emul.actuator_profile == "zhang2023-measured"  # the default
     # A bare parameter file brings its own feed-forward but no tuning: table3's gains.
     bare = tmp_path / "bare.json"
     ActuatorParams.from_profile(profile).to_json(bare)

@@ -136,12 +136,13 @@ def test_a_missing_torque_sensor_faults_calibration():
     assert ctl.safety.events[-1].reason == "no torque-sensor reading"
 
 
-def test_feed_forward_lowers_tracking_error_and_stays_stable_with_bus_jitter():
+def test_on_table3_the_knee_motion_feed_forward_lowers_tracking_error_with_bus_jitter():
     """Lock-step chain at 2 m/s with the true phase (the torque loop alone), 2-5 ms of
-    reply delay: the feed-forward must help, not destabilise."""
+    reply delay: the feed-forward must help, not destabilise. It is Table 3's large drag
+    (n²b_m 0.81) that it cancels; the measured profile's is ten times smaller."""
 
     def error(*overrides: str) -> float:
-        config = load_config(overrides=list(overrides))
+        config = load_config(overrides=["motor_emul.actuator_profile=table3", *overrides])
         return simulate(
             config, "walk-2.0", duration_s=5, reply_delay_ticks=(2, 5), oracle_phase=True
         ).tracking_error_pct()
