@@ -127,7 +127,7 @@ def check_parameters(parameters: dict[str, float], where: str) -> None:
     unknown = sorted(set(parameters) - set(PARAMETER_NAMES))
     missing = [name for name in PARAMETER_NAMES if name not in parameters]
     if unknown or missing:
-        raise ConfigError(f"{where}: unknown parameters {unknown}, missing {missing}")
+        raise ConfigError(f"{where}: unknown keys {unknown}, missing {missing}")
     for name in PARAMETER_NAMES:
         value = parameters[name]
         if not _is_number(value):
@@ -135,6 +135,19 @@ def check_parameters(parameters: dict[str, float], where: str) -> None:
         if value < 0 or (value == 0 and name not in MAY_BE_ZERO):
             sign = ">= 0" if name in MAY_BE_ZERO else "> 0"
             raise ConfigError(f"{where}: parameter {name} must be {sign}, got {value}")
+
+
+def read_parameter_file(path: str | Path) -> dict[str, float]:
+    """A bare parameter file (``ActuatorParams.to_json``): every parameter, checked."""
+    file = Path(path)
+    try:
+        raw = json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read actuator file {file}: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ConfigError(f"actuator file {file} must hold a JSON object")
+    check_parameters(raw, f"actuator file {file}")
+    return dict(raw)
 
 
 def shipped_profiles() -> list[str]:

@@ -28,8 +28,8 @@ from exolink.actuator_profile import (
     DEFAULT_PROFILE,
     TABLE3_GAINS,
     ActuatorProfile,
-    check_parameters,
     load_profile,
+    read_parameter_file,
 )
 from exolink.can_codec import MAX_MOTOR_ID
 from exolink.errors import ConfigError
@@ -423,15 +423,7 @@ class MotorEmulConfig(StrictModel):
         """The emulated actuator's parameters (ActuatorParams fields): the profile's, or
         the bare parameter file's in their place, with the coupling overrides."""
         if self.actuator_file is not None:
-            path = Path(self.actuator_file)
-            try:
-                raw = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ConfigError(f"cannot read actuator file {path}: {exc}") from exc
-            if not isinstance(raw, dict):
-                raise ConfigError(f"actuator file {path} must hold a JSON object")
-            check_parameters(raw, f"actuator file {path}")
-            parameters = dict(raw)
+            parameters = read_parameter_file(self.actuator_file)
         else:
             parameters = dict(self.profile().parameters)
         if self.k_c_nm_per_rad is not None:
@@ -471,7 +463,7 @@ class ExoConfig(StrictModel):
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
 
     @model_validator(mode="after")
-    def _feed_forward_from_the_actuator(self) -> ExoConfig:
+    def _torque_tuning_from_the_actuator(self) -> ExoConfig:
         torque = self.torque
         if None in (torque.kp, torque.ki, torque.kd):
             # A bare actuator file carries no tuning of its own: table3's gains apply.

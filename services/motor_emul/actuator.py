@@ -28,7 +28,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-from exolink.actuator_profile import ActuatorProfile
+from exolink.actuator_profile import ActuatorProfile, load_profile, read_parameter_file
 from exolink.config import MotorEmulConfig
 from exolink.errors import ConfigError
 
@@ -83,26 +83,10 @@ class ActuatorParams:
         k_c: float = DEFAULT_K_C_NM_PER_RAD,
         b_c: float = DEFAULT_B_C_NMS_PER_RAD,
     ) -> ActuatorParams:
-        """Table 3's motor scaled to ``gap_radius_m`` with the paper's scaling laws."""
-        if not (isinstance(gap_radius_m, int | float) and gap_radius_m > 0):
-            raise ConfigError(f"gap radius must be > 0, got {gap_radius_m!r}")
-        s = gap_radius_m / TABLE3_GAP_RADIUS_M
-        return cls(
-            gap_radius_m=float(gap_radius_m),
-            gear_ratio=float(gear_ratio),
-            j_m=8.05e-6 * s**3,
-            b_m=0.01,
-            k_t=0.232 * s,
-            k_b=0.04 / s,
-            r_ohm=0.94 / s,
-            l_h=7.3e-4 / s,
-            v_max=48.0,
-            i_max_a=7.0 * s,
-            tau_m_nominal_nm=1.22 * s**2,
-            tau_m_max_nm=3.33 * s**2,
-            motor_mass_kg=0.566 * s,
-            k_c=float(k_c),
-            b_c=float(b_c),
+        """Table 3's motor (the ``table3`` profile) scaled to ``gap_radius_m`` with the
+        paper's scaling laws."""
+        return cls.from_profile(load_profile("table3"), gap_radius_m, gear_ratio).with_coupling(
+            k_c, b_c
         )
 
     @classmethod
@@ -146,19 +130,7 @@ class ActuatorParams:
 
     @classmethod
     def from_json(cls, path: str | Path) -> ActuatorParams:
-        file = Path(path)
-        try:
-            raw = json.loads(file.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"cannot read actuator file {file}: {exc}") from exc
-        if not isinstance(raw, dict):
-            raise ConfigError(f"actuator file {file} must hold a JSON object")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(raw) - known)
-        missing = sorted(known - set(raw))
-        if unknown or missing:
-            raise ConfigError(f"actuator file {file}: unknown keys {unknown}, missing {missing}")
-        return cls(**raw)
+        return cls(**read_parameter_file(path))
 
     def to_json(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(asdict(self), indent=2) + "\n")

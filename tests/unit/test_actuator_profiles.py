@@ -38,7 +38,25 @@ MEASURED_TARGETS = PROFILE_DIR / "zhang2023-measured.targets.json"
 
 def test_both_profiles_ship_and_table3_is_the_table_as_printed():
     assert {"table3", "zhang2023-measured"} <= set(shipped_profiles())
-    assert ActuatorParams.from_profile(load_profile("table3")) == ActuatorParams.from_table3()
+    printed = {
+        "gap_radius_m": 0.039,
+        "gear_ratio": 9.0,
+        "j_m": 8.05e-6,
+        "b_m": 0.01,
+        "k_t": 0.232,
+        "k_b": 0.04,
+        "r_ohm": 0.94,
+        "l_h": 7.3e-4,
+        "v_max": 48.0,
+        "i_max_a": 7.0,
+        "tau_m_nominal_nm": 1.22,
+        "tau_m_max_nm": 3.33,
+        "motor_mass_kg": 0.566,
+        "k_c": 172.0,
+        "b_c": 0.0,
+    }
+    assert load_profile("table3").parameters == printed
+    assert dataclasses.asdict(ActuatorParams.from_table3()) == printed
 
 
 @settings(max_examples=40, deadline=None)
@@ -48,9 +66,19 @@ def test_both_profiles_ship_and_table3_is_the_table_as_printed():
 )
 def test_a_profile_scales_with_table3s_laws(gap_radius, gear_ratio):
     scaled = ActuatorParams.from_profile(load_profile("table3"), gap_radius, gear_ratio)
-    printed = ActuatorParams.from_table3(gap_radius, gear_ratio)
-    for field in dataclasses.fields(printed):
-        assert getattr(scaled, field.name) == pytest.approx(getattr(printed, field.name), rel=1e-12)
+    s = gap_radius / 0.039
+    # Table 3: ∝ r_g (mass, k_t, I_max), r_g³ (J_m), 1/r_g (k_b, R, L), r_g² (τ_m);
+    # b_m, V_max and the coupling do not scale; the gear ratio is the one asked for.
+    assert scaled.gear_ratio == gear_ratio
+    assert scaled.j_m == pytest.approx(8.05e-6 * s**3, rel=1e-12)
+    assert scaled.k_t == pytest.approx(0.232 * s, rel=1e-12)
+    assert scaled.i_max_a == pytest.approx(7.0 * s, rel=1e-12)
+    assert scaled.motor_mass_kg == pytest.approx(0.566 * s, rel=1e-12)
+    assert scaled.r_ohm == pytest.approx(0.94 / s, rel=1e-12)
+    assert scaled.k_b == pytest.approx(0.04 / s, rel=1e-12)
+    assert scaled.l_h == pytest.approx(7.3e-4 / s, rel=1e-12)
+    assert scaled.tau_m_max_nm == pytest.approx(3.33 * s**2, rel=1e-12)
+    assert (scaled.b_m, scaled.v_max, scaled.k_c, scaled.b_c) == (0.01, 48.0, 172.0, 0.0)
 
 
 def test_the_configured_profile_is_what_the_emulator_runs():
@@ -79,7 +107,7 @@ def test_an_unknown_profile_fails_when_the_config_loads():
         (lambda raw: raw["parameters"].update(b_m=-1.0), "b_m must be >= 0"),
         (lambda raw: raw["parameters"].update(j_m=0.0), "j_m must be > 0"),
         (lambda raw: raw["parameters"].update(k_t="0.2"), "k_t must be a finite number"),
-        (lambda raw: raw["parameters"].update(spring=1.0), "unknown parameters \\['spring'\\]"),
+        (lambda raw: raw["parameters"].update(spring=1.0), "unknown keys \\['spring'\\]"),
         (lambda raw: raw.update(colour="red"), "unknown keys \\['colour'\\]"),
         (lambda raw: raw["firmware"].update(current_loop_bandwidth_hz=0), "must be a number > 0"),
     ],
