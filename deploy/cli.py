@@ -117,6 +117,27 @@ def up(
             "them); --no-pin-cpus lets the OS place them.",
         ),
     ] = True,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="The exoskeleton's name: every Zenoh key is exo/{device}/... "
+            "(config run.device, default exo1).",
+        ),
+    ] = None,
+    uplink: Annotated[
+        str | None,
+        typer.Option(
+            help="Also link the stack to a remote Zenoh router (a station), e.g. "
+            "tcp/10.77.0.1:7447, through a router process of its own (docs/fleet.md).",
+        ),
+    ] = None,
+    uplink_identity: Annotated[
+        Path | None,
+        typer.Option(
+            help="The identity the uplink presents to that router: JSON with user, "
+            "password and, for a tls/ endpoint, root_ca (exo fleet up writes one).",
+        ),
+    ] = None,
 ) -> None:
     """Start every service as its own process, run the scenario, stop, write the report."""
     from deploy.launch.stack import UpOptions
@@ -129,12 +150,14 @@ def up(
         report=report,
         rerun_save=rerun_save,
         config=config,
-        overrides=set_ or [],
+        overrides=[*(set_ or []), *([f"run.device={device}"] if device is not None else [])],
         run_dir=run_dir,
         record=record,
         rerun=rerun,
         rt_throttling=rt_throttling.value,
         pin_cpus=pin_cpus,
+        uplink=uplink,
+        uplink_identity=uplink_identity,
     )
     try:
         result, code = bring_up(options)
@@ -391,6 +414,7 @@ def _register_subcommands(argv: list[str]) -> None:
     from deploy.can_tools import can_app
     from deploy.compose.provision import compose_app
     from deploy.evaluation.cli import eval_app
+    from deploy.fleet.cli import fleet_app
     from deploy.torque_cli import torque_app
     from offline.gait.cli import gait_app
     from offline.motor_emul.cli import emulator_app
@@ -402,6 +426,7 @@ def _register_subcommands(argv: list[str]) -> None:
     app.add_typer(torque_app, name="torque", help="Enable, disable or reset a running torque loop.")
     app.add_typer(phase_app, name="phase", help="Gait-phase estimators: train, evaluate.")
     app.add_typer(compose_app, name="compose", help="The docker-compose bring-up's secrets.")
+    app.add_typer(fleet_app, name="fleet", help="A clinic on one machine: exo hosts, a station.")
     app.add_typer(
         emulator_app, name="emulator", help="Actuator profiles: list, characterise, calibrate."
     )

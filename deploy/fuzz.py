@@ -42,6 +42,7 @@ from deploy.can_relay.core import (
     encode_can_binary,
     encode_ws_frame,
 )
+from exolink import keys
 from exolink.can_codec import (
     ENTER_MOTOR_MODE,
     REPLY_ARBITRATION_ID,
@@ -352,8 +353,8 @@ def _mcap_seeds() -> list[bytes]:
         writer.start()
         core = RecordingCore(_Sink(writer))
         for k, payload in enumerate(_message_seeds()):
-            core.on_payload(f"exo/test/{k}", payload, 1_000 + k)
-        core.on_payload("exo/status/torque", _status_seeds()[0], 2_000)
+            core.on_payload(f"exo/{keys.DEFAULT_DEVICE}/test/{k}", payload, 1_000 + k)
+        core.on_payload(keys.for_device().status("torque"), _status_seeds()[0], 2_000)
         writer.finish()
         _MCAP_SEED.append(stream.getvalue())
     return list(_MCAP_SEED)
@@ -478,7 +479,7 @@ TARGETS: dict[str, Target] = {
         ),
         Target(
             "torque_control",
-            "exo/torque/control query parameters",
+            "exo/{device}/torque/control query parameters",
             _torque_control,
             (),
             _torque_control_seeds,

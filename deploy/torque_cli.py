@@ -1,5 +1,5 @@
 """``exo torque``: enable, disable, reset a fault, or ask the state of a running torque
-service, over its Zenoh queryable ``exo/torque/control``."""
+service, over its Zenoh queryable ``exo/{device}/torque/control``."""
 
 from __future__ import annotations
 
@@ -37,6 +37,41 @@ def _endpoint(connect: str | None, run_dir: Path | None) -> str:
     return listen[0]
 
 
+def _device(device: str | None, run_dir: Path | None, action: str) -> keys.DeviceKeys:
+    """The device to command: --device, else the run dir's, else the default one.
+    ``*`` (every device on the network) only asks; a command names its exoskeleton."""
+    if device is None:
+        config_path = None if run_dir is None else run_dir / "config-torque.json"
+        if config_path is not None and config_path.exists():
+            return keys.for_device(load_config(config_path).run.device)
+        return keys.for_device(keys.DEFAULT_DEVICE)
+    if device == keys.ANY_DEVICE:
+        if action != "status":
+            raise ConfigError(
+                f"{action} commands one exoskeleton: give --device NAME, not '*' "
+                "('*' is for status)"
+            )
+        return keys.DeviceKeys.any()
+    try:
+        return keys.for_device(device)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _devices_to_ask(session: zenoh.Session, target: keys.DeviceKeys) -> list[keys.DeviceKeys]:
+    """``target``, or for every device those whose torque service is alive. One query
+    per device: a torque service's access rules take a command on its own key only, so
+    a query on ``exo/*/torque/control`` would be refused."""
+    if target.device != keys.ANY_DEVICE:
+        return [target]
+    alive = {
+        keys.split_device(str(reply.ok.key_expr))[0]
+        for reply in session.liveliness().get(target.alive("torque"), timeout=1.0)
+        if reply.ok is not None
+    }
+    return [keys.for_device(name) for name in sorted(d for d in alive if d is not None)]
+
+
 def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
     """A client of ``endpoint``; with the run dir of an ``exo up``, as the operator (the
     only identity whose commands the torque service takes when access control is on)."""
@@ -52,8 +87,11 @@ def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
     )
 
 
-def _query(action: str, side: str, connect: str | None, run_dir: Path | None) -> None:
+def _query(
+    action: str, side: str, connect: str | None, run_dir: Path | None, device: str | None
+) -> None:
     try:
+        target = _device(device, run_dir, action)
         endpoint = _endpoint(connect, run_dir)
         session = open_session(operator_session(endpoint, run_dir))
     except ConfigError as exc:
@@ -76,21 +114,27 @@ def _query(action: str, side: str, connect: str | None, run_dir: Path | None) ->
         deadline = time.monotonic() + 3.0
         replies: list[zenoh.Reply] = []
         while not replies and time.monotonic() < deadline:
-            replies = list(
-                session.get(f"{keys.TORQUE_CONTROL}?action={action}&side={side}", timeout=1.0)
-            )
+            for device in _devices_to_ask(session, target):
+                replies += list(
+                    session.get(f"{device.torque_control}?action={action}&side={side}", timeout=1.0)
+                )
             if not replies:
                 time.sleep(0.05)
     finally:
         session.close()
     if not replies:
-        err_console.print(f"[bold red]error:[/] no torque service answered on {endpoint}")
+        err_console.print(
+            f"[bold red]error:[/] no torque service of device {target.device!r} answered "
+            f"on {endpoint}"
+        )
         raise typer.Exit(1)
     for reply in replies:
         if reply.ok is not None:
             answer = json.loads(bytes(reply.ok.payload))
+            owner = keys.split_device(str(reply.ok.key_expr))[0]
+            prefix = f"{owner} " if target.device == keys.ANY_DEVICE else ""
             for leg, state in answer["sides"].items():
-                console.print(f"{leg}: {state['state']} — {state['result']}")
+                console.print(f"{prefix}{leg}: {state['state']} — {state['result']}")
         else:
             err_console.print(f"[bold red]refused:[/] {bytes(reply.err.payload).decode()}")
             raise typer.Exit(1)
@@ -107,35 +151,54 @@ RunDirOption = Annotated[
     ),
 ]
 SideOption = Annotated[str, typer.Option(help="left, right or all.")]
+DeviceOption = Annotated[
+    str | None,
+    typer.Option(
+        help="The exoskeleton (run.device); default: the run dir's, else exo1. "
+        "status takes '*' for every device on the network."
+    ),
+]
 
 
 @torque_app.command()
 def enable(
-    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+    side: SideOption = "all",
+    connect: ConnectOption = None,
+    run_dir: RunDirOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Enter motor mode again after a disable (a FAULT needs `reset` first)."""
-    _query("enable", side, connect, run_dir)
+    _query("enable", side, connect, run_dir, device)
 
 
 @torque_app.command()
 def disable(
-    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+    side: SideOption = "all",
+    connect: ConnectOption = None,
+    run_dir: RunDirOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Fade assistance out and leave motor mode."""
-    _query("disable", side, connect, run_dir)
+    _query("disable", side, connect, run_dir, device)
 
 
 @torque_app.command()
 def reset(
-    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+    side: SideOption = "all",
+    connect: ConnectOption = None,
+    run_dir: RunDirOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Clear a latched FAULT (to DISABLED; then `enable`)."""
-    _query("reset", side, connect, run_dir)
+    _query("reset", side, connect, run_dir, device)
 
 
 @torque_app.command()
 def status(
-    side: SideOption = "all", connect: ConnectOption = None, run_dir: RunDirOption = None
+    side: SideOption = "all",
+    connect: ConnectOption = None,
+    run_dir: RunDirOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Each leg's safety state."""
-    _query("status", side, connect, run_dir)
+    _query("status", side, connect, run_dir, device)

@@ -10,7 +10,7 @@ a per-run password (docs/safety.md, "Who may do what on Zenoh"):
 * the guarded sessions (:data:`GUARDED`: the consumers that act on what they take in)
   accept a put only from the identity that owns the topic (only phase publishes phase,
   only imu_bridge the IMU and truth topics, only torque the torque topics), a query on
-  ``exo/torque/control`` only from the operator, and from the observers (monitor,
+  ``exo/{device}/torque/control`` only from the operator, and from the observers (monitor,
   recorder, dashboard) nothing but subscriptions and their own status: they are
   read-only;
 * the observers' sessions take in everything but a put on a topic another identity
@@ -38,15 +38,18 @@ from typing import Any
 from exolink import keys
 from exolink.errors import ConfigError
 
-# What each service publishes besides its own status (exo/status/{service}).
+# What each service publishes besides its own status (exo/{device}/status/{service}),
+# as keys below its device (exolink/keys).
 SERVICE_TOPICS: dict[str, tuple[str, ...]] = {
-    "imu_bridge": (keys.IMU_FRAME, keys.ALL_TRUTH),
-    "phase": (keys.ALL_PHASE,),
-    "torque": (f"{keys.ROOT}/*/torque/state",),
+    "imu_bridge": ("imu", "sim/truth/*"),
+    "phase": ("*/phase",),
+    "torque": ("*/torque/state",),
     "motor_emul": (),
     "optimizer": (),
 }
-OBSERVERS = ("monitor", "recorder", "dashboard")
+# The uplink (exo up --uplink, deploy/fleet/router.py) takes in what the station asks
+# for and forwards it; to the stack's own sessions it is one more observer.
+OBSERVERS = ("monitor", "recorder", "dashboard", "uplink")
 # The sessions that apply the deny-by-default rules of acl_for: the consumers that act
 # on what they take in (phase on IMU frames, motor_emul on the wearer's knee, torque on
 # phase estimates and commands), the ones between the network and the motor. The
@@ -61,6 +64,9 @@ CONNECT_ORDER = (
     "imu_bridge",
     "phase",
     "motor_emul",
+    # The uplink opens its links to torque and to the observers, so they authenticate
+    # it: torque takes the station operator's commands from it (acl_for).
+    "uplink",
     "torque",
     "optimizer",
     "monitor",
@@ -81,8 +87,11 @@ _DECLARATIONS = [
     "declare_liveliness_subscriber",
     "liveliness_query",
 ]
-# Queries anyone on the stack may send: a subscriber's flush check and a design query.
-_OPEN_QUERIES = [f"{keys.ROOT}/flush/**", keys.OPTIMIZER_DESIGN]
+
+
+def _open_queries(device: keys.DeviceKeys) -> list[str]:
+    """Queries anyone on the stack may send: a subscriber's flush check and a design query."""
+    return [f"{device.root}/flush/**", device.optimizer_design]
 
 
 def connects_to(me: str, peers: list[str]) -> list[str]:
@@ -139,18 +148,24 @@ class _AccessRules:
         }
 
 
-def _owned_topics(name: str) -> list[str]:
-    return [*SERVICE_TOPICS.get(name, ()), keys.status(name)]
+def owned_topics(name: str, device: keys.DeviceKeys) -> list[str]:
+    """The keys ``name`` alone may put on: its topics and its status, on ``device``."""
+    return [
+        *(f"{device.root}/{below}" for below in SERVICE_TOPICS.get(name, ())),
+        device.status(name),
+    ]
 
 
-def acl_for(identity: str) -> dict[str, Any]:
-    """The ``access_control`` section of ``identity``'s session (deny by default)."""
+def acl_for(identity: str, device: str = keys.DEFAULT_DEVICE) -> dict[str, Any]:
+    """The ``access_control`` section of ``identity``'s session on ``device``'s stack
+    (deny by default: nothing of another device is taken in)."""
     if identity not in IDENTITIES:
         raise ValueError(f"unknown identity {identity!r}; known: {', '.join(IDENTITIES)}")
+    own = keys.for_device(device)
     # Every link: only the stack's processes can open one (usrpwd), and a link this
     # session opened goes to an endpoint the launcher named.
     acl = _AccessRules([{"id": "stack", "link_protocols": ["tcp"]}])
-    root = f"{keys.ROOT}/**"
+    root = own.all_data
     acl.rule(
         "allow",
         "declarations",
@@ -159,19 +174,26 @@ def acl_for(identity: str) -> dict[str, Any]:
         [*_DECLARATIONS, "liveliness_token", "reply"],
         [root],
     )
-    acl.rule("allow", "open-queries", ["stack"], ["ingress"], ["query"], _OPEN_QUERIES)
+    acl.rule("allow", "open-queries", ["stack"], ["ingress"], ["query"], _open_queries(own))
     acl.rule("allow", "send-anything", ["stack"], ["egress"], ["put", "delete", "query"], [root])
     for name in (*SERVICE_TOPICS, *OBSERVERS):
         acl.user(name)
-        acl.rule("allow", f"{name}-publishes", [name], ["ingress"], ["put"], _owned_topics(name))
+        acl.rule(
+            "allow", f"{name}-publishes", [name], ["ingress"], ["put"], owned_topics(name, own)
+        )
     acl.user(OPERATOR)
-    acl.rule(
-        "allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL]
-    )
+    commanders = [OPERATOR]
+    if device not in IDENTITIES:
+        # A clinic's station commands this exo through its uplink, which presents the
+        # device's fleet identity (deploy/fleet): the station's router lets only the
+        # station's operator send these queries (fleet_router_acl).
+        acl.user(device)
+        commanders.append(device)
+    acl.rule("allow", "operator-commands", commanders, ["ingress"], ["query"], [own.torque_control])
     return acl.section("deny")
 
 
-def observer_acl() -> dict[str, Any]:
+def observer_acl(device: str = keys.DEFAULT_DEVICE) -> dict[str, Any]:
     """The ``access_control`` section of an observer's session (monitor, recorder,
     dashboard): everything is allowed but a put on a topic another identity owns, so
     what an observer records or reports as torque came from torque, phase from phase
@@ -182,33 +204,35 @@ def observer_acl() -> dict[str, Any]:
     and resumed (docs/performance.md, change 21), and an observer acts on nothing.
     """
     owners = (*SERVICE_TOPICS, *OBSERVERS)
+    own = keys.for_device(device)
     acl = _AccessRules()
     for name in (*owners, OPERATOR):
-        foreign = [key for other in owners if other != name for key in _owned_topics(other)]
+        foreign = [key for other in owners if other != name for key in owned_topics(other, own)]
         acl.user(name)
         acl.rule("deny", f"{name}-not-others", [name], ["ingress"], ["put", "delete"], foreign)
     return acl.section("allow")
 
 
-def router_acl() -> dict[str, Any]:
+def router_acl(device: str = keys.DEFAULT_DEVICE) -> dict[str, Any]:
     """The ``access_control`` section of the compose bring-up's router (deploy/compose).
 
     There every service is a client of one router, so the router authenticates every
     link (each client opens its own) and applies the rules of :func:`acl_for` to what
     each identity sends in: a put only on the topics it owns and its own status, a
-    query on ``exo/torque/control`` only from the operator, a liveliness token only
+    query on ``exo/{device}/torque/control`` only from the operator, a liveliness token only
     under its own name (a token is how torque sees that its phase source lives). Deny
     by default; what the router forwards to its clients is not restricted.
     """
+    own = keys.for_device(device)
     acl = _AccessRules()
     for name in IDENTITIES:
         acl.user(name)
     everyone = list(IDENTITIES)
-    root = f"{keys.ROOT}/**"
+    root = own.all_data
     acl.rule(
         "allow", "declarations", everyone, ["ingress", "egress"], [*_DECLARATIONS, "reply"], [root]
     )
-    acl.rule("allow", "open-queries", everyone, ["ingress"], ["query"], _OPEN_QUERIES)
+    acl.rule("allow", "open-queries", everyone, ["ingress"], ["query"], _open_queries(own))
     acl.rule(
         "allow",
         "deliver",
@@ -218,18 +242,18 @@ def router_acl() -> dict[str, Any]:
         [root],
     )
     for name in (*SERVICE_TOPICS, *OBSERVERS):
-        acl.rule("allow", f"{name}-publishes", [name], ["ingress"], ["put"], _owned_topics(name))
+        acl.rule(
+            "allow", f"{name}-publishes", [name], ["ingress"], ["put"], owned_topics(name, own)
+        )
         acl.rule(
             "allow",
             f"{name}-is-alive",
             [name],
             ["ingress"],
             ["liveliness_token"],
-            [keys.alive(name)],
+            [own.alive(name)],
         )
-    acl.rule(
-        "allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [keys.TORQUE_CONTROL]
-    )
+    acl.rule("allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [own.torque_control])
     return acl.section("deny")
 
 
@@ -269,3 +293,69 @@ def read_password(run_dir: Path, identity: str) -> str:
         if user == identity and password:
             return password
     raise ConfigError(f"{path} holds no credential for {identity!r}")
+
+
+# A clinic's station (deploy/fleet): its own services, under the device "station", and
+# the operator who commands the exos.
+STATION_DEVICE = "station"
+STATION_IDENTITIES = ("recorder", "dashboard", "optimizer", OPERATOR)
+
+
+def fleet_router_acl(devices: list[str]) -> dict[str, Any]:
+    """The ``access_control`` section of a clinic station's router (deploy/fleet).
+
+    Each exo's uplink authenticates as its device's name: it may put, and declare
+    liveliness tokens, only under ``exo/{its device}/``. The station's services may put
+    only under ``exo/station/``. A query on an exo's ``torque/control`` is taken in only
+    from the operator. Deny by default; what the router forwards is not restricted.
+    """
+    for device in devices:
+        keys.check_device(device)
+    acl = _AccessRules()
+    for name in (*devices, *STATION_IDENTITIES):
+        acl.user(name)
+    everyone = [*devices, *STATION_IDENTITIES]
+    every_key = keys.EVERYTHING
+    acl.rule(
+        "allow",
+        "declarations",
+        everyone,
+        ["ingress", "egress"],
+        [*_DECLARATIONS, "reply"],
+        [every_key],
+    )
+    acl.rule(
+        "allow",
+        "deliver",
+        everyone,
+        ["egress"],
+        ["put", "delete", "query", "liveliness_token"],
+        [every_key],
+    )
+    anyone = keys.DeviceKeys.any()
+    station = keys.for_device(STATION_DEVICE)
+    acl.rule(
+        "allow",
+        "open-queries",
+        everyone,
+        ["ingress"],
+        ["query"],
+        [f"{anyone.root}/flush/**", station.optimizer_design],
+    )
+    for device in devices:
+        own = keys.for_device(device).all_data
+        acl.rule("allow", f"{device}-publishes", [device], ["ingress"], ["put", "delete"], [own])
+        acl.rule("allow", f"{device}-is-alive", [device], ["ingress"], ["liveliness_token"], [own])
+    services = [name for name in STATION_IDENTITIES if name != OPERATOR]
+    acl.rule(
+        "allow",
+        "station-publishes",
+        services,
+        ["ingress"],
+        ["put", "delete", "liveliness_token"],
+        [station.all_data],
+    )
+    acl.rule(
+        "allow", "operator-commands", [OPERATOR], ["ingress"], ["query"], [anyone.torque_control]
+    )
+    return acl.section("deny")

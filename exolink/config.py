@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from exolink import keys
 from exolink.access import IDENTITIES
 from exolink.actuator_profile import (
     DEFAULT_PROFILE,
@@ -138,6 +139,14 @@ class RunConfig(StrictModel):
     # exo up: per-run Zenoh credentials and access rules for every process it starts
     # (exolink/access.py); false leaves the run's sessions open to any local process.
     access_control: bool = True
+    # The exoskeleton this stack drives: every Zenoh key is exo/{device}/... (exolink/keys),
+    # so exoskeletons on one network (a clinic's, through a router) share no topic.
+    device: str = keys.DEFAULT_DEVICE
+
+    @field_validator("device")
+    @classmethod
+    def _device_is_one_key_chunk(cls, value: str) -> str:
+        return keys.check_device(value)
 
 
 class ImuBridgeConfig(StrictModel):
@@ -167,6 +176,8 @@ class ImuBridgeConfig(StrictModel):
     loop: bool = False
     # source "mcap": the recording (IMU and truth topics are replayed; loop applies too).
     mcap_path: str | None = None
+    # Whose IMU stream to replay from a recording of several exoskeletons (run.device).
+    mcap_device: str | None = None
     # source "live": a serial device or a file/FIFO with the ASCII line format.
     live_port: str | None = None
     live_baudrate: int = Field(default=115200, gt=0)

@@ -720,7 +720,8 @@ STATUS_VERSION = 1
 
 @dataclass(frozen=True, slots=True)
 class StatusReport:
-    """Periodic service health on ``exo/status/{service}`` (JSON, schema ``exo.status`` v1)."""
+    """Periodic service health on ``exo/{device}/status/{service}`` (JSON, schema
+    ``exo.status`` v1)."""
 
     service: str
     state: str

@@ -103,7 +103,7 @@ class StandingTracker:
     """The true standing intervals (simulation time) per leg, from the truth stream.
 
     The IMU bridge keeps one for the report; ``exo check`` rebuilds the same from a
-    recording's ``exo/sim/truth/*``. An interval still open at the end ends in NaN.
+    recording's ``exo/{device}/sim/truth/*``. An interval still open at the end ends in NaN.
     """
 
     def __init__(self) -> None:

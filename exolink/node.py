@@ -2,7 +2,7 @@
 
 ``with NodeRuntime("phase", config) as rt:`` opens the Zenoh session; after wiring
 its subscribers the node calls ``rt.ready()``, which declares the liveliness token
-``exo/alive/phase``. The runtime publishes periodic status, turns SIGTERM and
+``exo/{device}/alive/phase``. The runtime publishes periodic status, turns SIGTERM and
 SIGINT into ``rt.stop_event`` so loops can fade out and return, and on exit writes
 the service's counters and metrics to ``{run.stats_dir}/{service}.json`` for the
 launcher's report.
@@ -82,6 +82,8 @@ class NodeRuntime:
         self.config = config
         self.stop_event = threading.Event()
         self.supervisor_gone = False  # SIGHUP: see _on_signal
+        # This stack's keys: exo/{run.device}/... (exolink/keys).
+        self.keys = keys.for_device(config.run.device)
         self.counters = TopicCounters()
         self.metrics: dict[str, Any] = {}
         self.state = "starting"
@@ -100,8 +102,8 @@ class NodeRuntime:
         # sharing its process with Zenoh callbacks and a CAN reader thread would
         # then wait whole periods for it. A short interval bounds that wait.
         sys.setswitchinterval(self.config.run.gil_switch_interval_s)
-        self._session = open_session(self.config.zenoh)
-        self._status_pub = self._session.declare_publisher(keys.status(self.service))
+        self._session = open_session(self.config.zenoh, self.config.run.device)
+        self._status_pub = self._session.declare_publisher(self.keys.status(self.service))
         self._status_lock = threading.Lock()  # the status thread and the control loop
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
@@ -154,7 +156,7 @@ class NodeRuntime:
 
     def _flush(self) -> None:
         try:
-            result = flush_to_subscribers(self.session, FLUSH_TIMEOUT_S)
+            result = flush_to_subscribers(self.session, FLUSH_TIMEOUT_S, self.keys)
         except Exception as exc:  # noqa: BLE001 - the stats must be written regardless
             log.warning("%s could not flush its subscribers: %s", self.service, exc)
             return
@@ -190,16 +192,18 @@ class NodeRuntime:
         self.stop_event.set()
 
     def ready(self) -> None:
-        """Declare the liveliness token ``exo/alive/{service}``.
+        """Declare the liveliness token ``exo/{device}/alive/{service}``.
 
         Call it after every subscriber is declared: Zenoh delivers declarations in
         order, so a peer that sees the token also sees the subscriptions, and the
         launcher can start the data flow without losing the first samples. The
-        ``exo/flush/{service}`` queryable comes first, so that peer's last samples
+        ``exo/{device}/flush/{service}`` queryable comes first, so that peer's last samples
         are not lost either: a publisher flushes to it before closing.
         """
-        self._declared.append(answer_flushes(self.session, self.service))
-        self._declared.append(self.session.liveliness().declare_token(keys.alive(self.service)))
+        self._declared.append(answer_flushes(self.session, self.service, self.keys))
+        self._declared.append(
+            self.session.liveliness().declare_token(self.keys.alive(self.service))
+        )
         self.state = "ready"
         freeze_startup_heap()
 
@@ -210,7 +214,7 @@ class NodeRuntime:
         while missing and time.monotonic() < deadline and not self.stop_event.is_set():
             alive = {
                 str(reply.ok.key_expr).rsplit("/", 1)[-1]
-                for reply in self.session.liveliness().get(keys.ALL_ALIVE, timeout=0.5)
+                for reply in self.session.liveliness().get(self.keys.all_alive, timeout=0.5)
                 if reply.ok is not None
             }
             missing = [name for name in services if name not in alive]

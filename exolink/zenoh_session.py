@@ -28,8 +28,9 @@ DROP_WAIT_US = 50
 DATA_QUEUE_BATCHES = 16
 
 
-def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
-    """Translate our config into a zenoh.Config with multicast scouting always off."""
+def zenoh_config(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> zenoh.Config:
+    """Translate our config into a zenoh.Config with multicast scouting always off;
+    its access rules (if on) are those of ``device``'s stack."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -60,7 +61,11 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
         )
     if settings.access_control:
         assert settings.identity is not None
-        rules = observer_acl() if settings.identity in OBSERVERS else acl_for(settings.identity)
+        rules = (
+            observer_acl(device)
+            if settings.identity in OBSERVERS
+            else acl_for(settings.identity, device)
+        )
         conf.insert_json5("access_control", json.dumps(rules))
         # Links go only where the config says (exolink/access.py: their direction
         # decides who is authenticated); gossip would open others.
@@ -68,14 +73,14 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     return conf
 
 
-def open_session(settings: ZenohConfig) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings))
+def open_session(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings, device))
 
 
-def answer_flushes(session: zenoh.Session, name: str) -> Any:
-    """Declare ``exo/flush/{name}``: the reply leaves only after this session's
+def answer_flushes(session: zenoh.Session, name: str, device: keys.DeviceKeys) -> Any:
+    """Declare ``exo/{device}/flush/{name}``: the reply leaves only after this session's
     receive path has handed on every sample that arrived before the query."""
-    key = keys.flush(name)
+    key = device.flush(name)
     return session.declare_queryable(key, lambda query: query.reply(key, b""))
 
 
@@ -85,7 +90,9 @@ class FlushResult:
     waited_s: float
 
 
-def flush_to_subscribers(session: zenoh.Session, timeout_s: float) -> FlushResult:
+def flush_to_subscribers(
+    session: zenoh.Session, timeout_s: float, device: keys.DeviceKeys
+) -> FlushResult:
     """Wait until every reachable subscriber has taken in what this session sent.
 
     Closing a session discards the batches still queued for a reader that is behind
@@ -96,7 +103,7 @@ def flush_to_subscribers(session: zenoh.Session, timeout_s: float) -> FlushResul
     started = time.monotonic()
     answered = []
     for reply in session.get(
-        keys.ALL_FLUSH,
+        device.all_flush,
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         congestion_control=zenoh.CongestionControl.BLOCK,
@@ -418,9 +425,10 @@ def make_decoding_handler(
     for a loop that polls.
 
     ``only_keys``: a wildcard subscription's keys that carry ``msg_type``; samples on
-    other keys it matches (``exo/*/phase`` also matches ``exo/status/phase``) are not
-    this subscription's business and are ignored, not counted as malformed. A batch
-    with one bad item is dropped whole, counted once.
+    other keys it matches (``exo/{device}/*/phase`` also matches
+    ``exo/{device}/status/phase``) are not this subscription's business and are
+    ignored, not counted as malformed. A batch with one bad item is dropped whole,
+    counted once.
     """
 
     def handler(sample: zenoh.Sample) -> list[M]:

@@ -19,6 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from exolink import keys
 from exolink.config import ImuBridgeConfig
 
 
@@ -187,7 +188,6 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
 
     from deploy.recording.core import CanFrameIn, RecordingCore
     from deploy.recording.mcap_writer import FastMcapWriter
-    from exolink import keys
     from exolink.can_codec import AK80_9_V1, MitCommand, MitReply, encode_command, encode_reply
     from exolink.messages import (
         IMU_SENSORS,
@@ -200,12 +200,13 @@ def bench_recorder(seconds_of_traffic: float) -> dict[str, Any]:
     frame = ImuFrame.from_sensors(
         0.0, {ch: ((0.1, 0.2, 0.3), (0.0, 9.8, 0.1)) for ch in IMU_SENSORS}
     )
+    device = keys.for_device()
     per_imu_tick = [
-        (keys.IMU_FRAME, frame),
-        *((f"exo/sim/truth/{s}", GaitTruth(side=s)) for s in ("left", "right")),
-        *((f"exo/{s}/phase", PhaseEstimate(side=s, phase_pct=42.0)) for s in ("left", "right")),
+        (device.imu_frame, frame),
+        *((device.truth(s), GaitTruth(side=s)) for s in keys.LEG_SIDES),
+        *((device.phase(s), PhaseEstimate(side=s, phase_pct=42.0)) for s in keys.LEG_SIDES),
     ]
-    per_torque_tick = [(keys.torque_state(s), TorqueState(side=s)) for s in ("left", "right")]
+    per_torque_tick = [(device.torque_state(s), TorqueState(side=s)) for s in keys.LEG_SIDES]
     command = encode_command(MitCommand(0.0, 0.0, 0.0, 0.0, 3.0), AK80_9_V1)
     reply = encode_reply(MitReply(1, 0.3, 1.2, 3.0, 30, 0), AK80_9_V1)
     sensor = bytes(8)
@@ -306,7 +307,8 @@ def cpu_per_unit(report: dict[str, Any]) -> dict[str, float | None]:
     ticks = loop.get("ticks")
     # The IMU frames of the run: as published, else as many as the default rate makes.
     published = (report.get("messages") or {}).get("published") or {}
-    frames = published.get("exo/imu") or report.get("duration_s", 0) * IMU_RATE_HZ or None
+    device = keys.for_device(report.get("device", keys.DEFAULT_DEVICE))
+    frames = published.get(device.imu_frame) or report.get("duration_s", 0) * IMU_RATE_HZ or None
     can = report.get("can", {})
     can_frames = (can.get("commands_sent") or 0) + 2 * (can.get("replies_received") or 0)
 

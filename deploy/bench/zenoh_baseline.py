@@ -32,11 +32,13 @@ from typing import Any
 import numpy as np
 
 from deploy.bench.output import add_output_options, emit
+from exolink import keys
 
 STAMP = struct.Struct("<q")
 # The chain's own keys, published by the identities that own them, so that with access
 # control on (``--access-control``) every hop passes the same rules as in the stack.
-KEYS = ("exo/imu", "exo/right/phase", "exo/right/torque/state")
+_DEVICE = keys.for_device()
+KEYS = (_DEVICE.imu_frame, _DEVICE.phase("right"), _DEVICE.torque_state("right"))
 IDENTITY_OF = {KEYS[0]: "imu_bridge", KEYS[1]: "phase", KEYS[2]: "torque", "sink": "monitor"}
 # Set to the run's credentials file: every process authenticates and applies its rules.
 CREDENTIALS_ENV = "EXO_BASELINE_CREDENTIALS"

@@ -46,6 +46,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from rich.console import Console
 
 from deploy.can_relay.server import SECRET_ENV as CAN_SECRET_ENV
+from exolink import keys
 from exolink.access import (
     CA_CERTIFICATE_FILE,
     CREDENTIALS_FILE,
@@ -164,8 +165,11 @@ def make_certificates(hosts: list[str]) -> dict[str, bytes]:
     }
 
 
-def router_config(endpoint: str, mount: str) -> dict[str, object]:
-    """The router's config (JSON, which is JSON5): TLS listener, usrpwd, access rules."""
+def router_config(
+    endpoint: str, mount: str, device: str = keys.DEFAULT_DEVICE
+) -> dict[str, object]:
+    """The router's config (JSON, which is JSON5): TLS listener, usrpwd, and the access
+    rules of ``device``'s stack."""
     return {
         "mode": "router",
         "listen": {"endpoints": [endpoint]},
@@ -181,7 +185,7 @@ def router_config(endpoint: str, mount: str) -> dict[str, object]:
                 }
             },
         },
-        "access_control": router_acl(),
+        "access_control": router_acl(device),
     }
 
 
@@ -223,17 +227,19 @@ def write_compose_secrets(
     files.append(
         _write_private(out / CREDENTIALS_FILE, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
     )
-    files.append(
-        _write_private(
-            out / ROUTER_CONFIG, json.dumps(router_config(router_endpoint, mount), indent=1)
-        )
-    )
-    can_secret = secrets.token_urlsafe(24)
-    files.append(_write_private(out / CAN_ENV, f"{CAN_SECRET_ENV}={can_secret}\n"))
     try:
         base = yaml.safe_load(base_config.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"cannot read the compose base config {base_config}: {exc}") from exc
+    device = load_config(base_config).run.device
+    files.append(
+        _write_private(
+            out / ROUTER_CONFIG,
+            json.dumps(router_config(router_endpoint, mount, device), indent=1),
+        )
+    )
+    can_secret = secrets.token_urlsafe(24)
+    files.append(_write_private(out / CAN_ENV, f"{CAN_SECRET_ENV}={can_secret}\n"))
     for service in SERVICE_TOPICS:
         tree = copy.deepcopy(base)
         tree["zenoh"] = {

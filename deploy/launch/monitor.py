@@ -43,23 +43,33 @@ from exolink.zenoh_session import RateLimitedLog, TopicCounters, answer_flushes,
 
 log = logging.getLogger("exo.monitor")
 
-# What the report needs. The IMU frames are left to their consumers (who count every
-# frame and every sequence gap): subscribing here would only load the machine the
-# control chain runs on.
-WATCHED_KEYS = ("exo/sim/truth/*", "exo/*/phase", "exo/*/torque/state", "exo/status/*")
-DASHBOARD_KEYS = (keys.IMU_FRAME,)
+
+def watched_keys(device: keys.DeviceKeys) -> tuple[str, ...]:
+    """What the report needs. The IMU frames are left to their consumers (who count
+    every frame and every sequence gap): subscribing here would only load the machine
+    the control chain runs on."""
+    return (device.all_truth, device.all_phase, device.all_torque_state, device.all_status)
+
+
+def dashboard_keys(device: keys.DeviceKeys) -> tuple[str, ...]:
+    return (device.imu_frame,)
+
+
 # The IMU panels draw a frame per 10 ms of simulation time, whatever the stream's rate.
 IMU_DASHBOARD_PERIOD_S = 0.01
 _SIM_TIME = struct.Struct("<d")  # the first field of an ImuFrame's body
 MONITOR_QUEUE = 1_000_000  # samples: over two minutes of the full stack's traffic
 DRAIN_TIMEOUT_S = 120.0
 DRAIN_BATCH = 256  # samples per key per round of the monitor's consumer
-# The streams the report keeps, by key: their payloads are decoded in bulk.
-STREAM_TYPES: dict[str, type[Message]] = {
-    **{keys.truth(side): GaitTruth for side in keys.LEG_SIDES},
-    **{keys.phase(side): PhaseEstimate for side in keys.LEG_SIDES},
-    **{keys.torque_state(side): TorqueState for side in keys.LEG_SIDES},
-}
+
+
+def stream_types(device: keys.DeviceKeys) -> dict[str, type[Message]]:
+    """The streams the report keeps, by key: their payloads are decoded in bulk."""
+    return {
+        **{device.truth(side): GaitTruth for side in keys.LEG_SIDES},
+        **{device.phase(side): PhaseEstimate for side in keys.LEG_SIDES},
+        **{device.torque_state(side): TorqueState for side in keys.LEG_SIDES},
+    }
 
 
 class SimTimeGate:
@@ -120,7 +130,10 @@ class Monitor:
         rerun_path: Path | None = None,
         *,
         rerun_url: str | None = None,
+        device: str = keys.DEFAULT_DEVICE,
     ) -> None:
+        self.keys = keys.for_device(device)
+        self._stream_types = stream_types(self.keys)
         self.counters = TopicCounters()
         self.legs: dict[str, LegSeries] = {side: LegSeries() for side in keys.LEG_SIDES}
         self.status: dict[str, StatusReport] = {}
@@ -144,10 +157,12 @@ class Monitor:
                 can_from_torque=True,
                 decimation={"imu": 1},
             )
-        self._session = open_session(zenoh_settings)
+        self._session = open_session(zenoh_settings, device)
         # Samples queue up in Zenoh's own FIFO (no GIL needed) and a drain thread
         # handles them: a busy launcher then never back-pressures the control chain.
-        watched = WATCHED_KEYS + (DASHBOARD_KEYS if self._dashboard is not None else ())
+        watched = watched_keys(self.keys) + (
+            dashboard_keys(self.keys) if self._dashboard is not None else ()
+        )
         self._watched = [zenoh.KeyExpr(k) for k in watched]
         self._data = [
             self._session.declare_subscriber(k, zenoh.handlers.FifoChannel(MONITOR_QUEUE))
@@ -162,14 +177,15 @@ class Monitor:
         self._drain_thread.start()
         self._handles: list[Any] = [
             self._session.liveliness().declare_subscriber(
-                keys.ALL_ALIVE, self._on_alive, history=True
+                self.keys.all_alive, self._on_alive, history=True
             ),
         ]
 
     def announce(self) -> None:
-        """Declare ``exo/alive/monitor`` (after the subscribers, so they are matched)."""
-        self._handles.append(answer_flushes(self._session, "monitor"))
-        self._handles.append(self._session.liveliness().declare_token(keys.alive("monitor")))
+        """Declare ``exo/{device}/alive/monitor`` (after the subscribers, so they are
+        matched)."""
+        self._handles.append(answer_flushes(self._session, "monitor", self.keys))
+        self._handles.append(self._session.liveliness().declare_token(self.keys.alive("monitor")))
 
     # --- liveliness -------------------------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -231,7 +247,7 @@ class Monitor:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        if key == keys.IMU_FRAME and self._dashboard is not None:
+        if key == self.keys.imu_frame and self._dashboard is not None:
             # IMU frames are here only for the dashboard: count every one from its
             # header, decode only the ones the dashboard draws.
             if len(payload) < HEADER_SIZE + _SIM_TIME.size:
@@ -244,7 +260,7 @@ class Monitor:
                 except DecodeError:
                     self.counters.count_malformed(key)
             return
-        if key.startswith("exo/status/"):
+        if keys.is_status(key):
             try:
                 report = StatusReport.decode(payload)
             except DecodeError as exc:
@@ -255,7 +271,7 @@ class Monitor:
             if self._dashboard is not None:
                 self._dashboard.on_status(report)
             return
-        cls = STREAM_TYPES.get(key)
+        cls = self._stream_types.get(key)
         if cls is None:
             return  # another key under a watched wildcard
         if cls is GaitTruth and not self.stream_started.is_set():
@@ -294,7 +310,7 @@ class Monitor:
         with self._lock:
             raw, self._raw = self._raw, {}
             for key, chunks in raw.items():
-                cls = STREAM_TYPES[key]
+                cls = self._stream_types[key]
                 rows, valid = decode_columns(cls, b"".join(chunks))
                 bad = int((~valid).sum())
                 if bad:

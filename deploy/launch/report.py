@@ -203,6 +203,7 @@ def build_report(
         "scenario": stack.scenario.name,
         "duration_s": bridge.get("sim_s", stack.options.duration_s or stack.scenario.duration_s),
         "seed": stack.scenario.seed,
+        "device": stack.base.run.device,
         "services": {
             name: {
                 "exit_code": codes.get(name),

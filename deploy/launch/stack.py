@@ -10,6 +10,7 @@ report JSON of CONTRACTS.md from the services' own statistics and the monitor.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import secrets
@@ -40,7 +41,7 @@ from deploy.launch.realtime import (
     threads,
 )
 from deploy.launch.rt_throttling import RtThrottling
-from deploy.launch.topology import CAN_BUS, MONITOR, RECORDER, Topology
+from deploy.launch.topology import CAN_BUS, MONITOR, RECORDER, UPLINK, Topology
 from exolink.access import write_credentials
 from exolink.can_bus import remote_server_command
 from exolink.can_loopback import INTERFACE_NAME as LOOPBACK_INTERFACE
@@ -146,6 +147,13 @@ class UpOptions:
     # exo up --no-pin-cpus: leave every process free to run on any CPU (topology.yaml's
     # ``cpus:`` layout is applied otherwise, where the host has those CPUs).
     pin_cpus: bool = True
+    # exo up --uplink ENDPOINT: a Zenoh router on this host (deploy/fleet/router.py) that
+    # every process links to as it does to its observers, and that links to a remote
+    # router (a clinic's station). The control chain itself never leaves the host.
+    uplink: str | None = None
+    # exo up --uplink-identity FILE: the identity the uplink presents to that router
+    # (JSON: user, password, root_ca for a tls/ endpoint); written by exo fleet up.
+    uplink_identity: Path | None = None
 
 
 def _default_run_dir(scenario: str) -> Path:
@@ -199,12 +207,26 @@ class Stack:
         for stale in (self.run_dir / "stats").glob("*.json"):
             stale.unlink()
         recording = self.options.record is not None
-        names = [*self.services, "monitor", *([RECORDER] if recording else [])]
+        uplinked = self.options.uplink is not None
+        names = [
+            *self.services,
+            "monitor",
+            *([RECORDER] if recording else []),
+            *([UPLINK] if uplinked else []),
+        ]
         ports = free_ports(len(names) + 1)
         endpoints = {
             name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports, strict=False)
         }
         self.credentials = write_credentials(self.run_dir) if self.base.run.access_control else None
+        if self.options.uplink_identity is not None:
+            self._admit_uplink_identity(self.options.uplink_identity)
+        elif self.options.uplink is not None and self.credentials is not None:
+            raise LaunchError(
+                "--uplink from a stack with access control needs --uplink-identity (the "
+                "identity its station knows it by; exo fleet up writes one), or "
+                "--set run.access_control=false for an open station"
+            )
         can = self.base.can.model_copy()
         if can.interface == LOOPBACK_INTERFACE:
             _check_channel_is_ours(can.channel)
@@ -256,6 +278,8 @@ class Stack:
         self.monitor_zenoh = mesh(endpoints, "monitor", self.credentials)
         if recording:
             self._prepare_recorder(mesh(endpoints, RECORDER, self.credentials), can)
+        if uplinked:
+            self._prepare_uplink(mesh(endpoints, UPLINK, self.credentials))
         self.can_interface = can.interface
         self.can_channel = can.channel
         for event in self.scenario.launcher_events():
@@ -271,6 +295,53 @@ class Stack:
                     f"{'' if self.starts_can_server else '; can_bus only with a CAN server'}"
                     ")"
                 )
+
+    def _admit_uplink_identity(self, path: Path) -> None:
+        """The uplink presents its device's fleet identity on every link it opens, to the
+        station and to this stack's torque and observers: this run's listeners take it
+        too (and torque, by its access rules, only the station operator's commands)."""
+        try:
+            identity = json.loads(path.read_text())
+            user, password = identity["user"], identity["password"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise LaunchError(f"uplink identity {path}: {exc}") from exc
+        if user != self.base.run.device:
+            raise LaunchError(
+                f"uplink identity {path} is {user!r}, but this stack is device "
+                f"{self.base.run.device!r}: an exo's uplink presents its own device's name"
+            )
+        if self.credentials is not None:
+            with self.credentials.open("a") as out:
+                out.write(f"{user}:{password}\n")
+
+    def _prepare_uplink(self, zenoh_config: ZenohConfig) -> None:
+        assert self.options.uplink is not None
+        config = self.base.model_copy(deep=True)
+        config.zenoh = zenoh_config
+        config.run.stats_dir = str(self.run_dir / "stats")
+        path = self.run_dir / f"config-{UPLINK}.json"
+        _dump_private(config, path)
+        self.configs[UPLINK] = config
+        self.processes[UPLINK] = ManagedProcess(
+            UPLINK,
+            [
+                sys.executable,
+                "-m",
+                "deploy.fleet.router",
+                "--config",
+                str(path),
+                "--connect",
+                self.options.uplink,
+                "--stats",
+                str(self.run_dir / "stats" / f"{UPLINK}.json"),
+                *(
+                    ["--identity", str(self.options.uplink_identity)]
+                    if self.options.uplink_identity is not None
+                    else []
+                ),
+            ],
+            self.run_dir / "logs" / f"{UPLINK}.log",
+        )
 
     def _prepare_recorder(self, zenoh_config: ZenohConfig, can: Any) -> None:
         assert self.options.record is not None
@@ -293,6 +364,8 @@ class Stack:
                 str(path),
                 "--out",
                 str(self.record_path),
+                "--device",
+                self.base.run.device,
             ],
             self.run_dir / "logs" / f"{RECORDER}.log",
         )
@@ -363,7 +436,12 @@ class Stack:
             self.monitor_zenoh,
             self.options.rerun_save,
             rerun_url=self.options.rerun_url if self.options.rerun else None,
+            device=self.base.run.device,
         )
+        if UPLINK in self.processes:
+            # Before the services, whose links to it then open at their start.
+            self.processes[UPLINK].start(env)
+            self._event("started", UPLINK)
         if RECORDER in self.processes:
             # First, so that it is subscribed before anything is published.
             self.processes[RECORDER].start(env)
@@ -619,6 +697,11 @@ class Stack:
             # frames it reads; it drains its queue and writes the MCAP summary.
             codes[RECORDER] = recorder.stop(signal.SIGTERM, timeout_s=RECORDER_STOP_TIMEOUT_S)
             self._event(f"exited with {codes[RECORDER]}", RECORDER)
+        uplink = self.processes.get(UPLINK)
+        if uplink is not None and uplink.popen is not None:
+            # After everything it forwards has been sent.
+            codes[UPLINK] = uplink.stop(signal.SIGTERM)
+            self._event(f"exited with {codes[UPLINK]}", UPLINK)
         if self.can_server is not None:
             # python-can-remote shuts down cleanly on SIGINT (KeyboardInterrupt).
             self.can_server_code = self.can_server.stop(signal.SIGINT, timeout_s=3.0)

@@ -14,6 +14,8 @@ TOPOLOGY_PATH = Path(__file__).resolve().parent / "topology.yaml"
 RECORDER = "recorder"
 CAN_BUS = "can_bus"  # the CAN bus server's name in logs, reports and scenario events
 MONITOR = "monitor"
+# exo up --uplink: the host's Zenoh router toward a remote station (deploy/fleet).
+UPLINK = "uplink"
 
 
 @dataclass

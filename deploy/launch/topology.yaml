@@ -32,7 +32,7 @@ services:
     role: gait-phase estimation from IMU samples
     realtime: 29
   - name: optimizer
-    role: actuator design queryable (exo/optimizer/design)
+    role: actuator design queryable (exo/{device}/optimizer/design)
   - name: imu_bridge
     role: IMU source and simulation ground truth; drives the scenario
     realtime: 30

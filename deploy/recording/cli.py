@@ -16,6 +16,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from exolink import keys
 from exolink.access import CREDENTIALS_FILE, read_password, tls_root_ca
 from exolink.config import ExoConfig, ZenohConfig, load_config
 from exolink.errors import ConfigError, ExoError
@@ -60,6 +61,24 @@ RunDirOption = Annotated[
 ]
 
 
+DeviceFilterOption = Annotated[
+    str | None,
+    typer.Option(
+        "--device",
+        help="Only this exoskeleton's topics (run.device); default: every device in it.",
+    ),
+]
+
+
+def _device_filter(device: str | None) -> str | None:
+    if device is None or device == keys.ANY_DEVICE:
+        return None
+    try:
+        return keys.check_device(device)
+    except ValueError as exc:
+        raise _fail(str(exc)) from exc
+
+
 def build_config(
     config: Path | None,
     overrides: list[str] | None,
@@ -73,6 +92,12 @@ def build_config(
     client of the endpoint it connects to (the monitor authenticates it and forwards it
     the stack's topics)."""
     cfg = load_config(config, overrides or [])
+    chose_device = any(o.startswith("run.device=") for o in overrides or [])
+    if run_dir is not None and config is None and not chose_device:
+        # Joining a run: it is that run's device this command belongs to.
+        run_configs = sorted(run_dir.glob("config-*.json"))
+        if run_configs:
+            cfg.run.device = load_config(run_configs[0]).run.device
     credentials = None if run_dir is None else run_dir / CREDENTIALS_FILE
     if credentials is not None and not credentials.exists():
         raise ConfigError(
@@ -125,8 +150,18 @@ def record(
         float | None,
         typer.Option(help="Stop after this many seconds (default: until SIGTERM/Ctrl-C)."),
     ] = None,
-    key_expr: Annotated[str, typer.Option("--keys", help="Zenoh key expression.")] = "exo/**",
+    key_expr: Annotated[
+        str | None,
+        typer.Option("--keys", help="Zenoh key expression (default: --device's, or exo/**)."),
+    ] = None,
     run_dir: RunDirOption = None,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="Record this exoskeleton's keys only (exo/{device}/**); default: every "
+            "device the session reaches. Its CAN bus is this device's (run.device)."
+        ),
+    ] = None,
 ) -> None:
     """Record every Zenoh topic and every CAN frame into a chunked, compressed MCAP."""
     from deploy.recording.recorder import RecorderOptions, run_recorder
@@ -134,6 +169,10 @@ def record(
     configure_logging("recorder")
     try:
         cfg = build_config(config, set_, connect, listen, run_dir, "recorder")
+        if device is not None:
+            cfg.run.device = keys.check_device(device)
+        if key_expr is None:
+            key_expr = keys.EVERYTHING if device is None else keys.for_device(device).all_data
         options = RecorderOptions(
             out=out,
             flush_period_s=flush_period,
@@ -175,11 +214,12 @@ def recover_command(
 def check_command(
     path: Annotated[Path, typer.Argument(help="An MCAP recording.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the full result as JSON.")] = False,
+    device: DeviceFilterOption = None,
 ) -> None:
     """Validate a recording: structure, CRCs, summary, and per-topic sequence gaps."""
     from deploy.recording.validate import validate
 
-    result = validate(path)
+    result = validate(path, _device_filter(device))
     if as_json:
         console.print_json(json.dumps(result))
     else:
@@ -195,6 +235,11 @@ def _check_lines(result: dict) -> list[str]:
         f"{result['can_frames']} CAN frames)"
     ]
     lines += [f"  problem: {p}" for p in result["problems"]]
+    if len(result.get("devices", {})) > 1:
+        for name, entry in result["devices"].items():
+            lines.append(
+                f"  device {name}: {entry['messages']} msgs, {entry['sequence_gaps']} gaps"
+            )
     for topic, entry in result["topics"].items():
         lines.append(
             f"  {topic}: {entry['messages']} msgs seq {entry['first_seq']}.."
@@ -231,6 +276,15 @@ def replay_command(
         list[str] | None,
         typer.Option("--wait-for", help="Start only when this service's liveliness token exists."),
     ] = None,
+    device: DeviceFilterOption = None,
+    to_device: Annotated[
+        str | None,
+        typer.Option(
+            "--to-device",
+            help="Send the topics as this device's (a stack run with --device NAME); "
+            "default: as recorded (a recording made before devices: as run.device's).",
+        ),
+    ] = None,
 ) -> None:
     """Republish a recording onto Zenoh (original keys, bit-identical payloads) and CAN."""
     from deploy.recording.replay import ReplayOptions, replay
@@ -247,6 +301,8 @@ def replay_command(
                 key_exprs=list(topics or []),
                 replay_can=can,
                 wait_for=list(wait_for or []),
+                device=_device_filter(device),
+                to_device=None if to_device is None else keys.check_device(to_device),
             ),
         )
     except (ExoError, ValueError, OSError) as exc:
@@ -257,11 +313,12 @@ def replay_command(
 def trace_command(
     path: Annotated[Path, typer.Argument(help="An MCAP recording.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    device: DeviceFilterOption = None,
 ) -> None:
     """Per-hop latency percentiles (IMU → phase → torque → CAN) from a recording."""
     from deploy.recording.trace import render_table, trace
 
-    result = trace(path)
+    result = trace(path, _device_filter(device))
     if as_json:
         console.print_json(json.dumps(result))
     else:
@@ -274,13 +331,14 @@ def convert_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Output file (rrd) or directory (csv).")
     ] = None,
+    device: DeviceFilterOption = None,
 ) -> None:
     """Convert a recording: --to rrd for the rerun viewer, --to csv for spreadsheets/MATLAB."""
     from deploy.recording.convert import to_csv, to_rrd
 
     if to == "rrd":
         target = out or path.with_suffix(".rrd")
-        info = to_rrd(path, target)
+        info = to_rrd(path, target, _device_filter(device))
     elif to == "csv":
         target = out or path.with_suffix("")
         info = to_csv(path, target)
@@ -308,6 +366,13 @@ def dashboard_command(
         bool, typer.Option("--can/--no-can", help="Also read the CAN bus (frame rates, errors).")
     ] = True,
     run_dir: RunDirOption = None,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="The exoskeleton to draw (default: the run dir's, else run.device); '*' "
+            "draws every device reached, each in its own recording (NAME-DEVICE.rrd)."
+        ),
+    ] = None,
 ) -> None:
     """Live rerun dashboard of a running stack (default blueprint: docs/recording.md)."""
     from deploy.recording.dashboard import run_dashboard
@@ -315,8 +380,16 @@ def dashboard_command(
     configure_logging("dashboard")
     try:
         cfg = build_config(config, set_, connect, listen, run_dir, "dashboard")
+        every_device = device == keys.ANY_DEVICE
+        if device is not None and not every_device:
+            cfg.run.device = keys.check_device(device)
         run_dashboard(
-            cfg, save=save, viewer_url=None if save else viewer, duration_s=duration, read_can=can
+            cfg,
+            save=save,
+            viewer_url=None if save else viewer,
+            duration_s=duration,
+            read_can=can and not every_device,
+            every_device=every_device,
         )
     except (ExoError, ValueError) as exc:
         raise _fail(str(exc), 1) from exc

@@ -1,6 +1,6 @@
 """``exo convert``: a recording as a rerun ``.rrd`` (the dashboard, full rate) or as CSV.
 
-CSV: one file per topic (``exo/right/phase`` → ``exo_right_phase.csv``) with
+CSV: one file per topic (``exo/exo1/right/phase`` → ``exo_exo1_right_phase.csv``) with
 ``log_time_ns`` (recorder receive time), ``publish_time_ns`` and every message field;
 vectors become ``gyro_0..2`` and enumerations their names. CAN frames go to
 ``can_frames.csv`` with their DBC-decoded signals, so MATLAB or a spreadsheet needs
@@ -15,13 +15,15 @@ from pathlib import Path
 from typing import Any
 
 from deploy.recording.dashboard import DashboardSink, can_name_table
+from exolink import keys
 from exolink.errors import DecodeError
 from exolink.messages import StatusReport
 from exolink.recording.reading import iter_messages
 
 
-def to_rrd(path: Path, out: Path) -> dict[str, Any]:
-    """Every recorded message into the dashboard blueprint (no decimation)."""
+def to_rrd(path: Path, out: Path, device: str | None = None) -> dict[str, Any]:
+    """Every recorded message into the dashboard blueprint (no decimation); with
+    ``device``, that exoskeleton's alone (the blueprint draws one device's legs)."""
     sink = DashboardSink(
         save=out, decimation=dict.fromkeys(("imu", "phase", "truth", "torque", "latency"), 1)
     )
@@ -38,12 +40,14 @@ def to_rrd(path: Path, out: Path) -> dict[str, Any]:
                     error=frame["is_error_frame"],
                     stamp_ns=frame["timestamp_ns"],
                 )
+            elif not keys.on_device(msg.topic, device):
+                continue
             elif msg.is_exo_message:
                 try:
                     sink.on_message(msg.message())
                 except DecodeError:
                     continue
-            elif msg.topic.startswith("exo/status/"):
+            elif keys.is_status(msg.topic):
                 sink.on_status(StatusReport.decode(msg.data))
     finally:
         sink.close()

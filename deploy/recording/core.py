@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from exolink import keys
 from exolink.errors import DecodeError
 from exolink.messages import is_batch, split_batch
 from exolink.recording.schemas import (
@@ -130,10 +131,17 @@ class CanFrameIn:
     bus_timestamp_s: float = 0.0
 
 
+def _zenoh_channel_metadata(key: str) -> dict[str, str]:
+    device = keys.split_device(key)[0]
+    return {"source": "zenoh", **({"device": device} if device else {})}
+
+
 @dataclass
 class RecordingCore:
     sink: McapSink
     can_channel: str = ""
+    # The exoskeleton whose CAN bus is recorded (a bus belongs to one device).
+    can_device: str | None = None
     can_names: dict[int, str] = field(default_factory=dict)
     sequences: SequenceBook = field(default_factory=SequenceBook)
     bytes_in: int = 0
@@ -197,7 +205,7 @@ class RecordingCore:
         cid = (
             entry[0]
             if entry is not None and entry[1] is schema
-            else self._channel(key, schema, {"source": "zenoh"})
+            else self._channel(key, schema, _zenoh_channel_metadata(key))
         )
         data = payload
         if schema is RAW_SCHEMA:
@@ -216,7 +224,15 @@ class RecordingCore:
         self.can_frames += 1
         if frame.is_error_frame:
             self.can_error_frames += 1
-        cid = self._channel(CAN_TOPIC, CAN_SCHEMA, {"source": "can", "channel": self.can_channel})
+        cid = self._channel(
+            CAN_TOPIC,
+            CAN_SCHEMA,
+            {
+                "source": "can",
+                "channel": self.can_channel,
+                **({"device": self.can_device} if self.can_device else {}),
+            },
+        )
         data = can_frame_json(
             self.can_frames,
             frame.timestamp_ns,

@@ -18,6 +18,7 @@ MIT reply carries neither directly, so both are labelled as estimates.
 from __future__ import annotations
 
 import math
+import signal
 import threading
 import time
 from collections import deque
@@ -140,10 +141,12 @@ class DashboardSink:
         connect_url: str | None = None,
         decimation: dict[str, int] | None = None,
         can_from_torque: bool = False,
+        recording_id: str | None = None,
     ) -> None:
         if (save is None) == (connect_url is None):
             raise ValueError("give exactly one of save (an .rrd path) or connect_url")
-        self._rec = rr.RecordingStream(APP_ID)
+        # One recording per device: a viewer shows several exos side by side.
+        self._rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         if save is not None:
             self._rec.save(str(save), default_blueprint=build_blueprint())
         else:
@@ -425,6 +428,10 @@ def can_name_table() -> dict[int, str]:
     return {m.frame_id: m.name for m in load_dbc().messages}
 
 
+def _interrupted(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_dashboard(
     config: Any,
     *,
@@ -432,8 +439,10 @@ def run_dashboard(
     viewer_url: str | None,
     duration_s: float | None,
     read_can: bool,
+    every_device: bool = False,
 ) -> None:
-    """``exo dashboard``: a Zenoh peer (and CAN client) feeding the sink until stopped."""
+    """``exo dashboard``: a Zenoh peer (and CAN client) feeding the sink until stopped;
+    ``every_device`` draws each device reached in a recording of its own."""
     import zenoh
 
     from deploy.recording.recorder import CanTap
@@ -442,14 +451,42 @@ def run_dashboard(
     from exolink.messages import decode_all
     from exolink.zenoh_session import open_session
 
-    sink = DashboardSink(save=save, connect_url=viewer_url)
+    sinks: dict[str, DashboardSink] = {}
+
+    def _device_of(key: str) -> str:
+        return (keys.split_device(key)[0] or keys.DEFAULT_DEVICE) if every_device else ""
+
+    def sink_for(key: str) -> DashboardSink:
+        """One sink, or with every device, one per device (its own recording and .rrd)."""
+        device = _device_of(key)
+        sink = sinks.get(device)
+        if sink is None:
+            path = save
+            if save is not None and device:
+                path = save.with_name(f"{save.stem}-{device}{save.suffix}")
+            sink = sinks[device] = DashboardSink(
+                save=path, connect_url=viewer_url, recording_id=device or None
+            )
+        return sink
+
+    if not every_device:
+        sink_for("")
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a launcher stopping it) ends the dashboard as Ctrl-C does: the
+        # recordings are closed whole.
+        signal.signal(signal.SIGTERM, _interrupted)
     names = can_name_table()
     bus = open_bus(config.can) if read_can else None
     tap = CanTap(bus, capacity=300_000) if bus is not None else None
     deadline = None if duration_s is None else time.monotonic() + duration_s
     try:
-        with open_session(config.zenoh) as session:
-            sub = session.declare_subscriber(keys.ALL_DATA, zenoh.handlers.FifoChannel(100_000))
+        with open_session(config.zenoh, config.run.device) as session:
+            # One device: the blueprint draws one exoskeleton's legs (--device picks it);
+            # --device '*' draws every device the session reaches, each in its own recording.
+            watched = (
+                keys.EVERYTHING if every_device else keys.for_device(config.run.device).all_data
+            )
+            sub = session.declare_subscriber(watched, zenoh.handlers.FifoChannel(100_000))
             while deadline is None or time.monotonic() < deadline:
                 handled = 0
                 sample = sub.try_recv()
@@ -457,19 +494,24 @@ def run_dashboard(
                     handled += 1
                     key, payload = str(sample.key_expr), sample.payload.to_bytes()
                     try:
-                        if key.startswith("exo/status/"):
-                            sink.on_status(StatusReport.decode(payload))
+                        if keys.is_status(key):
+                            # A device that only reports status (the station's own
+                            # services) gets no recording of its own.
+                            if not every_device or _device_of(key) in sinks:
+                                sink_for(key).on_status(StatusReport.decode(payload))
                         else:
-                            for message in decode_all(payload):
-                                sink.on_message(message)
+                            messages = decode_all(payload)
+                            target = sink_for(key)
+                            for message in messages:
+                                target.on_message(message)
                     except DecodeError:
                         pass  # counted by the services themselves; nothing to draw
                     sample = sub.try_recv()
                 if tap is not None:
                     tap.poll()
-                while tap is not None and tap.frames:
+                while tap is not None and tap.frames and not every_device:
                     frame = tap.frames.popleft()
-                    sink.on_can(
+                    sink_for("").on_can(
                         frame.timestamp_ns / 1e9,
                         names.get(frame.arbitration_id, "UNKNOWN"),
                         error=frame.is_error_frame,
@@ -483,4 +525,5 @@ def run_dashboard(
     finally:
         if bus is not None:
             bus.shutdown()
-        sink.close()
+        for sink in sinks.values():
+            sink.close()

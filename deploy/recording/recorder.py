@@ -57,7 +57,9 @@ class RecorderOptions:
     chunk_size: int = 512 * 1024
     record_can: bool = True
     decode_can: bool = False
-    key_expr: str = keys.ALL_DATA
+    # Every device's keys by default (a station records every exoskeleton it reaches);
+    # keys.for_device(D).all_data for one.
+    key_expr: str = keys.EVERYTHING
     # A queued Zenoh sample can pin its whole receive batch: 300 000 of them reached
     # 8 GB. 50 000 is 5 s of the full stack's traffic, a few hundred MB at most.
     queue_capacity: int = 50_000
@@ -164,6 +166,7 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
         core = RecordingCore(
             writer,
             can_channel=config.can.channel if options.record_can else "",
+            can_device=config.run.device if options.record_can else None,
             can_names=_can_names(),
         )
         subscriber = rt.declare(
@@ -179,6 +182,7 @@ def run_recorder(config: ExoConfig, options: RecorderOptions) -> int:
                 "config": config.model_dump_json(),
                 "key_expr": options.key_expr,
                 "can_channel": config.can.channel,
+                "device": config.run.device,
                 "actuator_profile": config.motor_emul.actuator_profile,
             },
         )

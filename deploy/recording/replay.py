@@ -6,8 +6,13 @@ recorded receive timing, or as fast as the subscribers take them. Its publishers
 BLOCK rather than drop (unlike the services', which must never wait on a reader),
 so a fast replay is lossless.
 
-Status topics (``exo/status/*``) are not replayed unless asked for with
+Status topics (``exo/{device}/status/*``) are not replayed unless asked for with
 ``--topic``: they describe services that are not running now.
+
+``--device`` picks one exoskeleton of a recording that holds several, and
+``--to-device`` sends its topics to a stack running as another device. A recording
+made before devices (``exo/left/phase``) goes out under the replay's own device
+(``run.device``): its old keys would reach no stack.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from typing import Any
 import can
 import zenoh
 
+from exolink import keys
 from exolink.can_bus import BUS_IO_ERRORS, CanBusError, open_bus
 from exolink.config import ExoConfig
 from exolink.errors import ExoError
@@ -29,8 +35,6 @@ from exolink.node import NodeRuntime
 from exolink.recording.reading import RecordedMessage, iter_messages
 
 log = logging.getLogger("exo.replay")
-
-DEFAULT_EXCLUDED = ("exo/status/**",)
 
 
 class ReplayError(ExoError):
@@ -46,6 +50,10 @@ class ReplayOptions:
     replay_can: bool = True
     wait_for: list[str] = field(default_factory=list)
     wait_timeout_s: float = 30.0
+    # Replay only this device's topics (None: every device in the recording) ...
+    device: str | None = None
+    # ... and send them as this device's (None: as recorded).
+    to_device: str | None = None
 
     def __post_init__(self) -> None:
         if not 0 < self.speed <= 1000:
@@ -55,9 +63,10 @@ class ReplayOptions:
 class TopicFilter:
     """Which recorded topics to replay (cached per topic: a recording has few)."""
 
-    def __init__(self, key_exprs: list[str], replay_can: bool) -> None:
+    def __init__(self, key_exprs: list[str], replay_can: bool, device: str | None = None) -> None:
         self._include = [zenoh.KeyExpr(k) for k in key_exprs]
-        self._exclude = [] if key_exprs else [zenoh.KeyExpr(k) for k in DEFAULT_EXCLUDED]
+        self._skip_status = not key_exprs
+        self._device = device
         self._replay_can = replay_can
         self._cache: dict[str, bool] = {}
 
@@ -68,8 +77,10 @@ class TopicFilter:
         if wanted is None:
             expr = zenoh.KeyExpr(msg.topic)
             wanted = (
-                not self._include or any(k.intersects(expr) for k in self._include)
-            ) and not any(k.intersects(expr) for k in self._exclude)
+                (not self._include or any(k.intersects(expr) for k in self._include))
+                and not (self._skip_status and keys.is_status(msg.topic))
+                and keys.on_device(msg.topic, self._device)
+            )
             self._cache[msg.topic] = wanted
         return wanted
 
@@ -101,7 +112,20 @@ def can_message(msg: RecordedMessage) -> can.Message | None:
 
 
 def replay(config: ExoConfig, options: ReplayOptions) -> dict[str, Any]:
-    wanted = TopicFilter(options.key_exprs, options.replay_can)
+    wanted = TopicFilter(options.key_exprs, options.replay_can, options.device)
+    if options.to_device is not None:
+        # The replay joins that device's stack: --wait-for asks for its services.
+        config = config.model_copy(deep=True)
+        config.run.device = options.to_device
+    own_device = config.run.device
+
+    def destination(topic: str) -> str:
+        if options.to_device is not None:
+            return keys.move_to_device(topic, options.to_device)
+        if keys.split_device(topic)[0] is None:
+            return keys.move_to_device(topic, own_device)
+        return topic
+
     with NodeRuntime("replay", config) as rt:
         publishers: dict[str, Any] = {}
         bus: can.BusABC | None = None
@@ -134,7 +158,7 @@ def replay(config: ExoConfig, options: ReplayOptions) -> dict[str, Any]:
                     if publisher is None:
                         publisher = publishers[msg.topic] = rt.declare(
                             rt.session.declare_publisher(
-                                msg.topic,
+                                destination(msg.topic),
                                 congestion_control=zenoh.CongestionControl.BLOCK,
                                 express=False,
                             )

@@ -50,7 +50,7 @@ def offline_phase(path: Path, config: ExoConfig) -> dict[tuple[str, int], bytes]
         publishers[side] = CollectingPublisher()
         pipelines.append(LegPipeline(side, estimator, publishers[side]))  # type: ignore[arg-type]
     for msg in iter_messages(path, tolerant=True):
-        if msg.topic == keys.IMU_FRAME:
+        if keys.relative_key(msg.topic) == "imu":
             frame = msg.message()
             assert isinstance(frame, ImuFrame)
             for pipeline in pipelines:

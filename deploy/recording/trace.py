@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from rich.table import Table
 
+from exolink import keys
 from exolink.can_codec import REPLY_ARBITRATION_ID, parse_special
 from exolink.messages import (
     AssistState,
@@ -67,31 +68,33 @@ class HopTracer:
 
     def __init__(self) -> None:
         self.samples: dict[str, list[float]] = {hop: [] for hop in HOPS}
-        self._phase_stamp: dict[tuple[str, int], int] = {}
-        self._refs: list[tuple[str, int, int]] = []  # (side, origin_ns, stamp_ns) in seq order
+        # Legs are (device, side): a recording can hold many exoskeletons.
+        self._phase_stamp: dict[tuple[tuple[str, str], int], int] = {}
+        # (leg, origin_ns, stamp_ns) in seq order
+        self._refs: list[tuple[tuple[str, str], int, int]] = []
         self._pending_command: dict[int, int] = {}
 
-    def on_message(self, message: Any, receive_ns: int) -> None:
+    def on_message(self, message: Any, receive_ns: int, device: str = "") -> None:
         if isinstance(message, (ImuFrame, ImuSample)):
             self.samples["imu_publish_to_recorder"].append((receive_ns - message.stamp_ns) / 1e6)
         elif isinstance(message, PhaseEstimate):
             self.samples["imu_to_phase"].append((message.stamp_ns - message.origin_ns) / 1e6)
-            self._phase_stamp[(message.side, message.origin_ns)] = message.stamp_ns
+            self._phase_stamp[((device, message.side), message.origin_ns)] = message.stamp_ns
         elif (
             isinstance(message, TorqueState | TorqueRef)
             and message.assist_state != AssistState.CALIBRATING
         ):
             # CALIBRATING frames are enter-motor-mode / set-zero, not commands.
-            self._refs.append((message.side, message.origin_ns, message.stamp_ns))
+            self._refs.append(((device, message.side), message.origin_ns, message.stamp_ns))
 
     def _match_refs(self) -> tuple[list[float], list[float]]:
         phase_to_torque, imu_to_can = [], []
-        used: dict[str, int] = {}
-        for side, origin_ns, stamp_ns in self._refs:
-            phase_stamp = self._phase_stamp.get((side, origin_ns))
-            if phase_stamp is None or used.get(side) == origin_ns:
+        used: dict[tuple[str, str], int] = {}
+        for leg, origin_ns, stamp_ns in self._refs:
+            phase_stamp = self._phase_stamp.get((leg, origin_ns))
+            if phase_stamp is None or used.get(leg) == origin_ns:
                 continue  # no estimate behind it, or not the first command from it
-            used[side] = origin_ns
+            used[leg] = origin_ns
             phase_to_torque.append((stamp_ns - phase_stamp) / 1e6)
             imu_to_can.append((stamp_ns - origin_ns) / 1e6)
         return phase_to_torque, imu_to_can
@@ -113,17 +116,27 @@ class HopTracer:
         return {hop: percentiles(samples[hop]) for hop in HOPS}
 
 
-def trace(path: Path) -> dict[str, Any]:
+def trace(path: Path, device: str | None = None) -> dict[str, Any]:
+    """The hops of every device in ``path`` together (``hops_ms``) and, where it holds
+    several, of each (``devices``); with ``device``, of that one alone. CAN frames are
+    the recorder's own bus, which belongs to one device."""
     tracer = HopTracer()
+    per_device: dict[str, HopTracer] = {}
     for msg in iter_messages(path, tolerant=True):
         if msg.is_can:
             tracer.on_can(msg.json())
-        elif msg.is_exo_message:
-            tracer.on_message(msg.message(), msg.log_time_ns)
+        elif msg.is_exo_message and keys.on_device(msg.topic, device):
+            owner = keys.split_device(msg.topic)[0] or keys.DEFAULT_DEVICE
+            message = msg.message()
+            tracer.on_message(message, msg.log_time_ns, owner)
+            per_device.setdefault(owner, HopTracer()).on_message(message, msg.log_time_ns)
     hops = tracer.result()
     return {
         "path": str(path),
         "hops_ms": hops,
+        "devices": {name: t.result() for name, t in sorted(per_device.items())}
+        if len(per_device) > 1
+        else {},
         "latency_ms": {
             "imu_to_can_p50": hops["imu_to_can"]["p50"],
             "imu_to_can_p99": hops["imu_to_can"]["p99"],
@@ -134,12 +147,19 @@ def trace(path: Path) -> dict[str, Any]:
 
 def render_table(result: dict[str, Any]) -> Table:
     table = Table(title=f"hop latency [ms] — {result['path']}")
+    sections = [("", result["hops_ms"]), *result.get("devices", {}).items()]
+    if len(sections) > 1:
+        table.add_column("device")
     for column in ("hop", "count", "p50", "p90", "p99", "max"):
         table.add_column(column, justify="left" if column == "hop" else "right")
-    for hop, p in result["hops_ms"].items():
-        table.add_row(
-            hop.replace("_", " "),
-            str(p["count"]),
-            *("—" if p[k] is None else f"{p[k]:.3f}" for k in ("p50", "p90", "p99", "max")),
-        )
+    for name, hops in sections:
+        for hop, p in hops.items():
+            if name and not p["count"]:
+                continue  # a device's CAN hop: the bus is counted once, above
+            table.add_row(
+                *([name or "all"] if len(sections) > 1 else []),
+                hop.replace("_", " "),
+                str(p["count"]),
+                *("—" if p[k] is None else f"{p[k]:.3f}" for k in ("p50", "p90", "p99", "max")),
+            )
     return table

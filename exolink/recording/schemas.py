@@ -9,7 +9,7 @@ messages/s, replay is bit-exact by construction, and Foxglove (and every MCAP re
 with ROS 1 support) decodes the fields by name. Enumerations become uint8 fields with
 named constants in the schema text.
 
-Low-rate JSON topics (``exo/status/*``) are stored as the JSON they are
+Low-rate JSON topics (``exo/{device}/status/*``) are stored as the JSON they are
 (``json`` + ``jsonschema``). CAN frames use the documented JSON schema
 :data:`CAN_FRAME_SCHEMA` (``exo.CanFrame``). A payload that matches no known message
 keeps its bytes under the ``exo.RawPayload`` schema (``ros1``: ``uint8[] data``).
@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 from functools import lru_cache
 from typing import Any
 
+from exolink import keys
 from exolink.messages import (
     HEADER,
     HEADER_SIZE,
@@ -129,7 +130,7 @@ RAW_SCHEMA = SchemaDef(
 STATUS_JSON_SCHEMA: dict[str, Any] = {
     "title": STATUS_SCHEMA_NAME,
     "type": "object",
-    "description": "exo/status/{service}: the service's own JSON, stored unchanged",
+    "description": "exo/{device}/status/{service}: the service's own JSON, stored unchanged",
     "properties": {
         "schema": {"type": "string"},
         "version": {"type": "integer"},
@@ -196,7 +197,7 @@ def classify_payload(key: str, payload: bytes) -> tuple[SchemaDef, int, int]:
     Only the header is read: the recorder stores payloads unchanged, and a payload
     whose length does not match its schema is kept as raw bytes rather than lost.
     """
-    if key.startswith("exo/status/"):
+    if keys.is_status(key):
         try:
             tree = json.loads(payload)
             return STATUS_SCHEMA, int(tree["seq"]), int(tree["stamp_ns"])

@@ -1,8 +1,8 @@
 """Replay the IMU topics of an MCAP recording made by ``exo record`` as an ImuSource.
 
-``imu_bridge.source: mcap`` with ``imu_bridge.mcap_path``. The recording's ``exo/imu``
-frames (or, in recordings made before ImuFrame, its per-sensor
-``exo/{side}/imu/{segment}`` samples) and ``exo/sim/truth/{side}`` messages are grouped
+``imu_bridge.source: mcap`` with ``imu_bridge.mcap_path``. The recording's
+``exo/{device}/imu`` frames (or, in recordings made before ImuFrame, its per-sensor
+``.../{side}/imu/{segment}`` samples) and ``.../sim/truth/{side}`` messages are grouped
 by their sample time, rebased so that the first sample is at t = 0, and yielded in
 strictly increasing time order. A sensor absent from a sample (a recorded dropout)
 stays absent, as it was live.
@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from exolink import keys
 from exolink.config import ExoConfig
 from exolink.errors import ConfigError
 from exolink.messages import IMU_SENSORS, GaitTruth, ImuFrame, ImuSample
@@ -34,14 +35,28 @@ class _Slot:
     truth: dict[str, LegTruth] = field(default_factory=dict)
 
 
-def load_samples(path: Path) -> list[tuple[float, _Slot]]:
-    """(recorded sim time, sensors and truth of that sample), sorted by time."""
+def load_samples(path: Path, device: str | None = None) -> list[tuple[float, _Slot]]:
+    """(recorded sim time, sensors and truth of that sample), sorted by time, of
+    ``device`` (None: the recording's only device; one of several must be named)."""
     from exolink.recording.reading import iter_messages
 
     slots: dict[float, _Slot] = {}
+    seen: set[str] = set()
     for msg in iter_messages(path, tolerant=True):
-        if not msg.is_exo_message or not ("/imu" in msg.topic or "/truth/" in msg.topic):
+        below = keys.relative_key(msg.topic)
+        if not msg.is_exo_message or not (
+            below == "imu" or "/imu/" in below or below.startswith("sim/truth/")
+        ):
             continue
+        owner = keys.split_device(msg.topic)[0] or keys.DEFAULT_DEVICE
+        if device is not None and owner != device:
+            continue
+        seen.add(owner)
+        if len(seen) > 1:
+            raise ConfigError(
+                f"{path} holds the IMU streams of devices {', '.join(sorted(seen))}: "
+                "name one with imu_bridge.mcap_device"
+            )
         m = msg.message()
         if isinstance(m, ImuFrame):
             slot = slots.setdefault(m.sim_time_s, _Slot())
@@ -92,7 +107,10 @@ class McapReplaySource:
         if not path.is_file():
             raise ConfigError(f"MCAP recording {path} does not exist")
         reject_gait_events("mcap", scenario)
-        return cls(load_samples(path), loop=bridge.loop)
+        samples = load_samples(path, bridge.mcap_device)
+        if not samples and bridge.mcap_device is not None:
+            raise ConfigError(f"{path} holds no IMU stream of device {bridge.mcap_device!r}")
+        return cls(samples, loop=bridge.loop)
 
     def close(self) -> None:
         """The recording was read whole at start-up: nothing is held open."""

@@ -5,7 +5,7 @@ is paced on the wall clock at ``rate_hz × replay_speed`` (not at all with
 ``as_fast_as_possible``, nor for a self-paced live source); it starts once the services
 named in ``imu_bridge.wait_for`` are alive and stops by itself after the scenario's
 duration or at the end of the source's stream, which is what ends an ``exo up`` run.
-Each sample leaves as one ImuFrame on ``exo/imu`` with every sensor of that instant
+Each sample leaves as one ImuFrame on ``exo/{device}/imu`` with every sensor of that instant
 (one message, one wake-up for each reader); a sensor missing from a sample (a dropout
 fault) is marked absent in that frame. The truths of both legs leave every
 ``imu_bridge.truth_batch_samples`` samples, one batch per leg, each truth stamped with
@@ -61,8 +61,8 @@ def _stream(
     bridge = config.imu_bridge
     paced = not (bridge.as_fast_as_possible or source.self_paced)
     with NodeRuntime("imu_bridge", config) as rt:
-        frame_pub = rt.publisher(keys.IMU_FRAME, ImuFrame)
-        truth_pubs = {side: rt.publisher(keys.truth(side), GaitTruth) for side in keys.LEG_SIDES}
+        frame_pub = rt.publisher(rt.keys.imu_frame, ImuFrame)
+        truth_pubs = {side: rt.publisher(rt.keys.truth(side), GaitTruth) for side in keys.LEG_SIDES}
         rt.ready()
         missing = rt.wait_for_peers(bridge.wait_for, bridge.wait_timeout_s)
         if missing:

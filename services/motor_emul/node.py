@@ -4,7 +4,7 @@ The thin shell around :class:`~services.motor_emul.core.MotorEmulatorCore`. One 
 the main thread: receive a frame (or time out, ``motor_emul.recv_timeout_s``), advance
 the core to the time the frame reached the bus (its bus stamp, see ``bus_time``;
 ``time.monotonic()`` when no frame came), take the knee truth for that time
-``exo/sim/truth/{side}``, hand the frame to the core and send what it returns at
+``exo/{device}/sim/truth/{side}``, hand the frame to the core and send what it returns at
 once. Frames queued while the host froze this process thus act on the physics when
 they arrived, not all at once on resume; only their replies are late. Every frame
 already waiting is handled in the same turn, and their replies leave together (one
@@ -22,7 +22,6 @@ from __future__ import annotations
 import logging
 import time
 
-from exolink import keys
 from exolink.can_bus import (
     BUS_IO_ERRORS,
     CanBusError,
@@ -78,7 +77,7 @@ def main(config: ExoConfig) -> int:
         # this clock, so the drain's own delay does not enter the playback offset. The
         # truths come in batches, taken as columns: no message object per sample.
         truth_feed = rt.subscribe_columns(
-            keys.ALL_TRUTH, GaitTruth, only_keys=[keys.truth(side) for side in sides]
+            rt.keys.all_truth, GaitTruth, only_keys=[rt.keys.truth(side) for side in sides]
         )
         knee_of_code = {SIDES.index(side): knee for side, knee in knees.items()}
 

@@ -1,6 +1,6 @@
 """Optimizer node: a stateless, cached Zenoh queryable for minimum-mass actuator designs.
 
-``get exo/optimizer/design?mass=45`` replies with the JSON of one design (the same
+``get exo/{device}/optimizer/design?mass=45`` replies with the JSON of one design (the same
 object as an entry of ``exo optimize --out``'s ``designs`` list, plus the model
 settings). Bad parameters get a JSON error reply via ``reply_err``. Answers depend only
 on the mass and the config, so they are memoised with an LRU cache of
@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from exolink import keys
 from exolink.config import ExoConfig, OptimizerConfig
 from exolink.errors import ConfigError
 from exolink.node import NodeRuntime
@@ -62,7 +61,7 @@ def parse_parameters(parameters: str) -> float:
             raise ConfigError(f"parameter {key!r} given twice")
         pairs[key] = value.strip()
     if "mass" not in pairs:
-        raise ConfigError("missing parameter: mass (e.g. exo/optimizer/design?mass=45)")
+        raise ConfigError("missing parameter: mass (e.g. exo/{device}/optimizer/design?mass=45)")
     try:
         mass = float(pairs["mass"])
     except ValueError as exc:
@@ -173,12 +172,12 @@ class LazyResponder:
 def main(config: ExoConfig) -> int:
     responder = LazyResponder(settings_from_config(config.optimizer), config.optimizer.cache_size)
     with NodeRuntime("optimizer", config) as rt:
-        queryable = rt.session.declare_queryable(keys.OPTIMIZER_DESIGN, responder.on_query)
+        queryable = rt.session.declare_queryable(rt.keys.optimizer_design, responder.on_query)
         try:
             rt.ready()
             log.info(
                 "optimizer answering %s?mass=KG (k_c = %.2f N·m/rad)",
-                keys.OPTIMIZER_DESIGN,
+                rt.keys.optimizer_design,
                 responder.settings.stiffness,
             )
             rt.wait_for_stop()

@@ -6,7 +6,7 @@ leave back to back. The estimators run on a thread of their own, not on Zenoh's
 callback thread (a callback must not block the session's receive path): Zenoh hands
 the frames over in a bounded ring of ``phase.frame_queue`` slots, where the oldest
 gives way when it is full (1: only the newest waits). Skipped frames show as sequence
-gaps on ``exo/imu`` (``superseded_or_lost_frames`` in the metrics).
+gaps on ``exo/{device}/imu`` (``superseded_or_lost_frames`` in the metrics).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import logging
 import threading
 import time
 
-from exolink import keys
 from exolink.config import ExoConfig
 from exolink.messages import GaitState, ImuFrame, PhaseEstimate
 from exolink.node import NodeRuntime
@@ -77,7 +76,7 @@ def main(config: ExoConfig) -> int:
         for side in config.phase.sides:
             estimator = configured_estimator(config.phase, config.imu_bridge.rate_hz)
             pipelines.append(
-                LegPipeline(side, estimator, rt.publisher(keys.phase(side), PhaseEstimate))
+                LegPipeline(side, estimator, rt.publisher(rt.keys.phase(side), PhaseEstimate))
             )
 
         rate_check = ImuRateCheck(config.imu_bridge.rate_hz)
@@ -87,7 +86,7 @@ def main(config: ExoConfig) -> int:
             for pipeline in pipelines:
                 pipeline.on_frame(frame)
 
-        feed = rt.subscribe_polled(keys.IMU_FRAME, ImuFrame, capacity=config.phase.frame_queue)
+        feed = rt.subscribe_polled(rt.keys.imu_frame, ImuFrame, capacity=config.phase.frame_queue)
         stop = threading.Event()
         failed: list[BaseException] = []
 
@@ -111,7 +110,7 @@ def main(config: ExoConfig) -> int:
         if worker.is_alive():
             log.warning("the estimation thread did not stop within 5 s")
         rt.metrics["estimator"] = config.phase.estimator
-        rt.metrics["superseded_or_lost_frames"] = rt.counters.gaps.get(keys.IMU_FRAME, 0)
+        rt.metrics["superseded_or_lost_frames"] = rt.counters.gaps.get(rt.keys.imu_frame, 0)
         rt.metrics["missing_readings"] = {p.side: p.missing_readings for p in pipelines}
         compute = sorted(ns for p in pipelines for ns in p.compute_ns)
         if compute:

@@ -325,7 +325,7 @@ class TorqueCore:
             controller.enable(now_s)
 
     def control(self, parameters: str, now_s: float) -> tuple[bool, bytes]:
-        """A user's request (``exo/torque/control``): (accepted, the reply's payload)."""
+        """A user's request (``exo/{device}/torque/control``): (accepted, the reply's payload)."""
         return user_control.handle(parameters, self.controllers, now_s)
 
     def shut_down(self, now_s: float, *, supervisor_gone: bool) -> None:

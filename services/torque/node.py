@@ -19,7 +19,6 @@ from dataclasses import asdict
 import can
 import zenoh
 
-from exolink import keys
 from exolink.can_bus import (
     BUS_IO_ERRORS,
     bus_loss_stats,
@@ -74,7 +73,7 @@ class BusReader:
 
 
 class PeerLiveliness:
-    """Tracks one peer's liveliness token (``exo/alive/{service}``)."""
+    """Tracks one peer's liveliness token (``exo/{device}/alive/{service}``)."""
 
     def __init__(self, rt: NodeRuntime, service: str) -> None:
         self.service = service
@@ -83,7 +82,7 @@ class PeerLiveliness:
         self.lost = 0
         rt.declare(
             rt.session.liveliness().declare_subscriber(
-                keys.alive(service), self._on_change, history=True
+                rt.keys.alive(service), self._on_change, history=True
             )
         )
 
@@ -141,9 +140,9 @@ def main(config: ExoConfig) -> int:
         # (no callback thread to wake and trade the GIL with): an estimate is taken in
         # at the first tick after it arrived, as the bus replies are.
         phase_feed = rt.subscribe_polled(
-            keys.ALL_PHASE, PhaseEstimate, only_keys=[keys.phase(side) for side in sides]
+            rt.keys.all_phase, PhaseEstimate, only_keys=[rt.keys.phase(side) for side in sides]
         )
-        state_pubs = {side: rt.publisher(keys.torque_state(side), TorqueState) for side in sides}
+        state_pubs = {side: rt.publisher(rt.keys.torque_state(side), TorqueState) for side in sides}
         phase_alive = PeerLiveliness(rt, "phase")
         # The IMU source's death stops the estimates too: caught at once through its
         # token, not 16 ms later by the phase timeout. And the emulated actuator's, for
@@ -152,7 +151,7 @@ def main(config: ExoConfig) -> int:
         actuator_alive = PeerLiveliness(rt, "motor_emul")
         actuator_gone_told = False
         # Polled by the loop (no callback): user commands run on the control thread.
-        control_queries = rt.declare(rt.session.declare_queryable(keys.TORQUE_CONTROL))
+        control_queries = rt.declare(rt.session.declare_queryable(rt.keys.torque_control))
         control_answered = 0
         reader = BusReader(bus)
         telemetry = TelemetryBatch(config.torque.telemetry_batch_ticks)
@@ -179,7 +178,9 @@ def main(config: ExoConfig) -> int:
                 ok, payload = core.control(str(query.parameters), now)
                 log.info("control %s → %s", query.parameters, payload.decode())
                 if ok:
-                    query.reply(query.key_expr, payload)
+                    # This device's own key: a query over every device ('*') is
+                    # answered once per device, each reply saying whose it is.
+                    query.reply(rt.keys.torque_control, payload)
                 else:
                     query.reply_err(payload)
                 query.drop()

@@ -1,4 +1,4 @@
-"""Enable, disable and fault reset over Zenoh (``exo/torque/control``), applied by the
+"""Enable, disable and fault reset over Zenoh (``exo/{device}/torque/control``), applied by the
 control loop.
 
 Only the control loop may touch the leg controllers, so the node declares the queryable

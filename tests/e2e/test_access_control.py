@@ -18,6 +18,8 @@ from exolink.config import ZenohConfig, load_config
 from exolink.zenoh_session import open_session
 from tests.conftest import unique_can_channel
 
+DEVICE_KEYS = keys.for_device()
+
 pytestmark = pytest.mark.e2e
 
 EXO = [sys.executable, "-m", "deploy.cli"]
@@ -90,13 +92,13 @@ def access_run(tmp_path_factory):
         # everything and publishes a forged (and malformed) phase estimate.
         stranger = open_session(ZenohConfig(mode="peer", connect=[torque, monitor]))
         seen: list[str] = []
-        stranger.declare_subscriber(keys.ALL_DATA, lambda s: seen.append(str(s.key_expr)))
+        stranger.declare_subscriber(DEVICE_KEYS.all_data, lambda s: seen.append(str(s.key_expr)))
         time.sleep(1.0)
         for _ in range(50):
-            stranger.put(keys.phase("right"), b"\x02\x00forged")
+            stranger.put(DEVICE_KEYS.phase("right"), b"\x02\x00forged")
             time.sleep(0.01)
-        replies = list(stranger.get(f"{keys.TORQUE_CONTROL}?action=reset", timeout=1.0))
-        results["stranger_seen"] = [k for k in seen if k != keys.phase("right")]
+        replies = list(stranger.get(f"{DEVICE_KEYS.torque_control}?action=reset", timeout=1.0))
+        results["stranger_seen"] = [k for k in seen if k != DEVICE_KEYS.phase("right")]
         results["stranger_replies"] = len(replies)
         stranger.close()
         stack.communicate(timeout=120)
@@ -144,10 +146,10 @@ def test_an_observer_with_the_run_credentials_records_the_stack(access_run) -> N
     check = json.loads(access_run["check"].stdout)
     assert check["ok"], check
     for key in (
-        keys.IMU_FRAME,
-        keys.phase("left"),
-        keys.phase("right"),
-        keys.torque_state("left"),
-        keys.torque_state("right"),
+        DEVICE_KEYS.imu_frame,
+        DEVICE_KEYS.phase("left"),
+        DEVICE_KEYS.phase("right"),
+        DEVICE_KEYS.torque_state("left"),
+        DEVICE_KEYS.torque_state("right"),
     ):
         assert check["topics"][key]["messages"] > 500, key

@@ -32,6 +32,8 @@ from exolink.messages import AssistState, TorqueState, decode_all
 from exolink.zenoh_session import open_session
 from tests.conftest import wait_until
 
+DEVICE_KEYS = keys.for_device()
+
 pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parents[2]
 ROUTER = """
@@ -127,7 +129,7 @@ def test_both_legs_assist_through_the_authenticated_router(tmp_path: Path):
             )
         )
         legs = Legs()
-        session.declare_subscriber(f"{keys.ROOT}/*/torque/state", legs)
+        session.declare_subscriber(DEVICE_KEYS.all_torque_state, legs)
         for name in SERVICES:
             logs[name] = (tmp_path / f"{name}.log").open("w")
             procs[name] = subprocess.Popen(

@@ -121,7 +121,7 @@ def test_no_message_lost_or_malformed(walk_run):
     where = {k: messages.get(k) for k in ("gaps_seen_by", "unreceived_per_topic")}
     assert messages["dropped"] == 0, (where, report["timing"])
     assert messages["malformed"] == 0
-    assert report["messages"]["published"]["exo/imu"] >= 0.99 * 15 * IMU_RATE_HZ
+    assert report["messages"]["published"]["exo/exo1/imu"] >= 0.99 * 15 * IMU_RATE_HZ
 
 
 def outside_load(report: dict) -> str:

@@ -31,13 +31,13 @@ events:
   - {{t: {PAUSE_AT_S}, action: pause, service: recorder, duration_s: {PAUSE_S}}}
 """
 DATA_TOPICS = (
-    "exo/imu",
-    "exo/left/phase",
-    "exo/right/phase",
-    "exo/left/torque/state",
-    "exo/right/torque/state",
-    "exo/sim/truth/left",
-    "exo/sim/truth/right",
+    "exo/exo1/imu",
+    "exo/exo1/left/phase",
+    "exo/exo1/right/phase",
+    "exo/exo1/left/torque/state",
+    "exo/exo1/right/torque/state",
+    "exo/exo1/sim/truth/left",
+    "exo/exo1/sim/truth/right",
 )
 # A loop held up by its observer waits for the observer: BLOCK gave 469 ms.
 HELD_UP_MS = 100.0

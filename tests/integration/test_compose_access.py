@@ -23,6 +23,8 @@ from exolink.config import ZenohConfig, load_config
 from exolink.errors import ConfigError
 from exolink.zenoh_session import open_session
 
+DEVICE_KEYS = keys.for_device()
+
 SETTLE_S = 1.0
 ROUTER = """
 import sys, time, zenoh
@@ -183,18 +185,18 @@ def test_each_identity_puts_only_on_its_own_topics(deployment):
     client = deployment["client"]
     seen = Seen()
     reader = client("recorder")
-    reader.declare_subscriber(keys.ALL_DATA, seen)
+    reader.declare_subscriber(DEVICE_KEYS.all_data, seen)
     imu, phase, recorder = client("imu_bridge"), client("phase"), client("recorder")
     time.sleep(SETTLE_S)
     # Each session sends its denied puts first: a link delivers in order, so once the
     # allowed put has arrived, a denied one that got through would be there too.
-    imu.put(keys.phase("left"), b"imu as phase")
-    imu.put(keys.IMU_FRAME, b"imu frame")
-    phase.put(keys.IMU_FRAME, b"phase as imu")
-    phase.put(keys.torque_state("left"), b"phase as torque")
-    phase.put(keys.phase("left"), b"phase estimate")
-    recorder.put(keys.status("torque"), b"recorder as torque status")
-    recorder.put(keys.status("recorder"), b"recorder status")
+    imu.put(DEVICE_KEYS.phase("left"), b"imu as phase")
+    imu.put(DEVICE_KEYS.imu_frame, b"imu frame")
+    phase.put(DEVICE_KEYS.imu_frame, b"phase as imu")
+    phase.put(DEVICE_KEYS.torque_state("left"), b"phase as torque")
+    phase.put(DEVICE_KEYS.phase("left"), b"phase estimate")
+    recorder.put(DEVICE_KEYS.status("torque"), b"recorder as torque status")
+    recorder.put(DEVICE_KEYS.status("recorder"), b"recorder status")
     deadline = time.monotonic() + 5.0
     wanted = {b"imu frame", b"phase estimate", b"recorder status"}
     while time.monotonic() < deadline and not wanted <= set(seen.payloads()):
@@ -209,39 +211,43 @@ def test_only_the_operator_reaches_the_torque_control(deployment):
 
     def answer(query: zenoh.Query) -> None:
         asked.append(str(query.selector))
-        query.reply(keys.TORQUE_CONTROL, b"ok")
+        query.reply(DEVICE_KEYS.torque_control, b"ok")
 
-    torque.declare_queryable(keys.TORQUE_CONTROL, answer)
+    torque.declare_queryable(DEVICE_KEYS.torque_control, answer)
     phase, operator = client("phase"), client("operator")
     time.sleep(SETTLE_S)
     denied = [
-        r for r in phase.get(f"{keys.TORQUE_CONTROL}?action=reset", timeout=1.0) if r.ok is not None
+        r
+        for r in phase.get(f"{DEVICE_KEYS.torque_control}?action=reset", timeout=1.0)
+        if r.ok is not None
     ]
     replies = [
         r.ok.payload.to_bytes()
-        for r in operator.get(f"{keys.TORQUE_CONTROL}?action=status", timeout=3.0)
+        for r in operator.get(f"{DEVICE_KEYS.torque_control}?action=status", timeout=3.0)
         if r.ok is not None
     ]
     assert denied == []
     assert replies == [b"ok"]
-    assert asked == [f"{keys.TORQUE_CONTROL}?action=status"]
+    assert asked == [f"{DEVICE_KEYS.torque_control}?action=status"]
 
 
 def test_a_liveliness_token_only_under_its_own_name(deployment):
     client = deployment["client"]
     torque = client("torque")
     alive: list[str] = []
-    torque.liveliness().declare_subscriber(keys.ALL_ALIVE, lambda s: alive.append(str(s.key_expr)))
+    torque.liveliness().declare_subscriber(
+        DEVICE_KEYS.all_alive, lambda s: alive.append(str(s.key_expr))
+    )
     time.sleep(SETTLE_S / 2)
     impostor, phase = client("imu_bridge"), client("phase")
-    fake = impostor.liveliness().declare_token(keys.alive("phase"))
+    fake = impostor.liveliness().declare_token(DEVICE_KEYS.alive("phase"))
     time.sleep(SETTLE_S)
     assert alive == []  # imu_bridge may not say that phase lives
-    real = phase.liveliness().declare_token(keys.alive("phase"))
+    real = phase.liveliness().declare_token(DEVICE_KEYS.alive("phase"))
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline and not alive:
         time.sleep(0.05)
     time.sleep(0.3)
-    assert alive == [keys.alive("phase")]
+    assert alive == [DEVICE_KEYS.alive("phase")]
     fake.undeclare()
     real.undeclare()

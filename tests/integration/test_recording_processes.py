@@ -29,6 +29,8 @@ from exolink.recording.reading import iter_messages
 from exolink.zenoh_session import open_session
 from tests.conftest import connect_remote_bus, free_port, wait_until
 
+DEVICE_KEYS = keys.for_device()
+
 pytestmark = pytest.mark.integration
 
 EXO = [sys.executable, "-m", "deploy.cli"]
@@ -202,7 +204,7 @@ def _recorded_phase(path: Path) -> list[PhaseEstimate]:
     return [
         m.message()
         for m in iter_messages(path)  # type: ignore[misc]
-        if m.topic in (keys.phase("left"), keys.phase("right"))
+        if m.topic in (DEVICE_KEYS.phase("left"), DEVICE_KEYS.phase("right"))
     ]
 
 
@@ -218,7 +220,7 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
     def on_sample(sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with lock:
-            if key == keys.IMU_FRAME:
+            if key == DEVICE_KEYS.imu_frame:
                 got_imu.append((key, payload))
             else:
                 m = PhaseEstimate.decode(payload)
@@ -226,10 +228,10 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
 
     with open_session(mesh(eps, "collector")) as session:
         subs = [
-            session.declare_subscriber(keys.IMU_FRAME, on_sample),
-            session.declare_subscriber("exo/*/phase", on_sample),
+            session.declare_subscriber(DEVICE_KEYS.imu_frame, on_sample),
+            session.declare_subscriber(DEVICE_KEYS.all_phase, on_sample),
         ]
-        token = session.liveliness().declare_token(keys.alive("collector"))
+        token = session.liveliness().declare_token(DEVICE_KEYS.alive("collector"))
         procs.start(
             "phase",
             [
@@ -248,7 +250,7 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
                 str(out),
                 "--fast",
                 "--topic",
-                keys.IMU_FRAME,
+                DEVICE_KEYS.imu_frame,
                 "--no-can",
                 "--config",
                 str(write_config(tmp_path, "replay", eps)),
@@ -260,7 +262,7 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
         )
         assert replay.wait(timeout=90) == 0, procs.log("replay")
         recorded_imu = [
-            (m.topic, m.payload()) for m in iter_messages(out) if m.topic == keys.IMU_FRAME
+            (m.topic, m.payload()) for m in iter_messages(out) if m.topic == DEVICE_KEYS.imu_frame
         ]
         assert wait_until(lambda: len(got_imu) >= len(recorded_imu), 20)
         expected = {(m.side, m.imu_seq): phase_signature(m) for m in _recorded_phase(out)}
@@ -272,6 +274,69 @@ def test_replay_through_a_live_phase_service_is_bit_exact(live_recording, procs,
     by_key = sorted(got_imu, key=lambda kp: kp[0])
     assert by_key == sorted(recorded_imu, key=lambda kp: kp[0])  # same bytes, same order per key
     assert got_phase == expected
+
+
+def test_replay_to_another_device_reaches_that_device_only(live_recording, procs, tmp_path) -> None:
+    """--to-device sends a recording's topics as another exoskeleton's: a phase service
+    running as exo9 computes the recorded estimates again, and nothing arrives under the
+    device the recording was made on."""
+    _, out = live_recording
+    target = keys.for_device("exo9")
+    eps = endpoints("phase", "replay", "collector")
+    got_phase: dict[tuple[str, int], bytes] = {}
+    on_the_old_device: list[str] = []
+    lock = threading.Lock()
+
+    def on_phase(sample: zenoh.Sample) -> None:
+        m = PhaseEstimate.decode(sample.payload.to_bytes())
+        with lock:
+            got_phase[(m.side, m.imu_seq)] = phase_signature(m)
+
+    with open_session(mesh(eps, "collector")) as session:
+        subs = [
+            session.declare_subscriber(target.all_phase, on_phase),
+            session.declare_subscriber(
+                DEVICE_KEYS.all_data, lambda s: on_the_old_device.append(str(s.key_expr))
+            ),
+        ]
+        token = session.liveliness().declare_token(target.alive("collector"))
+        phase_config = write_config(
+            tmp_path,
+            "phase",
+            eps,
+            phase__estimator=SINGLE_KEY_ESTIMATOR,
+            run__device=target.device,
+        )
+        procs.start("phase", [*EXO, "run", "phase", "--config", str(phase_config)])
+        replay = procs.start(
+            "replay",
+            [
+                *EXO,
+                "replay",
+                str(out),
+                "--fast",
+                "--topic",
+                DEVICE_KEYS.imu_frame,
+                "--to-device",
+                target.device,
+                "--no-can",
+                "--config",
+                str(write_config(tmp_path, "replay", eps)),
+                "--wait-for",
+                "phase",
+                "--wait-for",
+                "collector",
+            ],
+        )
+        assert replay.wait(timeout=90) == 0, procs.log("replay")
+        expected = {(m.side, m.imu_seq): phase_signature(m) for m in _recorded_phase(out)}
+        assert wait_until(lambda: len(got_phase) >= len(expected), 20), procs.log("phase")
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    assert procs.stop("phase") == 0
+    assert got_phase == expected
+    assert on_the_old_device == []
 
 
 def test_trace_reports_the_imu_to_phase_hop(live_recording) -> None:
@@ -310,7 +375,7 @@ def test_convert_to_rrd_verifies_and_csv_has_every_row(live_recording, tmp_path)
         capture_output=True,
         timeout=120,
     )
-    lines = (csv_dir / "exo_imu.csv").read_text().splitlines()
+    lines = (csv_dir / "exo_exo1_imu.csv").read_text().splitlines()
     assert lines[0].startswith("log_time_ns,")
     assert "right_thigh_gyro_0" in lines[0].split(",")
     assert len(lines) == 1 + 4 * IMU_RATE_HZ
@@ -408,7 +473,7 @@ def test_sigkilled_recorder_leaves_a_file_recovery_restores(tmp_path, procs) -> 
             frame = msg.json()
             if frame["arbitration_id"] == 0x555:
                 frames.append(int.from_bytes(bytes.fromhex(frame["data_hex"]), "little"))
-        elif msg.topic == keys.IMU_FRAME or "/truth/" in msg.topic:
+        elif msg.topic == DEVICE_KEYS.imu_frame or "/truth/" in msg.topic:
             last_stamp[msg.topic] = msg.publish_time_ns
     assert set(last_stamp) == set(published)
     for key in published:
@@ -520,4 +585,4 @@ def test_a_recording_with_a_duration_ends_while_the_stack_streams_on(tmp_path, p
     )
     assert check["ok"], check["problems"]
     # 2 s of the stream (it starts once the recorder is up), and not more.
-    assert IMU_RATE_HZ <= check["topics"][keys.IMU_FRAME]["messages"] <= 2.6 * IMU_RATE_HZ
+    assert IMU_RATE_HZ <= check["topics"][DEVICE_KEYS.imu_frame]["messages"] <= 2.6 * IMU_RATE_HZ

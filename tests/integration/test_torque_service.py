@@ -33,6 +33,8 @@ from exolink.messages import GaitState, PhaseEstimate, StatusReport
 from exolink.zenoh_session import open_session
 from tests.conftest import wait_until
 
+DEVICE_KEYS = keys.for_device()
+
 pytestmark = pytest.mark.integration
 ENV = dict(os.environ)
 RATE_HZ = 500
@@ -166,12 +168,12 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
                 if e.get("kind") == "safety"
             )
 
-    session.declare_subscriber(keys.status("torque"), on_status)
+    session.declare_subscriber(DEVICE_KEYS.status("torque"), on_status)
     try:
-        token = session.liveliness().declare_token(keys.alive("phase"))
+        token = session.liveliness().declare_token(DEVICE_KEYS.alive("phase"))
 
         def torque_alive() -> bool:
-            replies = session.liveliness().get(keys.alive("torque"), timeout=0.5)
+            replies = session.liveliness().get(DEVICE_KEYS.alive("torque"), timeout=0.5)
             return any(r.ok is not None for r in replies)
 
         assert wait_until(torque_alive, 60, 0.1), "torque service never became ready"
@@ -185,7 +187,7 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
             )
             for i in range(int(1.5 * RATE_HZ))
         ]
-        seq = _publish(session, keys.phase("right"), valid, 0)
+        seq = _publish(session, DEVICE_KEYS.phase("right"), valid, 0)
         switched_at = time.monotonic()
         bad_values = [
             (math.nan, 1.0),
@@ -204,7 +206,7 @@ def test_invalid_phase_never_reaches_the_motor(torque_stack):
             for _ in range(RATE_HZ // len(bad_values))
             for p, c in bad_values
         ]
-        _publish(session, keys.phase("right"), invalid, seq)
+        _publish(session, DEVICE_KEYS.phase("right"), invalid, seq)
         time.sleep(1.2)  # two status periods, so the counters include every estimate
         token.undeclare()
     finally:
@@ -294,7 +296,7 @@ def test_a_foreign_frame_to_our_motor_faults_the_leg(torque_stack):
                 if e.get("kind") == "safety"
             )
 
-    session.declare_subscriber(keys.status("torque"), on_status)
+    session.declare_subscriber(DEVICE_KEYS.status("torque"), on_status)
     trace = BusTrace(channel)
     trace.start()
     intruder = can.Bus(interface="remote", channel=channel)

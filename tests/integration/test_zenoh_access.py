@@ -16,6 +16,8 @@ from exolink.access import read_password, write_credentials
 from exolink.config import ZenohConfig
 from exolink.zenoh_session import open_session
 
+DEVICE_KEYS = keys.for_device()
+
 SETTLE_S = 1.0
 
 
@@ -28,7 +30,7 @@ class Counter:
         with self._lock:
             self.keys.append(str(item.key_expr))
         if isinstance(item, zenoh.Query):
-            item.reply(keys.TORQUE_CONTROL, b"ok")
+            item.reply(DEVICE_KEYS.torque_control, b"ok")
 
 
 @pytest.fixture
@@ -64,8 +66,8 @@ def run(tmp_path: Path):
     torque = session("torque", listen=[torque_ep])
     phase = session("phase", listen=[f"tcp/127.0.0.1:{phase_port}"], connect=[torque_ep])
     phases, queries = Counter(), Counter()
-    torque.declare_subscriber(keys.ALL_PHASE, phases)
-    torque.declare_queryable(keys.TORQUE_CONTROL, queries)
+    torque.declare_subscriber(DEVICE_KEYS.all_phase, phases)
+    torque.declare_queryable(DEVICE_KEYS.torque_control, queries)
     time.sleep(SETTLE_S)
     yield {
         "torque": torque_ep,
@@ -80,21 +82,21 @@ def run(tmp_path: Path):
 
 
 def ask(session: zenoh.Session) -> list[zenoh.Reply]:
-    return list(session.get(f"{keys.TORQUE_CONTROL}?action=reset&side=all", timeout=1.0))
+    return list(session.get(f"{DEVICE_KEYS.torque_control}?action=reset&side=all", timeout=1.0))
 
 
 def test_the_owner_of_a_topic_reaches_its_consumer(run) -> None:
-    run["phase"].put(keys.phase("right"), b"estimate")
+    run["phase"].put(DEVICE_KEYS.phase("right"), b"estimate")
     time.sleep(0.3)
-    assert run["phases"].keys == [keys.phase("right")]
+    assert run["phases"].keys == [DEVICE_KEYS.phase("right")]
 
 
 def test_an_observer_reads_but_its_put_and_its_command_never_arrive(run) -> None:
     recorder = run["session"]("recorder", connect=[run["torque"]], listen=[run["observer_ep"]])
     seen = Counter()
-    recorder.declare_subscriber(keys.ALL_PHASE, seen)
+    recorder.declare_subscriber(DEVICE_KEYS.all_phase, seen)
     time.sleep(SETTLE_S)
-    recorder.put(keys.phase("left"), b"forged")
+    recorder.put(DEVICE_KEYS.phase("left"), b"forged")
     assert ask(recorder) == []
     time.sleep(0.3)
     assert run["phases"].keys == []
@@ -104,20 +106,20 @@ def test_an_observer_reads_but_its_put_and_its_command_never_arrive(run) -> None
 def test_an_observer_takes_each_topic_only_from_its_owner(run) -> None:
     monitor = run["session"]("monitor", listen=[run["observer_ep"]])
     seen = Counter()
-    monitor.declare_subscriber(keys.ALL_DATA, seen)
+    monitor.declare_subscriber(DEVICE_KEYS.all_data, seen)
     # As exo up links them: the publisher opens the link to the observer.
     publisher = run["session"]("phase", connect=[run["observer_ep"]])
     torque = run["session"]("torque", connect=[run["observer_ep"]], acl=False)
     time.sleep(SETTLE_S)
-    publisher.put(keys.phase("right"), b"estimate")
-    publisher.put(keys.torque_state("right"), b"forged")
-    publisher.put(keys.status("torque"), b"forged")
-    publisher.put(keys.status("phase"), b"status")
-    torque.put(keys.phase("left"), b"forged")
-    torque.put(keys.torque_state("left"), b"state")
+    publisher.put(DEVICE_KEYS.phase("right"), b"estimate")
+    publisher.put(DEVICE_KEYS.torque_state("right"), b"forged")
+    publisher.put(DEVICE_KEYS.status("torque"), b"forged")
+    publisher.put(DEVICE_KEYS.status("phase"), b"status")
+    torque.put(DEVICE_KEYS.phase("left"), b"forged")
+    torque.put(DEVICE_KEYS.torque_state("left"), b"state")
     time.sleep(0.3)
     assert sorted(seen.keys) == sorted(
-        [keys.phase("right"), keys.status("phase"), keys.torque_state("left")]
+        [DEVICE_KEYS.phase("right"), DEVICE_KEYS.status("phase"), DEVICE_KEYS.torque_state("left")]
     )
 
 
@@ -128,7 +130,7 @@ def test_only_the_operator_reaches_the_control_queryable(run) -> None:
     replies = ask(operator)
     assert phase_as_operator == []
     assert [r.ok is not None for r in replies] == [True]
-    assert run["queries"].keys == [keys.TORQUE_CONTROL]
+    assert run["queries"].keys == [DEVICE_KEYS.torque_control]
 
 
 STRANGERS = {
@@ -152,13 +154,13 @@ def test_a_peer_without_the_runs_credentials_reaches_nothing(run, credentials) -
         stranger_settings.pop("identity"), connect=[run["torque"]], **stranger_settings
     )
     seen = Counter()
-    stranger.declare_subscriber(keys.ALL_DATA, seen)
+    stranger.declare_subscriber(DEVICE_KEYS.all_data, seen)
     time.sleep(SETTLE_S)
-    run["phase"].put(keys.phase("right"), b"estimate")
-    stranger.put(keys.phase("left"), b"forged")
+    run["phase"].put(DEVICE_KEYS.phase("right"), b"estimate")
+    stranger.put(DEVICE_KEYS.phase("left"), b"forged")
     replies = ask(stranger)
     time.sleep(0.3)
     assert replies == []
     assert run["queries"].keys == []
-    assert run["phases"].keys == [keys.phase("right")]
-    assert [k for k in seen.keys if k != keys.phase("left")] == []  # only its own put
+    assert run["phases"].keys == [DEVICE_KEYS.phase("right")]
+    assert [k for k in seen.keys if k != DEVICE_KEYS.phase("left")] == []  # only its own put

@@ -12,6 +12,8 @@ from exolink.node import NodeRuntime
 from exolink.zenoh_session import TelemetryBatch
 from tests.conftest import free_port, wait_until
 
+DEVICE_KEYS = keys.for_device()
+
 pytestmark = pytest.mark.integration
 
 
@@ -32,10 +34,10 @@ def two_peers(tmp_path):
 def test_typed_messages_arrive_in_order_with_sequence_numbers(two_peers):
     a, b = two_peers
     got: list[PhaseEstimate] = []
-    b.subscribe(keys.phase("left"), PhaseEstimate, got.append)
+    b.subscribe(DEVICE_KEYS.phase("left"), PhaseEstimate, got.append)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    pub = a.publisher(DEVICE_KEYS.phase("left"), PhaseEstimate)
     for i in range(200):
         pub.put(PhaseEstimate(side="left", phase_pct=i * 0.5))
     assert wait_until(lambda: len(got) == 200, 10)
@@ -47,17 +49,19 @@ def test_typed_messages_arrive_in_order_with_sequence_numbers(two_peers):
 def test_malformed_payloads_are_counted_and_never_delivered(two_peers):
     a, b = two_peers
     got: list[PhaseEstimate] = []
-    b.subscribe(keys.phase("right"), PhaseEstimate, got.append)
+    b.subscribe(DEVICE_KEYS.phase("right"), PhaseEstimate, got.append)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    raw = a.session.declare_publisher(keys.phase("right"))
+    raw = a.session.declare_publisher(DEVICE_KEYS.phase("right"))
     raw.put(b"garbage")
     raw.put(PhaseEstimate(phase_pct=150.0).encode())  # out of range
     raw.put(PhaseEstimate(phase_pct=float("nan")).encode())
     raw.put(PhaseEstimate(phase_pct=42.0, seq=1).encode())
     assert wait_until(lambda: len(got) == 1, 10)
     assert got[0].phase_pct == 42.0
-    assert wait_until(lambda: b.counters.snapshot()["malformed"].get(keys.phase("right")) == 3, 5)
+    assert wait_until(
+        lambda: b.counters.snapshot()["malformed"].get(DEVICE_KEYS.phase("right")) == 3, 5
+    )
     raw.undeclare()
 
 
@@ -90,10 +94,10 @@ def test_a_closing_publisher_waits_until_a_slow_subscriber_has_everything(two_pe
         got.append(message.seq)
         time.sleep(0.0005)  # a starved reader: its receive path is blocked meanwhile
 
-    b.subscribe(keys.phase("left"), PhaseEstimate, slow_reader)
+    b.subscribe(DEVICE_KEYS.phase("left"), PhaseEstimate, slow_reader)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    pub = a.publisher(DEVICE_KEYS.phase("left"), PhaseEstimate)
     sent = 3000
     for i in range(sent):
         pub.put(PhaseEstimate(side="left", phase_pct=(i % 200) * 0.5))
@@ -113,12 +117,12 @@ def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_pee
     a, b = two_peers
     got: list[GaitTruth] = []
     polled: list[GaitTruth] = []
-    b.subscribe(keys.truth("left"), GaitTruth, got.append)
-    feed = b.subscribe_polled(keys.truth("left"), GaitTruth)
-    columns = b.subscribe_columns(keys.truth("left"), GaitTruth)
+    b.subscribe(DEVICE_KEYS.truth("left"), GaitTruth, got.append)
+    feed = b.subscribe_polled(DEVICE_KEYS.truth("left"), GaitTruth)
+    columns = b.subscribe_columns(DEVICE_KEYS.truth("left"), GaitTruth)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    pub = a.publisher(keys.truth("left"), GaitTruth)
+    pub = a.publisher(DEVICE_KEYS.truth("left"), GaitTruth)
     batch = TelemetryBatch(10)
     for i in range(25):
         batch.add(
@@ -143,17 +147,17 @@ def test_a_batch_arrives_as_its_messages_with_their_own_sequence_numbers(two_pee
     assert [float(p) for r in rows for p in r["phase_pct"]] == [float(i) for i in range(25)]
     counters = b.counters.snapshot()
     assert counters["gaps"] == {}
-    assert a.counters.snapshot()["published"][keys.truth("left")] == 25
+    assert a.counters.snapshot()["published"][DEVICE_KEYS.truth("left")] == 25
 
 
 def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     a, b = two_peers
     got: list[GaitTruth] = []
-    b.subscribe(keys.truth("right"), GaitTruth, got.append)
-    columns = b.subscribe_columns(keys.truth("right"), GaitTruth)
+    b.subscribe(DEVICE_KEYS.truth("right"), GaitTruth, got.append)
+    columns = b.subscribe_columns(DEVICE_KEYS.truth("right"), GaitTruth)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    raw = a.session.declare_publisher(keys.truth("right"))
+    raw = a.session.declare_publisher(DEVICE_KEYS.truth("right"))
     good = GaitTruth(side="right", phase_pct=10.0).encode_with(1, 5, 5)
     bad = GaitTruth(side="right", knee_angle_rad=float("nan")).encode_with(2, 6, 6)
     raw.put(encode_batch([good, bad], 7))
@@ -162,19 +166,21 @@ def test_a_batch_with_one_bad_item_is_dropped_whole_and_counted_once(two_peers):
     assert wait_until(lambda: len(got) == 1, 10)
     assert got[0].phase_pct == 20.0
     # Both subscriptions judge alike, and each counts what it dropped.
-    assert wait_until(lambda: b.counters.snapshot()["malformed"].get(keys.truth("right")) == 2, 5)
+    assert wait_until(
+        lambda: b.counters.snapshot()["malformed"].get(DEVICE_KEYS.truth("right")) == 2, 5
+    )
     rows = columns.drain()
     assert [float(r["phase_pct"][0]) for r in rows] == [20.0]
-    assert b.counters.snapshot()["malformed"][keys.truth("right")] == 4
+    assert b.counters.snapshot()["malformed"][DEVICE_KEYS.truth("right")] == 4
     raw.undeclare()
 
 
 def test_a_one_slot_handoff_keeps_the_newest_and_a_wake_stops_its_reader(two_peers):
     a, b = two_peers
-    feed = b.subscribe_polled(keys.phase("left"), PhaseEstimate, capacity=1)
+    feed = b.subscribe_polled(DEVICE_KEYS.phase("left"), PhaseEstimate, capacity=1)
     b.ready()
     assert not a.wait_for_peers(["sub"], timeout_s=10)
-    pub = a.publisher(keys.phase("left"), PhaseEstimate)
+    pub = a.publisher(DEVICE_KEYS.phase("left"), PhaseEstimate)
     got: list[int] = []
     busy = threading.Event()
     stop = threading.Event()
@@ -196,7 +202,7 @@ def test_a_one_slot_handoff_keeps_the_newest_and_a_wake_stops_its_reader(two_pee
     busy.set()
     assert wait_until(lambda: got == [1, 10], 10), got
     # What was skipped is a sequence gap, as any loss is.
-    assert b.counters.gaps.get(keys.phase("left"), 0) == 8  # seq 2-9
+    assert b.counters.gaps.get(DEVICE_KEYS.phase("left"), 0) == 8  # seq 2-9
     stop.set()
     feed.wake()
     reader.join(5.0)

@@ -16,11 +16,15 @@ from exolink.access import (
     acl_for,
     connects_to,
     observer_acl,
+    owned_topics,
     read_password,
+    router_acl,
     write_credentials,
 )
 from exolink.config import ZenohConfig
 from exolink.errors import ConfigError
+
+DEVICE_KEYS = keys.for_device()
 
 STACK = ["imu_bridge", "phase", "motor_emul", "torque", "optimizer", "monitor", "recorder"]
 
@@ -76,9 +80,9 @@ def test_each_session_denies_by_default_and_takes_puts_only_from_owners(identity
     }
     assert ingress_puts["stack"] == []
     assert ingress_puts["operator"] == []
-    assert ingress_puts["phase"] == ["exo/*/phase", "exo/status/phase"]
+    assert ingress_puts["phase"] == ["exo/exo1/*/phase", "exo/exo1/status/phase"]
     for observer in OBSERVERS:
-        assert ingress_puts[observer] == [f"exo/status/{observer}"]
+        assert ingress_puts[observer] == [f"exo/exo1/status/{observer}"]
 
 
 def test_only_the_operator_may_query_the_torque_control() -> None:
@@ -89,7 +93,7 @@ def test_only_the_operator_may_query_the_torque_control() -> None:
             if "ingress" in r["flows"] and "query" in r["messages"]
             for k in r["key_exprs"]
         ]
-        assert ("exo/torque/control" in queries) == (subject == "operator"), subject
+        assert ("exo/exo1/torque/control" in queries) == (subject == "operator"), subject
 
 
 def test_an_unknown_identity_is_refused() -> None:
@@ -132,8 +136,16 @@ def test_an_observer_allows_all_but_a_put_on_a_topic_another_identity_owns() -> 
     }
     assert set(denied) == set(IDENTITIES)
     for identity in IDENTITIES:
-        own = {*SERVICE_TOPICS.get(identity, ()), keys.status(identity)}
+        own = set(owned_topics(identity, DEVICE_KEYS))
         assert not own & set(denied[identity])
         for other in (*SERVICE_TOPICS, *OBSERVERS):
             if other != identity:
-                assert {*SERVICE_TOPICS.get(other, ()), keys.status(other)} <= set(denied[identity])
+                assert set(owned_topics(other, DEVICE_KEYS)) <= set(denied[identity])
+
+
+@pytest.mark.parametrize("identity", [*SERVICE_TOPICS, *OBSERVERS, "operator"])
+def test_a_stacks_rules_name_its_own_device_only(identity: str) -> None:
+    """A session of exo2's stack grants nothing on exo1's keys (nor on keys of no device)."""
+    for section in (acl_for(identity, "exo2"), observer_acl("exo2"), router_acl("exo2")):
+        patterns = [k for rule in section["rules"] for k in rule["key_exprs"]]
+        assert patterns and all(k.startswith("exo/exo2/") for k in patterns), patterns

@@ -30,7 +30,7 @@ def test_cpu_per_unit_of_work_from_a_report():
         },
         "torque": {"per_side": {"left": {}, "right": {}}},
         "can": {"commands_sent": 20_000, "replies_received": 20_000},
-        "messages": {"published": {"exo/imu": 5_000}},
+        "messages": {"published": {"exo/exo1/imu": 5_000}},
     }
     units = cpu_per_unit(report)
     assert units["torque_us_per_tick_per_leg"] == pytest.approx(200.0)

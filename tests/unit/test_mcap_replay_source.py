@@ -17,6 +17,8 @@ from exolink.messages import GaitTruth, ImuFrame, ImuSample, PhaseEstimate
 from services.imu_bridge.node import IMU_CHANNELS
 from services.imu_bridge.sources import SyntheticImuSource, open_source
 
+DEVICE_KEYS = keys.for_device()
+
 N = 300
 RATE_HZ = ExoConfig().imu_bridge.rate_hz  # what _record records at
 
@@ -43,7 +45,7 @@ def _record(path: Path, frames: bool = True) -> list:
                 }
                 t_ns += 1
                 core.on_payload(
-                    keys.IMU_FRAME,
+                    DEVICE_KEYS.imu_frame,
                     ImuFrame.from_sensors(sample.t_s + 12.5, readings).encode_with(
                         k + 1, t_ns, t_ns
                     ),
@@ -53,7 +55,7 @@ def _record(path: Path, frames: bool = True) -> list:
                 if k == 7 and (side, segment) == ("right", "shank"):
                     continue
                 imu = sample.imu[(side, segment)]
-                key = keys.imu(side, segment)
+                key = DEVICE_KEYS.imu(side, segment)
                 seq[key] = seq.get(key, 0) + 1
                 t_ns += 1
                 core.on_payload(
@@ -70,7 +72,7 @@ def _record(path: Path, frames: bool = True) -> list:
             for side, truth in sample.truth.items():
                 t_ns += 1
                 core.on_payload(
-                    keys.truth(side),
+                    DEVICE_KEYS.truth(side),
                     GaitTruth(
                         side=side,
                         walking=truth.walking,
@@ -85,7 +87,9 @@ def _record(path: Path, frames: bool = True) -> list:
                     t_ns,
                 )
             core.on_payload(
-                keys.phase("left"), PhaseEstimate(side="left").encode_with(k + 1, t_ns, t_ns), t_ns
+                DEVICE_KEYS.phase("left"),
+                PhaseEstimate(side="left").encode_with(k + 1, t_ns, t_ns),
+                t_ns,
             )
         writer.finish()
     return samples

@@ -102,7 +102,7 @@ def test_the_recorder_stores_the_items_of_a_batch_not_the_batch():
     sink = _Sink()
     core = RecordingCore(sink)
     items = _truths(5)
-    core.on_payload("exo/sim/truth/right", encode_batch(items, 123), receive_ns=1_000)
+    core.on_payload("exo/exo1/sim/truth/right", encode_batch(items, 123), receive_ns=1_000)
     assert [data for _, data, _ in sink.messages] == items
     assert [seq for seq, _, _ in sink.messages] == [1, 2, 3, 4, 5]
     assert [stamp for _, _, stamp in sink.messages] == [10, 11, 12, 13, 14]
@@ -113,6 +113,6 @@ def test_the_recorder_stores_the_items_of_a_batch_not_the_batch():
 def test_the_recorder_keeps_a_broken_batch_as_raw_bytes():
     sink = _Sink()
     core = RecordingCore(sink)
-    core.on_payload("exo/sim/truth/right", encode_batch(_truths(2), 1)[:-2], receive_ns=1_000)
+    core.on_payload("exo/exo1/sim/truth/right", encode_batch(_truths(2), 1)[:-2], receive_ns=1_000)
     assert len(sink.messages) == 1
     assert core.summary()["raw_payloads"] == 1

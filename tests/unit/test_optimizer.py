@@ -55,6 +55,8 @@ from services.optimizer.sensitivity import sensitivity
 from services.optimizer.solver import evaluate_grid, optimize_mass, sweep
 from tests.conftest import free_port, wait_until
 
+DEVICE_KEYS = keys.for_device()
+
 DEFAULT = DesignSettings()
 NOMINAL_R, NOMINAL_N = 0.039, 9.0
 
@@ -487,14 +489,16 @@ def test_queryable_answers_over_loopback_zenoh():
         NodeRuntime("optimizer", server_conf, handle_signals=False) as server,
         NodeRuntime("client", client_conf, handle_signals=False) as client,
     ):
-        queryable = server.session.declare_queryable(keys.OPTIMIZER_DESIGN, responder.on_query)
+        queryable = server.session.declare_queryable(
+            DEVICE_KEYS.optimizer_design, responder.on_query
+        )
         server.ready()
         assert not client.wait_for_peers(["optimizer"], timeout_s=10)
         replies: dict[str, list] = {}
 
         def ask(params: str) -> None:
             replies[params] = list(
-                client.session.get(f"{keys.OPTIMIZER_DESIGN}?{params}", timeout=5.0)
+                client.session.get(f"{DEVICE_KEYS.optimizer_design}?{params}", timeout=5.0)
             )
 
         threads = [threading.Thread(target=ask, args=(p,)) for p in ("mass=50", "mass=oops")]

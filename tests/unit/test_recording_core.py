@@ -33,6 +33,8 @@ from exolink.recording.schemas import (
     original_payload,
 )
 
+DEVICE_KEYS = keys.for_device()
+
 ROS1_SIZES = {
     "uint8": 1,
     "int8": 1,
@@ -101,10 +103,10 @@ def test_recorded_payloads_come_back_bit_identical_and_undecodable_ones_are_kept
 ) -> None:
     path = tmp_path / "r.mcap"
     writer, core, stream = _write(path, fast=fast)
-    payloads = [(keys.imu("left", "thigh"), _imu(n)) for n in range(1, 201)]
-    payloads.append((keys.phase("left"), b"not a message"))
+    payloads = [(DEVICE_KEYS.imu("left", "thigh"), _imu(n)) for n in range(1, 201)]
+    payloads.append((DEVICE_KEYS.phase("left"), b"not a message"))
     truth = GaitTruth(side="right", walking=False, phase_pct=math.nan).encode_with(1, 5, 5)
-    payloads.append((keys.truth("right"), truth))
+    payloads.append((DEVICE_KEYS.truth("right"), truth))
     for i, (key, payload) in enumerate(payloads):
         core.on_payload(key, payload, 10_000 + i)
     core.on_can(CanFrameIn(20_000, 1, bytes(range(8))))
@@ -122,7 +124,7 @@ def test_recorded_payloads_come_back_bit_identical_and_undecodable_ones_are_kept
     )
     result = validate(path)
     assert result["ok"], result["problems"]
-    assert result["topics"][keys.imu("left", "thigh")]["last_seq"] == 200
+    assert result["topics"][DEVICE_KEYS.imu("left", "thigh")]["last_seq"] == 200
     # The mcap package's indexed reader agrees (summary, chunk and message indexes).
     with path.open("rb") as f:
         reader = make_reader(f)
@@ -136,7 +138,7 @@ def test_recovery_restores_every_whole_chunk_of_a_cut_file(tmp_path: Path) -> No
     path = tmp_path / "cut.mcap"
     writer, core, stream = _write(path)
     for n in range(1, 3001):
-        core.on_payload(keys.imu("left", "thigh"), _imu(n), 10_000 + n)
+        core.on_payload(DEVICE_KEYS.imu("left", "thigh"), _imu(n), 10_000 + n)
         if n % 100 == 0:
             writer.flush()  # what the recorder does every flush period
     stream.flush()  # type: ignore[attr-defined]
@@ -192,7 +194,7 @@ def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(tmp_
                 walking=walking,
                 phase_pct=(t * 100) % 100 if walking else math.nan,
             )
-            core.on_payload(keys.truth(side), message.encode_with(n, n, n), n)
+            core.on_payload(DEVICE_KEYS.truth(side), message.encode_with(n, n, n), n)
     writer.finish()
     stream.close()  # type: ignore[attr-defined]
     result = validate(path)
@@ -201,3 +203,65 @@ def test_check_reads_the_true_standing_intervals_back_from_the_truth_topics(tmp_
     for side in ("left", "right"):
         [(start, end)] = result["truth"]["standing_intervals_s"][side]
         assert start == pytest.approx(8.0) and end == pytest.approx(10.0)
+
+
+def test_a_recording_of_two_devices_is_checked_traced_and_tagged_per_device(
+    tmp_path: Path,
+) -> None:
+    from deploy.recording.trace import trace
+    from exolink.messages import PhaseEstimate, TorqueState
+
+    path = tmp_path / "fleet.mcap"
+    writer, core, stream = _write(path)
+    devices = {name: keys.for_device(name) for name in ("exo1", "exo2")}
+    for n in range(1, 101):
+        for name, device in devices.items():
+            # exo2 loses seq 50 of its phase: the loss is exo2's alone.
+            if not (name == "exo2" and n == 50):
+                estimate = PhaseEstimate(side="left")
+                core.on_payload(
+                    device.phase("left"),
+                    estimate.encode_with(n, n * 1_000_000 + 300_000, n * 1_000_000),
+                    n * 1_000_000 + 400_000,
+                )
+            state = TorqueState(side="left")
+            stamp = n * 1_000_000 + (700_000 if name == "exo1" else 900_000)
+            core.on_payload(
+                device.torque_state("left"),
+                state.encode_with(n, stamp, n * 1_000_000),
+                stamp + 50_000,
+            )
+    writer.finish()
+    stream.close()  # type: ignore[attr-defined]
+
+    with path.open("rb") as recorded:
+        summary = make_reader(recorded).get_summary()
+    assert summary is not None
+    tagged = {c.topic: c.metadata.get("device") for c in summary.channels.values()}
+    assert tagged == {
+        key: name
+        for name, device in devices.items()
+        for key in (device.phase("left"), device.torque_state("left"))
+    }
+    both = validate(path)
+    assert not both["ok"]
+    assert both["devices"] == {
+        "exo1": {"messages": 200, "sequence_gaps": 0},
+        "exo2": {"messages": 199, "sequence_gaps": 1},
+    }
+    assert any("exo2 1" in problem for problem in both["problems"])
+    alone = validate(path, "exo1")
+    assert alone["ok"], alone["problems"]
+    assert set(alone["topics"]) == {
+        devices["exo1"].phase("left"),
+        devices["exo1"].torque_state("left"),
+    }
+    assert not validate(path, "exo3")["ok"]
+
+    hops = trace(path)
+    assert hops["devices"]["exo1"]["imu_to_can"]["p50"] == pytest.approx(0.7)
+    assert hops["devices"]["exo2"]["imu_to_can"]["p50"] == pytest.approx(0.9)
+    # Matched within each device: exo2's estimates never pair with exo1's commands.
+    assert hops["hops_ms"]["imu_to_can"]["count"] == 100 + 99
+    assert trace(path, "exo2")["devices"] == {}
+    assert trace(path, "exo2")["hops_ms"]["phase_to_torque"]["p50"] == pytest.approx(0.6)
