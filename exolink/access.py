@@ -156,9 +156,13 @@ def owned_topics(name: str, device: keys.DeviceKeys) -> list[str]:
     ]
 
 
-def acl_for(identity: str, device: str = keys.DEFAULT_DEVICE) -> dict[str, Any]:
+def acl_for(
+    identity: str, device: str = keys.DEFAULT_DEVICE, *, local_operator: bool = True
+) -> dict[str, Any]:
     """The ``access_control`` section of ``identity``'s session on ``device``'s stack
-    (deny by default: nothing of another device is taken in)."""
+    (deny by default: nothing of another device is taken in). Without
+    ``local_operator``, only a station's operator, through the device's uplink, may
+    send torque commands."""
     if identity not in IDENTITIES:
         raise ValueError(f"unknown identity {identity!r}; known: {', '.join(IDENTITIES)}")
     own = keys.for_device(device)
@@ -182,7 +186,7 @@ def acl_for(identity: str, device: str = keys.DEFAULT_DEVICE) -> dict[str, Any]:
             "allow", f"{name}-publishes", [name], ["ingress"], ["put"], owned_topics(name, own)
         )
     acl.user(OPERATOR)
-    commanders = [OPERATOR]
+    commanders = [OPERATOR] if local_operator else []
     if device not in IDENTITIES:
         # A clinic's station commands this exo through its uplink, which presents the
         # device's fleet identity (deploy/fleet): the station's router lets only the

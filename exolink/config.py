@@ -142,6 +142,10 @@ class RunConfig(StrictModel):
     # The exoskeleton this stack drives: every Zenoh key is exo/{device}/... (exolink/keys),
     # so exoskeletons on one network (a clinic's, through a router) share no topic.
     device: str = keys.DEFAULT_DEVICE
+    # Whether the run's own operator (exo torque --run-dir on this host) may enable,
+    # disable or reset the exo. A clinic's exo (exo fleet up) sets false: only its
+    # station's operator, through the uplink, commands it (docs/fleet.md).
+    local_operator: bool = True
 
     @field_validator("device")
     @classmethod

@@ -102,7 +102,11 @@ class NodeRuntime:
         # sharing its process with Zenoh callbacks and a CAN reader thread would
         # then wait whole periods for it. A short interval bounds that wait.
         sys.setswitchinterval(self.config.run.gil_switch_interval_s)
-        self._session = open_session(self.config.zenoh, self.config.run.device)
+        self._session = open_session(
+            self.config.zenoh,
+            self.config.run.device,
+            local_operator=self.config.run.local_operator,
+        )
         self._status_pub = self._session.declare_publisher(self.keys.status(self.service))
         self._status_lock = threading.Lock()  # the status thread and the control loop
         if self._handle_signals and threading.current_thread() is threading.main_thread():

@@ -28,9 +28,12 @@ DROP_WAIT_US = 50
 DATA_QUEUE_BATCHES = 16
 
 
-def zenoh_config(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> zenoh.Config:
+def zenoh_config(
+    settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE, *, local_operator: bool = True
+) -> zenoh.Config:
     """Translate our config into a zenoh.Config with multicast scouting always off;
-    its access rules (if on) are those of ``device``'s stack."""
+    its access rules (if on) are those of ``device``'s stack (``local_operator``:
+    ``run.local_operator``)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -64,7 +67,7 @@ def zenoh_config(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> ze
         rules = (
             observer_acl(device)
             if settings.identity in OBSERVERS
-            else acl_for(settings.identity, device)
+            else acl_for(settings.identity, device, local_operator=local_operator)
         )
         conf.insert_json5("access_control", json.dumps(rules))
         # Links go only where the config says (exolink/access.py: their direction
@@ -73,8 +76,10 @@ def zenoh_config(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> ze
     return conf
 
 
-def open_session(settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings, device))
+def open_session(
+    settings: ZenohConfig, device: str = keys.DEFAULT_DEVICE, *, local_operator: bool = True
+) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings, device, local_operator=local_operator))
 
 
 def answer_flushes(session: zenoh.Session, name: str, device: keys.DeviceKeys) -> Any:

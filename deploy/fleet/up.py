@@ -326,6 +326,9 @@ def _exo_argv(run: _Run, device: str) -> list[str]:
         f"torque.sides=[{sides}]",
         "--set",
         f"phase.sides=[{sides}]",
+        # A clinic's exo takes its commands from the station's operator alone.
+        "--set",
+        "run.local_operator=false",
         *(item for override in run.options.overrides for item in ("--set", override)),
     ]
 
@@ -388,9 +391,13 @@ def _play_events(run: _Run, walk_started_s: float) -> None:
             run.event("link up", device=options.cut.device)  # type: ignore[union-attr]
         elif action == "operator status":
             # Its own thread: the query takes seconds, the events after it keep time.
-            asking = threading.Thread(target=_operator_status, args=(run,), daemon=True)
-            asking.start()
-            askers.append(asking)
+            for target, args in (
+                (_operator_status, (run,)),
+                (_local_operator_status, (run, run.fleet.exo_hosts[0].name)),
+            ):
+                asking = threading.Thread(target=target, args=args, daemon=True)
+                asking.start()
+                askers.append(asking)
         elif action == "kill router":
             run.processes["router"].stop(signal.SIGKILL, timeout_s=5.0)
             run.event("router killed")
@@ -428,6 +435,36 @@ def _operator_status(run: _Run) -> None:
         "operator asked status",
         exit_code=result.returncode,
         answers=answers,
+        errors=result.stderr.strip()[-500:],
+        took_s=round(time.monotonic() - started, 3),
+    )
+
+
+def _local_operator_status(run: _Run, device: str) -> None:
+    """The exo's own per-run operator, on the exo's host, asks the same: a clinic's exo
+    (``run.local_operator: false``) takes commands from its station's operator alone,
+    so this query must go unanswered."""
+    started = time.monotonic()
+    result = subprocess.run(
+        [
+            *run.fleet.hosts[device].exec_prefix(),
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "torque",
+            "status",
+            "--run-dir",
+            str(run.options.report_dir / device / "run"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    run.event(
+        "local operator asked status",
+        device=device,
+        exit_code=result.returncode,
+        answers=[line for line in result.stdout.splitlines() if ":" in line],
         errors=result.stderr.strip()[-500:],
         took_s=round(time.monotonic() - started, 3),
     )

@@ -122,6 +122,10 @@ def test_only_the_stations_operator_reaches_the_exos(fleet) -> None:
     assert asked["exit_code"] == 0, asked
     assert sorted(a.split()[0] for a in asked["answers"]) == ["exo1", "exo2"], asked
     assert all("ASSIST" in a for a in asked["answers"]), asked
+    # The exo's own per-run operator, on its host, is not the station's: unanswered.
+    [local] = [e for e in report["events"] if e["event"] == "local operator asked status"]
+    assert local["exit_code"] == 1 and local["answers"] == [], local
+    assert "no torque service" in local["errors"], local
 
 
 def test_the_station_hears_both_exos(fleet) -> None:

@@ -149,3 +149,17 @@ def test_a_stacks_rules_name_its_own_device_only(identity: str) -> None:
     for section in (acl_for(identity, "exo2"), observer_acl("exo2"), router_acl("exo2")):
         patterns = [k for rule in section["rules"] for k in rule["key_exprs"]]
         assert patterns and all(k.startswith("exo/exo2/") for k in patterns), patterns
+
+
+def test_a_clinics_exo_takes_commands_from_its_stations_operator_only() -> None:
+    """run.local_operator false: torque's rules name the device's uplink identity (the
+    station's operator, forwarded) and no longer the run's own operator."""
+
+    def commanders(section: dict) -> list[str]:
+        [rule] = [r for r in section["rules"] if r["id"] == "operator-commands"]
+        [policy] = [p for p in section["policies"] if p["rules"] == ["operator-commands"]]
+        assert rule["key_exprs"] == ["exo/exo2/torque/control"]
+        return policy["subjects"]
+
+    assert commanders(acl_for("torque", "exo2")) == ["operator", "exo2"]
+    assert commanders(acl_for("torque", "exo2", local_operator=False)) == ["exo2"]
