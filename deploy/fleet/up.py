@@ -391,13 +391,9 @@ def _play_events(run: _Run, walk_started_s: float) -> None:
             run.event("link up", device=options.cut.device)  # type: ignore[union-attr]
         elif action == "operator status":
             # Its own thread: the query takes seconds, the events after it keep time.
-            for target, args in (
-                (_operator_status, (run,)),
-                (_local_operator_status, (run, run.fleet.exo_hosts[0].name)),
-            ):
-                asking = threading.Thread(target=target, args=args, daemon=True)
-                asking.start()
-                askers.append(asking)
+            asking = threading.Thread(target=_operators_ask, args=(run,), daemon=True)
+            asking.start()
+            askers.append(asking)
         elif action == "kill router":
             run.processes["router"].stop(signal.SIGKILL, timeout_s=5.0)
             run.event("router killed")
@@ -407,36 +403,46 @@ def _play_events(run: _Run, walk_started_s: float) -> None:
         asking.join(timeout=40)
 
 
-def _operator_status(run: _Run) -> None:
-    """The station's operator asks every exo its state, through the router and each
-    exo's uplink (`exo torque status --device '*'`, as a therapist would)."""
+def _ask_status(run: _Run, host: Host, event: str, *options: str, **details: Any) -> None:
+    """``exo torque status OPTIONS`` on ``host``; its answers go into the run's events."""
     started = time.monotonic()
     result = subprocess.run(
-        [
-            *run.fleet.station.exec_prefix(),
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "torque",
-            "status",
-            "--device",
-            "*",
-            "--connect",
-            run.router_endpoint,
-            "--run-dir",
-            str(run.secrets),
-        ],
+        [*host.exec_prefix(), sys.executable, "-m", "deploy.cli", "torque", "status", *options],
         capture_output=True,
         text=True,
         timeout=30,
     )
-    answers = [line for line in result.stdout.splitlines() if ":" in line]
     run.event(
-        "operator asked status",
+        event,
+        **details,
         exit_code=result.returncode,
-        answers=answers,
+        answers=[line for line in result.stdout.splitlines() if ":" in line],
         errors=result.stderr.strip()[-500:],
         took_s=round(time.monotonic() - started, 3),
+    )
+
+
+def _operators_ask(run: _Run) -> None:
+    """The station's operator, then the first exo's own: one after the other, so the
+    station's query is over before the cut (two `exo` start-ups at once on this loaded
+    machine take twice as long)."""
+    _operator_status(run)
+    _local_operator_status(run, run.fleet.exo_hosts[0].name)
+
+
+def _operator_status(run: _Run) -> None:
+    """The station's operator asks every exo its state, through the router and each
+    exo's uplink (`exo torque status --device '*'`, as a therapist would)."""
+    _ask_status(
+        run,
+        run.fleet.station,
+        "operator asked status",
+        "--device",
+        "*",
+        "--connect",
+        run.router_endpoint,
+        "--run-dir",
+        str(run.secrets),
     )
 
 
@@ -444,29 +450,13 @@ def _local_operator_status(run: _Run, device: str) -> None:
     """The exo's own per-run operator, on the exo's host, asks the same: a clinic's exo
     (``run.local_operator: false``) takes commands from its station's operator alone,
     so this query must go unanswered."""
-    started = time.monotonic()
-    result = subprocess.run(
-        [
-            *run.fleet.hosts[device].exec_prefix(),
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "torque",
-            "status",
-            "--run-dir",
-            str(run.options.report_dir / device / "run"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    run.event(
+    _ask_status(
+        run,
+        run.fleet.hosts[device],
         "local operator asked status",
+        "--run-dir",
+        str(run.options.report_dir / device / "run"),
         device=device,
-        exit_code=result.returncode,
-        answers=[line for line in result.stdout.splitlines() if ":" in line],
-        errors=result.stderr.strip()[-500:],
-        took_s=round(time.monotonic() - started, 3),
     )
 
 

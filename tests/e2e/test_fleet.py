@@ -19,8 +19,8 @@ pytestmark = pytest.mark.e2e
 DURATION_S = 30.0
 # The operator's status query runs from 1 s (it takes several seconds on this loaded
 # machine); the cut and the restart come after it.
-CUT_AT_S, CUT_FOR_S = 12.0, 2.0
-RESTART_AT_S = 20.0
+CUT_AT_S, CUT_FOR_S = 14.0, 2.0
+RESTART_AT_S = 22.0
 GAP_S = 0.1
 
 
