@@ -166,6 +166,8 @@ def for_device(device: str = DEFAULT_DEVICE) -> DeviceKeys:
 EVERYTHING = f"{ROOT}/**"
 
 
+# Cached: the recorder and the monitor ask it for every message, of a few dozen keys.
+@lru_cache(maxsize=4096)
 def split_device(key: str) -> tuple[str | None, str]:
     """(device, the key below it) for a key of the layout: ``exo/exo1/left/phase`` is
     ("exo1", "left/phase"); a key of a recording made before devices,

@@ -82,7 +82,8 @@ def service_config_name(service: str) -> str:
     return f"config-{service}.yaml"
 
 
-def _write_private(path: Path, data: bytes | str) -> Path:
+def write_private(path: Path, data: bytes | str) -> Path:
+    """``data`` into ``path``, readable by its user only (in a directory that is too)."""
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(descriptor, "wb") as out:
@@ -222,10 +223,10 @@ def write_compose_secrets(
     files: list[Path] = []
     certificates = make_certificates(list(hosts or []))
     for name, pem in certificates.items():
-        files.append(_write_private(out / name, pem))
+        files.append(write_private(out / name, pem))
     passwords = {name: secrets.token_urlsafe(18) for name in IDENTITIES}
     files.append(
-        _write_private(out / CREDENTIALS_FILE, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
+        write_private(out / CREDENTIALS_FILE, "".join(f"{n}:{p}\n" for n, p in passwords.items()))
     )
     try:
         base = yaml.safe_load(base_config.read_text()) or {}
@@ -233,13 +234,13 @@ def write_compose_secrets(
         raise ConfigError(f"cannot read the compose base config {base_config}: {exc}") from exc
     device = load_config(base_config).run.device
     files.append(
-        _write_private(
+        write_private(
             out / ROUTER_CONFIG,
             json.dumps(router_config(router_endpoint, mount, device), indent=1),
         )
     )
     can_secret = secrets.token_urlsafe(24)
-    files.append(_write_private(out / CAN_ENV, f"{CAN_SECRET_ENV}={can_secret}\n"))
+    files.append(write_private(out / CAN_ENV, f"{CAN_SECRET_ENV}={can_secret}\n"))
     for service in SERVICE_TOPICS:
         tree = copy.deepcopy(base)
         tree["zenoh"] = {
@@ -256,7 +257,7 @@ def write_compose_secrets(
             "interface": "remote",
             "channel": f"ws://127.0.0.1:{can_port}/{can_secret}",
         }
-        path = _write_private(
+        path = write_private(
             out / service_config_name(service), yaml.safe_dump(tree, sort_keys=False)
         )
         load_config(path)  # the services must be able to load what was written

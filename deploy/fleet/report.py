@@ -7,6 +7,7 @@ and namespace is gone.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -130,8 +131,6 @@ def _assistance_through_cut(
 
 
 def _exo_summary(report_path: Path) -> dict[str, Any]:
-    import json
-
     if not report_path.exists():
         return {"error": f"no report at {report_path}"}
     report = json.loads(report_path.read_text())

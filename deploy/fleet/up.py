@@ -32,7 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.compose.provision import CA_CERT, ROUTER_CERT, ROUTER_KEY, make_certificates
+from deploy.compose.provision import (
+    CA_CERT,
+    ROUTER_CERT,
+    ROUTER_KEY,
+    make_certificates,
+    write_private,
+)
 from deploy.fleet.network import Fleet, Host
 from deploy.launch.processes import ManagedProcess
 from exolink.access import CREDENTIALS_FILE, STATION_DEVICE, STATION_IDENTITIES
@@ -47,10 +53,6 @@ DICTIONARY = CREDENTIALS_FILE
 OPERATOR_CHECK_AT_S = 1.0
 START_TIMEOUT_S = 90.0
 STREAM_LINE = "streaming "  # imu_bridge's log line when its stream starts
-# A device's stream is "back" at the station at the first message after an event; a
-# silence longer than this between two of its messages is a gap (the IMU frames alone
-# arrive every 5 ms).
-GAP_S = 0.1
 
 
 class FleetError(RuntimeError):
@@ -168,15 +170,13 @@ def _write_secrets(run: _Run) -> None:
     """This run's identities (a password each) and, for TLS, a CA and the station's
     certificate, made now and removed at the end: nothing of it outlives the run."""
     devices = [host.name for host in run.fleet.exo_hosts]
-    run.secrets.mkdir(mode=0o700, parents=True, exist_ok=True)
     run.passwords = {name: secrets.token_urlsafe(18) for name in (*devices, *STATION_IDENTITIES)}
-    _private(run.secrets / DICTIONARY, "".join(f"{n}:{p}\n" for n, p in run.passwords.items()))
+    write_private(run.secrets / DICTIONARY, "".join(f"{n}:{p}\n" for n, p in run.passwords.items()))
     if run.options.tls:
         for name, pem in make_certificates([run.fleet.station.address]).items():
-            (run.secrets / name).parent.mkdir(mode=0o700, exist_ok=True)
-            _private(run.secrets / name, pem)
+            write_private(run.secrets / name, pem)
     for device in devices:
-        _private(
+        write_private(
             run.secrets / f"{device}.json",
             json.dumps(
                 {
@@ -186,12 +186,6 @@ def _write_secrets(run: _Run) -> None:
                 }
             ),
         )
-
-
-def _private(path: Path, data: str | bytes) -> None:
-    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(descriptor, "wb") as out:
-        out.write(data.encode() if isinstance(data, str) else data)
 
 
 def _station_config(run: _Run, service: str) -> Path:

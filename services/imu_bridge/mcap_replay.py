@@ -43,12 +43,12 @@ def load_samples(path: Path, device: str | None = None) -> list[tuple[float, _Sl
     slots: dict[float, _Slot] = {}
     seen: set[str] = set()
     for msg in iter_messages(path, tolerant=True):
-        below = keys.relative_key(msg.topic)
+        owner, below = keys.split_device(msg.topic)
         if not msg.is_exo_message or not (
             below == "imu" or "/imu/" in below or below.startswith("sim/truth/")
         ):
             continue
-        owner = keys.split_device(msg.topic)[0] or keys.DEFAULT_DEVICE
+        owner = owner or keys.DEFAULT_DEVICE
         if device is not None and owner != device:
             continue
         seen.add(owner)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import zenoh
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from exolink import keys
@@ -47,8 +47,7 @@ def test_every_key_carries_its_device_and_reads_back(name: str) -> None:
 
 @given(DEVICE_NAMES, DEVICE_NAMES)
 def test_two_devices_share_no_key_and_no_wildcard_crosses(first: str, second: str) -> None:
-    if first == second:
-        return
+    assume(first != second)
     a, b = keys.for_device(first), keys.for_device(second)
     assert not set(every_key(a)) & set(every_key(b))
     for pattern in (a.all_data, a.all_phase, a.all_truth, a.all_status, a.all_alive):
