@@ -18,10 +18,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from exolink.errors import ConfigError
+from services.phase.estimators import LEARNED, REGISTRY
 
 phase_app = typer.Typer(no_args_is_help=True, help="Gait-phase estimators: train and evaluate.")
 console = Console()
-ESTIMATORS = ("lstm", "cnn", "oscillator", "stride_timer")
+# Every registered estimator, the learned ones first (the order of the summary columns).
+ESTIMATORS = (*LEARNED, *(name for name in REGISTRY if name not in LEARNED))
 DEFAULT_PLOT = Path(__file__).resolve().parents[2] / "docs" / "img" / "phase_fig8_abrupt_stop.png"
 
 
@@ -220,14 +222,16 @@ def _parse_estimators(spec: str) -> list[str]:
     names = list(ESTIMATORS) if spec == "all" else [s.strip() for s in spec.split(",")]
     for name in names:
         if name not in ESTIMATORS:
-            raise typer.BadParameter(f"unknown estimator {name!r}; known: {ESTIMATORS} or all")
+            raise typer.BadParameter(
+                f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)} or all"
+            )
     return names
 
 
 @phase_app.command("eval")
 def eval_cmd(
     estimator: Annotated[
-        str, typer.Option(help="lstm, cnn, oscillator, stride_timer, a comma list, or all")
+        str, typer.Option(help=f"{', '.join(ESTIMATORS)}, a comma list, or all (every one)")
     ] = "all",
     dataset: Annotated[
         str,
@@ -279,7 +283,9 @@ def eval_cmd(
 
     names = _parse_estimators(estimator)
     seed_list = [int(s) for s in seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
-    paths = {"lstm": lstm_weights, "cnn": cnn_weights}
+    # learned estimators without a weights option of their own get their default bundle
+    paths: dict[str, Path | None] = {name: None for name in LEARNED}
+    paths.update({"lstm": lstm_weights, "cnn": cnn_weights})
 
     def factory(name: str):  # noqa: ANN202 - a zero-argument estimator factory
         path = paths.get(name)
@@ -297,7 +303,7 @@ def eval_cmd(
         return Path(path) if path is not None else default_path(name)
 
     def per_case(case: str, name: str):  # noqa: ANN202 - factory or None
-        if name not in paths:
+        if name not in LEARNED:
             return None
         path = bundle_path(case, name)
         bundle = load_bundle(path)
@@ -320,11 +326,7 @@ def eval_cmd(
     results, traces = evaluate(
         cases,
         {n: factory(n) for n in names},
-        on_case=lambda case, est, s: console.print(
-            f"{case:28s} {est:13s} r={_fmt(s['pearson_r'], 4)} rmse={_fmt(s['rmse_pct'], 2)}% "
-            f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms "
-            f"offset={_fmt(s['phase_offset_pct'], 2)}% wrap={_fmt(s['wrap_offset_ms'], 1)} ms"
-        ),
+        on_case=lambda case, est, s: console.print(_case_line(case, est, s)),
         per_case=per_case,
     )
     rows = summary_rows(results, traces, names)
@@ -357,6 +359,19 @@ def eval_cmd(
     console.print(f"report: {report}")
 
 
+def _case_line(case: str, est: str, s: dict[str, object]) -> str:
+    if "skipped" in s:
+        return f"{case:28s} {est:13s} skipped: {s['skipped']}"
+    line = (
+        f"{case:28s} {est:13s} r={_fmt(s['pearson_r'], 4)} rmse={_fmt(s['rmse_pct'], 2)}% "  # type: ignore[arg-type]
+        f"stop={_fmt(s['stop_detect_latency_ms'], 0)} ms "  # type: ignore[arg-type]
+        f"offset={_fmt(s['phase_offset_pct'], 2)}% wrap={_fmt(s['wrap_offset_ms'], 1)} ms"  # type: ignore[arg-type]
+    )
+    if "legs_skipped" in s:
+        line += f" (not scored: {s['legs_skipped']})"
+    return line
+
+
 def _fmt(value: float | None, digits: int) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
@@ -372,6 +387,9 @@ def _print_summary(rows: dict[str, dict[str, dict[str, object]]], names: list[st
             s = per.get(name)
             if s is None:
                 cells.append("-")
+                continue
+            if "skipped" in s:
+                cells.append(f"skipped: {s['skipped']}")
                 continue
             mark = {True: " ✓", False: " ✗"}.get(s.get("meets_target"), "")  # type: ignore[arg-type]
             cells.append(

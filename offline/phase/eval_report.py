@@ -49,6 +49,9 @@ def summary_rows(
         for est in estimators:
             scored = pooled(traces, names, est)  # type: ignore[arg-type]
             if scored is None:
+                skipped = _skipped(results, names, est)
+                if skipped is not None:
+                    rows[row][est] = {"skipped": skipped}
                 continue
             target = TARGETS.get(row, {}).get(est)
             scored["target_pearson_r"] = target
@@ -56,6 +59,16 @@ def summary_rows(
                 scored["meets_target"] = scored["pearson_r"] >= target
             rows[row][est] = scored
     return rows
+
+
+def _skipped(results: Mapping[str, Mapping[str, Any]], names: list[str], est: str) -> str | None:
+    """Why no case of a row could score ``est`` (one reason, or one per case)."""
+    why = {n: results[n][est]["skipped"] for n in names if "skipped" in results[n].get(est, {})}
+    if not why:
+        return None
+    if len(set(why.values())) == 1:
+        return next(iter(why.values()))
+    return "; ".join(f"{n}: {reason}" for n, reason in why.items())
 
 
 def write_json(path: Path, payload: dict[str, Any]) -> None:

@@ -67,6 +67,7 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
             seg,
             np.asarray(arrays[f"{side}_{seg}_gyro"], dtype=np.float64).tolist(),
             np.asarray(arrays[f"{side}_{seg}_accel"], dtype=np.float64).tolist(),
+            segment_present(arrays, side, seg).tolist(),
         )
         for seg in ("thigh", "shank")
         if seg in estimator.required_segments
@@ -74,7 +75,9 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
     est_t, est_phase, est_stand, est_conf = [], [], [], []
     update = estimator.update
     for i, ti in enumerate(t.tolist()):
-        for seg, gyro, accel in feeds:
+        for seg, gyro, accel, present in feeds:
+            if not present[i]:  # the sensor delivered nothing: the node feeds nothing
+                continue
             out = update(ti, seg, gyro[i], accel[i])
             if out is not None:
                 est_t.append(ti)
@@ -92,6 +95,33 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
         np.array(est_stand, dtype=bool),
         np.array(est_conf),
     )
+
+
+def segment_present(arrays: Mapping[str, np.ndarray], side: str, segment: str) -> np.ndarray:
+    """Where the sensor delivered readings (arrays without ``*_present`` have it always)."""
+    key = f"{side}_{segment}_present"
+    if key in arrays:
+        return np.asarray(arrays[key], dtype=bool)
+    return np.ones(len(arrays["t_s"]), dtype=bool)
+
+
+def leg_unscorable(
+    arrays: Mapping[str, np.ndarray], side: str, segments: Iterable[str]
+) -> str | None:
+    """Why this leg cannot score an estimator needing ``segments``, or None if it can."""
+    missing = [seg for seg in segments if not segment_present(arrays, side, seg).any()]
+    if missing:
+        return f"no {' or '.join(missing)} IMU"
+    if not np.asarray(arrays[f"{side}_walking"], dtype=bool).any():
+        return "no ground truth (no phase or contact column, or no complete stride)"
+    return None
+
+
+def skip_reason(segments: Iterable[str], why: Mapping[str, str]) -> str:
+    """The result text of an estimator that could run on no leg of a case."""
+    needs = " + ".join(segments)
+    legs = "; ".join(f"{leg}: {reason}" for leg, reason in why.items())
+    return f"needs {needs} IMU and ground truth on a leg; {legs}"
 
 
 def mean_phase_offset_pct(estimate: np.ndarray, truth: np.ndarray) -> float | None:
@@ -187,9 +217,19 @@ def synthetic_case(scenario: str, seeds: Iterable[int]) -> Case:
     return Case(scenario, tuple((lambda s=s: synthetic_arrays(scenario, s)) for s in seeds))
 
 
-def real_cases(directory: Path) -> list[Case]:
+def csv_case(path: Path, real_dir: Path = REAL_DIR) -> Case:
+    """A recording as a case: ``gait-real/<stem>`` when it is one of the gait-real files
+    (so that the leave-one-subject-out bundles apply), else its stem."""
+    real = path.resolve().parent == real_dir.resolve()
+    name = f"gait-real/{path.stem}" if real else path.stem
+    return Case(name, ((lambda: real_arrays(path)),), real=True)
+
+
+def real_cases(directory: Path, real_dir: Path | None = None) -> list[Case]:
+    """The CSVs of ``directory``; all of them gait-real unless ``real_dir`` says where
+    gait-real is."""
     files = sorted(directory.glob("*.csv"))
-    return [Case(f"gait-real/{f.stem}", ((lambda f=f: real_arrays(f)),), real=True) for f in files]
+    return [csv_case(f, directory if real_dir is None else real_dir) for f in files]
 
 
 def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DIR) -> list[Case]:
@@ -207,10 +247,10 @@ def resolve_dataset(dataset: str, seeds: Iterable[int], real_dir: Path = REAL_DI
         return real_cases(real_dir)
     path = Path(dataset)
     if path.is_dir():
-        return real_cases(path)
+        return real_cases(path, real_dir)
     if path.suffix == ".npz":
         return [Case(path.stem, ((lambda: load_dataset(path)),))]
-    return [Case(path.stem, ((lambda: real_arrays(path)),), real=True)]
+    return [csv_case(path, real_dir)]
 
 
 def evaluate(
@@ -223,6 +263,11 @@ def evaluate(
 
     ``per_case(case, estimator)`` may return another factory for one case (the
     leave-one-subject-out model that never saw that recording), or None for the default.
+
+    A leg is scored by an estimator only where it has every segment the estimator's
+    ``required_segments`` names, and ground truth. An estimator no leg of a case can
+    score gets ``{"skipped": why}``; one some legs cannot score lists them under
+    ``legs_skipped``.
     """
     results: dict[str, dict[str, Any]] = {}
     traces: dict[str, dict[str, list[LegTrace]]] = {}
@@ -233,12 +278,35 @@ def evaluate(
         for name, default_factory in estimators.items():
             special = per_case(case.name, name) if per_case is not None else None
             factory = special or default_factory
-            legs = [run_leg(factory(), arrays, side) for arrays in runs for side in SIDES]
+            legs, why = run_scorable_legs(factory, runs, len(runs) > 1)
             traces[case.name][name] = legs
-            results[case.name][name] = score(legs)
+            if legs:
+                results[case.name][name] = score(legs)
+                if why:
+                    results[case.name][name]["legs_skipped"] = why
+            else:
+                segments = factory().required_segments
+                results[case.name][name] = {"skipped": skip_reason(segments, why)}
             if on_case is not None:
                 on_case(case.name, name, results[case.name][name])
     return results, traces
+
+
+def run_scorable_legs(
+    factory: EstimatorFactory, runs: list[dict[str, np.ndarray]], name_runs: bool
+) -> tuple[list[LegTrace], dict[str, str]]:
+    """Traces of every leg that can be scored, and why each other leg cannot."""
+    legs: list[LegTrace] = []
+    why: dict[str, str] = {}
+    for k, arrays in enumerate(runs):
+        for side in SIDES:
+            estimator = factory()
+            reason = leg_unscorable(arrays, side, estimator.required_segments)
+            if reason is None:
+                legs.append(run_leg(estimator, arrays, side))
+            else:
+                why[f"run {k} {side}" if name_runs else side] = reason
+    return legs, why
 
 
 def loso_bundle_path(directory: Path, estimator: str, stem: str) -> Path:
