@@ -264,3 +264,16 @@ def test_a_lone_thigh_on_gait_real_keeps_the_hip_within_30_ms(shared) -> None:
             lone = lone_thigh_crossings(t, CubicSpline(t, angle))
             nearest = np.abs(both[:, None] - lone[None, :]).min(axis=0)
             assert len(lone) >= len(both) - 2 and nearest.max() < 0.03, stem
+
+
+def test_empty_fields_are_values_that_were_not_recorded(walk, tmp_path) -> None:
+    lines = ["time_s,thigh_pitch_lt_deg,shank_pitch_lt_deg,phase_lt"]
+    for t, th, ph in zip(walk["time_s"], walk["thigh_pitch_lt_deg"], walk["phase_lt"], strict=True):
+        lines.append(f"{t:.6f},{th:.6f},,{'' if math.isnan(ph) else f'{ph:.4f}'}")
+    path = tmp_path / "sheet.csv"
+    path.write_text("\n".join(lines) + "\n")
+    src = CsvReplaySource(path, None, 200.0)
+    assert src.leg_data["left"].segments == ("thigh",) and src.leg_data["left"].truth == "phase"
+    path.write_text(path.read_text().replace(",,", ",x,", 1))
+    with pytest.raises(ConfigError, match="not numeric"):
+        CsvReplaySource(path, None, 200.0)
