@@ -30,6 +30,7 @@ from exolink.messages import (
     GaitTruth,
     Message,
     PhaseEstimate,
+    PhaseSource,
     TorqueInputs,
     TorqueState,
     is_batch,
@@ -48,12 +49,16 @@ def _codes(layout: struct.Struct) -> list[str]:
     return [_NUMPY_CODES[c] for c in fmt]
 
 
-def column_dtype(cls: type[Message]) -> np.dtype:
-    """The packed little-endian row of ``cls``: the header, then its body fields by name."""
+def column_dtype(cls: type[Message], version: int | None = None) -> np.dtype:
+    """The packed little-endian row of ``cls``: the header, then its body fields by name.
+    An older ``version`` whose body was shorter has only its leading fields."""
     body_names = [
         f.name for f in fields(cls) if f.name not in ("seq", "stamp_ns", "origin_ns", "flags")
     ]
-    body_codes = _codes(cls._BODY)
+    layout = cls._BODY if version is None else cls.body_layout(version)
+    body_codes = _codes(layout)
+    if layout is not cls._BODY:
+        body_names = body_names[: len(body_codes)]
     if len(body_names) != len(body_codes):
         raise TypeError(
             f"{cls.__name__}: {len(body_codes)} body fields on the wire, "
@@ -66,7 +71,7 @@ def column_dtype(cls: type[Message]) -> np.dtype:
             for name, code in zip(names, [*_codes(HEADER), *body_codes], strict=True)
         ]
     )
-    assert dtype.itemsize == HEADER_SIZE + cls._BODY.size
+    assert dtype.itemsize == HEADER_SIZE + layout.size
     return dtype
 
 
@@ -89,6 +94,7 @@ def _phase_valid(rows: np.ndarray) -> np.ndarray:
             & np.isfinite(confidence)
             & (confidence >= 0.0)
             & (confidence <= 1.0)
+            & np.isin(rows["source"], [int(s) for s in PhaseSource])
         )
 
 
@@ -138,6 +144,25 @@ def decode_columns(cls: type[Message], items: bytes) -> tuple[np.ndarray, np.nda
     whole number of rows.
     """
     dtype = _DTYPES[cls]
+    older = items[2] if len(items) >= HEADER_SIZE and items[2] in cls.OLDER_BODIES else None
+    if older is not None:
+        # One publisher's payloads share a version: read them in their own (shorter)
+        # rows and widen them, the appended fields 0.
+        old_dtype = column_dtype(cls, older)
+        if len(items) % old_dtype.itemsize:
+            raise DecodeError(
+                f"{len(items)} bytes are not whole version-{older} {cls.__name__} payloads"
+            )
+        old_rows = np.frombuffer(items, dtype=old_dtype)
+        rows = np.zeros(old_rows.shape, dtype=dtype)
+        for name in old_dtype.names:
+            rows[name] = old_rows[name]
+        valid = (
+            (rows["version"] == older)
+            & (rows["schema_id"] == cls.SCHEMA_ID)
+            & _VALIDATORS[cls](rows)
+        )
+        return rows, valid
     if len(items) % dtype.itemsize:
         raise DecodeError(
             f"{len(items)} bytes are not whole {cls.__name__} payloads of {dtype.itemsize}"
@@ -157,9 +182,11 @@ def batch_items(payload: bytes, cls: type[Message]) -> bytes:
     payload of ``cls`` is returned as it is. DecodeError for a batch of another type or a
     broken frame."""
     if not is_batch(payload):
-        if len(payload) != _DTYPES[cls].itemsize:
+        version = payload[2] if len(payload) >= HEADER_SIZE else None
+        expected = HEADER_SIZE + cls.body_layout(version).size if version else _DTYPES[cls].itemsize
+        if len(payload) != expected:
             raise DecodeError(
-                f"{cls.__name__}: payload is {len(payload)} bytes, expected {_DTYPES[cls].itemsize}"
+                f"{cls.__name__}: payload is {len(payload)} bytes, expected {expected}"
             )
         return payload
     items = split_batch(payload)

@@ -42,6 +42,16 @@ class GaitState(IntEnum):
     UNKNOWN = 2
 
 
+class PhaseSource(IntEnum):
+    """The sensors behind a phase estimate (PhaseEstimate version 2)."""
+
+    UNKNOWN = 0  # a version-1 estimate, made before the field existed
+    THIGH_SHANK = 1
+    THIGH = 2  # the thigh-only network: the leg's shank IMU is lost, or it has none
+    SHANK = 3
+    NONE = 4  # no usable IMU: the phase is held with confidence 0
+
+
 class AssistState(IntEnum):
     """Safety state of the torque service, as published in torque messages."""
 
@@ -79,6 +89,8 @@ class Message:
     # Older versions whose body this class still reads (the same layout, less meaning):
     # recordings made before a version change stay readable.
     READS_VERSIONS: ClassVar[tuple[int, ...]] = ()
+    # Those of them whose body was shorter (fields appended since); the rest share _BODY.
+    OLDER_BODIES: ClassVar[dict[int, struct.Struct]] = {}
     _BODY: ClassVar[struct.Struct]
 
     seq: int = field(default=0, kw_only=True)
@@ -113,8 +125,15 @@ class Message:
         ) + self._BODY.pack(*self._body_values())
 
     @classmethod
+    def body_layout(cls, version: int) -> struct.Struct:
+        """The body of ``version`` (an older one may be shorter: fields added since)."""
+        return cls.OLDER_BODIES.get(version, cls._BODY)
+
+    @classmethod
     def decode(cls: type[M], payload: bytes) -> M:
-        expected = HEADER_SIZE + cls._BODY.size
+        version = payload[2] if len(payload) >= HEADER_SIZE else cls.VERSION
+        body = cls.body_layout(version)
+        expected = HEADER_SIZE + body.size
         if len(payload) != expected:
             raise DecodeError(
                 f"{cls.__name__}: payload is {len(payload)} bytes, expected {expected}"
@@ -126,7 +145,7 @@ class Message:
             raise DecodeError(f"{cls.__name__}: unsupported version {version}")
         header = {"seq": seq, "stamp_ns": stamp_ns, "origin_ns": origin_ns, "flags": flags}
         try:
-            message = cls._from_body(cls._BODY.unpack_from(payload, HEADER_SIZE), header)
+            message = cls._from_body(body.unpack_from(payload, HEADER_SIZE), header)
         except (ValueError, IndexError) as exc:
             raise DecodeError(f"{cls.__name__}: {exc}") from exc
         message.validate()
@@ -280,10 +299,17 @@ class ImuFrame(Message):
 
 @dataclass(frozen=True, slots=True)
 class PhaseEstimate(Message):
-    """A gait-phase estimate for one leg. Phase is always finite and in [0, 100)."""
+    """A gait-phase estimate for one leg. Phase is always finite and in [0, 100).
+
+    ``source`` says which sensors the estimate came from: a leg whose shank IMU is lost
+    runs on its thigh alone (services/phase/sensor_fallback.py)."""
 
     SCHEMA_ID: ClassVar[int] = 2
-    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBffdI")
+    # 2: ``source`` appended; a version-1 estimate decodes with source UNKNOWN.
+    VERSION: ClassVar[int] = 2
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = (1,)
+    OLDER_BODIES: ClassVar[dict[int, struct.Struct]] = {1: struct.Struct("<BBffdI")}
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<BBffdIB")
 
     side: str = "right"
     state: GaitState = GaitState.WALKING
@@ -291,6 +317,7 @@ class PhaseEstimate(Message):
     confidence: float = 1.0
     sim_time_s: float = 0.0
     imu_seq: int = 0
+    source: PhaseSource = PhaseSource.UNKNOWN
 
     def _body_values(self) -> tuple[Any, ...]:
         return (
@@ -300,6 +327,7 @@ class PhaseEstimate(Message):
             self.confidence,
             self.sim_time_s,
             self.imu_seq & 0xFFFFFFFF,
+            int(self.source),
         )
 
     @classmethod
@@ -311,6 +339,7 @@ class PhaseEstimate(Message):
             confidence=v[3],
             sim_time_s=v[4],
             imu_seq=v[5],
+            source=PhaseSource(v[6]) if len(v) > 6 else PhaseSource.UNKNOWN,
             **header,
         )
 

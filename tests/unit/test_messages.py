@@ -203,3 +203,30 @@ def test_header_carries_origin_for_hop_tracing():
     msg = PhaseEstimate(phase_pct=5).with_header(seq=9, stamp_ns=200, origin_ns=100)
     decoded = PhaseEstimate.decode(msg.encode())
     assert (decoded.seq, decoded.stamp_ns, decoded.origin_ns) == (9, 200, 100)
+
+
+def _phase_v1(message: PhaseEstimate, seq: int = 1) -> bytes:
+    """A PhaseEstimate as version 1 wrote it: no source byte."""
+    v2 = message.encode_with(seq, 10, 5)
+    return v2[:2] + bytes([1]) + v2[3:-1]
+
+
+def test_phase_estimate_carries_its_source_and_version_1_still_reads():
+    from exolink.message_columns import batch_items, decode_columns
+    from exolink.messages import PhaseSource
+
+    message = PhaseEstimate(phase_pct=12.5, source=PhaseSource.THIGH)
+    assert PhaseEstimate.decode(message.encode()).source is PhaseSource.THIGH
+    old = PhaseEstimate.decode(_phase_v1(message))
+    assert old.source is PhaseSource.UNKNOWN and old.phase_pct == 12.5
+    bad_source = message.encode()[:-1] + bytes([200])
+    with pytest.raises(DecodeError):
+        PhaseEstimate.decode(bad_source)
+    with pytest.raises(DecodeError):  # a version-2 header on a version-1 body
+        PhaseEstimate.decode(message.encode()[:-1])
+    # A recording of version-1 estimates, read in columns, widens to today's rows.
+    items = b"".join(_phase_v1(message, seq) for seq in range(3))
+    rows, valid = decode_columns(PhaseEstimate, items)
+    assert valid.all() and list(rows["seq"]) == [0, 1, 2]
+    assert set(rows["source"]) == {0} and set(rows["phase_pct"]) == {12.5}
+    assert batch_items(_phase_v1(message), PhaseEstimate) == _phase_v1(message)
