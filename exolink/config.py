@@ -209,7 +209,18 @@ class ImuBridgeConfig(StrictModel):
 class PhaseConfig(StrictModel):
     # services/phase/estimators.py REGISTRY; docs/phase.md compares them. The LSTM, the
     # paper's method, by default; the oscillator is the paper's baseline, kept to compare.
-    estimator: Literal["oscillator", "stride_timer", "lstm", "cnn"] = "lstm"
+    estimator: Literal["oscillator", "stride_timer", "lstm", "cnn", "lstm_thigh", "cnn_thigh"] = (
+        "lstm"
+    )
+    # While a leg's shank IMU is lost (absent, NaN, stuck or out of range), a thigh-only
+    # network estimates that leg (services/phase/sensor_fallback.py). auto: cnn_thigh for
+    # the lstm and the cnn (estimators.AUTO_FALLBACK), none for those that need no shank.
+    fallback: Literal["auto", "none", "lstm_thigh", "cnn_thigh", "oscillator"] = "auto"
+    # Heel strikes of the restarted primary, with the shank usable all along, before it
+    # takes over again from the fallback.
+    fallback_return_strides: int = Field(default=3, ge=1, le=50)
+    # Identical readings in a row that make an IMU "stuck" (6 frames: 30 ms at 200 Hz).
+    sensor_stuck_frames: int = Field(default=6, ge=2, le=1000)
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"])
     # lstm/cnn: a trained bundle (.npz with its .json model card); None = the committed
     # weights in services/phase/weights/. Input set, window and rates come from its card.

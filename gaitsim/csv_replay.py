@@ -833,11 +833,18 @@ class CsvReplaySource:
             stride = r[f"{side}_stride_index"][i]
             if passes:
                 stride += passes * self._strides_per_loop[side]
+            knee = r[f"{side}_knee_angle_rad"][i]
+            knee_velocity = r[f"{side}_knee_velocity_rad_s"][i]
+            thigh = r[f"{side}_thigh_angle_rad"][i]
+            if not math.isfinite(knee + knee_velocity):
+                # No knee in the file (a thigh-only leg): the stream carries a knee held
+                # straight, which the emulator's wearer follows; the arrays keep NaN.
+                knee = knee_velocity = 0.0
             truth[side] = LegTruth(
                 r[f"{side}_phase_pct"][i],
-                r[f"{side}_knee_angle_rad"][i],
-                r[f"{side}_knee_velocity_rad_s"][i],
-                r[f"{side}_thigh_angle_rad"][i],
+                knee,
+                knee_velocity,
+                thigh if math.isfinite(thigh) else 0.0,
                 r[f"{side}_walking"][i],
                 stride,
                 r[f"{side}_heel_strike"][i],

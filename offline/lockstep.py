@@ -20,11 +20,11 @@ import numpy as np
 from exolink.can_codec import MitReply, TorqueSensorReading, classify_frame
 from exolink.config import ExoConfig
 from exolink.firmware_variants import ranges_for_firmware
-from exolink.messages import GaitState, PhaseEstimate
+from exolink.messages import GaitState, PhaseEstimate, PhaseSource
 from exolink.scenario import Scenario, load_scenario
 from services.imu_bridge.sources import open_source
 from services.motor_emul.core import MotorEmulatorCore
-from services.phase.estimators import configured_estimator
+from services.phase.estimators import configured_estimator, source_of
 from services.torque.controller import ControllerParams, LegController, LegInputs, frame_for
 
 
@@ -38,6 +38,8 @@ class LockstepResult:
     true_phase: np.ndarray
     est_phase: np.ndarray
     states: list[str] = field(default_factory=list)
+    # exolink.messages.PhaseSource of the estimate each tick used (0 before the first).
+    phase_source: np.ndarray = field(default_factory=lambda: np.array([], dtype=np.int8))
 
     def tracking_error_pct(self) -> float:
         """Eq. 14 over the assisted walking part, as in the exo up report."""
@@ -82,6 +84,8 @@ class _Leg:
     seen_sensor: tuple[TorqueSensorReading, float] | None = None
     rows: list[tuple[float, ...]] = field(default_factory=list)
     states: list[str] = field(default_factory=list)
+    sources: list[int] = field(default_factory=list)
+    fixed_source: PhaseSource = PhaseSource.UNKNOWN
 
     def result(self) -> LockstepResult:
         arr = np.array(self.rows)
@@ -94,6 +98,7 @@ class _Leg:
             arr[:, 5],
             arr[:, 6],
             self.states,
+            np.array(self.sources, dtype=np.int8),
         )
 
 
@@ -149,6 +154,8 @@ def simulate_legs(
         )
         for side in sides
     ]
+    for leg in legs:
+        leg.fixed_source = source_of(getattr(leg.estimator, "required_segments", ()))
     by_motor = {leg.motor_id: leg for leg in legs}
     by_sensor = {leg.motor_id: leg for leg in legs}
     emulator = MotorEmulatorCore.from_config(config.motor_emul, ranges, seed=config.run.seed)
@@ -184,6 +191,10 @@ def simulate_legs(
             sample = next(samples)
             for leg in legs:
                 _take_sample(leg, sample, emulator, t)
+            for leg in legs:  # as the phase service: once both legs' estimates are out
+                catch_up = getattr(leg.estimator, "catch_up", None)
+                if catch_up is not None:
+                    catch_up()
         emulator.advance_to(t)
         if tick <= stalled_until:
             continue
@@ -217,6 +228,7 @@ def simulate_legs(
                 commands.append((leg.motor_id, data))
             truth = sample.truth[leg.side]
             leg.states.append(out.state.name)
+            leg.sources.append(int(leg.phase.source) if leg.phase else 0)
             measured = sign * leg.sensor[0].torque_nm if leg.sensor else 0.0
             leg.rows.append(
                 (
@@ -276,9 +288,14 @@ def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: floa
         leg.phase_t = t
     imus = sample.imu  # type: ignore[attr-defined]
     readings = {
-        segment: (imus[(leg.side, segment)].gyro, imus[(leg.side, segment)].accel)
-        for segment in estimator.required_segments
-    }  # type: ignore[attr-defined]
+        segment: (imu.gyro, imu.accel)
+        for segment in estimator.required_segments  # type: ignore[attr-defined]
+        if (imu := imus.get((leg.side, segment))) is not None
+    }
+    if len(readings) < len(estimator.required_segments) and not getattr(  # type: ignore[attr-defined]
+        estimator, "accepts_partial_frames", False
+    ):
+        return  # a dropout: as in the phase service, this instant gives no estimate
     whole = getattr(estimator, "update_frame", None)
     if whole is not None and readings:
         outputs = [whole(sample.t_s, readings)]  # type: ignore[attr-defined]
@@ -294,6 +311,7 @@ def _take_sample(leg: _Leg, sample: object, emulator: MotorEmulatorCore, t: floa
                 phase_pct=out.phase_pct,
                 confidence=out.confidence,
                 state=GaitState.STANDING if out.standing else GaitState.WALKING,
-                sim_time_s=sample.t_s,
-            )  # type: ignore[attr-defined]
+                sim_time_s=sample.t_s,  # type: ignore[attr-defined]
+                source=getattr(estimator, "current_source", leg.fixed_source),
+            )
             leg.phase_t = t

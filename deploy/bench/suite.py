@@ -79,10 +79,12 @@ def bench_phase(quick: bool) -> dict[str, Any]:
 
     result = bench_phase_inference(quick=quick)
     # Flatten to the table's {label: {p50_us, p99_us}} shape; keep the full detail too.
-    for name in ("oscillator", "stride_timer", "lstm", "cnn"):
-        entry = result.get(name)
+    for name, entry in list(result.items()):
         if isinstance(entry, dict) and "p50" in entry:
             result[f"{name}_per_sample"] = {"p50_us": entry["p50"], "p99_us": entry["p99"]}
+            until = entry.get("until_estimate_us")
+            if until is not None:  # a fallback's: what the estimate waits for
+                result[f"{name}_until_estimate"] = {"p50_us": until["p50"], "p99_us": until["p99"]}
     return result
 
 

@@ -101,6 +101,7 @@ class LegSeries:
     est_t: list[float] = field(default_factory=list)
     est_phase: list[float] = field(default_factory=list)
     est_standing: list[bool] = field(default_factory=list)
+    est_source: list[int] = field(default_factory=list)
     torque_ref: list[float] = field(default_factory=list)
     torque_measured: list[float] = field(default_factory=list)
     torque_command: list[float] = field(default_factory=list)
@@ -338,6 +339,7 @@ class Monitor:
                 leg.est_t.extend(mine["sim_time_s"].tolist())
                 leg.est_phase.extend(mine["phase_pct"].astype(float).tolist())
                 leg.est_standing.extend((mine["state"] == GaitState.STANDING).tolist())
+                leg.est_source.extend(mine["source"].tolist())
             else:
                 leg.torque_ref.extend(mine["ref_nm"].astype(float).tolist())
                 leg.torque_measured.extend(mine["measured_nm"].astype(float).tolist())
@@ -388,6 +390,7 @@ class Monitor:
                     "est_t",
                     "est_phase",
                     "est_standing",
+                    "est_source",
                     "torque_ref",
                     "torque_measured",
                     "torque_command",

@@ -11,6 +11,7 @@ import numpy as np
 from deploy.launch.host_load import foreign_load, outside_cpu_s, read_cpu_times, read_process_times
 from exolink import keys
 from exolink.can_bus import public_channel
+from exolink.messages import PhaseSource
 from exolink.metrics import (
     circular_rmse_pct,
     json_safe,
@@ -21,6 +22,26 @@ from exolink.metrics import (
 
 if TYPE_CHECKING:
     from deploy.launch.stack import Stack
+
+
+def _by_source(
+    source: np.ndarray, matched: np.ndarray, est: np.ndarray, tru: np.ndarray
+) -> dict[str, Any]:
+    """How often the leg's estimates changed source (a lost shank IMU and its return),
+    and the phase figures per source (services/phase/sensor_fallback.py)."""
+    if source.size == 0:
+        return {}
+    switches = int(np.count_nonzero(source[1:] != source[:-1]))
+    matched_source = source[matched]
+    figures = {}
+    for code in np.unique(matched_source):
+        mine = matched_source == code
+        figures[PhaseSource(int(code)).name.lower()] = {
+            "samples": int(mine.sum()),
+            "pearson_r": pearson_r(est[mine], tru[mine]),
+            "rmse_pct": circular_rmse_pct(est[mine], tru[mine]),
+        }
+    return {"source_switches": switches, "by_source": figures}
 
 
 def _phase_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -54,20 +75,22 @@ def _phase_section(stack: Stack, stats: dict[str, dict[str, Any]]) -> dict[str, 
             "rmse_pct": circular_rmse_pct(est, tru),
             "stop_detect_latency_ms": lat,
             "samples": int(matched.sum()),
+            **_by_source(a["est_source"], matched, est, tru),
         }
     est_all = np.concatenate(estimates) if estimates else np.array([])
     tru_all = np.concatenate(truths) if truths else np.array([])
     detected = [v for v in latencies if v is not None]
+    phase_metrics = stats.get("phase", {}).get("metrics", {})
     return {
-        "estimator": stats.get("phase", {})
-        .get("metrics", {})
-        .get("estimator", stack.base.phase.estimator),
+        "estimator": phase_metrics.get("estimator", stack.base.phase.estimator),
         "pearson_r": pearson_r(est_all, tru_all),
         "rmse_pct": circular_rmse_pct(est_all, tru_all),
         "stop_detect_latency_ms": float(np.mean(detected)) if detected else None,
         "stops_missed": sum(1 for v in latencies if v is None),
         "false_stops_per_min": float(np.mean(false_rates)) if false_rates else None,
         "per_side": per_side,
+        "source_switches": sum(v.get("source_switches", 0) for v in per_side.values()),
+        "source_switch_log": phase_metrics.get("source_switches", {}),
     }
 
 

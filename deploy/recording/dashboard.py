@@ -166,6 +166,7 @@ class DashboardSink:
         self._sim_t = 0.0
         self._states: dict[str, str] = {}
         self._phase_stamp: dict[str, deque[tuple[int, int]]] = {}
+        self._first_source: dict[str, object] = {}  # side → the PhaseSource it started on
         self._used_origin: dict[str, int] = {}
         self._can_counts: dict[str, int] = {}
         self._can_errors: dict[str, int] = {"error_frames": 0, "unknown_ids": 0}
@@ -304,9 +305,15 @@ class DashboardSink:
         stamps = self._phase_stamp.setdefault(m.side, deque(maxlen=2000))
         stamps.append((m.origin_ns, m.stamp_ns))
         self._transition(f"{m.side} gait", m.state.name, m.sim_time_s)
+        # Which IMUs the estimate comes from: a lost shank shows as a switch to "thigh".
+        self._transition(f"{m.side} phase source", m.source.name.lower(), m.sim_time_s)
         if self._due("phase", f"/{m.side}/phase"):
             self._time(m.sim_time_s, m.origin_ns)
             self._scalar(f"/{m.side}/phase/estimate", m.phase_pct)
+            # A band at 100 % while the leg runs on other sensors than it started with
+            # (its shank IMU lost: the thigh-only fallback; or no usable IMU at all).
+            usual = self._first_source.setdefault(m.side, m.source)
+            self._scalar(f"/{m.side}/phase/fallback", 100.0 if m.source != usual else math.nan)
         if self._due("latency", f"/latency/imu_to_phase/{m.side}"):
             self._scalar(f"/latency/imu_to_phase/{m.side}", (m.stamp_ns - m.origin_ns) / 1e6)
 

@@ -1,8 +1,12 @@
 """Phase inference latency per sample, through the live ``update()`` path (batch 1).
 
 One *sample* is one IMU instant of one leg: the calls for every segment the estimator
-needs (thigh and shank for the networks). For the networks 1 sample in ``decimation``
-(5 at 500 Hz) runs the network step; the others only filter and extrapolate. p99 therefore
+needs (thigh and shank for the networks; the whole frame at once where the estimator
+takes frames, as the phase service feeds it). ``lstm_with_fallback`` is the default
+service's leg: the LSTM and the thigh-only CNN beside it (its ``until_estimate_us``: the
+part before the estimate leaves; the fallback runs after). For the networks 1 sample in
+``decimation`` (5 at 500 Hz) runs the network step; the others only filter and
+extrapolate. p99 therefore
 covers the network step. ``network_step_us`` times the step alone, and for the LSTM
 ``torch_eager_step_us`` gives the same step in torch eager for comparison.
 """
@@ -16,9 +20,21 @@ import numpy as np
 
 from exolink.scenario import load_scenario
 from gaitsim.datasets import generate_arrays
-from services.phase.estimators import create_estimator
+from services.phase.estimators import LEARNED, create_estimator
 
-ESTIMATORS = ("oscillator", "stride_timer", "lstm", "cnn")
+ESTIMATORS = ("oscillator", "stride_timer", "lstm", "cnn", "lstm_thigh", "cnn_thigh")
+# The default phase service: the LSTM with the thigh-only LSTM beside it, both run on
+# every frame so the fallback is warm when a shank IMU is lost (sensor_fallback.py).
+WITH_FALLBACK = {"lstm_with_fallback": "lstm", "cnn_with_fallback": "cnn"}
+
+
+def _estimator(name: str, members: int | None, rate_hz: float) -> object:
+    if name in WITH_FALLBACK:
+        from exolink.config import PhaseConfig
+        from services.phase.estimators import configured_estimator
+
+        return configured_estimator(PhaseConfig(estimator=WITH_FALLBACK[name]), rate_hz)
+    return create_estimator(name, None, members)
 
 
 def _percentiles(ns: list[int]) -> dict[str, float]:
@@ -33,10 +49,11 @@ def _percentiles(ns: list[int]) -> dict[str, float]:
 
 def _per_sample(
     name: str, arrays: dict[str, np.ndarray], members: int | None = None
-) -> dict[str, float]:
-    est = create_estimator(name, None, members)
-    segs = [s for s in ("thigh", "shank") if s in est.required_segments]
+) -> dict[str, Any]:
     t = arrays["t_s"].tolist()
+    rate_hz = round(1.0 / float(np.median(np.diff(arrays["t_s"]))))
+    est = _estimator(name, members, rate_hz)
+    segs = [s for s in ("thigh", "shank") if s in est.required_segments]  # type: ignore[attr-defined]
     feeds = [
         (
             s,
@@ -45,16 +62,36 @@ def _per_sample(
         )
         for s in segs
     ]
-    update = est.update
     clock = time.perf_counter_ns
     times = []
-    for i, ti in enumerate(t):
-        start = clock()
-        for seg, gyro, accel in feeds:
-            update(ti, seg, gyro[i], accel[i])
-        times.append(clock() - start)
+    whole = getattr(est, "update_frame", None)
+    catch_up = getattr(est, "catch_up", None)
+    before_estimate = []  # with a fallback: the part before the estimate leaves
+    if catch_up is not None:
+        for i, ti in enumerate(t):
+            start = clock()
+            whole(ti, {seg: (gyro[i], accel[i]) for seg, gyro, accel in feeds})  # type: ignore[misc]
+            out = clock()
+            catch_up()
+            times.append(clock() - start)
+            before_estimate.append(out - start)
+    elif whole is not None:  # as the phase service calls it: every segment at once
+        for i, ti in enumerate(t):
+            start = clock()
+            whole(ti, {seg: (gyro[i], accel[i]) for seg, gyro, accel in feeds})
+            times.append(clock() - start)
+    else:
+        update = est.update  # type: ignore[attr-defined]
+        for i, ti in enumerate(t):
+            start = clock()
+            for seg, gyro, accel in feeds:
+                update(ti, seg, gyro[i], accel[i])
+            times.append(clock() - start)
     warm = len(times) // 10  # caches, allocator and branch predictors settle first
-    return _percentiles(times[warm:])
+    result: dict[str, Any] = _percentiles(times[warm:])
+    if before_estimate:
+        result["until_estimate_us"] = _percentiles(before_estimate[warm:])
+    return result
 
 
 def _network_step(name: str, steps: int, members: int | None = None) -> dict[str, float]:
@@ -103,9 +140,9 @@ def bench_phase_inference(quick: bool = False) -> dict[str, Any]:
         "unit": "us per sample (one leg, all its segments), batch 1",
         "samples": len(arrays["t_s"]),
     }
-    for name in ESTIMATORS:
+    for name in (*ESTIMATORS, *WITH_FALLBACK):
         entry: dict[str, Any] = _per_sample(name, arrays)
-        if name in ("lstm", "cnn"):
+        if name in LEARNED:
             from services.phase.model_bundle import default_path, load_bundle
 
             entry["network_step_us"] = _network_step(name, steps)

@@ -2,6 +2,7 @@
 
 exo phase train --model lstm            # reproduces services/phase/weights/lstm.*
 exo phase train --model cnn
+exo phase train --model lstm --input-set thigh_sagittal   # services/phase/weights/lstm_thigh.*
 exo phase train --model lstm --mode kfold    # k = 10 CV figure (not saved)
 exo phase eval --estimator all --dataset all --report runs/phase_eval.json
 """
@@ -43,6 +44,13 @@ def train_cmd(
         "thigh_shank_sagittal"
     ),
     window_ms: Annotated[int, typer.Option(help="CNN window: 200 or 100 ms")] = 200,
+    startup_every_ms: Annotated[
+        int,
+        typer.Option(
+            help="CNN: also train on start-up windows (first frame repeated, as the live "
+            "ring starts) from an anchor every N ms; 0: none"
+        ),
+    ] = 0,
     k: Annotated[int, typer.Option(help="folds for --mode kfold")] = 10,
     max_folds: Annotated[int | None, typer.Option(help="kfold/loto: stop after N folds")] = None,
     out: Annotated[Path | None, typer.Option(help="bundle path (.npz); default: committed")] = None,
@@ -83,6 +91,7 @@ def train_cmd(
     (a directory; default the committed weights directory)."""
     from offline.phase.train_pipeline import PipelineConfig, run
     from offline.phase.training import TrainConfig
+    from services.phase.estimators import bundle_name
     from services.phase.features import FeatureSpec
     from services.phase.model_bundle import default_path
 
@@ -103,6 +112,7 @@ def train_cmd(
             lr=lr,
             threads=threads,
             init_from=None if init is None else str(init),
+            startup_every_frames=round(startup_every_ms * spec.model_rate_hz / 1000.0),
         )
         real_files: tuple[str, ...] = ()
         if mode == "loso":
@@ -125,10 +135,11 @@ def train_cmd(
         )
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    name = bundle_name(model, input_set)  # lstm_thigh for --input-set thigh_sagittal
     if mode == "loso":
-        target = out if out is not None else default_path(model).parent
+        target = out if out is not None else default_path(name).parent
     else:
-        target = out if out is not None else default_path(model)
+        target = out if out is not None else default_path(name)
     started = time.monotonic()
     columns = (
         TextColumn("{task.description}"),
@@ -246,6 +257,12 @@ def eval_cmd(
     ),
     lstm_weights: Annotated[Path | None, typer.Option(help="other LSTM bundle")] = None,
     cnn_weights: Annotated[Path | None, typer.Option(help="other CNN bundle")] = None,
+    lstm_thigh_weights: Annotated[
+        Path | None, typer.Option(help="other thigh-only LSTM bundle")
+    ] = None,
+    cnn_thigh_weights: Annotated[Path | None, typer.Option(help="other thigh-only CNN bundle")] = (
+        None
+    ),
     real_weights: Annotated[
         str,
         typer.Option(
@@ -285,7 +302,14 @@ def eval_cmd(
     seed_list = [int(s) for s in seeds.split(",") if s.strip()] or list(EVAL_SEEDS)
     # learned estimators without a weights option of their own get their default bundle
     paths: dict[str, Path | None] = {name: None for name in LEARNED}
-    paths.update({"lstm": lstm_weights, "cnn": cnn_weights})
+    paths.update(
+        {
+            "lstm": lstm_weights,
+            "cnn": cnn_weights,
+            "lstm_thigh": lstm_thigh_weights,
+            "cnn_thigh": cnn_thigh_weights,
+        }
+    )
 
     def factory(name: str):  # noqa: ANN202 - a zero-argument estimator factory
         path = paths.get(name)

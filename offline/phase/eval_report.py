@@ -13,11 +13,12 @@ from exolink.metrics import json_safe
 from offline.phase.evaluation import STEADY, LegTrace, pooled
 
 # The issue's acceptance targets on Pearson r.
+# The thigh-only networks' goals are the lost-shank issue's.
 TARGETS: dict[str, dict[str, float]] = {
-    "steady": {"lstm": 0.99, "cnn": 0.99},
-    "abrupt-stop": {"lstm": 0.97, "cnn": 0.97},
-    "cp-crouch": {"lstm": 0.97, "cnn": 0.95},
-    "gait-real": {"lstm": 0.95, "cnn": 0.95},
+    "steady": {"lstm": 0.99, "cnn": 0.99, "lstm_thigh": 0.985, "cnn_thigh": 0.985},
+    "abrupt-stop": {"lstm": 0.97, "cnn": 0.97, "lstm_thigh": 0.98, "cnn_thigh": 0.98},
+    "cp-crouch": {"lstm": 0.97, "cnn": 0.95, "lstm_thigh": 0.96, "cnn_thigh": 0.96},
+    "gait-real": {"lstm": 0.95, "cnn": 0.95, "lstm_thigh": 0.93, "cnn_thigh": 0.93},
 }
 STOP_LATENCY_TARGET_MS = 150.0
 PAPER = {

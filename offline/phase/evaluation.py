@@ -73,17 +73,42 @@ def run_leg(estimator: LegPhaseEstimator, arrays: Mapping[str, np.ndarray], side
         if seg in estimator.required_segments
     ]
     est_t, est_phase, est_stand, est_conf = [], [], [], []
+
+    def take(ti: float, out: object) -> None:
+        if out is not None:
+            est_t.append(ti)
+            est_phase.append(out.phase_pct)  # type: ignore[attr-defined]
+            est_stand.append(out.standing)  # type: ignore[attr-defined]
+            est_conf.append(out.confidence)  # type: ignore[attr-defined]
+
+    whole = getattr(estimator, "update_frame", None)
+    partial = bool(getattr(estimator, "accepts_partial_frames", False))
+    if whole is not None:  # as the phase node feeds it: one frame per instant
+        for i, ti in enumerate(t.tolist()):
+            readings = {
+                seg: (gyro[i], accel[i]) for seg, gyro, accel, present in feeds if present[i]
+            }
+            if len(readings) == len(feeds) or partial:
+                take(ti, whole(ti, readings))
+        return _trace(t, arrays, side, est_t, est_phase, est_stand, est_conf)
     update = estimator.update
     for i, ti in enumerate(t.tolist()):
         for seg, gyro, accel, present in feeds:
             if not present[i]:  # the sensor delivered nothing: the node feeds nothing
                 continue
-            out = update(ti, seg, gyro[i], accel[i])
-            if out is not None:
-                est_t.append(ti)
-                est_phase.append(out.phase_pct)
-                est_stand.append(out.standing)
-                est_conf.append(out.confidence)
+            take(ti, update(ti, seg, gyro[i], accel[i]))
+    return _trace(t, arrays, side, est_t, est_phase, est_stand, est_conf)
+
+
+def _trace(
+    t: np.ndarray,
+    arrays: Mapping[str, np.ndarray],
+    side: str,
+    est_t: list[float],
+    est_phase: list[float],
+    est_stand: list[bool],
+    est_conf: list[float],
+) -> LegTrace:
     walking = np.asarray(arrays[f"{side}_walking"], dtype=bool)
     phase = np.where(walking, np.asarray(arrays[f"{side}_phase_pct"], dtype=np.float64), np.nan)
     return LegTrace(

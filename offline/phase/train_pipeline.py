@@ -30,6 +30,7 @@ from offline.phase.training_data import (
     real_trial_arrays,
     trial_arrays,
 )
+from services.phase.estimators import bundle_name
 from services.phase.features import FeatureSpec
 from services.phase.model_bundle import save_bundle
 
@@ -44,7 +45,8 @@ class PipelineConfig:
     k: int = 10
     max_folds: int | None = None  # loto/kfold: stop after this many folds (time budget)
     # loso: real recordings (gait-real CSVs); each fold trains on the synthetic corpus plus
-    # every file but one and is saved as {model}_loso_{held-out stem}.npz in out_dir.
+    # every file but one and is saved as {bundle name}_loso_{held-out stem}.npz in out_dir
+    # (estimators.bundle_name: lstm, cnn, lstm_thigh, …).
     real_files: tuple[str, ...] = ()
     real_copies: int = 6
     only_held_out: tuple[str, ...] = ()  # loso: train only these folds (stems)
@@ -323,7 +325,7 @@ def run_loso(
             "real_file_ids": {p.stem: k for k, p in enumerate(paths)},
             "real_replay_hip_clock": REAL_HIP_CLOCK,
         }
-        target = out_dir / f"{cfg.model}_loso_{held.stem}.npz"
+        target = out_dir / f"{bundle_name(cfg.model, spec.input_set)}_loso_{held.stem}.npz"
         save_bundle(target, _bundle_arrays(members), card)
         fit = calibrate(target, spec, pipe, tr_trials, others)
         score = {

@@ -63,6 +63,10 @@ class TrainConfig:
     # Fine-tuning: start from this bundle's weights and keep its normalisation (None: a
     # fresh network, normalisation from the training split).
     init_from: str | None = None
+    # CNN: also train on start-up windows, as the live ring fills them (its empty slots
+    # hold the first frame, numpy_models.WindowCNN): from an anchor every N frames, the
+    # windows with 1 … w−1 real frames. 0: full windows only.
+    startup_every_frames: int = 0
 
     def __post_init__(self) -> None:
         if self.model not in ("lstm", "cnn"):
@@ -130,6 +134,17 @@ def _chunks(
     return t(xs), t(ys), t(stands), t(masks)
 
 
+def _startup_windows(n: int, w: int, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices (k, w) of the start-up windows from anchors every ``every`` frames,
+    and each window's target frame: window j of anchor a is the anchor frame repeated
+    w−1−j times, then frames a … a+j (the live ring j+1 frames after power-on)."""
+    anchors = np.arange(0, n - w, every)[:, None, None]
+    j = np.arange(w - 1)[None, :, None]
+    k = np.arange(w)[None, None, :]
+    frames = anchors + np.maximum(0, k - (w - 1 - j))
+    return frames.reshape(-1, w), (anchors + j).reshape(-1)
+
+
 def _windows(
     sequences: list[Sequence], cfg: TrainConfig, mean: np.ndarray, std: np.ndarray
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -142,6 +157,11 @@ def _windows(
         xs.append(np.transpose(view, (0, 2, 1)))
         ys.append(y[w - 1 :])
         stands.append(stand[w - 1 :])
+        if cfg.startup_every_frames > 0:
+            frames, targets = _startup_windows(len(x), w, cfg.startup_every_frames)
+            xs.append(x[frames])
+            ys.append(y[targets])
+            stands.append(stand[targets])
     x_all = torch.tensor(np.concatenate(xs), dtype=torch.float32)
     stand_all = torch.tensor(np.concatenate(stands), dtype=torch.float32)
     return (

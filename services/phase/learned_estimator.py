@@ -137,6 +137,11 @@ class LearnedPhaseEstimator:
         self._confidence = 0.0
         self._phase = 0.0
         self.rejected = 0
+        # A window network (the CNN) can stand by: it takes every frame into its window
+        # but is not evaluated until woken (the shank fallback, sensor_fallback.py).
+        self.can_idle = hasattr(self._net, "push")
+        self._idle = False
+        self._last_row_t = 0.0
 
     @classmethod
     def from_path(cls, path: str | Path) -> LearnedPhaseEstimator:
@@ -188,8 +193,34 @@ class LearnedPhaseEstimator:
         self._phase = phase
         return PhaseOutput(phase, False, self._confidence)
 
+    def idle(self) -> None:
+        """Stand by: keep the window filled, skip the network (``can_idle`` only)."""
+        if not self.can_idle:
+            raise TypeError("a recurrent network cannot stand by: it must see every step")
+        self._idle = True
+
+    def wake(self, rate_pct_s: float, standing: bool) -> None:
+        """Evaluate the network on the window as it stands and estimate from now on.
+        The phase rate and the stop state, which only network steps update, start from
+        those of the estimator that ran meanwhile."""
+        if not self._idle:
+            return
+        self._idle = False
+        self._rate_pct_s = min(max(rate_pct_s, _MIN_RATE_PCT_S), _MAX_RATE_PCT_S)
+        self._standing = standing
+        self._steps = max(self._steps, self._warmup_steps)  # its window is full
+        self._last_net_phase = None
+        self._decode(self._last_row_t, self._net.current())  # type: ignore[union-attr]
+
     def _network_step(self, t_s: float, row: np.ndarray) -> None:
-        out = self._net.step((row - self._mean) * self._inv_std)
+        x = (row - self._mean) * self._inv_std
+        self._last_row_t = t_s
+        if self._idle:
+            self._net.push(x)  # type: ignore[union-attr]
+            return
+        self._decode(t_s, self._net.step(x))
+
+    def _decode(self, t_s: float, out: np.ndarray) -> None:
         phase, p_stand, magnitude = decode_head(self.bundle.head, out)
         self._steps += 1
         if self._standing:
@@ -243,3 +274,15 @@ class CnnEstimator(_CommittedModel):
     """The committed CNN (services/phase/weights/cnn.npz) unless a path is given."""
 
     KIND = "cnn"
+
+
+class LstmThighEstimator(_CommittedModel):
+    """The committed thigh-only LSTM (services/phase/weights/lstm_thigh.npz)."""
+
+    KIND = "lstm_thigh"
+
+
+class CnnThighEstimator(_CommittedModel):
+    """The committed thigh-only CNN (services/phase/weights/cnn_thigh.npz)."""
+
+    KIND = "cnn_thigh"

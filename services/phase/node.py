@@ -19,7 +19,7 @@ from exolink.config import ExoConfig
 from exolink.messages import GaitState, ImuFrame, PhaseEstimate
 from exolink.node import NodeRuntime
 from exolink.zenoh_session import TypedPublisher
-from services.phase.estimators import LegPhaseEstimator, configured_estimator
+from services.phase.estimators import LegPhaseEstimator, configured_estimator, source_of
 from services.phase.imu_rate import ImuRateCheck
 
 log = logging.getLogger("exo.phase")
@@ -38,6 +38,21 @@ class LegPipeline:
         self.missing_readings = 0
         # An estimator that takes a whole frame at once skips collecting its segments.
         self._whole = getattr(estimator, "update_frame", None)
+        # One that watches its sensors (the shank fallback) takes frames with gaps too.
+        self._partial = bool(getattr(estimator, "accepts_partial_frames", False))
+        self._fixed_source = source_of(estimator.required_segments)
+        self._switches_logged = 0
+
+    def _log_switches(self, switches: list) -> None:  # sensor_fallback.SourceSwitch
+        for switch in switches[self._switches_logged :]:
+            log.warning(
+                "%s leg: phase from %s at %.3f s (%s)",
+                self.side,
+                switch.source.name.lower(),
+                switch.t_s,
+                switch.reason,
+            )
+        self._switches_logged = len(switches)
 
     def on_frame(self, frame: ImuFrame) -> None:
         started = time.perf_counter_ns()
@@ -47,13 +62,18 @@ class LegPipeline:
         ]
         if any(reading is None for _, reading in readings):
             self.missing_readings += 1  # a dropout: this instant gives this leg no estimate
-            return
+            if not self._partial:
+                return
+            readings = [(segment, r) for segment, r in readings if r is not None]
         output = None
         if self._whole is not None:
             output = self._whole(frame.sim_time_s, dict(readings))
         else:
             for segment, reading in readings:
                 output = self.estimator.update(frame.sim_time_s, segment, *reading)
+        switches = getattr(self.estimator, "switches", None)
+        if switches is not None and len(switches) > self._switches_logged:
+            self._log_switches(switches)
         if output is None:
             return
         self.compute_ns.append(time.perf_counter_ns() - started)
@@ -65,6 +85,7 @@ class LegPipeline:
                 confidence=output.confidence,
                 sim_time_s=frame.sim_time_s,
                 imu_seq=frame.seq,
+                source=getattr(self.estimator, "current_source", self._fixed_source),
             ),
             origin_ns=frame.stamp_ns,
         )
@@ -81,10 +102,17 @@ def main(config: ExoConfig) -> int:
 
         rate_check = ImuRateCheck(config.imu_bridge.rate_hz)
 
+        # Work that may wait until both legs' estimates have left (the fallback networks).
+        deferred = [
+            catch_up for p in pipelines if (catch_up := getattr(p.estimator, "catch_up", None))
+        ]
+
         def on_frame(frame: ImuFrame) -> None:
             rate_check.observe(frame.seq, frame.sim_time_s)
             for pipeline in pipelines:
                 pipeline.on_frame(frame)
+            for catch_up in deferred:
+                catch_up()
 
         feed = rt.subscribe_polled(rt.keys.imu_frame, ImuFrame, capacity=config.phase.frame_queue)
         stop = threading.Event()
@@ -112,6 +140,15 @@ def main(config: ExoConfig) -> int:
         rt.metrics["estimator"] = config.phase.estimator
         rt.metrics["superseded_or_lost_frames"] = rt.counters.gaps.get(rt.keys.imu_frame, 0)
         rt.metrics["missing_readings"] = {p.side: p.missing_readings for p in pipelines}
+        switches = {
+            p.side: [
+                {"t_s": round(s.t_s, 4), "source": s.source.name.lower(), "reason": s.reason}
+                for s in getattr(p.estimator, "switches", [])
+            ]
+            for p in pipelines
+        }
+        if any(switches.values()):
+            rt.metrics["source_switches"] = switches
         compute = sorted(ns for p in pipelines for ns in p.compute_ns)
         if compute:
             rt.metrics["compute_us"] = {

@@ -210,11 +210,19 @@ class WindowCNN:
         out = hidden @ self._f2w + self._f2b  # (K, 1, outputs)
         return out[0, 0] if k == 1 else out[:, 0].mean(axis=0)
 
-    def step(self, x: np.ndarray) -> np.ndarray:
+    def push(self, x: np.ndarray) -> None:
+        """Take a frame into the window without evaluating the network."""
         if self._empty:
             self._buf[:] = x
             self._empty = False
         else:
             self._buf[:-1] = self._buf[1:]
             self._buf[-1] = x
+
+    def current(self) -> np.ndarray:
+        """The network over the window as it stands (after :meth:`push`)."""
+        return self.forward(self._buf)
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        self.push(x)
         return self.forward(self._buf)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from exolink.config import load_config
 from exolink.errors import ConfigError
-from exolink.messages import ImuFrame
+from exolink.messages import GaitTruth, ImuFrame
 from gaitsim.csv_replay import (
     ColumnMap,
     CsvReplaySource,
@@ -133,6 +133,22 @@ def test_one_leg_thigh_only_streams_from_the_bridge_without_the_absent_sensors(
     frame = ImuFrame.from_sensors(s.t_s, {k: (v.gyro, v.accel) for k, v in s.imu.items()})
     assert frame.reading("left", "thigh") is not None
     assert all(frame.reading(*key) is None for key in SENSORS if key not in s.imu)
+    # ... and every leg's truth is a valid GaitTruth: no knee in the file streams a knee
+    # held straight (the arrays keep NaN)
+    for sample in samples:
+        for side, truth in sample.truth.items():
+            GaitTruth.decode(
+                GaitTruth(
+                    side=side,
+                    walking=truth.walking,
+                    phase_pct=truth.phase_pct,
+                    knee_angle_rad=truth.knee_angle_rad,
+                    knee_velocity_rad_s=truth.knee_velocity_rad_s,
+                    thigh_angle_rad=truth.thigh_angle_rad,
+                    sim_time_s=sample.t_s,
+                ).encode()
+            )
+    assert samples[0].truth["left"].knee_angle_rad == 0.0
 
 
 def test_short_nan_gaps_are_bridged_and_long_ones_read_as_absent(walk, tmp_path) -> None:

@@ -121,3 +121,15 @@ def test_an_ensemble_keeps_every_restart_best_first_and_its_card_says_so(tmp_pat
         not np.array_equal(bundle.members[0][n], bundle.members[1][n]) for n in bundle.members[0]
     )
     assert "output_lag_s" in card["calibration"]
+
+
+def test_start_up_windows_repeat_the_anchor_frame_as_the_live_ring_does():
+    from offline.phase.training import _startup_windows
+
+    frames, targets = _startup_windows(n=45, w=5, every=20)
+    # Anchors 0 and 20; window j has j + 1 real frames after w - 1 - j copies of the anchor.
+    assert frames.shape == (2 * 4, 5) and list(targets) == [0, 1, 2, 3, 20, 21, 22, 23]
+    assert frames[0].tolist() == [0, 0, 0, 0, 0]
+    assert frames[2].tolist() == [0, 0, 0, 1, 2]
+    assert frames[7].tolist() == [20, 20, 21, 22, 23]
+    assert (frames[:, -1] == targets).all()  # each window ends at its target frame
