@@ -72,6 +72,10 @@ def _devices_to_ask(session: zenoh.Session, target: keys.DeviceKeys) -> list[key
     return [keys.for_device(name) for name in sorted(d for d in alive if d is not None)]
 
 
+def _timed_out(reply: zenoh.Reply) -> bool:
+    return reply.err is not None and bytes(reply.err.payload) == b"Timeout"
+
+
 def operator_session(endpoint: str, run_dir: Path | None) -> ZenohConfig:
     """A client of ``endpoint``; with the run dir of an ``exo up``, as the operator (the
     only identity whose commands the torque service takes when access control is on)."""
@@ -111,15 +115,27 @@ def _query(
     try:
         # A fresh session learns the service's queryable a moment after it connects; a
         # query sent before then matches nothing and is retried (it was never delivered).
-        deadline = time.monotonic() + 3.0
-        replies: list[zenoh.Reply] = []
-        while not replies and time.monotonic() < deadline:
-            for device in _devices_to_ask(session, target):
-                replies += list(
-                    session.get(f"{device.torque_control}?action={action}&side={side}", timeout=1.0)
-                )
-            if not replies:
-                time.sleep(0.05)
+        # Through a router a query can also come back as a "Timeout" error from a hop on
+        # the way (a loaded exo host): not an answer, so it is asked again.
+        deadline = time.monotonic() + 5.0
+        answered: dict[str, list[zenoh.Reply]] = {}
+        while time.monotonic() < deadline:
+            devices = _devices_to_ask(session, target)
+            waiting = [d for d in devices if d.device not in answered]
+            if devices and not waiting:
+                break
+            for device in waiting:
+                got = [
+                    reply
+                    for reply in session.get(
+                        f"{device.torque_control}?action={action}&side={side}", timeout=1.0
+                    )
+                    if not _timed_out(reply)
+                ]
+                if got:
+                    answered[device.device] = got
+            time.sleep(0.05)
+        replies = [reply for got in answered.values() for reply in got]
     finally:
         session.close()
     if not replies:

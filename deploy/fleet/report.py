@@ -198,12 +198,22 @@ def build_report(
         },
     }
     streams = _station_streams(recording)
+    faults = _fault_windows(run)
     links = {}
     for device in devices:
         stream = streams.get(device, {"receive_s": [], "latency_ms": []})
         links[device] = {
             "imu_frames_received": len(stream["receive_s"]),
             "exo_to_station_latency_ms": _percentiles(stream["latency_ms"]),
+            # Without what arrived during a fault and the 2 s after it (the backlog a
+            # cut link or a restarted router delivers late): the link's steady latency.
+            "exo_to_station_latency_ms_outside_faults": _percentiles(
+                [
+                    latency
+                    for at_s, latency in zip(stream["receive_s"], stream["latency_ms"], strict=True)
+                    if not any(a <= at_s <= b for a, b in faults)
+                ]
+            ),
             "gaps": [
                 {"from_wall_s": a, "to_wall_s": b, "length_s": round(b - a, 3)}
                 for a, b in _gaps(stream["receive_s"])
@@ -212,6 +222,17 @@ def build_report(
     report["station"]["links"] = links
     report["station"]["events"] = _event_effects(run, streams, devices)
     return report
+
+
+def _fault_windows(run: _Run) -> list[tuple[float, float]]:
+    """(from, to) wall times of the run's cuts and router restarts, 2 s added after each."""
+    windows = []
+    for start, end in (("link down", "link up"), ("router killed", "router started")):
+        begun = _event_time(run, start)
+        if begun is not None:
+            ended = _event_time(run, end, begun)
+            windows.append((begun, (ended if ended is not None else math.inf) + 2.0))
+    return windows
 
 
 def _event_time(run: _Run, what: str, after_s: float = -math.inf) -> float | None:

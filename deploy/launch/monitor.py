@@ -395,6 +395,7 @@ class Monitor:
                     "torque_measured",
                     "torque_command",
                     "torque_assisting",
+                    "torque_stamp_s",
                 )
             }
             arrays["torque_walking"] = leg.torque_walking()

@@ -71,14 +71,21 @@ def test_the_fleet_runs_and_leaves_no_namespace_behind(fleet) -> None:
 
 
 def test_every_exo_assists_through_the_cut_and_the_restart(fleet) -> None:
-    report, _, _ = fleet
+    report, _, directory = fleet
     for device, summary in report["devices"].items():
         for side, tracking in summary["tracking_pct_of_peak"].items():
             assert tracking <= 2.0, (device, side, tracking)
-        # Assistance is never dropped mid-walk: the only exits from ASSIST are the
-        # scenario's end ("phase source gone") and the disable that follows it.
-        left_assist = [e for e in summary["safety_events"] if "ASSIST →" in e]
-        assert all("phase source gone" in e for e in left_assist), summary["safety_events"]
+        # Assistance is never dropped mid-walk: the only exits from ASSIST come once the
+        # walk is over (the phase source gone, or its last estimate gone stale first:
+        # which comes first at the end depends on how fast the bridge exits).
+        exo = json.loads((directory / device / "report.json").read_text())
+        start = next(e["t_wall_s"] for e in exo["events"] if e["event"] == "stream started")
+        mid_walk = [
+            e
+            for e in exo["torque"]["safety_events"]
+            if e["from_state"] == "ASSIST" and e["t_wall_s"] < start + exo["duration_s"] - 0.05
+        ]
+        assert not mid_walk, (device, summary["safety_events"])
         assert summary["reply_timeouts"] == 0
 
 
@@ -136,7 +143,11 @@ def test_the_station_hears_both_exos(fleet) -> None:
         assert 0 < latency["p50"] <= latency["p99"], (device, latency)
         assert latency["p50"] < 20.0, (device, latency)
     # exo1's samples queued through its cut arrive late, not lost: its p99 is the cut's.
-    assert report["station"]["links"]["exo2"]["exo_to_station_latency_ms"]["p99"] < 50.0
+    # Outside the cut and the router's restart (and 2 s after each), both links are prompt.
+    for device, link in report["station"]["links"].items():
+        steady = link["exo_to_station_latency_ms_outside_faults"]
+        assert steady["count"] >= 0.5 * 200 * DURATION_S, (device, steady)
+        assert steady["p99"] < 50.0, (device, steady, link["exo_to_station_latency_ms"])
 
 
 def _fleet_processes() -> list[int]:

@@ -48,9 +48,18 @@ def test_the_leg_keeps_its_phase_and_its_assistance_through_a_dead_shank_imu(tmp
         f"shank lost {np.abs(tau[lost]).max():.2f} N m"
     )
     assert np.abs(tau[lost]).max() > 0.6 * np.abs(tau[normal]).max(), "assistance faded"
-    # No command step at a switch beyond the steepest step of normal walking.
-    steps = np.abs(np.diff(tau))
-    steepest = steps[normal[1:]].max()
+    # No step of the reference torque at a switch beyond the steepest of normal walking
+    # (the reference, τ_r = A·M_bio(φ): the command also carries the PID's answer to the
+    # sensor's noise, tenths of a N m from one tick to the next). A phase jump of 1 %
+    # would make a step ten times a tick's normal one; 20 % covers a late tick.
+    signals = np.load(tmp_path / "run" / "signals.npz")
+    ref, stamp = signals["right/torque_ref"], signals["right/torque_stamp_s"] - start
+    ref_steps = np.abs(np.diff(ref))
+    steepest = ref_steps[(stamp[1:] > 2.0) & (stamp[1:] < LOSS_START)].max()
     for switch in log:
-        near = (t[1:] > switch["t_s"] - 0.05) & (t[1:] < switch["t_s"] + 0.3)
-        assert steps[near].max() <= steepest, (switch, steps[near].max(), steepest)
+        near = (stamp[1:] > switch["t_s"] - 0.05) & (stamp[1:] < switch["t_s"] + 0.3)
+        print(
+            f"switch at {switch['t_s']} s: largest reference step {ref_steps[near].max():.3f}"
+            f" N m, normal walking's {steepest:.3f}"
+        )
+        assert ref_steps[near].max() <= 1.2 * steepest, (switch, ref_steps[near].max(), steepest)
