@@ -4,6 +4,7 @@ alone and assisted; the leg without sensors is never assisted."""
 
 import numpy as np
 
+from tests.csv_files import write_csv
 from tests.e2e.can_trace import exo_up_with_trace
 from tests.e2e.test_exo_up import skip_if_starved
 
@@ -17,15 +18,7 @@ def _right_thigh_csv(path):
         "thigh_pitch_rt_deg": np.degrees(data["right_thigh_angle_rad"]),
         "phase_rt": data["right_phase_pct"],
     }
-    np.savetxt(
-        path,
-        np.column_stack(list(columns.values())),
-        delimiter=",",
-        header=",".join(columns),
-        comments="",
-        fmt="%.10g",
-    )
-    return path
+    return write_csv(path, columns)
 
 
 def test_a_thigh_only_recording_drives_its_leg_on_the_thigh_network(tmp_path):

@@ -23,6 +23,7 @@ from gaitsim.imu_synthesis import SENSORS, ImuErrorModel
 from gaitsim.synthetic_source import GaitParams, generate
 from offline.gait.calibration_plot import compare
 from services.imu_bridge import sources
+from tests.csv_files import write_csv
 
 IDEAL = ImuErrorModel.ideal()
 SYNTH_MAP = {
@@ -30,18 +31,6 @@ SYNTH_MAP = {
     "right": {"thigh_pitch": "thigh_rt", "shank_pitch": "shank_rt", "phase": "phase_rt"},
     "pelvis_pitch": "pelvis",
 }
-
-
-def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    np.savetxt(
-        path,
-        np.column_stack(list(columns.values())),
-        delimiter=",",
-        header=",".join(columns),
-        comments="",
-        fmt="%.12g",
-    )
-    return path
 
 
 def angles_csv(path: Path, data: dict[str, np.ndarray]) -> Path:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,21 +21,10 @@ from gaitsim.csv_replay import (
 from gaitsim.imu_synthesis import SENSORS
 from gaitsim.synthetic_source import GaitParams, generate
 from services.imu_bridge import sources
+from tests.csv_files import write_csv
 
 TAGS = {"left": "lt", "right": "rt"}
 COLUMNS = ("thigh", "shank", "contact", "phase")
-
-
-def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    np.savetxt(
-        path,
-        np.column_stack(list(columns.values())),
-        delimiter=",",
-        header=",".join(columns),
-        comments="",
-        fmt="%.12g",
-    )
-    return path
 
 
 @pytest.fixture(scope="module")

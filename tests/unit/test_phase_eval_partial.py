@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,23 +12,12 @@ from offline.phase import cli
 from offline.phase.eval_report import summary_rows
 from offline.phase.evaluation import Case, evaluate, real_arrays, resolve_dataset
 from services.phase.estimators import LEARNED, REGISTRY, create_estimator
+from tests.csv_files import write_csv
 
 runner = CliRunner()
 CHEAP = {
     name: (lambda name=name: create_estimator(name)) for name in ("oscillator", "stride_timer")
 }
-
-
-def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    np.savetxt(
-        path,
-        np.column_stack(list(columns.values())),
-        delimiter=",",
-        header=",".join(columns),
-        comments="",
-        fmt="%.10g",
-    )
-    return path
 
 
 @pytest.fixture(scope="module")
