@@ -86,25 +86,7 @@ def test_no_torque_step_at_the_switches(shank_loss):
 
 
 def test_a_lost_thigh_fades_the_leg_out(tmp_path: Path):
-    scenario = {
-        "name": "thigh-imu-loss",
-        "description": "the right thigh IMU dead for 3 s",
-        "duration_s": 12,
-        "seed": 0,
-        "gait": {"speed_mps": 1.0},
-        "events": [
-            {
-                "t": 5.0,
-                "action": "imu_fault",
-                "side": "right",
-                "segment": "thigh",
-                "fault": "nan",
-                "duration_s": 3.0,
-            }
-        ],
-    }
-    path = tmp_path / "thigh-imu-loss.yaml"
-    path.write_text(yaml.safe_dump(scenario))
+    path = _scenario_with(tmp_path, "thigh", "nan", 3.0)
     right = simulate_legs(load_config(), str(path))["right"]
     source = right.phase_source
     assert int(PhaseSource.NONE) in set(np.unique(source[_between(right, 5.0, 8.0)]))
